@@ -1,0 +1,27 @@
+"""The contract shared by every nvbm process: dtypes, the rig, recording I/O, errors.
+
+Imports neither zenoh nor gtsam at module level.
+"""
+
+from .errors import NvbmError, RecordingError, RigError
+from .events import EVENT_DTYPE, IMU_DTYPE, POSE_DTYPE, make_events, make_imu, make_poses
+from .rig import Camera, CameraImu, ImuNoise, Landmark, Rig, load_calib_txt, load_rig
+
+__all__ = [
+    "NvbmError",
+    "RecordingError",
+    "RigError",
+    "EVENT_DTYPE",
+    "IMU_DTYPE",
+    "POSE_DTYPE",
+    "make_events",
+    "make_imu",
+    "make_poses",
+    "Camera",
+    "CameraImu",
+    "ImuNoise",
+    "Landmark",
+    "Rig",
+    "load_calib_txt",
+    "load_rig",
+]

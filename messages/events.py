@@ -1,0 +1,80 @@
+"""The project's structured dtypes: events, IMU samples and poses.
+
+One dtype for each kind of sample, defined once here and used everywhere: functions take and
+return structured arrays of these, never per-sample Python objects.
+
+- ``EVENT_DTYPE``: ``t`` seconds (float64, camera clock), ``x`` pixel column, ``y`` pixel row
+  (uint16, raw sensor pixels), ``p`` polarity 0/1 (uint8; the paper's -1/+1 is ``2p - 1``).
+- ``IMU_DTYPE``: ``t`` seconds (IMU clock), specific force ``ax ay az`` in B (m/s^2, reads +g up
+  at rest) and angular rate ``gx gy gz`` in B (rad/s).
+- ``POSE_DTYPE``: ``t`` seconds, position ``px py pz`` (m) and orientation quaternion
+  ``qx qy qz qw`` (Hamilton, scalar last) of ``T_LB`` -- B expressed in L.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+EVENT_DTYPE = np.dtype([("t", np.float64), ("x", np.uint16), ("y", np.uint16), ("p", np.uint8)])
+IMU_DTYPE = np.dtype(
+    [("t", np.float64)] + [(k, np.float64) for k in ("ax", "ay", "az", "gx", "gy", "gz")]
+)
+POSE_DTYPE = np.dtype(
+    [("t", np.float64)] + [(k, np.float64) for k in ("px", "py", "pz", "qx", "qy", "qz", "qw")]
+)
+
+
+def make_events(t, x, y, p) -> np.ndarray:
+    """Build an ``EVENT_DTYPE`` array from column arrays (copied, cast to the field types)."""
+    t = np.asarray(t)
+    ev = np.empty(t.shape[0], dtype=EVENT_DTYPE)
+    ev["t"], ev["x"], ev["y"], ev["p"] = t, x, y, p
+    return ev
+
+
+def make_imu(t, accel, gyro) -> np.ndarray:
+    """Build an ``IMU_DTYPE`` array from ``t`` (N,), ``accel`` (N, 3) m/s^2, ``gyro`` (N, 3) rad/s."""
+    t = np.asarray(t, dtype=np.float64)
+    accel = np.asarray(accel, dtype=np.float64).reshape(-1, 3)
+    gyro = np.asarray(gyro, dtype=np.float64).reshape(-1, 3)
+    out = np.empty(t.shape[0], dtype=IMU_DTYPE)
+    out["t"] = t
+    for i, k in enumerate(("ax", "ay", "az")):
+        out[k] = accel[:, i]
+    for i, k in enumerate(("gx", "gy", "gz")):
+        out[k] = gyro[:, i]
+    return out
+
+
+def make_poses(t, p_xyz, q_xyzw) -> np.ndarray:
+    """Build a ``POSE_DTYPE`` array from ``t`` (N,), positions (N, 3) m, quaternions (N, 4) xyzw."""
+    t = np.asarray(t, dtype=np.float64)
+    p_xyz = np.asarray(p_xyz, dtype=np.float64).reshape(-1, 3)
+    q_xyzw = np.asarray(q_xyzw, dtype=np.float64).reshape(-1, 4)
+    out = np.empty(t.shape[0], dtype=POSE_DTYPE)
+    out["t"] = t
+    for i, k in enumerate(("px", "py", "pz")):
+        out[k] = p_xyz[:, i]
+    for i, k in enumerate(("qx", "qy", "qz", "qw")):
+        out[k] = q_xyzw[:, i]
+    return out
+
+
+def imu_accel(imu: np.ndarray) -> np.ndarray:
+    """(N, 3) specific force in B, m/s^2, from an ``IMU_DTYPE`` array."""
+    return np.stack([imu["ax"], imu["ay"], imu["az"]], axis=-1)
+
+
+def imu_gyro(imu: np.ndarray) -> np.ndarray:
+    """(N, 3) angular rate in B, rad/s, from an ``IMU_DTYPE`` array."""
+    return np.stack([imu["gx"], imu["gy"], imu["gz"]], axis=-1)
+
+
+def pose_positions(poses: np.ndarray) -> np.ndarray:
+    """(N, 3) positions of ``T_LB`` in L, metres."""
+    return np.stack([poses["px"], poses["py"], poses["pz"]], axis=-1)
+
+
+def pose_quats_xyzw(poses: np.ndarray) -> np.ndarray:
+    """(N, 4) orientation quaternions of ``T_LB``, scalar last."""
+    return np.stack([poses["qx"], poses["qy"], poses["qz"], poses["qw"]], axis=-1)

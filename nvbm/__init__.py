@@ -1,0 +1,1 @@
+"""nvbm nvbm package."""

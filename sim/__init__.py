@@ -1,0 +1,1 @@
+"""nvbm sim package."""
