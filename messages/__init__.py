@@ -4,7 +4,16 @@ Imports neither zenoh nor gtsam at module level.
 """
 
 from .errors import NvbmError, RecordingError, RigError
-from .events import EVENT_DTYPE, IMU_DTYPE, POSE_DTYPE, make_events, make_imu, make_poses
+from .events import (
+    EVENT_DTYPE,
+    IMU_DTYPE,
+    NVBM_DTYPE,
+    POSE_DTYPE,
+    TRACK_DTYPE,
+    make_events,
+    make_imu,
+    make_poses,
+)
 from .rig import Camera, CameraImu, ImuNoise, Landmark, Rig, load_calib_txt, load_rig
 
 __all__ = [
@@ -14,6 +23,8 @@ __all__ = [
     "EVENT_DTYPE",
     "IMU_DTYPE",
     "POSE_DTYPE",
+    "NVBM_DTYPE",
+    "TRACK_DTYPE",
     "make_events",
     "make_imu",
     "make_poses",

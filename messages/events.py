@@ -78,3 +78,30 @@ def pose_positions(poses: np.ndarray) -> np.ndarray:
 def pose_quats_xyzw(poses: np.ndarray) -> np.ndarray:
     """(N, 4) orientation quaternions of ``T_LB``, scalar last."""
     return np.stack([poses["qx"], poses["qy"], poses["qz"], poses["qw"]], axis=-1)
+
+
+#: One NVBM: an identified landmark's blob centroid in one window (raw sensor pixels).
+#: ``t`` is the window's end (camera clock), ``window_s`` its length.
+NVBM_DTYPE = np.dtype(
+    [
+        ("t", np.float64),
+        ("window_s", np.float64),
+        ("landmark_id", np.int32),
+        ("freq_hz", np.float64),
+        ("u_px", np.float64),
+        ("v_px", np.float64),
+        ("n_transitions", np.int32),
+    ]
+)
+
+#: One LTKF track sample at the IMU rate: undistorted pixels (pinhole K, no distortion), camera clock.
+#: ``var_px2`` is the mean of the two diagonal entries of the track covariance.
+TRACK_DTYPE = np.dtype(
+    [
+        ("t", np.float64),
+        ("landmark_id", np.int32),
+        ("u_px", np.float64),
+        ("v_px", np.float64),
+        ("var_px2", np.float64),
+    ]
+)

@@ -1,7 +1,183 @@
-"""``nvbm`` command line (placeholder, being written)."""
+"""``nvbm <command>``: the command line.
+
+Each command is a plain typed function returning an exit code, callable from tests; argparse only
+lives in :func:`main`. ``-v``/``-q`` map to logging levels; the library itself installs no handlers.
+Imports of the heavy packages happen inside the commands so that ``nvbm --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
 import sys
-def main(argv=None) -> int:
-    print("nvbm: under construction")
+from pathlib import Path
+
+from messages.errors import NvbmError
+
+log = logging.getLogger("nvbm")
+
+
+def _progress_bar(desc: str, enabled: bool = True):
+    """A tqdm bar driven by ``(done, total)`` calls (seconds of recording); no-op when disabled."""
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=100.0, desc=desc, unit="%", bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}",
+               file=sys.stderr, leave=False)
+
+    def update(done: float, total: float) -> None:
+        bar.n = min(100.0, 100.0 * done / total) if total > 0 else 100.0
+        bar.refresh()
+
+    return update, bar.close
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s: float | None = None,
+            fmt: str = "txt", list_only: bool = False, progress: bool = True) -> int:
+    """``nvbm sim``: write a simulated recording (or list the scenarios)."""
+    from sim import list_scenarios, run_sim
+
+    if list_only or scenario is None:
+        for name, desc in list_scenarios():
+            print(f"{name:14s} {desc}")
+        return 0
+    if out is None:
+        raise NvbmError("nvbm sim: --out DIR is required")
+    update, close = _progress_bar(f"sim {scenario}", progress)
+    try:
+        path = run_sim(scenario, out, seed=seed, duration_s=duration_s, fmt=fmt, progress=update)
+    finally:
+        close()
+    files = sorted(p.name for p in Path(path).iterdir())
+    print(f"wrote {path}: {', '.join(files)}")
     return 0
+
+
+def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: str | None = None,
+            progress: bool = True) -> int:
+    """``nvbm run``: the offline pipeline over a recording."""
+    from messages.recording import open_recording
+
+    from .runner import parse_estimators, run_offline
+
+    est = parse_estimators(estimators)
+    rec = open_recording(recording, rig)
+    update, close = _progress_bar(f"run {Path(recording).name}", progress)
+    try:
+        res = run_offline(rec, out, estimators=est, progress=update)
+    finally:
+        close()
+    print(_summary(res))
+    return 0
+
+
+def cmd_demo(out: Path, *, seed: int = 0, duration_s: float | None = None, progress: bool = True) -> int:
+    """``nvbm demo``: simulate the paper's square trajectory, run the pipeline on it, show the results."""
+    from messages.recording import open_recording
+    from sim import run_sim
+
+    from .runner import ESTIMATORS, run_offline
+
+    out = Path(out)
+    rec_dir = out / "recording"
+    update, close = _progress_bar("simulating paper-square", progress)
+    try:
+        run_sim("paper-square", rec_dir, seed=seed, duration_s=duration_s, fmt="npz", progress=update)
+    finally:
+        close()
+    print(f"simulated paper-square (seed {seed}) -> {rec_dir}")
+    update, close = _progress_bar("running the pipeline", progress)
+    try:
+        res = run_offline(open_recording(rec_dir), out / "run", estimators=ESTIMATORS, progress=update)
+    finally:
+        close()
+    print(_summary(res))
+    return 0
+
+
+def _summary(res) -> str:
+    r = res.report
+    lines = [
+        f"{res.recording_s:.2f} s of recording, {res.n_events:,} events in {res.wall_s:.1f} s "
+        f"({res.realtime_factor:.1f}x real time)",
+        f"NVBMs: {res.n_nvbm:,} rows, tracks: {res.n_track_rows:,} rows",
+    ]
+    m = r.get("frontend_metrics")
+    if m:
+        lines += [
+            "",
+            "| front end vs ground truth | this run | target |",
+            "|---|---|---|",
+            f"| identified (window, landmark in view) | {100 * m.get('identification_rate', float('nan')):.1f} % | >= 95 % |",
+            f"| wrong identifications | {m.get('wrong_identifications', 0)} | 0 |",
+            f"| max frequency error | {m.get('freq_error_max_hz', float('nan')):.2f} Hz | <= 3.21 Hz |",
+            f"| mean centroid error | {m.get('centroid_error_mean_px', float('nan')):.3f} px | <= 0.5 px |",
+            f"| mean LTKF track error | {m.get('track_error_mean_px', float('nan')):.3f} px | < centroid |",
+        ]
+    lines.append("")
+    lines += [f"  {k:8s} {v}" for k, v in res.files.items()]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- argparse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="nvbm", description="Neuromorphic vision-based measurements: UAV-to-rover "
+                                "relative localization from flickering LEDs, an event camera and an IMU.")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    p.add_argument("-q", "--quiet", action="store_true", help="errors only, no progress bars")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("sim", help="simulate a recording (flickering LEDs, event camera, IMU, ground truth)")
+    s.add_argument("scenario", nargs="?", help="scenario name (see --list)")
+    s.add_argument("--out", type=Path, help="output recording folder")
+    s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    s.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's)")
+    s.add_argument("--format", choices=("txt", "npz"), default="txt", help="events file format (default txt)")
+    s.add_argument("--list", action="store_true", help="list the scenarios")
+
+    r = sub.add_parser("run", help="run the pipeline offline over a recording")
+    r.add_argument("recording", type=Path, help="recording folder (events.txt|npz, imu.txt, rig.toml, ...)")
+    r.add_argument("--out", type=Path, required=True, help="output folder")
+    r.add_argument("--rig", type=Path, default=None, help="rig.toml (default: the recording's)")
+    r.add_argument("--estimators", default=None,
+                   help="comma list of estimators, or 'none' for the front end alone (default: all available)")
+
+    d = sub.add_parser("demo", help="simulate paper-square, run it, print the results")
+    d.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.ERROR if args.quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)]
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    progress = not args.quiet
+    try:
+        if args.command == "sim":
+            return cmd_sim(args.scenario, args.out, seed=args.seed, duration_s=args.duration, fmt=args.format,
+                           list_only=args.list, progress=progress)
+        if args.command == "run":
+            return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators, progress=progress)
+        if args.command == "demo":
+            return cmd_demo(args.out, seed=args.seed, duration_s=args.duration, progress=progress)
+        parser.print_help()
+        return 0 if args.command is None else 2
+    except NvbmError as exc:
+        print(f"nvbm: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("nvbm: interrupted", file=sys.stderr)
+        return 130
+
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,0 +1,225 @@
+"""Landmark tracking Kalman filter (LTKF), paper §IV-A, eq. 14-17.
+
+One 2-state filter per visible landmark, state ``c = (u, v)`` in *undistorted* pixels (pinhole K,
+no distortion). Prediction runs at the IMU rate with the control input ``u = L_s(u, v, Z, K) [v_C; w_C]``
+(the pixel velocity of a static point seen by a moving camera), correction with the blob centroid
+``c_j`` at the NVBM rate (100 Hz)::
+
+    c_{k+1} = c_k + dt * L_s(c_k, Z_j) [v_C; w_C]        # eq. 16 (F = I, B = dt I)
+    P_{k+1} = P_k + Q dt                                  # Q: px^2/s spectral density
+    K = P (P + R)^-1;  c += K (z - c);  P = (I - K) P     # H = I (eq. 17)
+
+Interaction matrix. The paper writes ``L_s`` with the camera velocity in L; the textbook form
+(Chaumette & Hutchinson 2006) it cites is for the camera's own twist expressed in C, and that is
+what is used here: with normalised coordinates ``x = (u - cx)/fx``, ``y = (v - cy)/fy``::
+
+    x' = -v_x/Z + x v_z/Z + x y w_x - (1 + x^2) w_y + y w_z
+    y' = -v_y/Z + y v_z/Z + (1 + y^2) w_x - x y w_y - x w_z
+
+and ``u' = fx x'``, ``v' = fy y'``, which is the paper's matrix written in pixels centred on the
+principal point. ``w_C = R_CB w_B`` comes from the gyro; ``v_C`` (the camera's velocity in C, lever
+arm included) and the depths ``Z_j`` come from the back end's latest estimate.
+
+Gyro-only mode. The rotational columns of ``L_s`` do not depend on Z: when no back-end estimate is
+fresh (start-up, link loss, or older than ``stale_s``), the prediction uses ``w`` alone, the
+translational pixel motion is treated as process noise (``q_gyro_only_px2_per_s``), and
+:attr:`Ltkf.mode` says ``"gyro-only"``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from messages.camera import distort_pixels, in_image
+from messages.rig import Camera
+
+
+@dataclass(frozen=True)
+class LtkfConfig:
+    """LTKF tuning. Units: pixels (undistorted) and seconds."""
+
+    q_px2_per_s: float = 2.0  # process noise with full (v, w, Z) control: unmodelled jerk, vibration
+    q_gyro_only_px2_per_s: float = 500.0  # without translation: its pixel motion becomes noise
+    r_px2: float = 0.09  # centroid measurement variance (0.3 px)^2
+    p0_px2: float = 1.0  # initial variance at creation (a single centroid)
+    max_unseen_s: float = 0.1  # remove a track not corrected for this long
+    stale_s: float = 0.05  # back-end estimate older than this -> gyro-only
+    view_margin_px: float = 0.0  # remove a track whose prediction leaves the sensor by this margin
+
+    def __post_init__(self) -> None:
+        for name in ("q_px2_per_s", "q_gyro_only_px2_per_s", "r_px2", "p0_px2", "max_unseen_s", "stale_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"LtkfConfig.{name} must be > 0, got {getattr(self, name)!r}")
+
+
+def interaction_matrix(camera: Camera, uv: np.ndarray, Z: np.ndarray | None) -> np.ndarray:
+    """Pixel interaction matrices ``L_s`` for (N, 2) undistorted pixels, shape (N, 2, 6).
+
+    Columns are ``[v_x, v_y, v_z, w_x, w_y, w_z]`` of the camera twist in C (m/s, rad/s).
+    ``Z`` (N,) depths in metres; ``None`` gives zeros in the translational columns (gyro-only).
+    """
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    fx, fy = camera.fx, camera.fy
+    x = (uv[:, 0] - camera.cx) / fx
+    y = (uv[:, 1] - camera.cy) / fy
+    L = np.zeros((uv.shape[0], 2, 6))
+    if Z is not None:
+        iz = 1.0 / np.asarray(Z, dtype=np.float64).reshape(-1)
+        L[:, 0, 0] = -iz
+        L[:, 0, 2] = x * iz
+        L[:, 1, 1] = -iz
+        L[:, 1, 2] = y * iz
+    L[:, 0, 3] = x * y
+    L[:, 0, 4] = -(1.0 + x * x)
+    L[:, 0, 5] = y
+    L[:, 1, 3] = 1.0 + y * y
+    L[:, 1, 4] = -x * y
+    L[:, 1, 5] = -x
+    L[:, 0, :] *= fx
+    L[:, 1, :] *= fy
+    return L
+
+
+@dataclass
+class Track:
+    """One landmark's filter: state (2,) undistorted px, covariance (2, 2) px^2."""
+
+    landmark_id: int
+    x: np.ndarray
+    P: np.ndarray
+    t_created_s: float
+    t_updated_s: float
+    n_updates: int = 1
+
+
+@dataclass
+class _Control:
+    w_C: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    v_C: np.ndarray | None = None
+    depths: dict[int, float] | None = None
+
+
+class Ltkf:
+    """The set of per-landmark LTKFs with a common clock.
+
+    The filter keeps its own time ``t_s`` (camera clock). :meth:`set_control` sets the zero-order-hold
+    control (gyro in C, and, when fresh, camera velocity and depths); :meth:`predict_to` advances every
+    track with it; :meth:`update` corrects (or creates) one landmark's track.
+    """
+
+    def __init__(self, camera: Camera, config: LtkfConfig | None = None):
+        self.camera = camera
+        self.config = config or LtkfConfig()
+        self.tracks: dict[int, Track] = {}
+        self.t_s: float | None = None
+        self._u = _Control()
+
+    @property
+    def mode(self) -> str:
+        """``"full"`` when predicting with (v, w, Z), ``"gyro-only"`` otherwise."""
+        return "full" if self._u.v_C is not None else "gyro-only"
+
+    def set_control(self, w_C: np.ndarray, v_C: np.ndarray | None = None, depths: dict[int, float] | None = None) -> None:
+        """Set the control input held until the next call.
+
+        Args:
+            w_C: (3,) camera angular rate in C, rad/s.
+            v_C: (3,) camera linear velocity in C, m/s, or None (gyro-only).
+            depths: landmark id -> depth Z in C (m); required with ``v_C``.
+        """
+        w_C = np.asarray(w_C, dtype=np.float64).reshape(3)
+        if v_C is not None:
+            v_C = np.asarray(v_C, dtype=np.float64).reshape(3)
+            if depths is None:
+                raise ValueError("set_control: depths are required with v_C")
+        self._u = _Control(w_C, v_C, depths)
+
+    def predict_to(self, t_s: float) -> None:
+        """Advance every track to ``t_s`` with the held control (eq. 16)."""
+        if self.t_s is None or t_s <= self.t_s:
+            self.t_s = t_s if self.t_s is None else max(self.t_s, t_s)
+            return
+        dt = t_s - self.t_s
+        self.t_s = t_s
+        if not self.tracks:
+            return
+        ids = list(self.tracks)
+        X = np.array([self.tracks[i].x for i in ids])
+        u = self._u
+        full = u.v_C is not None and u.depths is not None and all(i in u.depths for i in ids)
+        if full:
+            Z = np.array([u.depths[i] for i in ids])
+            full = bool(np.all(Z > 0.05))
+        if full:
+            L = interaction_matrix(self.camera, X, Z)
+            twist = np.concatenate([u.v_C, u.w_C])
+            q = self.config.q_px2_per_s
+        else:
+            L = interaction_matrix(self.camera, X, None)
+            twist = np.concatenate([np.zeros(3), u.w_C])
+            q = self.config.q_gyro_only_px2_per_s
+        cdot = L @ twist  # (N, 2) pixel velocities, eq. 15
+        X = X + dt * cdot  # x = F x + B u, F = I, B = dt I
+        for k, i in enumerate(ids):
+            tr = self.tracks[i]
+            tr.x = X[k]
+            tr.P = tr.P + np.eye(2) * (q * dt)  # P = F P F' + Q dt
+
+    def pixel_velocity(self, landmark_id: int) -> np.ndarray:
+        """(2,) the current predicted pixel velocity of a track (px/s), zeros if unknown."""
+        tr = self.tracks.get(landmark_id)
+        if tr is None:
+            return np.zeros(2)
+        u = self._u
+        if u.v_C is not None and u.depths is not None and landmark_id in u.depths:
+            L = interaction_matrix(self.camera, tr.x[None], np.array([u.depths[landmark_id]]))[0]
+            return L @ np.concatenate([u.v_C, u.w_C])
+        L = interaction_matrix(self.camera, tr.x[None], None)[0]
+        return L @ np.concatenate([np.zeros(3), u.w_C])
+
+    def update(self, landmark_id: int, z_uv: np.ndarray | None, t_s: float, r_px2: float | None = None) -> Track | None:
+        """Correct (or create) a track with a centroid ``z_uv`` (2,) undistorted px at ``t_s``.
+
+        ``z_uv=None`` is a no-op. The filter is first advanced to ``t_s``.
+        """
+        if z_uv is None:
+            return self.tracks.get(landmark_id)
+        z = np.asarray(z_uv, dtype=np.float64).reshape(2)
+        self.predict_to(t_s)
+        R = np.eye(2) * (self.config.r_px2 if r_px2 is None else r_px2)
+        tr = self.tracks.get(landmark_id)
+        if tr is None:
+            tr = Track(landmark_id, z.copy(), np.eye(2) * self.config.p0_px2, t_s, t_s)
+            self.tracks[landmark_id] = tr
+            return tr
+        S = tr.P + R  # S = H P H' + R, H = I
+        K = tr.P @ np.linalg.inv(S)  # K = P H' S^-1
+        tr.x = tr.x + K @ (z - tr.x)  # x = x + K (z - H x)
+        tr.P = (np.eye(2) - K) @ tr.P  # P = (I - K H) P
+        tr.P = 0.5 * (tr.P + tr.P.T)
+        tr.t_updated_s = t_s
+        tr.n_updates += 1
+        return tr
+
+    def prune(self) -> list[int]:
+        """Remove tracks unseen for ``max_unseen_s`` or whose prediction left the sensor; return their ids."""
+        if self.t_s is None or not self.tracks:
+            return []
+        ids = list(self.tracks)
+        X = np.array([self.tracks[i].x for i in ids])
+        inside = in_image(self.camera, distort_pixels(self.camera, X), self.config.view_margin_px)
+        gone = [
+            i
+            for k, i in enumerate(ids)
+            if not inside[k] or self.t_s - self.tracks[i].t_updated_s > self.config.max_unseen_s
+        ]
+        for i in gone:
+            del self.tracks[i]
+        return gone
+
+    def reset(self) -> None:
+        self.tracks.clear()
+        self.t_s = None
+        self._u = _Control()

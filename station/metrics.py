@@ -1,0 +1,137 @@
+"""Errors of front-end outputs against ground truth (numpy only; no files, no plots).
+
+Ground truth is ``T_LB`` (camera clock). The true projection of landmark ``j`` at time ``t`` is
+``p_C = R_CB R_LB(t)^T (X_j - p_LB(t)) + t_CB`` through the rig camera (raw pixels with its
+distortion; undistorted pixels without).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from messages.camera import in_image, project_camera_points
+from messages.events import pose_positions, pose_quats_xyzw
+from messages.rig import Rig
+
+
+@dataclass
+class PoseInterpolator:
+    """Linear position / slerp orientation interpolation of a ``POSE_DTYPE`` trajectory."""
+
+    t: np.ndarray
+    p: np.ndarray
+    slerp: Slerp
+
+    @classmethod
+    def from_poses(cls, poses: np.ndarray) -> "PoseInterpolator":
+        if poses.shape[0] < 2:
+            raise ValueError("PoseInterpolator needs at least two poses")
+        return cls(poses["t"].copy(), pose_positions(poses), Slerp(poses["t"], Rotation.from_quat(pose_quats_xyzw(poses))))
+
+    def covers(self, t: np.ndarray) -> np.ndarray:
+        return (t >= self.t[0]) & (t <= self.t[-1])
+
+    def __call__(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) times inside the trajectory -> (N, 3, 3) R_LB and (N, 3) p_LB."""
+        t = np.clip(np.asarray(t, dtype=np.float64), self.t[0], self.t[-1])
+        p = np.stack([np.interp(t, self.t, self.p[:, i]) for i in range(3)], axis=-1)
+        return self.slerp(t).as_matrix(), p
+
+
+def true_projections(rig: Rig, interp: PoseInterpolator, t: np.ndarray, *, distort: bool = True,
+                     margin_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """True pixels of every rig landmark at times ``t``.
+
+    Returns (N, M, 2) pixels (raw with ``distort``; undistorted without) and (N, M) visibility
+    (in front of the camera and inside the sensor shrunk by ``margin_px``), M in the rig's order.
+    """
+    t = np.asarray(t, dtype=np.float64).reshape(-1)
+    R_LB, p_LB = interp(t)
+    R_CB, t_CB = rig.camera_imu.R_CB, rig.camera_imu.t_CB
+    X = rig.landmark_positions  # (M, 3)
+    d = X[None, :, :] - p_LB[:, None, :]  # (N, M, 3) in L
+    p_B = np.einsum("nji,nmj->nmi", R_LB, d)  # R_LB^T d
+    p_C = p_B @ R_CB.T + t_CB
+    uv = project_camera_points(rig.camera, p_C.reshape(-1, 3), distort=distort).reshape(t.size, X.shape[0], 2)
+    vis = (p_C[..., 2] > 0.05) & in_image(rig.camera, uv.reshape(-1, 2), margin_px).reshape(t.size, X.shape[0])
+    return uv, vis
+
+
+def frontend_metrics(rig: Rig, groundtruth: np.ndarray, nvbms: np.ndarray, tracks: np.ndarray | None = None,
+                     *, n_windows: int | None = None, window_s: float = 0.01, t_range: tuple[float, float] | None = None,
+                     wrong_px: float = 5.0, visible_margin_px: float = 3.0) -> dict:
+    """Identification, frequency, centroid and LTKF errors against ground truth.
+
+    A window's NVBM is *wrong* when its centroid lies more than ``wrong_px`` from its landmark's
+    true projection (``mislabelled`` when it lies within ``wrong_px`` of another landmark's).
+    The identification rate counts (window, landmark in view) pairs, a landmark being in view when
+    its true projection is at least ``visible_margin_px`` inside the sensor at the window's end.
+    """
+    interp = PoseInterpolator.from_poses(groundtruth)
+    ids = rig.landmark_ids
+    col = {int(i): k for k, i in enumerate(ids)}
+    freqs = rig.frequencies_hz
+    out: dict = {"n_nvbm": int(nvbms.shape[0])}
+    nv = nvbms[interp.covers(nvbms["t"])]
+    if nv.shape[0]:
+        k = np.array([col[int(i)] for i in nv["landmark_id"]])
+        uv_true, _ = true_projections(rig, interp, nv["t"])
+        own = uv_true[np.arange(nv.shape[0]), k]
+        err = np.linalg.norm(np.stack([nv["u_px"], nv["v_px"]], -1) - own, axis=-1)
+        dist_all = np.linalg.norm(np.stack([nv["u_px"], nv["v_px"]], -1)[:, None, :] - uv_true, axis=-1)
+        dist_all[np.arange(nv.shape[0]), k] = np.inf
+        wrong = ~(err <= wrong_px)
+        mislabelled = wrong & (np.nanmin(dist_all, axis=1) <= wrong_px)
+        ok = ~wrong
+        ferr = np.abs(nv["freq_hz"] - freqs[k])
+        out.update(
+            wrong_identifications=int(wrong.sum()),
+            mislabelled=int(mislabelled.sum()),
+            freq_error_max_hz=float(ferr.max()),
+            freq_error_mean_hz=float(ferr.mean()),
+            centroid_error_mean_px=float(err[ok].mean()) if ok.any() else float("nan"),
+            centroid_error_p95_px=float(np.percentile(err[ok], 95)) if ok.any() else float("nan"),
+            per_landmark={
+                int(i): {
+                    "nvbm": int((nv["landmark_id"] == i).sum()),
+                    "freq_mean_hz": float(nv["freq_hz"][nv["landmark_id"] == i].mean()) if (nv["landmark_id"] == i).any() else None,
+                    "freq_error_max_hz": float(ferr[nv["landmark_id"] == i].max()) if (nv["landmark_id"] == i).any() else None,
+                }
+                for i in ids
+            },
+        )
+    # identification rate over (window, landmark in view)
+    if t_range is None and nv.shape[0]:
+        t_range = (float(nv["t"].min()), float(nv["t"].max()))
+    if t_range is not None:
+        t_end = np.arange(np.ceil(t_range[0] / window_s - 1e-6), np.floor(t_range[1] / window_s + 1e-6) + 1) * window_s
+        t_end = t_end[interp.covers(t_end)]
+        _, vis = true_projections(rig, interp, t_end, margin_px=visible_margin_px)
+        got = np.zeros_like(vis)
+        wi = np.rint(nv["t"] / window_s).astype(np.int64) - np.rint(t_end[0] / window_s).astype(np.int64) if t_end.size else np.empty(0, int)
+        if t_end.size and nv.shape[0]:
+            sel = (wi >= 0) & (wi < t_end.size)
+            good = ~wrong if "wrong_identifications" in out else np.ones(nv.shape[0], bool)
+            sel &= good
+            got[wi[sel], np.array([col[int(i)] for i in nv["landmark_id"][sel]], dtype=int)] = True
+        n_pairs = int(vis.sum())
+        out.update(
+            windows=int(t_end.size),
+            visible_pairs=n_pairs,
+            identified_pairs=int((got & vis).sum()),
+            identification_rate=float((got & vis).sum() / n_pairs) if n_pairs else float("nan"),
+        )
+    if tracks is not None and tracks.shape[0]:
+        tk = tracks[interp.covers(tracks["t"])]
+        if tk.shape[0]:
+            kk = np.array([col[int(i)] for i in tk["landmark_id"]])
+            uv_true_u, _ = true_projections(rig, interp, tk["t"], distort=False)
+            e = np.linalg.norm(np.stack([tk["u_px"], tk["v_px"]], -1) - uv_true_u[np.arange(tk.shape[0]), kk], axis=-1)
+            good = e < 50.0  # a track that jumped to clutter is counted apart, not averaged in
+            out.update(track_error_mean_px=float(e[good].mean()) if good.any() else float("nan"),
+                       track_error_p95_px=float(np.percentile(e[good], 95)) if good.any() else float("nan"),
+                       track_outliers=int((~good).sum()))
+    return out
