@@ -1,0 +1,288 @@
+"""Run a scenario: trajectory, IMU, ground truth, true projections and the streamed event chunks.
+
+:func:`simulate` computes everything but the events up front (small: a 10-minute run is 120 k IMU
+and ground-truth samples and 600 k x N projections) and returns a :class:`SimResult` whose
+:meth:`SimResult.chunks` generates the events lazily, chunk by chunk (0.25 s), from the seed --
+each call regenerates the identical stream. :func:`run_sim` writes a recording folder:
+
+```
+DIR/events.txt|npz, imu.txt, groundtruth.txt, rig.toml   (messages.recording.write_recording)
+DIR/truth_projections.npz   t (T,) camera clock s; landmark_ids (N,); u, v (T, N) raw (distorted)
+                            pixels, NaN when behind/outside the visible cone; u_ideal, v_ideal
+                            (T, N) undistorted pixels; depth_m (T, N) z in C; visible (T, N) bool
+                            (in front, centre inside the sensor, not occluded)
+DIR/scenario.json           name, seed, duration, description, physics switches, trajectory spec,
+                            occlusions, true LED frequencies/phases, IMU initial biases, sensor
+                            nuisances (hot pixels, lamp, mains), event counts per source
+```
+
+Clocks: events, ground truth and projections are on the camera clock; ``imu`` is on the IMU
+clock (``t_camera = t_imu + time_offset_s``). Ground truth is ``T_LB`` at 200 Hz.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from .errors import SimError
+from .eventcam import (
+    SRC_HOT,
+    SRC_LAMP,
+    SRC_NOISE,
+    EventChunk,
+    EventStream,
+    LedSet,
+    SensorMaps,
+    camera_points,
+    in_sensor,
+    make_leds,
+    make_sensor_maps,
+    project,
+)
+from .imu import simulate_imu
+from .scenarios import Scenario, get_scenario, list_scenarios
+from .trajectory import Trajectory, build_trajectory
+
+Progress = Callable[[float], None]
+
+
+@dataclass(frozen=True)
+class TruthProjections:
+    """True landmark projections over time (camera clock); arrays (T, N) float32 unless stated."""
+
+    t: np.ndarray  # (T,) seconds
+    landmark_ids: np.ndarray  # (N,)
+    u: np.ndarray  # raw (distorted) pixel column, NaN outside the visible cone
+    v: np.ndarray  # raw pixel row
+    u_ideal: np.ndarray  # undistorted (pinhole K) pixel column
+    v_ideal: np.ndarray
+    depth_m: np.ndarray  # z of the landmark in C, metres
+    visible: np.ndarray  # bool: in front, centre inside the sensor, not occluded
+
+    def at(self, t: np.ndarray, landmark_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """Raw pixel (u, v) of one landmark linearly interpolated at times t."""
+        j = int(np.flatnonzero(self.landmark_ids == landmark_id)[0])
+        return np.interp(t, self.t, self.u[:, j]), np.interp(t, self.t, self.v[:, j])
+
+    def save(self, path: str | Path) -> None:
+        np.savez_compressed(
+            path,
+            t=self.t,
+            landmark_ids=self.landmark_ids,
+            u=self.u,
+            v=self.v,
+            u_ideal=self.u_ideal,
+            v_ideal=self.v_ideal,
+            depth_m=self.depth_m,
+            visible=self.visible,
+        )
+
+
+@dataclass
+class SimResult:
+    """Everything one simulation produces. Events come lazily from :meth:`chunks`."""
+
+    scenario: Scenario
+    seed: int
+    duration_s: float
+    trajectory: Trajectory
+    imu: np.ndarray  # IMU_DTYPE, IMU clock
+    imu_bias: np.ndarray  # (N, 6) true accel (m/s^2) then gyro (rad/s) bias per IMU sample
+    groundtruth: np.ndarray  # POSE_DTYPE T_LB at groundtruth_rate_hz, camera clock
+    truth: TruthProjections
+    leds: LedSet
+    maps: SensorMaps
+    stream: EventStream = field(repr=False)
+    progress: Progress | None = field(default=None, repr=False)
+
+    @property
+    def rig(self):
+        return self.scenario.rig
+
+    def chunks(self) -> Iterator[EventChunk]:
+        """Time-ordered event chunks with per-event sources; calls ``progress(fraction)`` after each."""
+        for ch in self.stream.chunks(self.duration_s, self.scenario.chunk_s):
+            yield ch
+            if self.progress is not None:
+                self.progress(min(ch.t1 / self.duration_s, 1.0))
+
+    def events(self) -> Iterator[np.ndarray]:
+        """Time-ordered ``EVENT_DTYPE`` chunks (what ``write_recording`` takes)."""
+        for ch in self.chunks():
+            yield ch.events
+
+    def all_events(self) -> tuple[np.ndarray, np.ndarray]:
+        """The whole stream at once, (events, source): for short runs and tests."""
+        evs, srcs = [], []
+        for ch in self.chunks():
+            evs.append(ch.events)
+            srcs.append(ch.source)
+        return np.concatenate(evs), np.concatenate(srcs)
+
+
+def _truth(scn: Scenario, traj: Trajectory, stream: EventStream, duration_s: float) -> TruthProjections:
+    rig = scn.rig
+    n = int(math.floor(duration_s * scn.truth_rate_hz + 1e-9)) + 1
+    t = np.arange(n) / scn.truth_rate_hz
+    P = rig.landmark_positions
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("u", "v", "u0", "v0", "z", "vis")}
+    for s in range(0, n, 20000):  # bounded memory on long runs
+        ts = t[s : s + 20000]
+        p_C = camera_points(traj, rig, ts, P)  # (T, N, 3)
+        u, v, u0, v0, front = project(rig, p_C)
+        hidden = np.stack([stream.occluded(np.full(len(ts), j), ts) for j in range(len(P))], axis=1)
+        # float32: ~6e-5 px resolution at 640 px, half the memory of a long run
+        for k, a in (("u", u), ("v", v), ("u0", u0), ("v0", v0), ("z", p_C[..., 2])):
+            cols[k].append(a.astype(np.float32))
+        cols["vis"].append(front & in_sensor(rig, u, v) & ~hidden)
+    c = {k: np.concatenate(a) for k, a in cols.items()}
+    return TruthProjections(t, rig.landmark_ids, c["u"], c["v"], c["u0"], c["v0"], c["z"], c["vis"])
+
+
+def _check_run_args(scenario: Scenario, seed: int, duration_s: float | None) -> float:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise SimError(f"seed: expected an integer >= 0, got {seed!r}")
+    d = scenario.duration_s if duration_s is None else duration_s
+    if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) or d <= 0:
+        raise SimError(f"duration_s: expected a finite number of seconds > 0, got {d!r}")
+    return float(d)
+
+
+def simulate(
+    scenario: Scenario | str,
+    *,
+    seed: int = 0,
+    duration_s: float | None = None,
+    progress: Progress | None = None,
+) -> SimResult:
+    """Simulate a scenario (a :class:`Scenario` or a built-in name).
+
+    Args:
+        seed: every random draw derives from it (same seed, same everything).
+        duration_s: seconds of camera time, default the scenario's.
+        progress: called with the fraction done (0..1] after each event chunk is generated.
+    """
+    scn = get_scenario(scenario) if isinstance(scenario, str) else scenario
+    duration = _check_run_args(scn, seed, duration_s)
+    seed = int(seed)
+    rig = scn.rig
+    traj = build_trajectory(scn.trajectory, scn.physics, rig.imu.gravity, duration, seed)
+    imu, bias = simulate_imu(traj, rig, scn.physics, duration, seed)
+    n_gt = int(math.floor(duration * scn.groundtruth_rate_hz + 1e-9)) + 1
+    gt = traj.poses(np.arange(n_gt) / scn.groundtruth_rate_hz)
+    leds = make_leds(rig, scn.physics, scn.led_intensity_mcd, seed)
+    maps = make_sensor_maps(rig, scn.physics, seed)
+    stream = EventStream(traj, rig, scn.physics, leds, maps, scn.occlusions, seed)
+    truth = _truth(scn, traj, stream, duration)
+    return SimResult(scn, seed, duration, traj, imu, bias, gt, truth, leds, maps, stream, progress)
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(type(o).__name__)
+
+
+def run_sim(
+    scenario: str | Scenario,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    duration_s: float | None = None,
+    fmt: str = "txt",
+    progress: bool | Progress = True,
+    overwrite: bool = False,
+) -> Path:
+    """Simulate and write a recording folder (see the module docstring); returns its path.
+
+    Args:
+        fmt: events as "txt" (``events.txt``) or "npz" (``events.npz``).
+        progress: True shows a tqdm bar on stderr, a callable gets the fraction done, False none.
+        overwrite: replace a recording already in ``out`` (otherwise that is a RecordingError).
+    """
+    if fmt not in ("txt", "npz"):
+        raise SimError(f"fmt: expected 'txt' or 'npz', got {fmt!r}")
+    from messages.recording import write_recording  # the contract layer's writer
+
+    out = Path(out)
+    bar = None
+    if progress is True:
+        from tqdm import tqdm
+
+        scn_name = scenario if isinstance(scenario, str) else scenario.name
+        bar = tqdm(total=100, desc=f"sim {scn_name}", unit="%", leave=False)
+        last = [0]
+
+        def cb(frac: float) -> None:
+            pct = int(round(frac * 100))
+            bar.update(pct - last[0])
+            last[0] = pct
+
+    elif callable(progress):
+        cb = progress
+    else:
+        cb = None
+    res = simulate(scenario, seed=seed, duration_s=duration_s, progress=cb)
+    counts: dict[str, int] = {}
+    ids = res.rig.landmark_ids
+
+    def counted() -> Iterator[np.ndarray]:
+        for ch in res.chunks():
+            src = ch.source
+            counts["noise"] = counts.get("noise", 0) + int(np.count_nonzero(src == SRC_NOISE))
+            counts["hot"] = counts.get("hot", 0) + int(np.count_nonzero(src == SRC_HOT))
+            counts["lamp"] = counts.get("lamp", 0) + int(np.count_nonzero(src == SRC_LAMP))
+            for lid in ids:
+                key = f"led_{lid}"
+                counts[key] = counts.get(key, 0) + int(np.count_nonzero(src == lid))
+            yield ch.events
+
+    try:
+        written = write_recording(out, res.rig, counted(), res.imu, res.groundtruth, fmt=fmt, overwrite=overwrite)
+        path = Path(written)
+    finally:
+        if bar is not None:
+            bar.close()
+    res.truth.save(path / "truth_projections.npz")
+    total = sum(counts.values())
+    scn = res.scenario
+    meta = {
+        "name": scn.name,
+        "description": scn.description,
+        "seed": res.seed,
+        "duration_s": res.duration_s,
+        "format": fmt,
+        "clocks": "events, groundtruth, truth_projections: camera clock; imu: IMU clock "
+        "(t_camera = t_imu + time_offset_s)",
+        "physics": scn.physics.switches(),
+        "trajectory": asdict(scn.trajectory),
+        "occlusions": [list(o) for o in scn.occlusions],
+        "led_intensity_mcd": scn.led_intensity_mcd,
+        "leds": {
+            "ids": res.leds.ids,
+            "nominal_hz": res.rig.frequencies_hz,
+            "true_hz": res.leds.freq_hz,
+            "phase_cycles": res.leds.phase,
+        },
+        "imu_initial_bias": {"accel_mps2": res.imu_bias[0, :3], "gyro_rad_s": res.imu_bias[0, 3:]},
+        "sensor": {
+            "hot_pixels_xy": np.stack([res.maps.hot_pix % res.maps.width, res.maps.hot_pix // res.maps.width], 1),
+            "hot_rate_hz": res.maps.hot_rate_hz,
+            "lamp_pixels": int(len(res.maps.lamp_pix)),
+            "mains_hz": res.maps.mains_hz,
+        },
+        "events": {"total": total, "rate_hz": total / res.duration_s, "by_source": counts},
+    }
+    (path / "scenario.json").write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
+    return path
+
+
+__all__ = ["SimResult", "TruthProjections", "simulate", "run_sim", "list_scenarios"]

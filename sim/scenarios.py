@@ -1,0 +1,210 @@
+"""Built-in scenarios: the paper's experiment (hover, square) and the Mars long-range conjecture.
+
+Frames: L is the rover frame, z up, gravity ``[0, 0, -g]``, rover body centred on the z axis
+(3 x 3 x 3 m, x in [-1.5, 1.5], y in [-1.5, 1.5], z in [0, 3]); the UAV flies on the -x side
+and yaws to face the rover. B: x forward (toward the rover), y left, z up along the thrust.
+Camera (DVXplorer, 640 x 480, 45 deg horizontal FOV, fx = fy = 320 / tan(22.5 deg) = 772.5,
+cx = 320, cy = 240) looks along body +x: ``R_CB = [[0,-1,0],[0,0,-1],[1,0,0]]``; its centre is
+8 cm ahead of and 4 cm below the IMU (``t_CB = -R_CB [0.08, 0, -0.04] = [0, -0.04, -0.08]``);
+``time_offset_s = 0.0032`` (t_camera = t_imu + 3.2 ms). IMU: 200 Hz, MTi-670 class
+(gyro 1.2e-4 rad/s/sqrtHz, accel 5.9e-4 m/s^2/sqrtHz, bias walks 1e-5 rad/s^2/sqrtHz and
+1e-4 m/s^3/sqrtHz). Landmark ``position_sigma_m`` = 1 mm.
+
+- ``paper-hover``: 7 LEDs (200, 250, 300, 350, 400, 500, 600 Hz, 1300 mcd) ~1 m apart (nearest
+  neighbour 0.84-1.3 m), not coplanar, 1.5 m of depth spread along x (the view direction);
+  1 s idle on the ground at (-5, 0) (the top LEDs are out of view from there), 3 s take-off to
+  1.5 m, then hover with a slow 3 cm wander; LED 300 Hz occluded 8.0-9.5 s. 20 s.
+- ``paper-square``: same rover; take-off at (-4, -1.5), then a horizontal square
+  (-4,-1.5) -> (-6.5,-1.5) -> (-6.5,1.5) -> (-4,1.5) at 1.5 m, 0.8 m/s^2 peak, 1.1-1.2 m/s peak, 1 s holds
+  at the corners (legs 4.9-5.3 s, back at the start at ~28 s, then it repeats); range
+  4.0-6.7 m; LED 500 Hz occluded 12.0-13.5 s. 30 s.
+- ``mars-far``: Mars gravity 3.71; 7 LEDs on the rover's corners/faces 2-3 m apart
+  (z 0.3..2.8 m, none aligned along the view direction), 10,600 mcd (inverse square: the 1300 mcd
+  seen at 7 m gives the same irradiance at 20 m); a loop at 10-21 m range, 2.5-4 m altitude,
+  0.35 m/s^2 peak (small tilt under Mars gravity); lens distortion
+  k1 = -0.12, k2 = 0.04, p1 = 2e-4, p2 = -1e-4. 70 s.
+- ``tiny``: a quick test scenario: 320 x 240 sensor (DVXplorer Lite geometry), 4 LEDs, 3 m
+  range, a yawing hover that takes one LED out of view; 2 s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
+
+from .errors import SimError
+from .physics import Physics
+from .trajectory import TrajectorySpec
+
+PAPER_FREQS_HZ = (200.0, 250.0, 300.0, 350.0, 400.0, 500.0, 600.0)
+R_CB = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+#: Camera centre in B: 8 cm forward, 4 cm below the IMU.
+CAMERA_IN_B_M = np.array([0.08, 0.0, -0.04])
+TIME_OFFSET_S = 0.0032
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete simulation setup.
+
+    Attributes:
+        name, description: as listed by ``nvbm sim --list``.
+        rig: the rig written to the recording (nominal LED frequencies).
+        trajectory: what the UAV flies.
+        physics: the effects and their magnitudes.
+        duration_s: default duration, seconds.
+        led_intensity_mcd: luminous intensity of every LED, mcd.
+        occlusions: ``(landmark_id, t_start_s, t_end_s)`` intervals when that LED is hidden.
+        truth_rate_hz: rate of the true landmark projections (``truth_projections.npz``).
+        groundtruth_rate_hz: rate of ``groundtruth.txt`` (camera clock).
+        chunk_s: event generation chunk, seconds.
+    """
+
+    name: str
+    description: str
+    rig: Rig
+    trajectory: TrajectorySpec
+    physics: Physics = field(default_factory=Physics)
+    duration_s: float = 20.0
+    led_intensity_mcd: float = 1300.0
+    occlusions: tuple[tuple[int, float, float], ...] = ()
+    truth_rate_hz: float = 1000.0
+    groundtruth_rate_hz: float = 200.0
+    chunk_s: float = 0.25
+
+    def with_physics(self, **changes) -> "Scenario":
+        """A copy with some physics fields changed (``SimError`` on an unknown field)."""
+        try:
+            return replace(self, physics=replace(self.physics, **changes))
+        except TypeError as exc:
+            raise SimError(f"scenario {self.name!r}: {exc}") from None
+
+
+def _rig(
+    positions,
+    freqs=PAPER_FREQS_HZ,
+    *,
+    width: int = 640,
+    height: int = 480,
+    gravity: float = 9.81,
+    distortion=(0.0, 0.0, 0.0, 0.0, 0.0),
+) -> Rig:
+    f = (width / 2.0) / math.tan(math.radians(22.5))
+    f = round(f, 1)  # 772.5 for the DVXplorer
+    lms = tuple(
+        Landmark(i + 1, float(fr), np.asarray(p, dtype=np.float64), 1e-3)
+        for i, (fr, p) in enumerate(zip(freqs, positions))
+    )
+    return Rig(
+        camera=Camera(width, height, f, f, width / 2.0, height / 2.0, tuple(float(d) for d in distortion)),
+        camera_imu=CameraImu(R_CB.copy(), -R_CB @ CAMERA_IN_B_M, TIME_OFFSET_S),
+        imu=ImuNoise(200.0, 1.2e-4, 5.9e-4, 1.0e-5, 1.0e-4, gravity),
+        landmarks=lms,
+        source="<sim>",
+    )
+
+
+#: Paper rover LEDs (m, in L): ~1 m apart, depth spread 1.5 m along x, not coplanar.
+PAPER_LED_POSITIONS = (
+    (-1.0, -0.9, 1.0),
+    (-1.0, 0.9, 1.0),
+    (-0.5, 0.0, 1.8),
+    (0.0, -0.8, 2.2),
+    (0.0, 0.8, 2.2),
+    (0.5, -0.5, 0.9),
+    (0.5, 0.5, 1.6),
+)
+
+#: Mars rover LEDs: corners/faces of the 3 m rover, 2-3 m apart (nearest neighbour 1.95-2.9 m), z 0.3..2.8 m.
+MARS_LED_POSITIONS = (
+    (-1.5, -1.5, 0.3),
+    (-1.5, 1.5, 0.3),
+    (-1.5, 0.0, 2.8),
+    (1.5, -1.5, 2.8),
+    (1.5, 1.5, 2.8),
+    (1.5, 0.0, 0.3),
+    (0.0, -1.5, 1.55),
+)
+
+
+def paper_hover() -> Scenario:
+    return Scenario(
+        name="paper-hover",
+        description="paper replica: take-off and hover 5 m from the 7-LED rover (20 s)",
+        rig=_rig(PAPER_LED_POSITIONS),
+        trajectory=TrajectorySpec(start_xy=(-5.0, 0.0), takeoff_alt_m=1.5, look_at=(0.0, 0.0, 1.5)),
+        duration_s=20.0,
+        occlusions=((3, 8.0, 9.5),),
+    )
+
+
+def paper_square() -> Scenario:
+    loop = ((-6.5, -1.5, 1.5), (-6.5, 1.5, 1.5), (-4.0, 1.5, 1.5), (-4.0, -1.5, 1.5))
+    return Scenario(
+        name="paper-square",
+        description="paper replica: take-off, then a 2.5 x 3 m square at 4-7 m facing the rover (30 s)",
+        rig=_rig(PAPER_LED_POSITIONS),
+        trajectory=TrajectorySpec(
+            start_xy=(-4.0, -1.5), takeoff_alt_m=1.5, loop=loop, max_accel_mps2=0.8, hold_s=1.0,
+            look_at=(0.0, 0.0, 1.5),
+        ),
+        duration_s=30.0,
+        occlusions=((6, 12.0, 13.5),),
+    )
+
+
+def mars_far() -> Scenario:
+    loop = ((-21.0, -3.0, 3.5), (-21.0, 3.0, 4.0), (-12.0, 3.0, 2.5), (-10.0, -2.0, 2.5))
+    return Scenario(
+        name="mars-far",
+        description="Mars conjecture: g = 3.71, LEDs 3 m apart, 10,600 mcd, 10-21 m range, distorted lens (70 s)",
+        rig=_rig(MARS_LED_POSITIONS, gravity=3.71, distortion=(-0.12, 0.04, 2e-4, -1e-4, 0.0)),
+        trajectory=TrajectorySpec(
+            start_xy=(-10.0, -2.0), takeoff_alt_m=2.5, takeoff_s=5.0, loop=loop, max_accel_mps2=0.35,
+            hold_s=2.0, look_at=(0.0, 0.0, 1.55), wander_m=0.05,
+        ),
+        duration_s=70.0,
+        led_intensity_mcd=10600.0,
+    )
+
+
+def tiny() -> Scenario:
+    positions = ((-0.5, -0.6, 0.8), (-0.5, 0.6, 0.8), (0.3, 0.0, 1.6), (0.0, -0.3, 1.2))
+    return Scenario(
+        name="tiny",
+        description="quick test: 320x240 sensor, 4 LEDs at 3 m, hover with a yaw swing (2 s)",
+        rig=_rig(positions, (200.0, 300.0, 400.0, 600.0), width=320, height=240),
+        trajectory=TrajectorySpec(
+            start_xy=(-3.0, 0.0), ground_idle_s=0.2, takeoff_s=1.0, takeoff_alt_m=1.2,
+            look_at=(0.0, 0.0, 1.2), wander_hz=(0.4, 0.8), yaw_wander_deg=18.0,
+        ),
+        physics=Physics(lamp_center_px=(280.0, 30.0)),
+        duration_s=2.0,
+        occlusions=((4, 1.2, 1.5),),
+    )
+
+
+SCENARIOS: dict[str, Callable[[], Scenario]] = {
+    "paper-hover": paper_hover,
+    "paper-square": paper_square,
+    "mars-far": mars_far,
+    "tiny": tiny,
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    """The built-in scenario called ``name`` (``SimError`` listing the known names otherwise)."""
+    try:
+        return SCENARIOS[name]()
+    except KeyError:
+        raise SimError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})") from None
+
+
+def list_scenarios() -> list[tuple[str, str]]:
+    """(name, one-line description) of every built-in scenario."""
+    return [(name, make().description) for name, make in SCENARIOS.items()]
