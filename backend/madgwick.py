@@ -48,7 +48,7 @@ import math
 
 import numpy as np
 
-from .geometry import wrap_angle
+from .geometry import quat_xyzw_from_R, so3_exp, so3_log, wrap_angle
 
 __all__ = ["Madgwick"]
 
@@ -270,6 +270,33 @@ class Madgwick:
         half = 0.5 * gain * e
         c, s = math.cos(half), math.sin(half)
         self._q = (c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w)
+
+    def update_orientation(self, R_LB_meas: np.ndarray, gain: float, bias_gain: float = 0.0) -> None:
+        """Complementary correction of the whole attitude toward a measured ``R_LB`` (e.g. PnP).
+
+        The paper corrects only the yaw (:meth:`update_yaw`). A quadrotor's specific force is
+        along its thrust, not along gravity, so while it accelerates the gravity gradient pulls
+        roll and pitch toward the thrust axis; a PnP attitude at a few metres is good to ~0.1°,
+        so a small ``gain`` on the full rotation error (``δθ = log(R_meas R̂ᵀ)`` in L, the
+        estimate rotated by ``gain δθ``) keeps the tilt honest. ``bias_gain`` feeds the same
+        error, in B, to the gyro bias (integral term, (rad/s) per rad).
+        """
+        R_meas = np.asarray(R_LB_meas, dtype=np.float64).reshape(3, 3)
+        if not (0.0 <= gain <= 1.0 and np.all(np.isfinite(R_meas))):
+            raise ValueError(f"Madgwick.update_orientation: expected a finite rotation and gain in [0, 1], got {gain!r}")
+        if not self._aligned:
+            self.reset(quat_xyzw_from_R(R_meas))
+            return
+        R = self.R_LB
+        dtheta = so3_log(R_meas @ R.T)  # error rotation in L
+        if bias_gain > 0.0 and float(np.linalg.norm(dtheta)) < self.yaw_bias_window_rad:
+            db = R.T @ dtheta * bias_gain
+            bx, by, bz = self._b
+            self._b = (bx - db[0], by - db[1], bz - db[2])
+        R_new = so3_exp(gain * dtheta) @ R
+        x, y, z, w = quat_xyzw_from_R(R_new).tolist()
+        self._q = (w, x, y, z)
+        self._yaw_set = True
 
     def accel_L(self, accel_B, gravity: float) -> np.ndarray:
         """Kinematic acceleration in L, m/s²: ``R_LB f_B + g_L`` with ``g_L = [0, 0, -gravity]``.

@@ -28,6 +28,7 @@ import numpy as np
 
 from messages.camera import distort_pixels, undistort_pixels
 from messages.events import NVBM_DTYPE, TRACK_DTYPE
+from messages.feedback import BackendFeedback
 from messages.rig import DEFAULT_FD_HZ, Rig
 
 from .centroids import blob_centroid
@@ -51,21 +52,6 @@ class FrontEndConfig:
             raise ValueError(f"FrontEndConfig.tau_s must be in (0, 1] s, got {self.tau_s}")
         if not (1 <= self.j_max <= 20):
             raise ValueError(f"FrontEndConfig.j_max must be in 1..20, got {self.j_max}")
-
-
-@dataclass(frozen=True)
-class BackendFeedback:
-    """The back end's latest estimate handed to the LTKF (camera clock ``t_s``).
-
-    ``R_LB``/``p_LB``: pose of B in L; ``v_L``: velocity of B in L (m/s); ``gyro_bias_B``: optional
-    gyro bias estimate (rad/s) subtracted before the LTKF prediction.
-    """
-
-    t_s: float
-    R_LB: np.ndarray
-    p_LB: np.ndarray
-    v_L: np.ndarray
-    gyro_bias_B: np.ndarray | None = None
 
 
 class FrontEndOutput(NamedTuple):

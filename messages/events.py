@@ -105,3 +105,24 @@ TRACK_DTYPE = np.dtype(
         ("var_px2", np.float64),
     ]
 )
+
+#: Estimate status codes (``ESTIMATE_DTYPE["status"]``).
+STATUS_LOST, STATUS_DEGRADED, STATUS_OK = 0, 1, 2
+STATUS_NAMES = {STATUS_LOST: "lost", STATUS_DEGRADED: "degraded", STATUS_OK: "ok"}
+
+#: One state estimate: ``T_LB`` (position m, quaternion xyzw), velocity of B in L (m/s), the
+#: diagonal of the position covariance (m^2), status, landmarks used, camera clock.
+ESTIMATE_DTYPE = np.dtype(
+    [("t", np.float64)]
+    + [(k, np.float64) for k in ("px", "py", "pz", "qx", "qy", "qz", "qw", "vx", "vy", "vz")]
+    + [(k, np.float64) for k in ("var_px", "var_py", "var_pz")]
+    + [("status", np.uint8), ("n_landmarks", np.uint8)]
+)
+
+
+def estimates_to_poses(est: np.ndarray) -> np.ndarray:
+    """The ``POSE_DTYPE`` view (t, position, quaternion) of ``ESTIMATE_DTYPE`` rows (a copy)."""
+    out = np.empty(est.shape[0], POSE_DTYPE)
+    for k in POSE_DTYPE.names:
+        out[k] = est[k]
+    return out

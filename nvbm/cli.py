@@ -37,7 +37,7 @@ def _progress_bar(desc: str, enabled: bool = True):
 
 
 def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s: float | None = None,
-            fmt: str = "txt", list_only: bool = False, progress: bool = True) -> int:
+            fmt: str = "txt", list_only: bool = False, overwrite: bool = False, progress: bool = True) -> int:
     """``nvbm sim``: write a simulated recording (or list the scenarios)."""
     from sim import list_scenarios, run_sim
 
@@ -47,9 +47,13 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
         return 0
     if out is None:
         raise NvbmError("nvbm sim: --out DIR is required")
+    out = Path(out)
+    if not overwrite and out.is_dir() and any(out.iterdir()):
+        raise NvbmError(f"nvbm sim: {out} is not empty; choose another --out or pass --force to overwrite")
     update, close = _progress_bar(f"sim {scenario}", progress)
     try:
-        path = run_sim(scenario, out, seed=seed, duration_s=duration_s, fmt=fmt, progress=update)
+        path = run_sim(scenario, out, seed=seed, duration_s=duration_s, fmt=fmt,
+                       progress=(lambda f: update(f, 1.0)) if update else False, overwrite=overwrite)
     finally:
         close()
     files = sorted(p.name for p in Path(path).iterdir())
@@ -86,7 +90,8 @@ def cmd_demo(out: Path, *, seed: int = 0, duration_s: float | None = None, progr
     rec_dir = out / "recording"
     update, close = _progress_bar("simulating paper-square", progress)
     try:
-        run_sim("paper-square", rec_dir, seed=seed, duration_s=duration_s, fmt="npz", progress=update)
+        run_sim("paper-square", rec_dir, seed=seed, duration_s=duration_s, fmt="npz",
+                progress=(lambda f: update(f, 1.0)) if update else False, overwrite=True)
     finally:
         close()
     print(f"simulated paper-square (seed {seed}) -> {rec_dir}")
@@ -140,6 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's)")
     s.add_argument("--format", choices=("txt", "npz"), default="txt", help="events file format (default txt)")
     s.add_argument("--list", action="store_true", help="list the scenarios")
+    s.add_argument("--force", action="store_true", help="overwrite an existing recording in --out")
 
     r = sub.add_parser("run", help="run the pipeline offline over a recording")
     r.add_argument("recording", type=Path, help="recording folder (events.txt|npz, imu.txt, rig.toml, ...)")
@@ -164,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "sim":
             return cmd_sim(args.scenario, args.out, seed=args.seed, duration_s=args.duration, fmt=args.format,
-                           list_only=args.list, progress=progress)
+                           list_only=args.list, overwrite=args.force, progress=progress)
         if args.command == "run":
             return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators, progress=progress)
         if args.command == "demo":

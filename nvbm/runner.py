@@ -19,15 +19,16 @@ import numpy as np
 
 from frontend.pipeline import FrontEnd, FrontEndConfig, FrontEndOutput
 from messages.errors import NvbmError
-from messages.outputs import nvbm_writer, read_nvbm_csv, read_tracks_csv, tracks_writer
+from messages.events import ESTIMATE_DTYPE, STATUS_NAMES, estimates_to_poses
+from messages.outputs import nvbm_writer, read_nvbm_csv, read_tracks_csv, tracks_writer, write_tum
 from messages.recording import Recording
 
 from .profiling import BlockTimer
 
 log = logging.getLogger(__name__)
 
-#: Estimators `nvbm run --estimators` can select; filled in as the back ends land.
-ESTIMATORS: tuple[str, ...] = ()
+#: Estimators `nvbm run --estimators` can select (the default runs all of them).
+ESTIMATORS: tuple[str, ...] = ("tdkf",)
 
 
 class RunError(NvbmError):
@@ -70,6 +71,7 @@ def run_offline(
     *,
     estimators: tuple[str, ...] = (),
     frontend_config: FrontEndConfig | None = None,
+    backend_config=None,
     progress: Callable[[float, float], None] | None = None,
     batch_events: int = 200_000,
 ) -> RunResult:
@@ -88,6 +90,12 @@ def run_offline(
     out_dir.mkdir(parents=True, exist_ok=True)
     timer = BlockTimer()
     fe = FrontEnd(rec.rig, frontend_config, profiler=timer.block)
+    be = None
+    if "tdkf" in estimators:
+        from backend.pipeline import BackEnd
+
+        be = BackEnd(rec.rig, backend_config, profiler=timer.block)
+    est_rows: list[np.ndarray] = []
     imu = rec.imu()
     t_imu_cam = imu["t"] + rec.rig.camera_imu.time_offset_s
     t_first, t_last = rec.duration_s()
@@ -100,6 +108,18 @@ def run_offline(
         def emit(o: FrontEndOutput) -> None:
             nw.write(o.nvbms)
             tw.write(o.tracks)
+
+        def imu_step(j: int) -> None:
+            sample = imu[j : j + 1]
+            o = fe.process_imu(sample)
+            emit(o)
+            if be is not None:
+                pred = be.process_imu(sample)
+                corr = be.process_tracks(o.tracks)
+                row = corr if corr.shape[0] else pred
+                if row.shape[0]:
+                    est_rows.append(row)
+                fe.set_estimate(be.feedback())
 
         k = 0  # next IMU sample
         for batch in rec.events(batch_events=batch_events):
@@ -114,7 +134,7 @@ def run_offline(
                 if cut > start:
                     emit(fe.process_events(batch[start:cut]))
                     start = int(cut)
-                emit(fe.process_imu(imu[j : j + 1]))
+                imu_step(j)
             k = k_end
             if start < batch.shape[0]:
                 emit(fe.process_events(batch[start:]))
@@ -123,11 +143,15 @@ def run_offline(
         for j in range(k, imu.shape[0]):
             if t_imu_cam[j] > t_last + fe.config.window_s:
                 break
-            emit(fe.process_imu(imu[j : j + 1]))
+            imu_step(j)
         emit(fe.flush())
         n_nvbm, n_tracks = nw.rows, tw.rows
     wall = time.perf_counter() - wall0
 
+    estimates = np.concatenate(est_rows) if est_rows else np.empty(0, ESTIMATE_DTYPE)
+    if be is not None:
+        files["tdkf"] = out_dir / "tdkf.tum"
+        write_tum(files["tdkf"], estimates_to_poses(estimates))
     report: dict = {
         "recording": str(rec.path),
         "rig": rec.rig.source,
@@ -141,6 +165,9 @@ def run_offline(
         "timing_ms": timer.summary_ms(),
         "estimators": list(estimators),
     }
+    if be is not None:
+        report["backend"] = dict(be.stats)
+        report["tdkf_status"] = {name: int((estimates["status"] == code).sum()) for code, name in STATUS_NAMES.items()}
     gt = rec.groundtruth()
     if gt is not None and gt.shape[0] >= 2:
         from station.metrics import frontend_metrics
@@ -149,6 +176,10 @@ def run_offline(
             rec.rig, gt, read_nvbm_csv(files["nvbm"]), read_tracks_csv(files["tracks"]),
             window_s=fe.config.window_s, t_range=(t_first + fe.config.window_s, t_last),
         )
+        if be is not None:
+            from station.metrics import pose_metrics
+
+            report["tdkf_metrics"] = pose_metrics(gt, estimates_to_poses(estimates), t_start_s=t_first)
     files["report"] = out_dir / "report.json"
     files["report"].write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
     return RunResult(out_dir, files, n_events, n_nvbm, n_tracks, total, wall, report)

@@ -135,3 +135,52 @@ def frontend_metrics(rig: Rig, groundtruth: np.ndarray, nvbms: np.ndarray, track
                        track_error_p95_px=float(np.percentile(e[good], 95)) if good.any() else float("nan"),
                        track_outliers=int((~good).sum()))
     return out
+
+
+def pose_metrics(groundtruth: np.ndarray, estimate: np.ndarray, *, t_start_s: float | None = None,
+                 convergence_s: float = 1.0) -> dict:
+    """Position and orientation errors of a ``POSE_DTYPE`` estimate against ground truth.
+
+    Errors are taken at the estimate's times inside the ground truth, after ``convergence_s``
+    from ``t_start_s`` (default: the estimate's first time). Position: per axis mean/max of
+    ``|p_est - p_gt|`` and RMSE (metres), and the error as a percentage of the range ``|p_gt|``
+    (rover origin to UAV). Orientation: per axis (roll, pitch, yaw of ``R_gt^T R_est``, ZYX)
+    mean/max of the absolute angle, and the total rotation angle, degrees.
+    """
+    interp = PoseInterpolator.from_poses(groundtruth)
+    if estimate.shape[0] == 0:
+        return {"n": 0}
+    t0 = float(estimate["t"][0]) if t_start_s is None else t_start_s
+    est = estimate[interp.covers(estimate["t"]) & (estimate["t"] >= t0 + convergence_s)]
+    if est.shape[0] == 0:
+        return {"n": 0}
+    R_gt, p_gt = interp(est["t"])
+    p = pose_positions(est)
+    e = p - p_gt
+    ae = np.abs(e)
+    rng = np.linalg.norm(p_gt, axis=1)
+    R_est = Rotation.from_quat(pose_quats_xyzw(est))
+    dR = Rotation.from_matrix(R_gt).inv() * R_est
+    eul = np.degrees(np.abs(dR.as_euler("ZYX")))[:, ::-1]  # roll, pitch, yaw
+    ang = np.degrees(dR.magnitude())
+    finite = np.all(np.isfinite(p), axis=1)
+    return {
+        "n": int(est.shape[0]),
+        "t_from_s": float(est["t"][0]),
+        "position_mean_m": ae.mean(axis=0).tolist(),
+        "position_max_m": ae.max(axis=0).tolist(),
+        "position_rmse_m": np.sqrt((e**2).mean(axis=0)).tolist(),
+        "position_mean_axis_m": float(ae.mean(axis=0).max()),
+        "position_max_axis_m": float(ae.max()),
+        "position_error_norm_mean_m": float(np.linalg.norm(e, axis=1).mean()),
+        "range_m": [float(rng.min()), float(rng.max())],
+        "position_pct_of_range_mean": float(100.0 * (np.linalg.norm(e, axis=1) / rng).mean()),
+        "position_pct_of_range_max": float(100.0 * (np.linalg.norm(e, axis=1) / rng).max()),
+        "orientation_mean_deg": eul.mean(axis=0).tolist(),
+        "orientation_max_deg": eul.max(axis=0).tolist(),
+        "orientation_mean_axis_deg": float(eul.mean(axis=0).max()),
+        "orientation_max_axis_deg": float(eul.max()),
+        "orientation_angle_mean_deg": float(ang.mean()),
+        "orientation_angle_max_deg": float(ang.max()),
+        "all_finite": bool(finite.all()),
+    }

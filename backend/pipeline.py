@@ -1,0 +1,208 @@
+"""``BackEnd``: LTKF tracks + IMU in, ``T_LB`` estimates out (paper §IV-B): PnP -> Madgwick with
+PnP yaw -> TDKF.
+
+A pure object: no I/O, no clocks. Per IMU sample (IMU clock as recorded; the rig's
+``time_offset_s`` is applied here, so everything downstream is on the camera clock):
+
+1. :meth:`BackEnd.process_imu` predicts Madgwick (gyro + gravity gradient) and the TDKF (with the
+   kinematic acceleration ``R_LB f_B + g_L`` at mid-step) and emits one estimate row;
+2. :meth:`BackEnd.process_tracks` with the front end's tracks at that sample runs PnP (at most at
+   ``pnp_rate_hz``; the tracks are LTKF outputs, strongly correlated between IMU samples, so
+   solving at every sample would feed the TDKF the same information twice), corrects the
+   heading (and, by default, gently the tilt) of Madgwick and the TDKF position, and replaces the
+   last estimate row.
+
+Status: ``ok`` while PnP fixes arrive, ``degraded`` while coasting on the IMU (fewer than 4
+landmarks, PnP refused, fix gated out) for up to ``lost_after_s``, then ``lost``; the first fix
+after that re-initialises. :meth:`BackEnd.feedback` is what the front end's LTKF needs.
+
+Orientation correction: the paper feeds Madgwick the PnP yaw only (``orientation="yaw"``). A
+quadrotor's specific force follows its thrust, so during manoeuvres the gravity gradient pulls
+the tilt off by degrees; with ``orientation="full"`` (default) a small complementary gain on
+the PnP attitude (good to ~0.1° at 4-8 m) keeps it honest. Measured on the simulated paper
+scenarios (README).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from contextlib import nullcontext
+
+from messages.feedback import BackendFeedback
+from messages.events import ESTIMATE_DTYPE, STATUS_DEGRADED, STATUS_LOST, STATUS_OK
+from messages.rig import Rig
+
+from .geometry import quat_xyzw_from_R
+from .madgwick import Madgwick
+from .pnp import PnpResult, PnpSolver
+from .tdkf import Tdkf
+
+
+@dataclass(frozen=True)
+class BackEndConfig:
+    pnp_method: str = "sqpnp"
+    sigma_px: float = 0.3  # pixel noise of the LTKF tracks for the PnP covariance
+    pnp_rate_hz: float = 100.0
+    min_landmarks: int = 4
+    r_inflation: float = 2.0  # PnP covariance inflation (tracks are correlated in time)
+    accel_noise_density: float = 0.05  # m/s^2/sqrt(Hz) of the L-frame acceleration (tilt error, vibration)
+    accel_bias_random_walk: float = 0.02  # m/s^3/sqrt(Hz) of the L-frame bias (tilt error drifts)
+    orientation: str = "full"  # "yaw" (the paper) or "full"
+    yaw_gain: float = 0.05
+    tilt_gain: float = 0.02
+    tilt_bias_gain: float = 0.002
+    madgwick_beta: float = 0.01
+    lost_after_s: float = 1.0
+    stale_feedback_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.orientation not in ("yaw", "full"):
+            raise ValueError(f"BackEndConfig.orientation must be 'yaw' or 'full', got {self.orientation!r}")
+        if self.min_landmarks < 4:
+            raise ValueError(f"BackEndConfig.min_landmarks must be >= 4, got {self.min_landmarks}")
+        for name in ("sigma_px", "pnp_rate_hz", "r_inflation", "accel_noise_density", "accel_bias_random_walk",
+                     "lost_after_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"BackEndConfig.{name} must be > 0, got {getattr(self, name)!r}")
+
+
+class BackEnd:
+    """PnP -> Madgwick (PnP yaw) -> TDKF; see the module docstring for the contract."""
+
+    def __init__(self, rig: Rig, config: BackEndConfig | None = None, *, profiler=None):
+        self.rig = rig
+        self.config = config or BackEndConfig()
+        self._profile = profiler or (lambda _name: nullcontext())
+        c = self.config
+        self.pnp = PnpSolver(rig, method=c.pnp_method, sigma_px=c.sigma_px, min_points=c.min_landmarks)
+        self.madgwick = Madgwick(beta=c.madgwick_beta, yaw_gain=c.yaw_gain)
+        self.tdkf = Tdkf(accel_noise_density=c.accel_noise_density, accel_bias_random_walk=c.accel_bias_random_walk)
+        self.initialised = False
+        self.t_s: float | None = None
+        self._a_prev: np.ndarray | None = None
+        self._gyro_B = np.zeros(3)
+        self._last_fix_t: float | None = None
+        self._last_pnp_t: float = -np.inf
+        self._last_pnp: PnpResult | None = None
+        self._n_landmarks = 0
+        self.last: np.ndarray | None = None  # the last estimate row
+        self.stats = {"imu": 0, "pnp_calls": 0, "pnp_ok": 0, "pnp_none": 0, "fixes_rejected": 0, "reinits": 0}
+
+    # ------------------------------------------------------------------ inputs
+
+    def process_imu(self, imu: np.ndarray) -> np.ndarray:
+        """Predict with ``IMU_DTYPE`` samples (IMU clock); one estimate row per sample (empty before the first fix)."""
+        rows = []
+        offset = self.rig.camera_imu.time_offset_s
+        g = self.rig.imu.gravity
+        for s in np.atleast_1d(imu):
+            t = float(s["t"]) + offset
+            gyro = np.array([s["gx"], s["gy"], s["gz"]], dtype=np.float64)
+            accel = np.array([s["ax"], s["ay"], s["az"]], dtype=np.float64)
+            self.stats["imu"] += 1
+            if not (np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
+                continue  # a bad sample is skipped, never propagated
+            self._gyro_B = gyro
+            if self.t_s is None:
+                self.t_s = t
+                continue
+            dt = t - self.t_s
+            if dt <= 0:
+                continue
+            self.t_s = t
+            with self._profile("madgwick"):
+                self.madgwick.predict(dt, gyro, accel)
+                a_L = self.madgwick.accel_L(accel, g)
+            if self.initialised:
+                a_mid = a_L if self._a_prev is None else 0.5 * (a_L + self._a_prev)
+                with self._profile("tdkf_predict"):
+                    self.tdkf.predict(dt, a_mid)
+            self._a_prev = a_L
+            if self.initialised:
+                rows.append(self._row())
+        if not rows:
+            return np.empty(0, ESTIMATE_DTYPE)
+        return np.concatenate(rows)
+
+    def process_tracks(self, tracks: np.ndarray) -> np.ndarray:
+        """Correct with the LTKF tracks of one IMU sample (``TRACK_DTYPE``, camera clock, undistorted px).
+
+        Returns the corrected estimate row at the tracks' time (empty when nothing changed).
+        """
+        if tracks.shape[0] == 0 or self.t_s is None:
+            self._n_landmarks = 0 if tracks.shape[0] == 0 else self._n_landmarks
+            return np.empty(0, ESTIMATE_DTYPE)
+        t = float(tracks["t"][0])
+        self._n_landmarks = int(tracks.shape[0])
+        if t - self._last_pnp_t < 1.0 / self.config.pnp_rate_hz - 1e-6:
+            return np.empty(0, ESTIMATE_DTYPE)
+        if tracks.shape[0] < self.config.min_landmarks:
+            return np.empty(0, ESTIMATE_DTYPE)
+        self._last_pnp_t = t
+        ids = tracks["landmark_id"].astype(np.int64)
+        uv = np.stack([tracks["u_px"], tracks["v_px"]], axis=-1)
+        if not np.all(np.isfinite(uv)):
+            return np.empty(0, ESTIMATE_DTYPE)
+        prior = (self.madgwick.R_LB, self.tdkf.position) if self.initialised and not self._is_lost(t) else None
+        self.stats["pnp_calls"] += 1
+        with self._profile("pnp"):
+            res = self.pnp.solve(ids, uv, prior=prior)
+        if res is None:
+            self.stats["pnp_none"] += 1
+            return np.empty(0, ESTIMATE_DTYPE)
+        self.stats["pnp_ok"] += 1
+        c = self.config
+        if not self.initialised or self._is_lost(t):
+            self.madgwick.reset(res.q_xyzw, gyro_bias_B=self.madgwick.gyro_bias_B)
+            P = Tdkf.default_P0()
+            P[:3, :3] = res.cov_t_LB * c.r_inflation
+            self.tdkf.reset(res.t_LB, np.zeros(3) if not self.initialised else self.tdkf.velocity, P)
+            self.stats["reinits"] += int(self.initialised)
+            self.initialised = True
+            self._last_fix_t = t
+            self._last_pnp = res
+            return self._row()
+        with self._profile("madgwick_correct"):
+            if c.orientation == "full":
+                self.madgwick.update_orientation(res.R_LB, c.tilt_gain, c.tilt_bias_gain)
+            self.madgwick.update_yaw(res.yaw_rad)
+        with self._profile("tdkf_update"):
+            ok = self.tdkf.update(res.t_LB, res.cov_t_LB * c.r_inflation)
+        if ok:
+            self._last_fix_t = t
+            self._last_pnp = res
+        else:
+            self.stats["fixes_rejected"] += 1
+        return self._row()
+
+    # ------------------------------------------------------------------ outputs
+
+    def _is_lost(self, t: float) -> bool:
+        return self._last_fix_t is None or t - self._last_fix_t > self.config.lost_after_s
+
+    def status(self, t: float | None = None) -> int:
+        t = self.t_s if t is None else t
+        if not self.initialised or t is None or self._is_lost(t):
+            return STATUS_LOST
+        if t - self._last_fix_t > 2.5 / self.config.pnp_rate_hz:
+            return STATUS_DEGRADED
+        return STATUS_OK
+
+    def _row(self) -> np.ndarray:
+        out = np.empty(1, ESTIMATE_DTYPE)
+        p, v = self.tdkf.position, self.tdkf.velocity
+        q = quat_xyzw_from_R(self.madgwick.R_LB)
+        P = self.tdkf.P
+        out[0] = (self.t_s, *p, *q, *v, P[0, 0], P[1, 1], P[2, 2], self.status(), min(self._n_landmarks, 255))
+        self.last = out
+        return out
+
+    def feedback(self) -> BackendFeedback | None:
+        """Velocity, pose and gyro bias for the front end's LTKF; ``None`` until initialised or when lost."""
+        if not self.initialised or self.t_s is None or self._is_lost(self.t_s):
+            return None
+        return BackendFeedback(self.t_s, self.madgwick.R_LB, self.tdkf.position.copy(), self.tdkf.velocity.copy(),
+                               self.madgwick.gyro_bias_B.copy())
