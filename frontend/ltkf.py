@@ -121,6 +121,11 @@ class Ltkf:
         """``"full"`` when predicting with (v, w, Z), ``"gyro-only"`` otherwise."""
         return "full" if self._u.v_C is not None else "gyro-only"
 
+    @property
+    def control(self) -> tuple[np.ndarray, np.ndarray | None, dict[int, float] | None]:
+        """The held control ``(w_C, v_C, depths)``; ``v_C``/``depths`` are None in gyro-only mode."""
+        return self._u.w_C, self._u.v_C, self._u.depths
+
     def set_control(self, w_C: np.ndarray, v_C: np.ndarray | None = None, depths: dict[int, float] | None = None) -> None:
         """Set the control input held until the next call.
 

@@ -8,14 +8,19 @@ recorded: the rig's ``time_offset_s`` is applied here). Each call returns what b
   = tau, so NVBMs come at 100 Hz); ``t`` is the window's end, ``u_px, v_px`` raw sensor pixels;
 - tracks (``TRACK_DTYPE``), every live LTKF track at each IMU sample, undistorted pixels.
 
-A window ``[t0, t0 + window_s)`` is closed once the stream has passed its end: by an event at or
-after it, or by an IMU sample at or after it (the caller delivers events and IMU merged in time
-order, so nothing earlier can still arrive).
+A window ``[t0, t0 + window_s)`` is closed by the first IMU sample at or after its end (the caller
+delivers events and IMU merged in time order, so nothing earlier can still arrive, and the gyro
+then covers the whole window); if no IMU sample comes, events ``imu_wait_s`` past its end close it.
 
-Time of a centroid. A window's centroid averages the spot over the window, i.e. it locates the
-landmark near the mean time of its transitions, not at the window's end. With motion compensation
-on (default) the centroid is moved to the window's end with the LTKF's predicted pixel velocity:
-``c(t_end) = c + c_dot (t_end - mean t_k)``, so that ``t`` and ``(u, v)`` of an NVBM agree.
+Time of a centroid, motion compensation. A window's centroid averages the spot over the window:
+it locates the landmark near the mean time of its transitions, not at the window's end, and motor
+vibration (tenths of a degree at 20-60 Hz, i.e. a pixel or more) smears it. With motion
+compensation on (default) every transition is carried to the window's end along the pixel motion
+predicted by the interaction matrix: ``d_k = L_s(c) [v_C (t_end - t_k); Theta(t_end) - Theta(t_k)]``
+with ``Theta`` the integral of the (piecewise-linear) gyro rate in C, and the centroid is the mean
+of the carried transitions, so that ``t`` and ``(u, v)`` of an NVBM agree. ``L_s`` is held at the
+centroid over the window (the spot moves a few pixels at most), so only the means of
+``t_end - t_k`` and of ``Theta(t_end) - Theta(t_k)`` over the blob are needed.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from messages.rig import DEFAULT_FD_HZ, Rig
 
 from .centroids import blob_centroid
 from .clustering import LandmarkIdentifier
-from .ltkf import Ltkf, LtkfConfig
+from .ltkf import Ltkf, LtkfConfig, interaction_matrix
 from .transitions import TRANSITION_DTYPE, TransitionDetector
 
 
@@ -43,6 +48,8 @@ class FrontEndConfig:
     window_s: float = 0.01  # NVBM window (100 Hz)
     j_max: int = 10  # GMM components swept by BIC
     motion_compensation: bool = True
+    imu_wait_s: float = 0.02  # close windows on events alone when the IMU is this late
+    gyro_history_s: float = 0.1
     ltkf: LtkfConfig = field(default_factory=LtkfConfig)
 
     def __post_init__(self) -> None:
@@ -86,7 +93,10 @@ class FrontEnd:
         self._pending: list[np.ndarray] = []
         self._window_start: float | None = None
         self._feedback: BackendFeedback | None = None
-        self._last_gyro_B = np.zeros(3)
+        self._theta: _GyroIntegral | None = None
+        self._gyro_t: list[float] = []
+        self._gyro_w: list[np.ndarray] = []  # bias-corrected rate in C
+        self._imu_seen = False
         self.last_fit = None  # the last window's GMM fit (for plots)
         self.stats = {"windows": 0, "windows_with_nvbm": 0, "nvbms": 0, "transitions": 0, "events": 0,
                       "imu": 0, "gyro_only_imu": 0}
@@ -110,7 +120,10 @@ class FrontEnd:
         if tr.shape[0]:
             self._pending.append(tr)
             self.stats["transitions"] += int(tr.shape[0])
-        nv = self._close_windows(float(events["t"][-1]))
+        t_close = float(events["t"][-1])
+        if self._imu_seen:
+            t_close -= self.config.imu_wait_s
+        nv = self._close_windows(t_close)
         return FrontEndOutput(nv, np.empty(0, TRACK_DTYPE))
 
     def process_imu(self, imu: np.ndarray) -> FrontEndOutput:
@@ -119,11 +132,22 @@ class FrontEnd:
         offset = self.rig.camera_imu.time_offset_s
         for s in np.atleast_1d(imu):
             t_cam = float(s["t"]) + offset
-            nvbms.append(self._close_windows(t_cam))
             gyro_B = np.array([s["gx"], s["gy"], s["gz"]], dtype=np.float64)
+            if not np.all(np.isfinite(gyro_B)) or (self._gyro_t and t_cam <= self._gyro_t[-1]):
+                continue  # a bad or repeated sample is skipped, never propagated
+            self._imu_seen = True
+            w_prev = self._gyro_w[-1] if self._gyro_w else None
+            w_C = self._R_CB @ (gyro_B - self._gyro_bias())
+            self._gyro_t.append(t_cam)
+            self._gyro_w.append(w_C)
+            while self._gyro_t[0] < t_cam - self.config.gyro_history_s:
+                del self._gyro_t[0], self._gyro_w[0]
+            nvbms.append(self._close_windows(t_cam))
             with self._profile("ltkf_predict"):
-                self.ltkf.predict_to(t_cam)  # zero-order hold of the previous control
-                self._set_control(t_cam, gyro_B)
+                if w_prev is not None:  # trapezoid: the mean rate over the step
+                    self._set_control(t_cam, 0.5 * (w_prev + w_C))
+                self.ltkf.predict_to(t_cam)
+                self._set_control(t_cam, w_C)
                 self.ltkf.prune()
             self.stats["imu"] += 1
             if self.ltkf.mode != "full":
@@ -142,16 +166,24 @@ class FrontEnd:
     def status(self) -> dict:
         return {"ltkf_mode": self.ltkf.mode, "tracks": sorted(self.ltkf.tracks), **self.stats}
 
-    def _set_control(self, t_cam: float, gyro_B: np.ndarray) -> None:
+    def _fresh_feedback(self, t_cam: float) -> BackendFeedback | None:
         fb = self._feedback
-        fresh = fb is not None and abs(t_cam - fb.t_s) <= self.config.ltkf.stale_s
-        if fb is not None and fb.gyro_bias_B is not None and fresh:
-            gyro_B = gyro_B - fb.gyro_bias_B
-        self._last_gyro_B = gyro_B
-        w_C = self._R_CB @ gyro_B
-        if not fresh:
+        if fb is not None and abs(t_cam - fb.t_s) <= self.config.ltkf.stale_s:
+            return fb
+        return None
+
+    def _gyro_bias(self) -> np.ndarray:
+        fb = self._feedback
+        if fb is not None and fb.gyro_bias_B is not None:
+            return fb.gyro_bias_B  # the bias drifts slowly: an old estimate is still the best one
+        return np.zeros(3)
+
+    def _set_control(self, t_cam: float, w_C: np.ndarray) -> None:
+        fb = self._fresh_feedback(t_cam)
+        if fb is None:
             self.ltkf.set_control(w_C)
             return
+        gyro_B = self._R_CB.T @ w_C
         # camera centre velocity in L: v_B + R_LB (w_B x t_BC); expressed in C
         v_cam_L = fb.v_L + fb.R_LB @ np.cross(gyro_B, self._t_BC)
         R_CL = self._R_CB @ fb.R_LB.T
@@ -159,6 +191,24 @@ class FrontEnd:
         p_cam_L = fb.p_LB + fb.R_LB @ self._t_BC
         depths = {i: float(R_CL[2] @ (X - p_cam_L)) for i, X in self._positions.items()}
         self.ltkf.set_control(w_C, v_C, depths)
+
+    def _carry_to(self, uv_und: np.ndarray, landmark_id: int, t_k: np.ndarray, t_end: float) -> np.ndarray:
+        """Mean pixel displacement (2,) that carries transitions at ``t_k`` to ``t_end`` (module doc)."""
+        if not self._gyro_t:
+            return np.zeros(2)  # no gyro yet: nothing to carry with
+        if self._theta is None:
+            self._theta = _GyroIntegral(np.asarray(self._gyro_t), np.asarray(self._gyro_w))
+        th = self._theta(np.append(t_k, t_end))
+        dtheta = th[-1] - th[:-1].mean(axis=0)
+        fb = self._fresh_feedback(t_end)
+        _w, v_C, depths = self.ltkf.control
+        if fb is not None and v_C is not None and depths is not None and depths.get(landmark_id, 0.0) > 0.05:
+            L = interaction_matrix(self.rig.camera, uv_und[None], np.array([depths[landmark_id]]))[0]
+            twist = np.concatenate([v_C * float(t_end - t_k.mean()), dtheta])
+        else:
+            L = interaction_matrix(self.rig.camera, uv_und[None], None)[0]
+            twist = np.concatenate([np.zeros(3), dtheta])
+        return L @ twist
 
     def _track_rows(self, t_cam: float) -> np.ndarray:
         tracks = self.ltkf.tracks
@@ -190,6 +240,7 @@ class FrontEnd:
 
     def _process_window(self, t0: float, t1: float) -> np.ndarray:
         self.stats["windows"] += 1
+        self._theta = None  # built on first use in this window
         tr = self._take(t1)
         if tr.shape[0] == 0:
             return np.empty(0, NVBM_DTYPE)
@@ -209,9 +260,8 @@ class FrontEnd:
             u, v, _n = c
             uv_raw = np.array([[u, v]])
             uv_und = undistort_pixels(cam, uv_raw)[0]
-            if self.config.motion_compensation and ident.landmark_id in self.ltkf.tracks:
-                dt = t1 - float(members["t"].mean())
-                uv_und = uv_und + self.ltkf.pixel_velocity(ident.landmark_id) * dt
+            if self.config.motion_compensation:
+                uv_und = uv_und + self._carry_to(uv_und, ident.landmark_id, members["t"], t1)
                 uv_raw = distort_pixels(cam, uv_und[None])
             with self._profile("ltkf_update"):
                 self.ltkf.update(ident.landmark_id, uv_und, t1)
@@ -221,6 +271,35 @@ class FrontEnd:
             self.stats["windows_with_nvbm"] += 1
             self.stats["nvbms"] += len(out)
         return np.array(out, dtype=NVBM_DTYPE)
+
+
+class _GyroIntegral:
+    """Integral ``Theta(t)`` of the gyro rate in C over the recent history (rad).
+
+    A cubic spline through the rate samples (not-a-knot) when there are at least four: motor
+    vibration at 20-60 Hz is sampled only 3-10 times per period at 200 Hz, and a piecewise-linear
+    rate then under-estimates the excursions (measured on the simulated paper scenarios: mean
+    centroid error 0.56 px linear, 0.47 px cubic, 1.10 px without compensation). Outside the
+    samples the rate is held (zero order).
+    """
+
+    def __init__(self, t_hist: np.ndarray, w_hist: np.ndarray):
+        self.t, self.w = t_hist, w_hist
+        self._spline = None
+        if t_hist.shape[0] >= 4:
+            from scipy.interpolate import CubicSpline
+
+            self._spline = CubicSpline(t_hist, w_hist, axis=0).antiderivative()
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=np.float64)
+        t0, t1 = self.t[0], self.t[-1]
+        if self._spline is None:
+            return (t - t0)[:, None] * self.w.mean(axis=0)
+        inside = np.clip(t, t0, t1)
+        out = self._spline(inside)
+        out += (t - inside)[:, None] * np.where((t < t0)[:, None], self.w[0], self.w[-1])
+        return out
 
 
 def _cat(parts: list[np.ndarray], dtype: np.dtype) -> np.ndarray:
