@@ -107,8 +107,12 @@ class FrontEnd:
         """Hand the back end's latest estimate to the LTKF (``None`` forgets it)."""
         self._feedback = feedback
 
-    def process_events(self, events: np.ndarray) -> FrontEndOutput:
-        """Feed a time-ordered ``EVENT_DTYPE`` batch (camera clock)."""
+    def process_events(self, events: np.ndarray, *, close_windows: bool = True) -> FrontEndOutput:
+        """Feed a time-ordered ``EVENT_DTYPE`` batch (camera clock).
+
+        ``close_windows=False`` only buffers (an offline runner that feeds events ahead of the
+        IMU and lets the IMU samples close the windows, in order).
+        """
         if events.shape[0] == 0:
             return FrontEndOutput(np.empty(0, NVBM_DTYPE), np.empty(0, TRACK_DTYPE))
         self.stats["events"] += int(events.shape[0])
@@ -120,6 +124,8 @@ class FrontEnd:
         if tr.shape[0]:
             self._pending.append(tr)
             self.stats["transitions"] += int(tr.shape[0])
+        if not close_windows:
+            return FrontEndOutput(np.empty(0, NVBM_DTYPE), np.empty(0, TRACK_DTYPE))
         t_close = float(events["t"][-1])
         if self._imu_seen:
             t_close -= self.config.imu_wait_s
@@ -276,29 +282,46 @@ class FrontEnd:
 class _GyroIntegral:
     """Integral ``Theta(t)`` of the gyro rate in C over the recent history (rad).
 
-    A cubic spline through the rate samples (not-a-knot) when there are at least four: motor
-    vibration at 20-60 Hz is sampled only 3-10 times per period at 200 Hz, and a piecewise-linear
-    rate then under-estimates the excursions (measured on the simulated paper scenarios: mean
-    centroid error 0.56 px linear, 0.47 px cubic, 1.10 px without compensation). Outside the
-    samples the rate is held (zero order).
+    A cubic Hermite (Catmull-Rom) interpolant of the rate samples, integrated in closed form:
+    motor vibration at 20-60 Hz is sampled only 3-10 times per period at 200 Hz, and a
+    piecewise-linear rate under-estimates its excursions (measured on the simulated paper
+    scenarios: mean centroid error 1.10 px without compensation, 0.56 px with a linear rate,
+    0.47 px with a cubic one). Outside the samples the rate is held (zero order).
     """
 
     def __init__(self, t_hist: np.ndarray, w_hist: np.ndarray):
         self.t, self.w = t_hist, w_hist
-        self._spline = None
-        if t_hist.shape[0] >= 4:
-            from scipy.interpolate import CubicSpline
-
-            self._spline = CubicSpline(t_hist, w_hist, axis=0).antiderivative()
+        n = t_hist.shape[0]
+        if n < 2:
+            return
+        h = np.diff(t_hist)
+        m = np.empty_like(w_hist)  # slopes: central differences, one-sided at the ends
+        m[0] = (w_hist[1] - w_hist[0]) / h[0]
+        m[-1] = (w_hist[-1] - w_hist[-2]) / h[-1]
+        if n > 2:
+            m[1:-1] = (w_hist[2:] - w_hist[:-2]) / (t_hist[2:] - t_hist[:-2])[:, None]
+        self.h, self.m = h, m
+        seg = 0.5 * h[:, None] * (w_hist[:-1] + w_hist[1:]) + (h**2)[:, None] / 12.0 * (m[:-1] - m[1:])
+        self.cum = np.vstack([np.zeros(3), np.cumsum(seg, axis=0)])
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=np.float64)
+        n = self.t.shape[0]
+        if n < 2:
+            return (t - self.t[0])[:, None] * self.w[0]
         t0, t1 = self.t[0], self.t[-1]
-        if self._spline is None:
-            return (t - t0)[:, None] * self.w.mean(axis=0)
-        inside = np.clip(t, t0, t1)
-        out = self._spline(inside)
-        out += (t - inside)[:, None] * np.where((t < t0)[:, None], self.w[0], self.w[-1])
+        tc = np.clip(t, t0, t1)
+        i = np.clip(np.searchsorted(self.t, tc, side="right") - 1, 0, n - 2)
+        h = self.h[i][:, None]
+        s = ((tc - self.t[i]) / self.h[i])[:, None]
+        s2, s3, s4 = s * s, s * s * s, s * s * s * s
+        H00 = s - s3 + 0.5 * s4  # integrals of the Hermite basis from 0 to s
+        H10 = 0.5 * s2 - 2.0 / 3.0 * s3 + 0.25 * s4
+        H01 = s3 - 0.5 * s4
+        H11 = -s3 / 3.0 + 0.25 * s4
+        w, m = self.w, self.m
+        out = self.cum[i] + h * (H00 * w[i] + H10 * h * m[i] + H01 * w[i + 1] + H11 * h * m[i + 1])
+        out += (t - tc)[:, None] * np.where((t < t0)[:, None], w[0], w[-1])
         return out
 
 

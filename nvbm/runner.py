@@ -1,8 +1,9 @@
 """The offline runner: the same pure objects as the live nodes, wired in one process in
 timestamp order, deterministically.
 
-Events and IMU are merged on the camera clock (``t_camera = t_imu + time_offset_s``): the events
-with ``t <= t_camera`` of an IMU sample are fed before it. Outputs (``nvbm.csv``, ``tracks.csv``)
+Events and IMU are merged on the camera clock (``t_camera = t_imu + time_offset_s``): every event
+with ``t <= t_camera`` of an IMU sample is fed before it (events go ahead in batches; the front
+end's windows are closed by the IMU samples, in time order). Outputs (``nvbm.csv``, ``tracks.csv``)
 are streamed to disk as they are produced, so memory stays bounded on long recordings.
 """
 
@@ -121,25 +122,22 @@ def run_offline(
                     est_rows.append(row)
                 fe.set_estimate(be.feedback())
 
+        # Events are fed ahead in big batches (transitions are vectorised per batch); the IMU
+        # samples, in order, then close the windows and drive the LTKF and the back end.
+        has_imu = imu.shape[0] > 0
         k = 0  # next IMU sample
         for batch in rec.events(batch_events=batch_events):
             if batch.shape[0] == 0:
                 continue
             n_events += int(batch.shape[0])
-            t = batch["t"]
-            k_end = int(np.searchsorted(t_imu_cam, t[-1], side="right"))
-            cuts = np.searchsorted(t, t_imu_cam[k:k_end], side="right")
-            start = 0
-            for j, cut in zip(range(k, k_end), cuts):
-                if cut > start:
-                    emit(fe.process_events(batch[start:cut]))
-                    start = int(cut)
+            t_end = float(batch["t"][-1])
+            emit(fe.process_events(batch, close_windows=not has_imu))
+            k_end = int(np.searchsorted(t_imu_cam, t_end, side="right"))
+            for j in range(k, k_end):
                 imu_step(j)
             k = k_end
-            if start < batch.shape[0]:
-                emit(fe.process_events(batch[start:]))
             if progress is not None:
-                progress(float(t[-1]) - t_first, total)
+                progress(t_end - t_first, total)
         for j in range(k, imu.shape[0]):
             if t_imu_cam[j] > t_last + fe.config.window_s:
                 break
