@@ -98,6 +98,7 @@ class FrontEnd:
         self._gyro_w: list[np.ndarray] = []  # bias-corrected rate in C
         self._imu_seen = False
         self.last_fit = None  # the last window's GMM fit (for plots)
+        self.last_window_freqs: np.ndarray | None = None  # ... and its transition frequencies
         self.stats = {"windows": 0, "windows_with_nvbm": 0, "nvbms": 0, "transitions": 0, "events": 0,
                       "imu": 0, "gyro_only_imu": 0}
 
@@ -253,6 +254,7 @@ class FrontEnd:
         with self._profile("clustering"):
             ids = self.identifier(tr)
         self.last_fit = getattr(self.identifier, "last_fit", None)
+        self.last_window_freqs = tr["f"]
         if not ids:
             return np.empty(0, NVBM_DTYPE)
         cam = self.rig.camera

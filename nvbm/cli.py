@@ -62,7 +62,7 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
 
 
 def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: str | None = None,
-            progress: bool = True) -> int:
+            plots: bool = True, progress: bool = True) -> int:
     """``nvbm run``: the offline pipeline over a recording."""
     from messages.recording import open_recording
 
@@ -72,7 +72,7 @@ def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: 
     rec = open_recording(recording, rig)
     update, close = _progress_bar(f"run {Path(recording).name}", progress)
     try:
-        res = run_offline(rec, out, estimators=est, progress=update)
+        res = run_offline(rec, out, estimators=est, progress=update, plots=plots)
     finally:
         close()
     print(_summary(res))
@@ -97,7 +97,7 @@ def cmd_demo(out: Path, *, seed: int = 0, duration_s: float | None = None, progr
     print(f"simulated paper-square (seed {seed}) -> {rec_dir}")
     update, close = _progress_bar("running the pipeline", progress)
     try:
-        res = run_offline(open_recording(rec_dir), out / "run", estimators=ESTIMATORS, progress=update)
+        res = run_offline(open_recording(rec_dir), out / "run", estimators=ESTIMATORS, progress=update, plots=True)
     finally:
         close()
     print(_summary(res))
@@ -151,6 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("recording", type=Path, help="recording folder (events.txt|npz, imu.txt, rig.toml, ...)")
     r.add_argument("--out", type=Path, required=True, help="output folder")
     r.add_argument("--rig", type=Path, default=None, help="rig.toml (default: the recording's)")
+    r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--estimators", default=None,
                    help="comma list of estimators, or 'none' for the front end alone (default: all available)")
 
@@ -172,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_sim(args.scenario, args.out, seed=args.seed, duration_s=args.duration, fmt=args.format,
                            list_only=args.list, overwrite=args.force, progress=progress)
         if args.command == "run":
-            return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators, progress=progress)
+            return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators,
+                           plots=not args.no_plots, progress=progress)
         if args.command == "demo":
             return cmd_demo(args.out, seed=args.seed, duration_s=args.duration, progress=progress)
         parser.print_help()

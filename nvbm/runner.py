@@ -3,8 +3,15 @@ timestamp order, deterministically.
 
 Events and IMU are merged on the camera clock (``t_camera = t_imu + time_offset_s``): every event
 with ``t <= t_camera`` of an IMU sample is fed before it (events go ahead in batches; the front
-end's windows are closed by the IMU samples, in time order). Outputs (``nvbm.csv``, ``tracks.csv``)
-are streamed to disk as they are produced, so memory stays bounded on long recordings.
+end's windows are closed by the IMU samples, in time order). Per IMU sample:
+
+1. the front end predicts its LTKF tracks and closes the windows that ended (NVBMs);
+2. the TDKF back end predicts and corrects with the tracks (PnP);
+3. the fixed-lag smoother integrates the sample, then makes a keyframe per NVBM window;
+4. the front end gets the back end's estimate back (TDKF, else the smoother) for its LTKF.
+
+Outputs are streamed to disk as they are produced (``nvbm.csv``, ``tracks.csv``); estimates are
+kept (200 rows/s) for the TUM files and the report.
 """
 
 from __future__ import annotations
@@ -19,8 +26,10 @@ from typing import Callable
 import numpy as np
 
 from frontend.pipeline import FrontEnd, FrontEndConfig, FrontEndOutput
+from messages.camera import undistort_pixels
 from messages.errors import NvbmError
 from messages.events import ESTIMATE_DTYPE, STATUS_NAMES, estimates_to_poses
+from messages.feedback import BackendFeedback
 from messages.outputs import nvbm_writer, read_nvbm_csv, read_tracks_csv, tracks_writer, write_tum
 from messages.recording import Recording
 
@@ -28,8 +37,9 @@ from .profiling import BlockTimer
 
 log = logging.getLogger(__name__)
 
-#: Estimators `nvbm run --estimators` can select (the default runs all of them).
-ESTIMATORS: tuple[str, ...] = ("tdkf",)
+#: Estimators `nvbm run --estimators` can select (the default runs all of them):
+#: the paper's filter, the GTSAM fixed-lag smoother, and the GTSAM batch smoother.
+ESTIMATORS: tuple[str, ...] = ("tdkf", "smoother", "batch")
 
 
 class RunError(NvbmError):
@@ -37,16 +47,18 @@ class RunError(NvbmError):
 
 
 def parse_estimators(spec: str | None) -> tuple[str, ...]:
-    """``None`` -> every available estimator; ``"none"`` -> front end only; else a comma list."""
-    if spec is None or spec == "all":
+    """``None``/``"all"`` -> every estimator; ``"none"`` -> front end only; else a comma list."""
+    if spec is None or spec.strip() == "all":
         return ESTIMATORS
     if spec.strip() == "none":
         return ()
-    names = tuple(s.strip() for s in spec.split(",") if s.strip())
+    names = tuple(dict.fromkeys(s.strip() for s in spec.split(",") if s.strip()))
     unknown = [n for n in names if n not in ESTIMATORS]
-    if unknown:
-        avail = ", ".join(ESTIMATORS) or "none are available yet"
-        raise RunError(f"--estimators: unknown estimator {unknown[0]!r} (available: {avail}; or 'none')")
+    if unknown or not names:
+        raise RunError(
+            f"--estimators: unknown estimator {unknown[0] if unknown else spec!r} "
+            f"(available: {', '.join(ESTIMATORS)}; or 'none' for the front end alone)"
+        )
     return names
 
 
@@ -66,6 +78,107 @@ class RunResult:
         return self.recording_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
+def _smoother_rows(estimates) -> np.ndarray:
+    """``SmootherEstimate`` list -> ``ESTIMATE_DTYPE`` rows."""
+    from backend.geometry import quat_xyzw_from_R
+
+    out = np.empty(len(estimates), ESTIMATE_DTYPE)
+    for k, e in enumerate(estimates):
+        var = np.diag(e.cov_pose)[3:] if e.cov_pose is not None else np.full(3, np.nan)
+        out[k] = (e.t_s, *e.p_LB, *quat_xyzw_from_R(e.R_LB), *e.v_L, *var, 2 if e.keyframe else 1, 0)
+    return out
+
+
+class _Estimators:
+    """The selected back ends, fed per IMU sample in the order given in the module docstring."""
+
+    def __init__(self, rig, names: tuple[str, ...], timer: BlockTimer, backend_config=None, smoother_config=None):
+        self.rig = rig
+        self.names = names
+        self.timer = timer
+        self.tdkf = self.smoother = self.batch = None
+        if "tdkf" in names:
+            from backend.pipeline import BackEnd
+
+            self.tdkf = BackEnd(rig, backend_config, profiler=timer.block)
+        if "smoother" in names or "batch" in names:
+            from backend.smoother import BatchSmoother, FixedLagSmoother, SmootherConfig
+
+            cfg = smoother_config or SmootherConfig()
+            if "smoother" in names:
+                self.smoother = FixedLagSmoother(rig, cfg)
+            if "batch" in names:
+                self.batch = BatchSmoother(rig, cfg)
+        self.rows = {"tdkf": [], "smoother": []}
+        self.offset = rig.camera_imu.time_offset_s
+
+    def step(self, sample: np.ndarray, fe_out: FrontEndOutput) -> BackendFeedback | None:
+        t_cam = float(sample["t"][0]) + self.offset
+        accel = np.array([sample["ax"][0], sample["ay"][0], sample["az"][0]])
+        gyro = np.array([sample["gx"][0], sample["gy"][0], sample["gz"][0]])
+        if self.tdkf is not None:
+            pred = self.tdkf.process_imu(sample)
+            corr = self.tdkf.process_tracks(fe_out.tracks)
+            row = corr if corr.shape[0] else pred
+            if row.shape[0]:
+                self.rows["tdkf"].append(row)
+        windows = []
+        if fe_out.nvbms.shape[0] and (self.smoother is not None or self.batch is not None):
+            nv = fe_out.nvbms
+            for t_w in np.unique(nv["t"]):
+                m = nv["t"] == t_w
+                uv = undistort_pixels(self.rig.camera, np.stack([nv["u_px"][m], nv["v_px"][m]], -1))
+                windows.append((float(t_w), nv["landmark_id"][m].astype(np.int64), uv))
+        if self.smoother is not None:
+            with self.timer.block("smoother_imu"):
+                est = self.smoother.add_imu(t_cam, accel, gyro)
+            made = []
+            for t_w, ids, uv in windows:
+                with self.timer.block("smoother_update"):
+                    kf = self.smoother.add_nvbm(t_w, ids, uv)
+                if kf is not None:
+                    made.append(kf)
+            # a keyframe estimate when one is made, else the IMU-rate prediction
+            out = made if made else ([est] if est is not None else [])
+            if out:
+                self.rows["smoother"].append(_smoother_rows(out))
+        if self.batch is not None:
+            self.batch.add_imu(t_cam, accel, gyro)
+            for t_w, ids, uv in windows:
+                self.batch.add_nvbm(t_w, ids, uv)
+        if self.tdkf is not None:
+            return self.tdkf.feedback()
+        if self.smoother is not None and self.smoother.initialised:
+            e = self.smoother.estimate()
+            if e is not None:
+                return BackendFeedback(e.t_s, e.R_LB, e.p_LB, e.v_L, e.bias_gyro)
+        return None
+
+    def estimates(self, name: str) -> np.ndarray:
+        rows = self.rows.get(name, [])
+        return np.concatenate(rows) if rows else np.empty(0, ESTIMATE_DTYPE)
+
+    def solve_batch(self, progress=None) -> np.ndarray:
+        tdkf = self.estimates("tdkf")
+        initial = None
+        if tdkf.shape[0] > 1:
+            from scipy.spatial.transform import Rotation, Slerp
+
+            ok = tdkf[tdkf["status"] > 0]
+            if ok.shape[0] > 1:
+                slerp = Slerp(ok["t"], Rotation.from_quat(np.stack([ok[k] for k in ("qx", "qy", "qz", "qw")], -1)))
+
+                def initial(t: float):
+                    tt = float(np.clip(t, ok["t"][0], ok["t"][-1]))
+                    p = np.array([np.interp(tt, ok["t"], ok[k]) for k in ("px", "py", "pz")])
+                    v = np.array([np.interp(tt, ok["t"], ok[k]) for k in ("vx", "vy", "vz")])
+                    return slerp([tt]).as_matrix()[0], p, v
+
+        with self.timer.block("batch_solve"):
+            sol = self.batch.solve(initial=initial, progress=progress)
+        return _smoother_rows(sol)
+
+
 def run_offline(
     rec: Recording,
     out_dir: str | Path,
@@ -73,8 +186,10 @@ def run_offline(
     estimators: tuple[str, ...] = (),
     frontend_config: FrontEndConfig | None = None,
     backend_config=None,
+    smoother_config=None,
     progress: Callable[[float, float], None] | None = None,
     batch_events: int = 200_000,
+    plots: bool = False,
 ) -> RunResult:
     """Run the front end (and the selected estimators) over a recording and write the results.
 
@@ -83,26 +198,23 @@ def run_offline(
         out_dir: output folder (created).
         estimators: names from :data:`ESTIMATORS`; empty runs the front end alone.
         progress: called as ``progress(t_done_s, t_total_s)`` after each event batch.
+        plots: also write the PNG plots (needs matplotlib).
     """
     for name in estimators:
         if name not in ESTIMATORS:
-            raise RunError(f"unknown estimator {name!r}")
+            raise RunError(f"unknown estimator {name!r} (available: {', '.join(ESTIMATORS)})")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     timer = BlockTimer()
     fe = FrontEnd(rec.rig, frontend_config, profiler=timer.block)
-    be = None
-    if "tdkf" in estimators:
-        from backend.pipeline import BackEnd
-
-        be = BackEnd(rec.rig, backend_config, profiler=timer.block)
-    est_rows: list[np.ndarray] = []
+    est = _Estimators(rec.rig, tuple(estimators), timer, backend_config, smoother_config)
     imu = rec.imu()
     t_imu_cam = imu["t"] + rec.rig.camera_imu.time_offset_s
     t_first, t_last = rec.duration_s()
     total = max(t_last - t_first, 1e-9)
     files = {"nvbm": out_dir / "nvbm.csv", "tracks": out_dir / "tracks.csv"}
     n_events = 0
+    hist = _HistogramProbe(t_first + 0.5 * total)
     wall0 = time.perf_counter()
     with nvbm_writer(files["nvbm"]) as nw, tracks_writer(files["tracks"]) as tw:
 
@@ -114,16 +226,12 @@ def run_offline(
             sample = imu[j : j + 1]
             o = fe.process_imu(sample)
             emit(o)
-            if be is not None:
-                pred = be.process_imu(sample)
-                corr = be.process_tracks(o.tracks)
-                row = corr if corr.shape[0] else pred
-                if row.shape[0]:
-                    est_rows.append(row)
-                fe.set_estimate(be.feedback())
+            hist.look(fe, o)
+            if estimators:
+                fe.set_estimate(est.step(sample, o))
 
         # Events are fed ahead in big batches (transitions are vectorised per batch); the IMU
-        # samples, in order, then close the windows and drive the LTKF and the back end.
+        # samples, in order, then close the windows and drive the LTKF and the back ends.
         has_imu = imu.shape[0] > 0
         k = 0  # next IMU sample
         for batch in rec.events(batch_events=batch_events):
@@ -144,12 +252,24 @@ def run_offline(
             imu_step(j)
         emit(fe.flush())
         n_nvbm, n_tracks = nw.rows, tw.rows
-    wall = time.perf_counter() - wall0
 
-    estimates = np.concatenate(est_rows) if est_rows else np.empty(0, ESTIMATE_DTYPE)
-    if be is not None:
-        files["tdkf"] = out_dir / "tdkf.tum"
-        write_tum(files["tdkf"], estimates_to_poses(estimates))
+    results: dict[str, np.ndarray] = {}
+    if est.tdkf is not None:
+        results["tdkf"] = est.estimates("tdkf")
+    if est.smoother is not None:
+        results["smoother"] = est.estimates("smoother")
+    if est.batch is not None:
+        try:
+            results["batch"] = est.solve_batch()
+        except NvbmError as exc:
+            log.warning("batch smoother failed: %s", exc)
+            results["batch"] = np.empty(0, ESTIMATE_DTYPE)
+    wall = time.perf_counter() - wall0
+    names = {"tdkf": "tdkf.tum", "smoother": "smoother.tum", "batch": "smoother_batch.tum"}
+    for name, rows in results.items():
+        files[name] = out_dir / names[name]
+        write_tum(files[name], estimates_to_poses(rows))
+
     report: dict = {
         "recording": str(rec.path),
         "rig": rec.rig.source,
@@ -163,24 +283,57 @@ def run_offline(
         "timing_ms": timer.summary_ms(),
         "estimators": list(estimators),
     }
-    if be is not None:
-        report["backend"] = dict(be.stats)
-        report["tdkf_status"] = {name: int((estimates["status"] == code).sum()) for code, name in STATUS_NAMES.items()}
+    if est.tdkf is not None:
+        report["backend"] = dict(est.tdkf.stats)
+        report["tdkf_status"] = {n: int((results["tdkf"]["status"] == c).sum()) for c, n in STATUS_NAMES.items()}
+    if est.smoother is not None:
+        st = dict(est.smoother.stats)
+        report["smoother"] = {k: v for k, v in st.items() if isinstance(v, (int, float, str))}
     gt = rec.groundtruth()
     if gt is not None and gt.shape[0] >= 2:
-        from station.metrics import frontend_metrics
+        from station.metrics import frontend_metrics, pose_metrics
 
         report["frontend_metrics"] = frontend_metrics(
             rec.rig, gt, read_nvbm_csv(files["nvbm"]), read_tracks_csv(files["tracks"]),
             window_s=fe.config.window_s, t_range=(t_first + fe.config.window_s, t_last),
         )
-        if be is not None:
-            from station.metrics import pose_metrics
-
-            report["tdkf_metrics"] = pose_metrics(gt, estimates_to_poses(estimates), t_start_s=t_first)
+        for name, rows in results.items():
+            report[f"{name}_metrics"] = pose_metrics(gt, estimates_to_poses(rows), t_start_s=t_first)
+    if hist.freqs is not None:
+        report["histogram_window"] = {"t_s": hist.t, "freqs_hz": hist.freqs, "fit": hist.fit}
     files["report"] = out_dir / "report.json"
     files["report"].write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
+    from station.report import write_report_md
+
+    files["report_md"] = out_dir / "report.md"
+    write_report_md(report, files["report_md"])
+    if plots:
+        from station.plots import make_plots
+
+        files.update(make_plots(out_dir, rec, report, results))
     return RunResult(out_dir, files, n_events, n_nvbm, n_tracks, total, wall, report)
+
+
+class _HistogramProbe:
+    """Keeps one window's transition frequencies and mixture fit (for the histogram plot)."""
+
+    def __init__(self, t_want: float):
+        self.t_want = t_want
+        self.t: float | None = None
+        self.freqs: list[float] | None = None
+        self.fit: dict | None = None
+
+    def look(self, fe: FrontEnd, o: FrontEndOutput) -> None:
+        if self.freqs is not None or o.nvbms.shape[0] == 0 or float(o.nvbms["t"][-1]) < self.t_want:
+            return
+        win = getattr(fe, "last_window_freqs", None)
+        fit = fe.last_fit
+        if win is None or fit is None:
+            return
+        self.t = float(o.nvbms["t"][-1])
+        self.freqs = [float(f) for f in win]
+        self.fit = {"means": np.asarray(fit.means).tolist(), "stds": np.asarray(fit.stds).tolist(),
+                    "weights": np.asarray(fit.weights).tolist()}
 
 
 def _json_default(o):
