@@ -4,7 +4,7 @@ Prints mean and p99 microseconds per call, and the PnP accuracy of both methods 
 paper-like scene: 7 non-coplanar LEDs of a 3 m rover seen from 4-8 m, 0.3 px pixel noise,
 K fx = fy = 772.5, 640 x 480, R_CB forward-looking with a lever arm.
 
-    .venv/bin/python bench/backend_blocks.py [--poses 2000] [--steps 20000]
+    .venv/bin/python bench/backend.py [--poses 2000] [--steps 20000]
 """
 
 from __future__ import annotations
