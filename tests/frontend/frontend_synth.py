@@ -126,7 +126,8 @@ def noise_events(
     rng: np.random.Generator, rate_hz: float, t0: float, t1: float, *, width: int = 640, height: int = 480,
     pixels: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Poisson events at ``rate_hz`` in total, random polarity, uniform over the sensor or ``pixels`` (P, 2)."""
+    """Poisson events at ``rate_hz`` in total, random polarity, uniform over the sensor or over
+    ``pixels`` (P, 2)."""
     n = rng.poisson(rate_hz * (t1 - t0))
     ev = np.empty(n, EVENT_DTYPE)
     ev["t"] = np.sort(rng.uniform(t0, t1, size=n))
@@ -171,16 +172,22 @@ def scene_events(
 
 def transition_like_freqs(
     rng: np.random.Generator, freqs_hz, counts, *, jitter_s: float = 30e-6, noise: int = 0,
-    noise_band=(100.0, 1000.0), mains: int = 0,
+    noise_band=(100.0, 1000.0), mains: int = 0, periods: int | tuple[int, int] = 1,
 ) -> np.ndarray:
-    """A window's worth of transition frequencies without events: f = 1 / (T + N(0, sqrt(2) jitter)).
+    """A window's worth of transition frequencies without events.
 
-    ``counts`` per LED; ``noise`` uniform outliers over ``noise_band``; ``mains`` samples near 100 Hz.
+    Each LED's transitions are ``f = k / (k T + e)`` with ``e ~ N(0, sqrt(2) jitter)`` (two jittered
+    edges bound k periods, as ``TransitionDetector`` measures) and ``k`` drawn uniformly in
+    ``periods = (lo, hi)`` (an int p means ``(1, p)``); ``counts`` per LED; ``noise`` uniform
+    outliers over ``noise_band``; ``mains`` samples near 100 Hz (one-sided, as the 10 ms period
+    limit cuts them).
     """
     parts = []
     for f, n in zip(freqs_hz, counts):
-        dt = 1.0 / f + rng.normal(0.0, np.sqrt(2.0) * jitter_s, size=n)
-        parts.append(1.0 / dt)
+        lo, hi = (1, periods) if isinstance(periods, int) else periods
+        k = rng.integers(lo, hi + 1, size=n)
+        dt = k / f + rng.normal(0.0, np.sqrt(2.0) * jitter_s, size=n)
+        parts.append(k / dt)
     if noise:
         parts.append(rng.uniform(noise_band[0], noise_band[1], size=noise))
     if mains:

@@ -1,0 +1,730 @@
+"""Landmark identification: 1-D GMM over transition frequencies, J by BIC (paper §III-B, Alg. 1).
+
+Each 10 ms window's transition frequencies ``F`` are modelled as a 1-D Gaussian mixture (paper
+eq. 3) fitted by EM (eqs. 5-8) for J = 1..J_max; the J minimising the BIC is the number of
+frequency clusters in view. Clusters are then matched to the rig's frequency table.
+
+BIC. The paper's eqs. 9-10 are garbled: the "error covariance" ``1/N sum (f_n - mu_j)`` lacks
+a square (and a responsibility weighting), and the parameter count ``alpha = 4`` does not grow
+with J, so it cannot penalise extra components. The standard criterion is used instead,
+
+    BIC(J) = -2 ln L(J) + k(J) ln N,   k(J) = 3J - 1   (J means, J variances, J-1 free weights),
+
+with ``ln L`` the mixture log-likelihood of the N frequencies: what scikit-learn's
+``GaussianMixture(covariance_type="full").bic`` computes.
+
+Fast path (:func:`fit_gmm_bic`). scikit-learn's sweep costs 0.2-1 s per window here (k-means
+init, per-J Python overhead) against a 10 ms window budget. Instead:
+
+- the frequencies are binned in *period* space, bins ``bin_frac`` of the clusters' period
+  spread: transition jitter is a jitter of periods, so every landmark's cluster spans the same
+  number of period bins whatever its frequency; each bin keeps its points' count, mean frequency
+  and within-bin scatter, so the M step's moments are those of the raw points;
+- the initial means are deterministic: the warm-start means (``init``, e.g. the previous
+  window's) that still have data, the peaks of the smoothed period histogram (tallest first,
+  non-maximum suppressed), then farthest-first points (isolated outliers get a component, as in
+  k-means++ seeding); model J starts from the first J, each bin at its nearest mean, components
+  at their runs' moments (as scikit-learn starts from k-means labels);
+- EM runs on the bins for all J = 1..J_max at once as one (sum J) x B problem, the E step's log
+  densities a single matrix product (a quadratic form in centred frequencies); each J stops on
+  scikit-learn's rule (change of log-likelihood per point < ``tol``) and leaves the active set;
+- the BIC of the best model and of the runner-up (if within ``exact_margin``) is evaluated
+  exactly on the raw frequencies and J_opt chosen between them; labels come from the winner.
+
+Measured against the reference :func:`fit_gmm_bic_sklearn` (tests/frontend/test_clustering.py,
+seeded windows of 1-7 landmarks from the paper's table and 220-800 Hz): on clean windows J_opt and
+the means (0.5 Hz) agree on 15-16 of 16 windows; the others have overlapping 640/720/800 Hz
+clusters where scikit-learn stops early at its tol and the fast fit has the same or a better
+BIC. With mains and isolated outliers the BIC optimum has degenerate one-point components and
+both fits are local optima that often differ in J; the fast one was not worse (BIC + 2) on
+9-10 of 10 windows, and every landmark had its component. ``bench/clustering.py`` prints the
+latencies (about 1 ms per window at N = 1000 against 0.2-0.7 s).
+
+Identification (:class:`LandmarkIdentifier`, see its docstring for the steps). Transitions under
+``fd_hz`` are ignored, and so are those out of the band where a landmark could match; the GMM is
+fitted on the transitions measured over >= 3 periods; a pixel-majority vote and the largest blob
+clean each cluster; a cluster is matched to the nearest rig frequency within a tolerance from its
+spread, bounded by half the gap to the neighbouring rig frequency; unmatched clusters (mains
+flicker, hot pixels, clutter) are dropped, one landmark is reported at most once. The window
+estimate is 1 / median period of the members with >= 3 periods (periods, not frequencies: the
+mean of ``f = 1/dt`` is biased up by ``var(dt) / T^2``), and ``freq_hz`` a per-landmark Kalman
+filter over windows (LED frequencies are stable). Tests keep it within 1.2 Hz of the truth at
+200-800 Hz with 30-40 us jitter, moving spots and LEDs 0.3 % off nominal; on the simulator's
+paper-hover, paper-square and mars-far recordings (3 s each) within 1.3 Hz, 100 % of the visible
+landmarks identified, none wrongly (the paper reports 3.21 Hz).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .centroids import largest_blob
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+_TINY = 1e-300
+_SETTLE_BIC = 30.0  # BIC lead beyond which a still-improving model is settled (see fit_gmm_bic)
+_TRACK_RESTART = 3  # consecutive gated-out windows after which a frequency track restarts
+
+
+@dataclass(frozen=True)
+class GmmFit:
+    """A 1-D Gaussian mixture chosen by BIC.
+
+    ``n_components``: J_opt; ``means``, ``stds`` (Hz), ``weights``: (J_opt,), sorted by mean;
+    ``bic``: (j_max,) BIC of J = 1..j_max (``inf`` where J > N); ``labels``: (N,) component index
+    (into ``means``) of each input frequency, -1 for none (empty fit).
+    """
+
+    n_components: int
+    means: np.ndarray
+    stds: np.ndarray
+    weights: np.ndarray
+    bic: np.ndarray
+    labels: np.ndarray
+
+    def predict(self, f_hz) -> np.ndarray:
+        """(M,) most probable component of each frequency ``f_hz`` (M,), Hz; -1 for an empty fit."""
+        f = np.asarray(f_hz, dtype=np.float64).ravel()
+        if self.n_components == 0:
+            return np.full(f.size, -1, dtype=np.intp)
+        return np.argmax(_log_weighted_pdf(f, self.means, self.stds**2, self.weights), axis=0)
+
+    @staticmethod
+    def empty(n: int, j_max: int) -> "GmmFit":
+        z = np.empty(0)
+        return GmmFit(0, z, z.copy(), z.copy(), np.full(j_max, np.inf), np.full(n, -1, dtype=np.intp))
+
+
+def _check_f(f_hz, j_max: int) -> np.ndarray:
+    f = np.asarray(f_hz, dtype=np.float64).ravel()
+    if not (isinstance(j_max, (int, np.integer)) and 1 <= j_max <= 50):
+        raise ValueError(f"j_max must be an int in 1..50, got {j_max!r}")
+    if f.size and not (np.all(np.isfinite(f)) and f.min() > 0.0):
+        raise ValueError("f_hz must be finite and > 0 Hz")
+    return f
+
+
+def _n_params(J):
+    return 3 * J - 1
+
+
+# --------------------------------------------------------------------------- reference
+
+
+def fit_gmm_bic_sklearn(f_hz, j_max: int = 10, seed: int = 0) -> GmmFit:
+    """Reference: scikit-learn ``GaussianMixture(J, covariance_type="full")`` for J = 1..j_max, min BIC.
+
+    ``f_hz``: (N,) frequencies (Hz). Slow (tens to hundreds of ms); for tests and benchmarks.
+    """
+    from sklearn.mixture import GaussianMixture  # heavy import, only where the reference is wanted
+
+    f = _check_f(f_hz, j_max)
+    n = f.size
+    if n == 0:
+        return GmmFit.empty(0, j_max)
+    X = f[:, None]
+    bic = np.full(j_max, np.inf)
+    models = {}
+    for J in range(1, min(j_max, n) + 1):
+        g = GaussianMixture(n_components=J, covariance_type="full", random_state=seed).fit(X)
+        bic[J - 1] = g.bic(X)
+        models[J] = g
+    J = int(np.argmin(bic)) + 1
+    g = models[J]
+    order = np.argsort(g.means_.ravel())
+    rank = np.empty(J, dtype=np.intp)
+    rank[order] = np.arange(J)
+    return GmmFit(
+        J,
+        g.means_.ravel()[order],
+        np.sqrt(g.covariances_.ravel()[order]),
+        g.weights_[order],
+        bic,
+        rank[g.predict(X)],
+    )
+
+
+# --------------------------------------------------------------------------- fast path
+
+
+def fit_gmm_bic(
+    f_hz,
+    j_max: int = 10,
+    *,
+    init: np.ndarray | None = None,
+    bin_frac: float = 0.35,
+    smooth_s: float = 10e-6,
+    max_iter: int = 100,
+    tol: float = 1e-3,
+    reg_covar: float = 1e-6,
+    exact_margin: float = 10.0,
+) -> GmmFit:
+    """1-D GMM + BIC over J = 1..j_max, fast (see the module docstring for the method).
+
+    ``f_hz``: (N,) frequencies (Hz, > 0); ``init``: optional initial means (Hz) for the warm start,
+    e.g. the previous window's ``means``; ``bin_frac``: period bin width as a fraction of the
+    period spread of the narrowest big cluster; ``smooth_s``: kernel width (s) of the period
+    histogram whose peaks seed the means; ``max_iter``, ``tol``: EM stops when no model's
+    log-likelihood per point changes by more than ``tol`` (scikit-learn's rule); ``reg_covar``:
+    added to every variance (Hz^2, as scikit-learn); ``exact_margin``: the best model on the
+    binned BIC and the runner-up, if within this of it, have their BIC re-evaluated exactly on the
+    raw points, and J_opt is chosen among them (the others keep the binned value, corrected to second
+    order for the within-bin scatter; it was measured within 2.3 of the exact value in 95 % of
+    models).
+    Input is not modified.
+    """
+    f = _check_f(f_hz, j_max)
+    n = f.size
+    if n == 0:
+        return GmmFit.empty(0, j_max)
+    jm = int(min(j_max, n))
+    u = 1.0 / f
+    peaks_u, peaks_m, sd_u = _period_peaks(u, smooth_s)
+    # ---- bins in period space, bin_frac of the cluster spread: count, mean f, within-bin scatter
+    bw = max(bin_frac * sd_u, 1e-9)
+    ub = np.floor(u / bw).astype(np.int64)
+    ub0 = int(ub.min())
+    span = int(ub.max()) - ub0 + 1
+    if span <= 8 * n + 4096:
+        ub -= ub0
+        cnt = np.bincount(ub, minlength=span)
+        nz = np.flatnonzero(cnt)
+        remap = np.empty(span, dtype=np.int64)
+        remap[nz] = np.arange(nz.size)
+        inv = remap[ub]
+        cnt = cnt[nz]
+    else:
+        _, inv, cnt = np.unique(ub, return_inverse=True, return_counts=True)
+    w = cnt.astype(np.float64)
+    x = np.bincount(inv, weights=f) / w
+    dev = f - x[inv]
+    s_in = np.bincount(inv, weights=dev * dev)
+    x, w, s_in = x[::-1], w[::-1], s_in[::-1]  # ascending in f
+    x_ref = float(np.dot(w, x) / n)  # centred frequencies keep the quadratic forms below exact
+    xc = x - x_ref
+    X3 = np.stack([xc * xc, xc, np.ones_like(xc)])  # (3, B) for the E step's log densities
+    W4 = np.stack([w, w * xc, w * xc * xc + s_in, s_in], axis=1)  # (B, 4) for the M step's moments
+
+    # ---- all models at once: component c belongs to model J = comp_model[c] + 1
+    comp_model = np.repeat(np.arange(jm), np.arange(1, jm + 1))
+    offs = np.concatenate([[0], np.cumsum(np.arange(1, jm + 1))])
+    A = (comp_model[None, :] == np.arange(jm)[:, None]).astype(np.float64)  # (M, C) membership
+    cand = _candidates(init, peaks_u, peaks_m, sd_u, 1.0 / x, jm, n)
+    mu, var, pi = _hard_init(cand - x_ref, xc, w, s_in, sd_u, reg_covar, x_ref)
+    log_n = np.log(n)
+    ll = np.full(jm, -np.inf)
+    am = np.arange(jm)  # models still iterating: each stops on its own convergence
+    cm = np.arange(offs[-1])  # their components
+    Aa = A
+    m_a, v_a, p_a = mu.copy(), var.copy(), pi.copy()  # the active components' parameters
+    Q = np.empty((cm.size, 3))
+    for _ in range(max_iter):
+        # E step (eq. 5) on bins: log(pi N(x | mu, var)) is a quadratic in x, one matrix product;
+        # log domain with one shift per bin (no model underflows at a bin unless it is > 700 nats
+        # worse there than the best component of any model)
+        iv = 1.0 / v_a
+        Qa = Q[: cm.size]
+        np.multiply(iv, -0.5, out=Qa[:, 0])
+        np.multiply(m_a, iv, out=Qa[:, 1])
+        Qa[:, 2] = np.log(p_a) - 0.5 * (_LOG_2PI + np.log(v_a) + m_a * Qa[:, 1])
+        z = Qa @ X3
+        shift = z.max(axis=0)
+        z -= shift
+        p = np.exp(z, out=z)
+        s = np.maximum(Aa @ p, _TINY)  # (M, B) mixture density per model, / exp(shift)
+        ll_new = np.log(s) @ w + float(shift @ w)
+        p *= Aa.T @ (1.0 / s)  # responsibilities
+        # M step (eqs. 6-8), weighted by bin counts, within-bin scatter included
+        mom = p @ W4
+        nk = np.maximum(mom[:, 0], 10.0 * np.finfo(float).eps)
+        m_a = mom[:, 1] / nk
+        v_a = np.maximum(mom[:, 2] / nk - m_a * m_a, 0.0) + reg_covar
+        p_a = nk / n
+        ll_new -= 0.5 * (Aa @ (mom[:, 3] * iv))  # 2nd-order correction for the within-bin scatter
+        gain = ll_new - ll[am]
+        done = np.abs(gain) < tol * n
+        ll[am] = ll_new
+        # a model far behind the best (by more than 20 more iterations of its current gain could
+        # make up) is settled too: it cannot become J_opt
+        bic_a = -2.0 * ll_new + (3.0 * am + 2.0) * log_n  # k(J) = 3J - 1, J = am + 1
+        done |= bic_a - bic_a.min() > _SETTLE_BIC + 40.0 * np.abs(gain)
+        if done.all():
+            break
+        if done.any():
+            mu[cm], var[cm], pi[cm] = m_a, v_a, p_a
+            keep = np.repeat(~done, am + 1)
+            am, cm = am[~done], cm[keep]
+            m_a, v_a, p_a = m_a[keep], v_a[keep], p_a[keep]
+            Aa = A[np.ix_(am, cm)]
+    mu[cm], var[cm], pi[cm] = m_a, v_a, p_a
+    mu = mu + x_ref
+    bic = np.full(j_max, np.inf)
+    bic[:jm] = -2.0 * ll + _n_params(np.arange(1, jm + 1)) * log_n
+    # ---- exact BIC on the raw points for the winner and its closest contender (if close)
+    order_b = np.argsort(bic[:jm], kind="stable")[:2]
+    close = order_b[bic[order_b] <= bic[order_b[0]] + max(exact_margin, 0.0)]
+    fc = f - x_ref
+    F3 = np.stack([fc * fc, fc, np.ones_like(fc)])  # (3, N): log densities as one matrix product
+    for m in close:
+        sl = slice(offs[m], offs[m + 1])
+        iv = 1.0 / var[sl]
+        mc = mu[sl] - x_ref
+        c0 = np.log(pi[sl]) - 0.5 * (_LOG_2PI + np.log(var[sl]) + mc * mc * iv)
+        Qm = np.stack([-0.5 * iv, mc * iv, c0], axis=1)
+        bic[m] = -2.0 * _logsumexp0(Qm @ F3).sum() + _n_params(m + 1) * log_n
+    best = int(close[np.argmin(bic[close])])
+    J = best + 1
+    sl = slice(offs[best], offs[best + 1])
+    order = np.argsort(mu[sl])
+    rank = np.empty(J, dtype=np.intp)
+    rank[order] = np.arange(J)
+    # labels: the most probable component at each bin (bins are a fraction of a spread wide)
+    labels = rank[np.argmax(_log_weighted_pdf(x, mu[sl], var[sl], pi[sl]), axis=0)][::-1][inv]
+    return GmmFit(J, mu[sl][order], np.sqrt(var[sl][order]), pi[sl][order], bic, labels)
+
+
+def _log_weighted_pdf(f: np.ndarray, mu: np.ndarray, var: np.ndarray, pi: np.ndarray) -> np.ndarray:
+    """(C, N) log(pi_c N(f | mu_c, var_c))."""
+    d = f[None, :] - mu[:, None]
+    d *= d
+    d *= (-0.5 / var)[:, None]
+    with np.errstate(divide="ignore"):
+        d += (np.log(pi) - 0.5 * (_LOG_2PI + np.log(var)))[:, None]
+    return d
+
+
+def _logsumexp0(a: np.ndarray) -> np.ndarray:
+    m = a.max(axis=0)
+    return m + np.log(np.exp(a - m[None, :]).sum(axis=0))
+
+
+def _period_peaks(u: np.ndarray, smooth_s: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Peaks of the smoothed period histogram: positions (s) and masses (points within two
+    spreads), tallest first, and the clusters' period spread (s).
+
+    The histogram (2 us bins) is smoothed by two boxes (~ a Gaussian of sigma ``smooth_s``). The
+    spread is the narrowest half-width at half maximum (as a Gaussian sigma, the kernel removed)
+    among the peaks at least a quarter as tall as the tallest: transition jitter is a period
+    jitter, so the landmark clusters share one spread in period space whatever their frequency.
+    """
+    lo, hi = float(u.min()), float(u.max())
+    fine = max(2e-6, (hi - lo) / 20_000.0)
+    sk = smooth_s / fine
+    k = max(1, int(round((np.sqrt(6.0 * sk * sk + 1.0) - 1.0) / 2.0)))  # two boxes of 2k+1 bins
+    var_k = ((2 * k + 1) ** 2 - 1) / 6.0
+    pad = 2 * k + 2
+    ub = np.floor((u - lo) / fine).astype(np.int64) + pad
+    h = np.bincount(ub, minlength=int(ub.max()) + pad + 1).astype(np.float64)
+    z0, z1 = np.zeros(k + 1), np.zeros(k)
+    ch = np.cumsum(np.concatenate([z0, h, z1]))
+    hs = ch[2 * k + 1 :] - ch[: -2 * k - 1]  # moving sum over 2k+1 bins
+    c2 = np.cumsum(np.concatenate([z0, hs, z1]))
+    hs = c2[2 * k + 1 :] - c2[: -2 * k - 1]
+    pk = np.flatnonzero((hs[1:-1] > hs[:-2]) & (hs[1:-1] >= hs[2:])) + 1
+    if pk.size == 0:
+        pk = np.array([int(np.argmax(hs))])
+    pk = pk[np.argsort(-hs[pk], kind="stable")][:64]
+    big = pk[hs[pk] >= 0.25 * hs[pk[0]]][:5]
+    # half width at half maximum of each big peak, searched within +-win bins
+    win = 8 * k + 64
+    steps = np.arange(1, win + 1)[None, :]
+    half = 0.5 * hs[big][:, None]
+    below_r = hs[np.minimum(big[:, None] + steps, hs.size - 1)] < half
+    below_l = hs[np.maximum(big[:, None] - steps, 0)] < half
+    r = np.where(below_r.any(axis=1), below_r.argmax(axis=1) + 1, win)
+    l = np.where(below_l.any(axis=1), below_l.argmax(axis=1) + 1, win)
+    hw = 0.5 * (l + r) - 0.5
+    sd = float(np.sqrt(np.maximum((hw / 1.1774) ** 2 - var_k, 1.0)).min())
+    # mass within +-2 spreads, from the first cumulative sum (h[i] is ch[i + k + 1] - ch[i + k])
+    reach = max(1, int(round(2.0 * sd)))
+    top = np.minimum(pk + reach, h.size - 1) + k + 1
+    bot = np.maximum(pk - reach, 0) + k
+    mass = ch[top] - ch[bot]
+    return lo + (pk - pad + 0.5) * fine, mass, sd * fine
+
+
+def _candidates(init, peaks_u, peaks_m, sd_u, ub, jm, n) -> np.ndarray:
+    """Initial means (Hz, (jm,)) in order of use: model J starts from the first J.
+
+    The warm-start means that have a histogram peak within two spreads, then the histogram peaks
+    holding at least ``max(5, 2 % of N)`` points (tallest first, each more than two spreads from
+    those before), then farthest-first bins (``ub``: bin periods, s): the bin farthest in f from
+    every candidate so far, so that isolated outliers get a component as k-means++ seeding gives
+    them, then the remaining peaks, then quantiles. (Python floats: the lists are short.)
+    """
+    sep = 2.0 * sd_u
+    pk = peaks_u.tolist()
+    cu: list[float] = []
+    if init is not None:
+        for v in np.asarray(init, dtype=np.float64).ravel().tolist():
+            if np.isfinite(v) and v > 0 and len(cu) < jm:
+                c = 1.0 / v
+                # a stale warm-start mean (its landmark gone from view) is dropped
+                if min(abs(p - c) for p in pk) <= sep:
+                    cu.append(c)
+    big = (peaks_m >= max(5.0, 0.02 * n)).tolist()
+    for p, b in zip(pk, big):
+        if len(cu) >= jm:
+            break
+        if b and (not cu or min(abs(c - p) for c in cu) > sep):
+            cu.append(p)
+    if not cu:
+        cu.append(pk[0])
+    if len(cu) < jm:
+        # farthest-first in f (k-means++ seeding measures D^2 in f): isolated outliers first
+        fb = 1.0 / ub
+        dist = np.abs(fb[:, None] - 1.0 / np.asarray(cu)[None, :]).min(axis=1)
+        while len(cu) < jm:
+            i = int(np.argmax(dist))
+            c = float(ub[i])
+            if min(abs(c - q) for q in cu) <= sep:
+                break
+            cu.append(c)
+            np.minimum(dist, np.abs(fb - fb[i]), out=dist)
+    for p, b in zip(pk, big):
+        if len(cu) >= jm:
+            break
+        if not b and min(abs(c - p) for c in cu) > 0.5 * sep:
+            cu.append(p)
+    if len(cu) < jm:  # fewer distinct places than components: spread the rest over the quantiles
+        cu.extend(np.quantile(ub, (np.arange(jm - len(cu)) + 0.5) / (jm - len(cu))).tolist())
+    return 1.0 / np.asarray(cu[:jm])
+
+
+def _hard_init(cand, x, w, s_in, sd_u, reg_covar, x_ref):
+    """Means, variances, weights of every model (flat, model-major, ascending in f).
+
+    Model J starts from the first J candidates; each bin goes to its nearest one (``x``
+    ascending, so the partition is into contiguous runs) and each component starts at its run's
+    moments, as scikit-learn starts from k-means labels (Lloyd iterations on top were measured to
+    change nothing here). ``cand`` and ``x`` (bin mean frequencies) are centred on ``x_ref`` (Hz).
+    """
+    jm = cand.size
+    n = w.sum()
+    valid = _tri(jm)  # (M, K): model m has components 0..m
+    m0 = np.where(valid, cand[None, :], np.inf)
+    m0.sort(axis=1)
+    e = np.empty((jm, jm + 1), dtype=np.int64)
+    e[:, 0] = 0
+    e[:, jm] = x.size
+    if jm > 1:
+        with np.errstate(invalid="ignore"):
+            mid = 0.5 * (m0[:, 1:] + m0[:, :-1])  # inf (or nan) beyond a model's last component
+        mid[np.isnan(mid)] = np.inf
+        e[:, 1:jm] = np.searchsorted(x, mid.ravel()).reshape(jm, jm - 1)
+    # prefix sums of count, first and second moments (with the within-bin scatter)
+    P = np.zeros((3, x.size + 1))
+    np.cumsum(np.stack([w, w * x, w * x * x + s_in]), axis=1, out=P[:, 1:])
+    S = np.diff(P[:, e], axis=2)[:, valid]  # (3, C): per run
+    nk, sx, sxx = S[0], S[1], S[2]
+    m0 = m0[valid]
+    ok = nk > 0
+    safe = np.where(ok, nk, 1.0)
+    mu = np.where(ok, sx / safe, m0)
+    v_default = ((m0 + x_ref) ** 2 * sd_u) ** 2  # sigma_f = f^2 sigma_u
+    v = np.where(nk > 1, sxx / safe - mu * mu, v_default)
+    v = np.maximum(v, 0.01 * v_default) + reg_covar
+    return mu, v, np.maximum(nk, 0.5) / n
+
+
+_TRI: dict[int, np.ndarray] = {}
+
+
+def _tri(j: int) -> np.ndarray:
+    t = _TRI.get(j)
+    if t is None:
+        t = _TRI[j] = np.tri(j, dtype=bool)
+    return t
+
+
+# --------------------------------------------------------------------------- identification
+
+
+@dataclass(frozen=True)
+class Identification:
+    """One landmark identified in one window.
+
+    ``freq_hz``: tracked frequency (Hz; a Kalman filter over the windows where the landmark was
+    identified, this one included); ``std_hz``: spread of the members' frequencies (Hz);
+    ``member``: (N,) bool over the window's transitions; ``n``: number of members;
+    ``window_freq_hz``: this window's estimate (1 / median period of the members);
+    ``cluster_mean_hz``: the (first) matched GMM component's mean (Hz).
+    """
+
+    landmark_id: int
+    freq_hz: float
+    std_hz: float
+    member: np.ndarray
+    n: int
+    window_freq_hz: float = float("nan")
+    cluster_mean_hz: float = float("nan")
+
+
+@dataclass
+class _Track:
+    """Scalar Kalman filter on a landmark's (constant) frequency, Hz."""
+
+    f: float = float("nan")
+    P: float = float("inf")  # Hz^2
+    rejects: int = 0  # consecutive window estimates outside the gate
+
+
+class LandmarkIdentifier:
+    """Window transitions -> identified landmarks (paper §III-B), with frequency tracking.
+
+    ``frequencies_hz``, ``landmark_ids``: the rig's table, (L,) each, distinct. Per window:
+
+    1. transitions with ``f < fd_hz`` are ignored (paper), and so are those outside the band
+       ``[min F / (1 + band_rel), max F (1 + band_rel)]`` where no landmark can match: they could
+       only be dropped after clustering and would take GMM components (mains flicker at
+       100-150 Hz takes one to three);
+    2. :func:`fit_gmm_bic` (``j_max``) on the transitions measured over at least
+       ``cluster_min_periods`` periods (one precision for all, so that a landmark is one
+       Gaussian: a mix of 1..K-period estimates is heavy-tailed and takes two components), warm
+       started from the previous window's means when ``warm_start``; the other transitions are
+       labelled by the fitted mixture;
+    3. ``pixel_vote``: every transition of a pixel takes the pixel's majority label (a pixel
+       watches one LED: this recovers the tails the GMM hands to a neighbouring component, which
+       would bias both estimates inwards); members further than 5 component stds (scaled for
+       fewer periods) from their component's mean are dropped;
+    4. each cluster with at least ``min_transitions`` members and a spread under
+       ``max_std_rel * F`` is matched to the nearest rig frequency ``F`` if within
+       ``tol = min(max(tol_k * std / sqrt(n), tol_floor_rel * F), tol_gap * gap, tol_max_rel * F)``
+       (``gap``: distance to the nearest other rig frequency); unmatched clusters (mains, hot
+       pixels, clutter) are dropped; a cluster names at most one landmark (its nearest), and the
+       clusters that name the same landmark are pooled (the GMM may split one LED in two);
+    5. ``spatial_refine``: the members are cut down to their largest blob
+       (:func:`~frontend.centroids.largest_blob`: a landmark is one spot; a cluster that also
+       took transitions elsewhere is cleaned) and the match is checked again;
+    6. the window estimate, 1 / median period of the members measured over at least
+       ``cluster_min_periods`` periods (all members if too few), feeds the landmark's frequency
+       track, a scalar Kalman filter (constant frequency, ``Q = (track_q_rel F)^2`` per
+       window, ``R = track_r_scale * max(std^2 / n, (track_r_floor_rel F)^2)``, innovation gate
+       ``track_gate`` sigmas, restart after 3 consecutive gated-out windows); ``freq_hz`` is the
+       filtered frequency.
+
+    ``last_fit`` holds the last window's :class:`GmmFit` (or ``None``) and ``last_kept`` the
+    indices of the in-band transitions.
+    """
+
+    def __init__(
+        self,
+        frequencies_hz,
+        landmark_ids,
+        *,
+        fd_hz: float = 100.0,
+        j_max: int = 10,
+        band_rel: float = 0.15,
+        warm_start: bool = True,
+        pixel_vote: bool = True,
+        cluster_min_periods: int = 3,
+        min_transitions: int = 8,
+        max_std_rel: float = 0.08,
+        tol_k: float = 4.0,
+        tol_floor_rel: float = 0.02,
+        tol_gap: float = 0.5,
+        tol_max_rel: float = 0.1,
+        spatial_refine: bool = True,
+        track_gate: float = 4.0,
+        track_r_floor_rel: float = 2e-4,
+        track_r_scale: float = 4.0,
+        track_q_rel: float = 1e-5,
+    ):
+        F = np.asarray(frequencies_hz, dtype=np.float64).ravel()
+        ids = np.asarray(landmark_ids).ravel()
+        if F.size == 0 or F.size != ids.size:
+            raise ValueError(
+                "LandmarkIdentifier: frequencies_hz and landmark_ids must be non-empty and of one length, "
+                f"got {F.size} and {ids.size}"
+            )
+        if not (np.isfinite(fd_hz) and fd_hz > 0.0):
+            raise ValueError(f"LandmarkIdentifier: fd_hz must be > 0 Hz, got {fd_hz!r}")
+        if not np.all(np.isfinite(F)) or np.any(F <= fd_hz):
+            raise ValueError(
+                f"LandmarkIdentifier: frequencies must be finite and > fd_hz = {fd_hz} Hz, got {F}"
+            )
+        if np.unique(F).size != F.size or np.unique(ids).size != ids.size:
+            raise ValueError("LandmarkIdentifier: landmark frequencies and ids must be distinct")
+        if not (isinstance(j_max, (int, np.integer)) and 1 <= j_max <= 50):
+            raise ValueError(f"LandmarkIdentifier: j_max must be an int in 1..50, got {j_max!r}")
+        ok = min_transitions >= 2 and cluster_min_periods >= 1 and track_gate > 0
+        if not (ok and 0.0 < tol_gap <= 0.5):
+            raise ValueError(
+                "LandmarkIdentifier: need min_transitions >= 2, cluster_min_periods >= 1, track_gate > 0, "
+                "0 < tol_gap <= 0.5"
+            )
+        order = np.argsort(F)
+        self.frequencies_hz = F[order]
+        self.landmark_ids = ids[order].astype(np.int64)
+        self.fd_hz = float(fd_hz)
+        self.j_max = int(j_max)
+        self.band_hz = (max(self.fd_hz, F.min() / (1.0 + band_rel)), F.max() * (1.0 + band_rel))
+        self.warm_start = warm_start
+        self.pixel_vote = pixel_vote
+        self.cluster_min_periods = int(cluster_min_periods)
+        self.min_transitions = int(min_transitions)
+        self.max_std_rel = max_std_rel
+        self.tol_k = tol_k
+        self.tol_floor_rel = tol_floor_rel
+        self.spatial_refine = spatial_refine
+        self.track_gate = float(track_gate)
+        self.track_r_floor_rel = track_r_floor_rel
+        self.track_r_scale = track_r_scale
+        self.track_q_rel = track_q_rel
+        gaps = np.full(F.size, np.inf)
+        if F.size > 1:
+            d = np.diff(self.frequencies_hz)
+            gaps = np.minimum(np.concatenate([[np.inf], d]), np.concatenate([d, [np.inf]]))
+        self._tol_cap = np.minimum(tol_gap * gaps, tol_max_rel * self.frequencies_hz)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the warm start and every tracked frequency."""
+        self._tracks: dict[int, _Track] = {}
+        self._prev_means: np.ndarray | None = None
+        self.last_fit: GmmFit | None = None
+        self.last_kept = np.empty(0, dtype=np.intp)
+
+    def tracked_frequency(self, landmark_id: int) -> float | None:
+        """The tracked frequency of a landmark (Hz), ``None`` if never identified."""
+        tr = self._tracks.get(int(landmark_id))
+        return None if tr is None else tr.f
+
+    def _tol(self, kk: int, std: float, n: float) -> float:
+        F = self.frequencies_hz[kk]
+        tol = max(self.tol_k * std / np.sqrt(max(n, 1.0)), self.tol_floor_rel * F)
+        return float(min(tol, self._tol_cap[kk]))
+
+    def __call__(self, transitions: np.ndarray) -> list[Identification]:
+        """Identify the landmarks in one window's ``TRANSITION_DTYPE`` array; sorted by landmark id."""
+        f_all = transitions["f"]
+        n_all = f_all.shape[0]
+        lo, hi = self.band_hz
+        kept = np.flatnonzero((f_all >= self.fd_hz) & (f_all >= lo) & (f_all <= hi))
+        self.last_kept = kept
+        if kept.size < self.min_transitions:
+            self.last_fit = None
+            return []
+        f = f_all[kept]
+        if "periods" in transitions.dtype.names:
+            kp = transitions["periods"][kept].astype(np.float64)
+        else:
+            kp = np.ones(kept.size)
+        longp = kp >= self.cluster_min_periods
+        if np.count_nonzero(longp) < self.min_transitions:
+            longp[:] = True
+        fit = fit_gmm_bic(f[longp], self.j_max, init=self._prev_means if self.warm_start else None)
+        self.last_fit = fit
+        self._prev_means = fit.means
+        if longp.all():
+            labels = fit.labels
+        else:
+            labels = np.empty(kept.size, dtype=np.intp)
+            labels[longp] = fit.labels
+            labels[~longp] = fit.predict(f[~longp])
+        x_k = transitions["x"][kept]
+        y_k = transitions["y"][kept]
+        if self.pixel_vote and fit.n_components > 1:
+            labels = self._vote(x_k, y_k, labels, fit.n_components)
+        widen = np.maximum(1.0, self.cluster_min_periods / kp)
+        labels = np.where(np.abs(f - fit.means[labels]) > 5.0 * fit.stds[labels] * widen, -1, labels)
+        # ---- per-cluster statistics; frequency = total periods / total time (unbiased in 1/f)
+        J = fit.n_components
+        ok = labels >= 0
+        lab = labels[ok]
+        cnt, f_win, std = _pooled(lab, kp[ok], f[ok], J)
+        # ---- match clusters to rig frequencies
+        near = np.argmin(np.abs(f_win[:, None] - self.frequencies_hz[None, :]), axis=1)
+        groups: dict[int, list[int]] = {}
+        for j in range(J):
+            kk = int(near[j])
+            F = self.frequencies_hz[kk]
+            if (
+                cnt[j] >= self.min_transitions
+                and std[j] <= self.max_std_rel * F
+                and abs(f_win[j] - F) <= self._tol(kk, std[j], cnt[j])
+            ):
+                groups.setdefault(kk, []).append(j)
+        out = []
+        gid = np.full(J + 1, -1)  # label -> matched rig index (the last slot serves label -1)
+        for kk, js in groups.items():
+            gid[js] = kk
+        g_of = gid[labels]
+        for kk in sorted(groups, key=lambda g: self.landmark_ids[g]):
+            lid = int(self.landmark_ids[kk])
+            F = float(self.frequencies_hz[kk])
+            js = groups[kk]
+            sel = np.flatnonzero(g_of == kk)
+            if self.spatial_refine:
+                sel = sel[largest_blob(x_k[sel], y_k[sel])]
+            n_j = int(sel.size)
+            if n_j < self.min_transitions:
+                continue
+            km, fm = kp[sel], f[sel]
+            sk = float(km.sum())
+            # the estimate: 1 / median period over the members measured over >= cluster_min_periods
+            # periods. Short chains come from pixels the spot's edge is crossing: their brightness,
+            # hence latency, drifts and biases their periods (all members pooled: window errors
+            # of 2-3 Hz rms at 500-600 Hz on the simulator's hover; this way 0.7-1.0 Hz)
+            longm = km >= self.cluster_min_periods
+            if np.count_nonzero(longm) < self.min_transitions:
+                longm = np.ones(n_j, dtype=bool)
+            f_j = float(1.0 / np.median(1.0 / fm[longm]))
+            mf = float(np.dot(km, fm)) / sk
+            std_j = float(np.sqrt(max(float(np.dot(km, fm * fm)) / sk - mf * mf, 0.0)))
+            if abs(f_j - F) > self._tol(kk, std_j, n_j) or std_j > self.max_std_rel * F:
+                continue
+            member = np.zeros(n_all, dtype=bool)
+            member[kept[sel]] = True
+            R = self.track_r_scale * max(std_j * std_j / n_j, (self.track_r_floor_rel * F) ** 2)
+            f_track = self._track(lid, f_j, R, F)
+            out.append(Identification(lid, f_track, std_j, member, n_j, f_j, float(fit.means[js[0]])))
+        return out
+
+    # ------------------------------------------------------------------ internals
+
+    @staticmethod
+    def _vote(x: np.ndarray, y: np.ndarray, labels: np.ndarray, J: int) -> np.ndarray:
+        """Each transition takes the majority label of its pixel (ties: the lower label)."""
+        key = (y.astype(np.int64) << 16) | x
+        _, inv = np.unique(key, return_inverse=True)
+        votes = np.bincount(inv * J + labels, minlength=(int(inv.max()) + 1) * J).reshape(-1, J)
+        return votes.argmax(axis=1)[inv]
+
+    def _track(self, lid: int, z: float, R: float, F: float) -> float:
+        """Fuse a window estimate ``z`` (variance ``R``, Hz^2) into the landmark's frequency track."""
+        tr = self._tracks.get(lid)
+        if tr is None:
+            tr = self._tracks[lid] = _Track(z, R)
+            return tr.f
+        P = tr.P + (self.track_q_rel * F) ** 2  # predict: P = P + Q (a stable LED drifts slowly)
+        nu = z - tr.f
+        S = P + R
+        if nu * nu > self.track_gate**2 * S:
+            tr.rejects += 1
+            tr.P = P
+            if tr.rejects < _TRACK_RESTART:
+                return tr.f  # an implausible jump: keep the track
+            tr.f, tr.P, tr.rejects = z, R, 0  # the track itself was wrong: restart it
+            return tr.f
+        K = P / S
+        tr.f += K * nu  # f = f + K nu
+        tr.P = (1.0 - K) * P  # P = (1 - K) P
+        tr.rejects = 0
+        return tr.f
+
+
+def _pooled(lab: np.ndarray, k: np.ndarray, f: np.ndarray, J: int):
+    """Per label: count, frequency (sum of periods / sum of their durations, Hz) and the
+    period-weighted spread of f (Hz)."""
+    cnt = np.bincount(lab, minlength=J).astype(np.float64)
+    s_k = np.bincount(lab, weights=k, minlength=J)
+    s_t = np.bincount(lab, weights=k / f, minlength=J)
+    s_f = np.bincount(lab, weights=k * f, minlength=J)
+    s_ff = np.bincount(lab, weights=k * f * f, minlength=J)
+    f_win = s_k / np.where(s_t > 0, s_t, np.inf)
+    sk = np.maximum(s_k, 1e-300)
+    std = np.sqrt(np.maximum(s_ff / sk - (s_f / sk) ** 2, 0.0))
+    return cnt, f_win, std
