@@ -13,8 +13,14 @@ import argparse
 import math
 import time
 
+import sys
+from pathlib import Path
+
 import cv2
 import numpy as np
+
+# the repo root before bench/ (the script's folder, where this file would shadow the package)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from backend.geometry import look_at_R_LB, rotation_angle
 from backend.madgwick import Madgwick
