@@ -110,6 +110,9 @@ class SmootherConfig:
         imu_factor: "combined" (CombinedImuFactor, default) or "imu+between" (ImuFactor +
             BetweenFactorConstantBias): same estimates, the combined factor is ~25 % cheaper
             (measured, see the module docstring).
+        imu_noise_scale: multiplies the rig's accelerometer and gyro noise densities in the
+            preintegration: what the samples really carry beyond the datasheet (motor vibration
+            above the IMU's Nyquist rate aliases into them).
         bias_rw_scale: multiplies the rig's bias random walks in the bias between-factor (and in
             the combined factor), to absorb unmodelled drift and keep the system well conditioned.
         integration_sigma: preintegration integration noise (continuous, m/s²/sqrt(Hz)).
@@ -140,7 +143,8 @@ class SmootherConfig:
     robust: str = "cauchy"
     robust_k: float = 2.5
     imu_factor: str = "combined"
-    bias_rw_scale: float = 1.0
+    bias_rw_scale: float = 30.0
+    imu_noise_scale: float = 1.0
     integration_sigma: float = 1e-4
     prior_sigma_bias_acc: float = 0.1
     prior_sigma_bias_gyro: float = 0.01
@@ -161,7 +165,7 @@ class SmootherConfig:
 
     def __post_init__(self) -> None:
         positive = (
-            "lag_s", "sigma_px", "robust_k", "bias_rw_scale", "integration_sigma",
+            "lag_s", "sigma_px", "robust_k", "bias_rw_scale", "imu_noise_scale", "integration_sigma",
             "prior_sigma_bias_acc", "prior_sigma_bias_gyro", "init_sigma_rot_rad",
             "init_sigma_pos_m", "init_sigma_vel_mps", "relinearize_threshold",
             "max_keyframe_gap_s", "batch_relative_tol",
@@ -308,8 +312,9 @@ class _Factors:
             p.setBiasOmegaCovariance(np.eye(3) * self.gyro_rw**2)
         else:
             p = gtsam.PreintegrationParams.MakeSharedU(imu.gravity)
-        p.setAccelerometerCovariance(np.eye(3) * imu.accel_noise_density**2)  # continuous-time
-        p.setGyroscopeCovariance(np.eye(3) * imu.gyro_noise_density**2)
+        k2 = cfg.imu_noise_scale**2
+        p.setAccelerometerCovariance(np.eye(3) * k2 * imu.accel_noise_density**2)  # continuous-time
+        p.setGyroscopeCovariance(np.eye(3) * k2 * imu.gyro_noise_density**2)
         p.setIntegrationCovariance(np.eye(3) * cfg.integration_sigma**2)
         self.imu_params = p
 
