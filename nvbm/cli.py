@@ -62,14 +62,15 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
 
 
 def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: str | None = None,
-            plots: bool = True, progress: bool = True) -> int:
-    """``nvbm run``: the offline pipeline over a recording."""
-    from messages.recording import open_recording
+            plots: bool = True, events_topic: str | None = None, imu_topic: str | None = None,
+            progress: bool = True) -> int:
+    """``nvbm run``: the offline pipeline over a recording (any readable format)."""
+    from messages.formats import open_any
 
     from .runner import parse_estimators, run_offline
 
     est = parse_estimators(estimators)
-    rec = open_recording(recording, rig)
+    rec = open_any(recording, rig, events_topic=events_topic, imu_topic=imu_topic)
     update, close = _progress_bar(f"run {Path(recording).name}", progress)
     try:
         res = run_offline(rec, out, estimators=est, progress=update, plots=plots)
@@ -101,6 +102,21 @@ def cmd_demo(out: Path, *, seed: int = 0, duration_s: float | None = None, progr
     finally:
         close()
     print(_summary(res))
+    return 0
+
+
+def cmd_convert(inp: Path, out: Path, *, fmt: str = "ecd", rig: Path | None = None, events_topic: str | None = None,
+                imu_topic: str | None = None, overwrite: bool = False, progress: bool = True) -> int:
+    """``nvbm convert``: any readable recording -> an ECD folder, ``events.npz`` folder or HDF5 file."""
+    from .convert import convert
+
+    update, close = _progress_bar(f"convert {Path(inp).name}", progress)
+    try:
+        path = convert(inp, out, fmt=fmt, rig=rig, events_topic=events_topic, imu_topic=imu_topic,
+                       progress=update, overwrite=overwrite)
+    finally:
+        close()
+    print(f"wrote {path}")
     return 0
 
 
@@ -148,12 +164,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="overwrite an existing recording in --out")
 
     r = sub.add_parser("run", help="run the pipeline offline over a recording")
-    r.add_argument("recording", type=Path, help="recording folder (events.txt|npz, imu.txt, rig.toml, ...)")
+    r.add_argument("recording", type=Path,
+                   help="recording: ECD folder, events.npz, .h5/.hdf5, .aedat4, ROS 1 .bag or ROS 2 bag folder")
     r.add_argument("--out", type=Path, required=True, help="output folder")
     r.add_argument("--rig", type=Path, default=None, help="rig.toml (default: the recording's)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    r.add_argument("--events-topic", default=None, help="ROS bags: the dvs_msgs/EventArray topic (default: found by type)")
+    r.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic (default: found by type)")
     r.add_argument("--estimators", default=None,
                    help="comma list of estimators, or 'none' for the front end alone (default: all available)")
+
+    c = sub.add_parser("convert", help="convert a recording to an ECD folder, events.npz folder or HDF5 file")
+    c.add_argument("input", type=Path, help="any readable recording (see `nvbm run --help`)")
+    c.add_argument("output", type=Path, help="output folder (ecd, npz) or .h5 file")
+    c.add_argument("--format", choices=("ecd", "npz", "h5"), default="ecd", help="output format (default ecd)")
+    c.add_argument("--rig", type=Path, default=None, help="rig.toml (default: beside the input)")
+    c.add_argument("--events-topic", default=None)
+    c.add_argument("--imu-topic", default=None)
+    c.add_argument("--overwrite", action="store_true", help="replace an existing output")
 
     d = sub.add_parser("demo", help="simulate paper-square, run it, print the results")
     d.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
@@ -174,7 +202,11 @@ def main(argv: list[str] | None = None) -> int:
                            list_only=args.list, overwrite=args.force, progress=progress)
         if args.command == "run":
             return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators,
-                           plots=not args.no_plots, progress=progress)
+                           plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,
+                           progress=progress)
+        if args.command == "convert":
+            return cmd_convert(args.input, args.output, fmt=args.format, rig=args.rig, events_topic=args.events_topic,
+                               imu_topic=args.imu_topic, overwrite=args.overwrite, progress=progress)
         if args.command == "demo":
             return cmd_demo(args.out, seed=args.seed, duration_s=args.duration, progress=progress)
         parser.print_help()
