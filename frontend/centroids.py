@@ -29,6 +29,7 @@ import numpy as np
 
 _COARSE_CELL = 8  # px
 _MAX_BOX = 128  # px: above this box side, a coarse pass first
+_KERNELS: dict[int, np.ndarray] = {}  # dilation kernels by dilate_px
 
 
 def largest_blob(x: np.ndarray, y: np.ndarray, *, dilate_px: int = 1) -> np.ndarray:
@@ -57,7 +58,10 @@ def _blob_mask(xi: np.ndarray, yi: np.ndarray, dilate_px: int) -> np.ndarray:
     cnt = np.bincount(flat, minlength=w * h)
     img = (cnt > 0).astype(np.uint8).reshape(h, w)
     if dilate_px > 0:
-        img = cv2.dilate(img, np.ones((2 * dilate_px + 1, 2 * dilate_px + 1), np.uint8))
+        kern = _KERNELS.get(dilate_px)
+        if kern is None:
+            kern = _KERNELS[dilate_px] = np.ones((2 * dilate_px + 1, 2 * dilate_px + 1), np.uint8)
+        img = cv2.dilate(img, kern)
     n_lab, lab = cv2.connectedComponents(img, connectivity=8, ltype=cv2.CV_32S)
     if n_lab <= 2:
         return np.ones(xi.size, dtype=bool)
@@ -69,13 +73,24 @@ def _blob_mask(xi: np.ndarray, yi: np.ndarray, dilate_px: int) -> np.ndarray:
 
 
 def blob_centroid(
-    x: np.ndarray, y: np.ndarray, width: int, height: int, *, weighted: bool = True, dilate_px: int = 1
+    x: np.ndarray,
+    y: np.ndarray,
+    width: int,
+    height: int,
+    *,
+    weighted: bool = True,
+    dilate_px: int = 1,
+    find_blob: bool = True,
 ) -> tuple[float, float, int] | None:
     """Centre ``(u, v, n_pixels)`` of the largest blob of the transition pixels ``(x, y)``.
 
     ``x, y``: (N,) pixel columns and rows of one cluster's transitions (repeats count as weight);
     ``width, height``: sensor size (px), for validation; ``weighted``: transition-count-weighted
-    moments (default) or binary-mask moments; ``dilate_px``: dilation deciding connectivity. Returns
+    moments (default) or binary-mask moments; ``dilate_px``: dilation deciding connectivity;
+    ``find_blob=False``: the points already are one blob (e.g. the members of a
+    :class:`~frontend.clustering.LandmarkIdentifier` with ``spatial_refine``, cut to their
+    :func:`largest_blob` with the same ``dilate_px``, for which a second pass keeps every point),
+    so only the moments are taken. Returns
     raw-pixel coordinates (pixel centres at integers) and the blob's number of distinct pixels, or
     ``None`` when there are no points. The inputs are not modified.
     """
@@ -87,9 +102,11 @@ def blob_centroid(
         return None
     if int(xi.min()) < 0 or int(yi.min()) < 0 or int(xi.max()) >= width or int(yi.max()) >= height:
         raise ValueError(f"blob_centroid: pixels outside the {width}x{height} sensor")
-    m = largest_blob(xi, yi, dilate_px=dilate_px)
-    bx = xi[m].astype(np.int64)
-    by = yi[m].astype(np.int64)
+    if find_blob:
+        m = largest_blob(xi, yi, dilate_px=dilate_px)
+        xi, yi = xi[m], yi[m]
+    bx = xi.astype(np.int64)
+    by = yi.astype(np.int64)
     key = np.unique(by * width + bx)
     if weighted:
         u, v = float(bx.mean()), float(by.mean())  # m10/m00, m01/m00 of the count image

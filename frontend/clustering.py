@@ -25,9 +25,9 @@ init, per-J Python overhead) against a 10 ms window budget. Instead:
   non-maximum suppressed), then farthest-first points (isolated outliers get a component, as in
   k-means++ seeding); model J starts from the first J, each bin at its nearest mean, components
   at their runs' moments (as scikit-learn starts from k-means labels);
-- EM runs on the bins for all J = 1..J_max at once as one (sum J) x B problem, the E step's log
-  densities a single matrix product (a quadratic form in centred frequencies); each J stops on
-  scikit-learn's rule (change of log-likelihood per point < ``tol``) and leaves the active set;
+- EM runs on the bins for all J = 1..J_max at once in one compiled (numba) kernel, the E step's
+  log densities a quadratic form in centred frequencies; each J stops on scikit-learn's rule
+  (change of log-likelihood per point < ``tol``) and leaves the active set;
 - the BIC of the best model and of the runner-up (if within ``exact_margin``) is evaluated
   exactly on the raw frequencies and J_opt chosen between them; labels come from the winner.
 
@@ -59,11 +59,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .centroids import largest_blob
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
-_TINY = 1e-300
 _SETTLE_BIC = 30.0  # BIC lead beyond which a still-improving model is settled (see fit_gmm_bic)
 _TRACK_RESTART = 3  # consecutive gated-out windows after which a frequency track restarts
 
@@ -207,60 +207,14 @@ def fit_gmm_bic(
     X3 = np.stack([xc * xc, xc, np.ones_like(xc)])  # (3, B) for the E step's log densities
     W4 = np.stack([w, w * xc, w * xc * xc + s_in, s_in], axis=1)  # (B, 4) for the M step's moments
 
-    # ---- all models at once: component c belongs to model J = comp_model[c] + 1
-    comp_model = np.repeat(np.arange(jm), np.arange(1, jm + 1))
+    # ---- all models at once: model m (J = m + 1) owns components offs[m]:offs[m + 1]
     offs = np.concatenate([[0], np.cumsum(np.arange(1, jm + 1))])
-    A = (comp_model[None, :] == np.arange(jm)[:, None]).astype(np.float64)  # (M, C) membership
     cand = _candidates(init, peaks_u, peaks_m, sd_u, 1.0 / x, jm, n)
     mu, var, pi = _hard_init(cand - x_ref, xc, w, s_in, sd_u, reg_covar, x_ref)
-    log_n = np.log(n)
-    ll = np.full(jm, -np.inf)
-    am = np.arange(jm)  # models still iterating: each stops on its own convergence
-    cm = np.arange(offs[-1])  # their components
-    Aa = A
-    m_a, v_a, p_a = mu.copy(), var.copy(), pi.copy()  # the active components' parameters
-    Q = np.empty((cm.size, 3))
-    for _ in range(max_iter):
-        # E step (eq. 5) on bins: log(pi N(x | mu, var)) is a quadratic in x, one matrix product;
-        # log domain with one shift per bin (no model underflows at a bin unless it is > 700 nats
-        # worse there than the best component of any model)
-        iv = 1.0 / v_a
-        Qa = Q[: cm.size]
-        np.multiply(iv, -0.5, out=Qa[:, 0])
-        np.multiply(m_a, iv, out=Qa[:, 1])
-        Qa[:, 2] = np.log(p_a) - 0.5 * (_LOG_2PI + np.log(v_a) + m_a * Qa[:, 1])
-        z = Qa @ X3
-        shift = z.max(axis=0)
-        z -= shift
-        p = np.exp(z, out=z)
-        s = np.maximum(Aa @ p, _TINY)  # (M, B) mixture density per model, / exp(shift)
-        ll_new = np.log(s) @ w + float(shift @ w)
-        p *= Aa.T @ (1.0 / s)  # responsibilities
-        # M step (eqs. 6-8), weighted by bin counts, within-bin scatter included
-        mom = p @ W4
-        nk = np.maximum(mom[:, 0], 10.0 * np.finfo(float).eps)
-        m_a = mom[:, 1] / nk
-        v_a = np.maximum(mom[:, 2] / nk - m_a * m_a, 0.0) + reg_covar
-        p_a = nk / n
-        ll_new -= 0.5 * (Aa @ (mom[:, 3] * iv))  # 2nd-order correction for the within-bin scatter
-        gain = ll_new - ll[am]
-        done = np.abs(gain) < tol * n
-        ll[am] = ll_new
-        # a model far behind the best (by more than 20 more iterations of its current gain could
-        # make up) is settled too: it cannot become J_opt
-        bic_a = -2.0 * ll_new + (3.0 * am + 2.0) * log_n  # k(J) = 3J - 1, J = am + 1
-        done |= bic_a - bic_a.min() > _SETTLE_BIC + 40.0 * np.abs(gain)
-        if done.all():
-            break
-        if done.any():
-            mu[cm], var[cm], pi[cm] = m_a, v_a, p_a
-            keep = np.repeat(~done, am + 1)
-            am, cm = am[~done], cm[keep]
-            m_a, v_a, p_a = m_a[keep], v_a[keep], p_a[keep]
-            Aa = A[np.ix_(am, cm)]
-    mu[cm], var[cm], pi[cm] = m_a, v_a, p_a
+    ll = _em_all_models(xc, w, s_in, mu, var, pi, offs, float(n), int(max_iter), float(tol), float(reg_covar))
     mu = mu + x_ref
     bic = np.full(j_max, np.inf)
+    log_n = np.log(n)
     bic[:jm] = -2.0 * ll + _n_params(np.arange(1, jm + 1)) * log_n
     # ---- exact BIC on the raw points for the winner and its closest contender (if close)
     order_b = np.argsort(bic[:jm], kind="stable")[:2]
@@ -298,6 +252,92 @@ def _log_weighted_pdf(f: np.ndarray, mu: np.ndarray, var: np.ndarray, pi: np.nda
 def _logsumexp0(a: np.ndarray) -> np.ndarray:
     m = a.max(axis=0)
     return m + np.log(np.exp(a - m[None, :]).sum(axis=0))
+
+
+@njit(cache=True, error_model="numpy")
+def _em_all_models(xc, w, s_in, mu, var, pi, offs, n, max_iter, tol, reg_covar):  # pragma: no cover (compiled)
+    """EM (eqs. 5-8) on weighted bins for every model at once; updates ``mu, var, pi`` in place.
+
+    ``xc, w, s_in``: (B,) bin mean frequencies (centred, Hz), counts and within-bin scatter
+    (Hz^2); ``mu, var, pi``: (C,) flat component parameters, model ``m`` (J = m + 1) owning
+    ``offs[m]:offs[m + 1]``; ``n``: number of points. Returns (M,) the log-likelihood of each
+    model at its last E step. Each model stops on scikit-learn's rule (change of the
+    log-likelihood < ``tol`` per point) or, when far behind the best one by more than
+    ``_SETTLE_BIC`` plus 40 iterations of its current gain, as settled (it cannot become J_opt);
+    its parameters are then those of one M step after its last E step, as in scikit-learn.
+    The log-likelihood is corrected to second order for the within-bin scatter.
+    """
+    n_m = offs.size - 1
+    n_b = xc.size
+    log_n = np.log(n)
+    ll = np.full(n_m, -np.inf)
+    active = np.ones(n_m, dtype=np.bool_)
+    ll_new = np.empty(n_m)
+    gain = np.empty(n_m)
+    j_max = offs[n_m] - offs[n_m - 1]
+    z = np.empty(j_max)
+    q0 = np.empty(j_max)
+    q1 = np.empty(j_max)
+    q2 = np.empty(j_max)
+    mom = np.empty((j_max, 4))
+    eps10 = 10.0 * np.finfo(np.float64).eps
+    for _ in range(max_iter):
+        n_active = 0
+        for m in range(n_m):
+            if not active[m]:
+                continue
+            c0 = offs[m]
+            J = offs[m + 1] - c0
+            for j in range(J):
+                iv = 1.0 / var[c0 + j]
+                q0[j] = -0.5 * iv
+                q1[j] = mu[c0 + j] * iv
+                q2[j] = np.log(pi[c0 + j]) - 0.5 * (_LOG_2PI + np.log(var[c0 + j]) + mu[c0 + j] * q1[j])
+                mom[j, 0] = mom[j, 1] = mom[j, 2] = mom[j, 3] = 0.0
+            lm = 0.0
+            for b in range(n_b):  # E step (eq. 5), log domain with one shift per bin
+                x = xc[b]
+                xx = x * x
+                zmax = -np.inf
+                for j in range(J):
+                    z[j] = q0[j] * xx + q1[j] * x + q2[j]
+                    if z[j] > zmax:
+                        zmax = z[j]
+                tot = 0.0
+                for j in range(J):
+                    z[j] = np.exp(z[j] - zmax)
+                    tot += z[j]
+                lm += w[b] * (np.log(tot) + zmax)
+                wb, wx, wxx, sb = w[b], w[b] * x, w[b] * xx + s_in[b], s_in[b]
+                for j in range(J):
+                    r = z[j] / tot  # responsibility
+                    mom[j, 0] += r * wb
+                    mom[j, 1] += r * wx
+                    mom[j, 2] += r * wxx
+                    mom[j, 3] += r * sb
+            for j in range(J):  # M step (eqs. 6-8), weighted by bin counts, within-bin scatter included
+                lm += mom[j, 3] * q0[j]  # -0.5 s_in / var: 2nd-order correction of ln L
+                nk = max(mom[j, 0], eps10)
+                mk = mom[j, 1] / nk
+                mu[c0 + j] = mk
+                var[c0 + j] = max(mom[j, 2] / nk - mk * mk, 0.0) + reg_covar
+                pi[c0 + j] = nk / n
+            ll_new[m] = lm
+            gain[m] = lm - ll[m]
+            ll[m] = lm
+            n_active += 1
+        if n_active == 0:
+            break
+        bic_min = np.inf
+        for m in range(n_m):
+            if active[m]:
+                bic_min = min(bic_min, -2.0 * ll_new[m] + (3.0 * m + 2.0) * log_n)  # k(J) = 3J - 1
+        for m in range(n_m):
+            if active[m]:
+                bic_m = -2.0 * ll_new[m] + (3.0 * m + 2.0) * log_n
+                if abs(gain[m]) < tol * n or bic_m - bic_min > _SETTLE_BIC + 40.0 * abs(gain[m]):
+                    active[m] = False
+    return ll
 
 
 def _period_peaks(u: np.ndarray, smooth_s: float) -> tuple[np.ndarray, np.ndarray, float]:

@@ -82,6 +82,25 @@ def interaction_matrix(camera: Camera, uv: np.ndarray, Z: np.ndarray | None) -> 
     return L
 
 
+def pixel_motion(camera: Camera, uv, Z: float | None, v_C, w_C) -> tuple[float, float]:
+    """``L_s(u, v, Z) [v_C; w_C]`` for one undistorted pixel ``uv`` (2,), in px/s (eq. 15).
+
+    The same as :func:`interaction_matrix` times the twist, in scalar arithmetic (a single point,
+    where numpy's per-call overhead dominates). ``Z`` (m) and ``v_C`` (3,) m/s may be ``None``
+    (the depth-free rotational part alone); ``w_C`` (3,) rad/s.
+    """
+    x = (float(uv[0]) - camera.cx) / camera.fx
+    y = (float(uv[1]) - camera.cy) / camera.fy
+    wx, wy, wz = w_C[0], w_C[1], w_C[2]
+    xd = x * y * wx - (1.0 + x * x) * wy + y * wz
+    yd = (1.0 + y * y) * wx - x * y * wy - x * wz
+    if Z is not None and v_C is not None:
+        iz = 1.0 / Z
+        xd += (-v_C[0] + x * v_C[2]) * iz
+        yd += (-v_C[1] + y * v_C[2]) * iz
+    return camera.fx * xd, camera.fy * yd
+
+
 @dataclass
 class Track:
     """One landmark's filter: state (2,) undistorted px, covariance (2, 2) px^2."""
@@ -150,27 +169,23 @@ class Ltkf:
         self.t_s = t_s
         if not self.tracks:
             return
-        ids = list(self.tracks)
-        X = np.array([self.tracks[i].x for i in ids])
         u = self._u
-        full = u.v_C is not None and u.depths is not None and all(i in u.depths for i in ids)
+        tracks = list(self.tracks.values())
+        full = u.v_C is not None and u.depths is not None
         if full:
-            Z = np.array([u.depths[i] for i in ids])
-            full = bool(np.all(Z > 0.05))
-        if full:
-            L = interaction_matrix(self.camera, X, Z)
-            twist = np.concatenate([u.v_C, u.w_C])
-            q = self.config.q_px2_per_s
-        else:
-            L = interaction_matrix(self.camera, X, None)
-            twist = np.concatenate([np.zeros(3), u.w_C])
-            q = self.config.q_gyro_only_px2_per_s
-        cdot = L @ twist  # (N, 2) pixel velocities, eq. 15
-        X = X + dt * cdot  # x = F x + B u, F = I, B = dt I
-        for k, i in enumerate(ids):
-            tr = self.tracks[i]
-            tr.x = X[k]
-            tr.P = tr.P + np.eye(2) * (q * dt)  # P = F P F' + Q dt
+            Z = [u.depths.get(tr.landmark_id, 0.0) for tr in tracks]
+            full = all(z > 0.05 for z in Z)
+        q_dt = (self.config.q_px2_per_s if full else self.config.q_gyro_only_px2_per_s) * dt
+        # 2-vectors and 2x2 matrices as Python floats: numpy's per-call overhead on arrays this
+        # small is ~10x the arithmetic
+        w = u.w_C.tolist()
+        v = u.v_C.tolist() if full else None
+        for k, tr in enumerate(tracks):
+            du, dv = pixel_motion(self.camera, tr.x, Z[k] if full else None, v, w)  # eq. 15
+            x0, x1 = tr.x.tolist()
+            tr.x = np.array([x0 + dt * du, x1 + dt * dv])  # x = F x + B u, F = I, B = dt I
+            (p00, p01), (p10, p11) = tr.P.tolist()
+            tr.P = np.array([[p00 + q_dt, p01], [p10, p11 + q_dt]])  # P = F P F' + Q dt
 
     def pixel_velocity(self, landmark_id: int) -> np.ndarray:
         """(2,) the current predicted pixel velocity of a track (px/s), zeros if unknown."""
@@ -178,11 +193,10 @@ class Ltkf:
         if tr is None:
             return np.zeros(2)
         u = self._u
+        w = u.w_C.tolist()
         if u.v_C is not None and u.depths is not None and landmark_id in u.depths:
-            L = interaction_matrix(self.camera, tr.x[None], np.array([u.depths[landmark_id]]))[0]
-            return L @ np.concatenate([u.v_C, u.w_C])
-        L = interaction_matrix(self.camera, tr.x[None], None)[0]
-        return L @ np.concatenate([np.zeros(3), u.w_C])
+            return np.array(pixel_motion(self.camera, tr.x, u.depths[landmark_id], u.v_C.tolist(), w))
+        return np.array(pixel_motion(self.camera, tr.x, None, None, w))
 
     def update(self, landmark_id: int, z_uv: np.ndarray | None, t_s: float, r_px2: float | None = None) -> Track | None:
         """Correct (or create) a track with a centroid ``z_uv`` (2,) undistorted px at ``t_s``.
@@ -191,19 +205,32 @@ class Ltkf:
         """
         if z_uv is None:
             return self.tracks.get(landmark_id)
-        z = np.asarray(z_uv, dtype=np.float64).reshape(2)
+        z0, z1 = np.asarray(z_uv, dtype=np.float64).reshape(2).tolist()
         self.predict_to(t_s)
-        R = np.eye(2) * (self.config.r_px2 if r_px2 is None else r_px2)
+        r = float(self.config.r_px2 if r_px2 is None else r_px2)  # R = r I
         tr = self.tracks.get(landmark_id)
         if tr is None:
-            tr = Track(landmark_id, z.copy(), np.eye(2) * self.config.p0_px2, t_s, t_s)
+            p0 = self.config.p0_px2
+            tr = Track(landmark_id, np.array([z0, z1]), np.array([[p0, 0.0], [0.0, p0]]), t_s, t_s)
             self.tracks[landmark_id] = tr
             return tr
-        S = tr.P + R  # S = H P H' + R, H = I
-        K = tr.P @ np.linalg.inv(S)  # K = P H' S^-1
-        tr.x = tr.x + K @ (z - tr.x)  # x = x + K (z - H x)
-        tr.P = (np.eye(2) - K) @ tr.P  # P = (I - K H) P
-        tr.P = 0.5 * (tr.P + tr.P.T)
+        (p00, p01), (p10, p11) = tr.P.tolist()
+        s00, s01, s10, s11 = p00 + r, p01, p10, p11 + r  # S = H P H' + R, H = I
+        det = s00 * s11 - s01 * s10
+        i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+        k00 = p00 * i00 + p01 * i10  # K = P H' S^-1
+        k01 = p00 * i01 + p01 * i11
+        k10 = p10 * i00 + p11 * i10
+        k11 = p10 * i01 + p11 * i11
+        e0, e1 = z0 - float(tr.x[0]), z1 - float(tr.x[1])
+        tr.x = np.array([tr.x[0] + k00 * e0 + k01 * e1, tr.x[1] + k10 * e0 + k11 * e1])  # x = x + K (z - H x)
+        # P = (I - K H) P, symmetrised
+        n00 = (1.0 - k00) * p00 - k01 * p10
+        n01 = (1.0 - k00) * p01 - k01 * p11
+        n10 = -k10 * p00 + (1.0 - k11) * p10
+        n11 = -k10 * p01 + (1.0 - k11) * p11
+        off = 0.5 * (n01 + n10)
+        tr.P = np.array([[n00, off], [off, n11]])
         tr.t_updated_s = t_s
         tr.n_updates += 1
         return tr

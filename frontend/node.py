@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,8 @@ class FrontendStats:
     feedback_rx: int = 0
     gyro_only_imu: int = 0
     process_ms_max: float = 0.0
+    imu_unordered: int = 0  # IMU processed without its event packet (lost or > hold)
+    errors: int = 0
 
 
 class FrontendNode:
@@ -127,22 +130,42 @@ class FrontendNode:
     def counters(self) -> dict[str, float]:
         s = self.stats
         return {"events": s.events, "imu": s.imu, "nvbm_windows": s.nvbm_windows, "tracks": s.tracks,
-                "feedback_rx": s.feedback_rx, "gyro_only_imu": s.gyro_only_imu, "process_ms_max": s.process_ms_max,
+                "feedback_rx": s.feedback_rx, "gyro_only_imu": s.gyro_only_imu, "process_ms_max": s.process_ms_max, "imu_unordered": s.imu_unordered, "errors": s.errors,
                 "ltkf_full": float(self.fe.ltkf.mode == "full")}
 
-    def run(self, stop: threading.Event) -> None:
-        """Process the local inbox until ``stop`` is set; heartbeats once a second."""
+    def run(self, stop: threading.Event, hold_s: float = 0.05) -> None:
+        """Process the local inbox until ``stop`` is set; heartbeats once a second.
+
+        An IMU message waits (at most ``hold_s``) for the event packet it names (``events_seq``):
+        Zenoh does not keep the order across the two keys.
+        """
         last_hb = 0.0
         t_data = 0.0
+        ev_seq = 0
+        waiting: deque[Received] = deque()
         while not stop.is_set():
-            for r in drain(self.local.inbox, 0.05):
-                try:
-                    self.handle(r)
-                except Exception:  # a bad sample must not end the node; it is logged and skipped
-                    log.exception("frontend: failed on a %s message", r.stream)
-                if r.stream == "imu" and r.msg.t:
+            for r in drain(self.local.inbox, 0.005 if waiting else 0.05):
+                if r.stream == "events":
+                    ev_seq = max(ev_seq, r.msg.seq)
+                    self._safely(r)
+                elif r.stream == "imu":
+                    waiting.append(r)
+            now_ns = time.time_ns()
+            while waiting and (waiting[0].msg.events_seq <= ev_seq or now_ns - waiting[0].recv_ns > hold_s * 1e9):
+                r = waiting.popleft()
+                if r.msg.events_seq > ev_seq:
+                    self.stats.imu_unordered += 1
+                self._safely(r)
+                if r.msg.t:
                     t_data = r.msg.t[-1]
             now = time.monotonic()
             if now - last_hb >= 1.0:
                 last_hb = now
                 self.link.heartbeat("running", t_data, self.counters())
+
+    def _safely(self, r: Received) -> None:
+        try:
+            self.handle(r)
+        except Exception:  # a bad sample must not end the node; it is logged and skipped
+            self.stats.errors += 1
+            log.exception("frontend: failed on a %s message", r.stream)

@@ -38,7 +38,7 @@ from messages.rig import DEFAULT_FD_HZ, Rig
 
 from .centroids import blob_centroid
 from .clustering import LandmarkIdentifier
-from .ltkf import Ltkf, LtkfConfig, interaction_matrix
+from .ltkf import Ltkf, LtkfConfig, pixel_motion
 from .transitions import TRANSITION_DTYPE, TransitionDetector
 
 
@@ -93,7 +93,6 @@ class FrontEnd:
         self._pending: list[np.ndarray] = []
         self._window_start: float | None = None
         self._feedback: BackendFeedback | None = None
-        self._theta: _GyroIntegral | None = None
         self._gyro_t: list[float] = []
         self._gyro_w: list[np.ndarray] = []  # bias-corrected rate in C
         self._imu_seen = False
@@ -137,10 +136,12 @@ class FrontEnd:
         """Feed ``IMU_DTYPE`` samples (IMU clock); returns NVBMs closed by them and one track set per sample."""
         nvbms, tracks = [], []
         offset = self.rig.camera_imu.time_offset_s
-        for s in np.atleast_1d(imu):
-            t_cam = float(s["t"]) + offset
-            gyro_B = np.array([s["gx"], s["gy"], s["gz"]], dtype=np.float64)
-            if not np.all(np.isfinite(gyro_B)) or (self._gyro_t and t_cam <= self._gyro_t[-1]):
+        imu = np.atleast_1d(imu)
+        t_all = (imu["t"].astype(np.float64) + offset).tolist()
+        g_all = np.stack([imu["gx"], imu["gy"], imu["gz"]], axis=-1).astype(np.float64)
+        finite = np.isfinite(g_all).all(axis=1).tolist()
+        for t_cam, gyro_B, ok in zip(t_all, g_all, finite):
+            if not ok or (self._gyro_t and t_cam <= self._gyro_t[-1]):
                 continue  # a bad or repeated sample is skipped, never propagated
             self._imu_seen = True
             w_prev = self._gyro_w[-1] if self._gyro_w else None
@@ -199,23 +200,21 @@ class FrontEnd:
         depths = {i: float(R_CL[2] @ (X - p_cam_L)) for i, X in self._positions.items()}
         self.ltkf.set_control(w_C, v_C, depths)
 
-    def _carry_to(self, uv_und: np.ndarray, landmark_id: int, t_k: np.ndarray, t_end: float) -> np.ndarray:
-        """Mean pixel displacement (2,) that carries transitions at ``t_k`` to ``t_end`` (module doc)."""
-        if not self._gyro_t:
-            return np.zeros(2)  # no gyro yet: nothing to carry with
-        if self._theta is None:
-            self._theta = _GyroIntegral(np.asarray(self._gyro_t), np.asarray(self._gyro_w))
-        th = self._theta(np.append(t_k, t_end))
-        dtheta = th[-1] - th[:-1].mean(axis=0)
-        fb = self._fresh_feedback(t_end)
+    def _carry_to(
+        self, uv_und: np.ndarray, landmark_id: int, t_end: float, dt_mean: float, dtheta: np.ndarray
+    ) -> np.ndarray:
+        """Mean pixel displacement (2,) that carries a blob's transitions to the window's end (module doc).
+
+        ``dt_mean``: mean of ``t_end - t_k`` over the blob (s); ``dtheta``: (3,) mean of
+        ``Theta(t_end) - Theta(t_k)`` over the blob (rad).
+        """
         _w, v_C, depths = self.ltkf.control
-        if fb is not None and v_C is not None and depths is not None and depths.get(landmark_id, 0.0) > 0.05:
-            L = interaction_matrix(self.rig.camera, uv_und[None], np.array([depths[landmark_id]]))[0]
-            twist = np.concatenate([v_C * float(t_end - t_k.mean()), dtheta])
-        else:
-            L = interaction_matrix(self.rig.camera, uv_und[None], None)[0]
-            twist = np.concatenate([np.zeros(3), dtheta])
-        return L @ twist
+        fresh = self._fresh_feedback(t_end)
+        dth = dtheta.tolist()
+        if fresh is not None and v_C is not None and depths is not None and depths.get(landmark_id, 0.0) > 0.05:
+            vt = (v_C * dt_mean).tolist()
+            return np.array(pixel_motion(self.rig.camera, uv_und, depths[landmark_id], vt, dth))
+        return np.array(pixel_motion(self.rig.camera, uv_und, None, None, dth))
 
     def _track_rows(self, t_cam: float) -> np.ndarray:
         tracks = self.ltkf.tracks
@@ -247,7 +246,6 @@ class FrontEnd:
 
     def _process_window(self, t0: float, t1: float) -> np.ndarray:
         self.stats["windows"] += 1
-        self._theta = None  # built on first use in this window
         tr = self._take(t1)
         if tr.shape[0] == 0:
             return np.empty(0, NVBM_DTYPE)
@@ -258,18 +256,26 @@ class FrontEnd:
         if not ids:
             return np.empty(0, NVBM_DTYPE)
         cam = self.rig.camera
+        # the identifier's members are already their largest blob when it refines spatially
+        find_blob = not self.identifier.spatial_refine
+        theta = None
+        if self.config.motion_compensation and self._gyro_t:
+            # Theta at every transition of the window and at its end, once for all landmarks
+            theta = _GyroIntegral(np.asarray(self._gyro_t), np.asarray(self._gyro_w))(np.append(tr["t"], t1))
         out = []
         for ident in ids:
             members = tr[ident.member]
             with self._profile("centroids"):
-                c = blob_centroid(members["x"], members["y"], cam.width, cam.height)
+                c = blob_centroid(members["x"], members["y"], cam.width, cam.height, find_blob=find_blob)
             if c is None:
                 continue
             u, v, _n = c
             uv_raw = np.array([[u, v]])
             uv_und = undistort_pixels(cam, uv_raw)[0]
-            if self.config.motion_compensation:
-                uv_und = uv_und + self._carry_to(uv_und, ident.landmark_id, members["t"], t1)
+            if theta is not None:
+                dtheta = theta[-1] - theta[:-1][ident.member].mean(axis=0)
+                dt_mean = float(t1 - members["t"].mean())
+                uv_und = uv_und + self._carry_to(uv_und, ident.landmark_id, t1, dt_mean, dtheta)
                 uv_raw = distort_pixels(cam, uv_und[None])
             with self._profile("ltkf_update"):
                 self.ltkf.update(ident.landmark_id, uv_und, t1)
