@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from frontend.clustering import fit_gmm_bic, fit_gmm_bic_sklearn  # noqa: E402
+from frontend.clustering import LandmarkIdentifier, fit_gmm_bic, fit_gmm_bic_sklearn  # noqa: E402
 from frontend.transitions import TransitionDetector  # noqa: E402
 from messages.recording import open_recording  # noqa: E402
 from nvbm.runner import run_offline  # noqa: E402
@@ -51,8 +51,12 @@ def main() -> int:
         trs = np.concatenate([det(b) for b in rec.events(batch_events=500_000)])
         edges = np.arange(np.floor(trs["t"][0] / 0.01), np.ceil(trs["t"][-1] / 0.01) + 1) * 0.01
         idx = np.searchsorted(trs["t"], edges)
-        windows = [trs["f"][a:b] for a, b in zip(idx[:-1], idx[1:]) if b - a >= 10]
-        windows = [w[w >= 100.0] for w in windows]
+        # what the identifier feeds the mixture: in-band transitions measured over >= 3 periods
+        ident = LandmarkIdentifier(rec.rig.frequencies_hz, rec.rig.landmark_ids)
+        lo, hi = ident.band_hz
+        keep = (trs["f"] >= lo) & (trs["f"] <= hi) & (trs["periods"] >= ident.cluster_min_periods)
+        windows = [trs["f"][a:b][keep[a:b]] for a, b in zip(idx[:-1], idx[1:])]
+        windows = [w for w in windows if w.size >= 10]
         ours = []
         for w in windows:
             t1 = time.perf_counter()

@@ -260,8 +260,13 @@ class FrontEnd:
         find_blob = not self.identifier.spatial_refine
         theta = None
         if self.config.motion_compensation and self._gyro_t:
+            # Where a transition's pixel says the spot was: the pixel was lit at every ON edge of
+            # the k periods behind f, so transition pixels are the intersection of the spot's
+            # positions over [t - k/f, t], centred on the spot at t - k/(2f) (not at t: taking t
+            # delays a moving spot's centroid by k/(2f), e.g. 2.5-10 ms at 200 Hz).
+            t_eff = tr["t"] - tr["periods"] / (2.0 * tr["f"])
             # Theta at every transition of the window and at its end, once for all landmarks
-            theta = _GyroIntegral(np.asarray(self._gyro_t), np.asarray(self._gyro_w))(np.append(tr["t"], t1))
+            theta = _GyroIntegral(np.asarray(self._gyro_t), np.asarray(self._gyro_w))(np.append(t_eff, t1))
         out = []
         for ident in ids:
             members = tr[ident.member]
@@ -274,7 +279,7 @@ class FrontEnd:
             uv_und = undistort_pixels(cam, uv_raw)[0]
             if theta is not None:
                 dtheta = theta[-1] - theta[:-1][ident.member].mean(axis=0)
-                dt_mean = float(t1 - members["t"].mean())
+                dt_mean = float(t1 - t_eff[ident.member].mean())
                 uv_und = uv_und + self._carry_to(uv_und, ident.landmark_id, t1, dt_mean, dtheta)
                 uv_raw = distort_pixels(cam, uv_und[None])
             with self._profile("ltkf_update"):

@@ -218,9 +218,16 @@ def run_offline(
     wall0 = time.perf_counter()
     with nvbm_writer(files["nvbm"]) as nw, tracks_writer(files["tracks"]) as tw:
 
+        pending: list[FrontEndOutput] = []
+
         def emit(o: FrontEndOutput) -> None:
-            nw.write(o.nvbms)
-            tw.write(o.tracks)
+            pending.append(o)
+
+        def flush() -> None:  # one formatted write per event batch, not per IMU sample
+            if pending:
+                nw.write(np.concatenate([o.nvbms for o in pending]))
+                tw.write(np.concatenate([o.tracks for o in pending]))
+                pending.clear()
 
         def imu_step(j: int) -> None:
             sample = imu[j : j + 1]
@@ -244,6 +251,7 @@ def run_offline(
             for j in range(k, k_end):
                 imu_step(j)
             k = k_end
+            flush()
             if progress is not None:
                 progress(t_end - t_first, total)
         for j in range(k, imu.shape[0]):
@@ -251,6 +259,7 @@ def run_offline(
                 break
             imu_step(j)
         emit(fe.flush())
+        flush()
         n_nvbm, n_tracks = nw.rows, tw.rows
 
     results: dict[str, np.ndarray] = {}
