@@ -52,9 +52,13 @@ class BackEndConfig:
     accel_bias_random_walk: float = 0.02  # m/s^3/sqrt(Hz) of the L-frame bias (tilt error drifts)
     orientation: str = "full"  # "yaw" (the paper) or "full"
     yaw_gain: float = 0.05
-    tilt_gain: float = 0.02
+    tilt_gain: float = 0.1  # bench/madgwick.py: 0.02 -> 0.1 takes the tilt error from 0.33 to 0.07 deg
     tilt_bias_gain: float = 0.002
     madgwick_beta: float = 0.01
+    # Madgwick's gravity-gradient gyro-bias term (zeta) learns the quadrotor's thrust
+    # accelerations as bias (bench/madgwick.py: it doubles the tilt error); the PnP yaw and tilt
+    # integral terms estimate the bias instead.
+    madgwick_gyro_bias_gain: float = 0.0
     lost_after_s: float = 1.0
     stale_feedback_s: float = 0.05
 
@@ -78,7 +82,7 @@ class BackEnd:
         self._profile = profiler or (lambda _name: nullcontext())
         c = self.config
         self.pnp = PnpSolver(rig, method=c.pnp_method, sigma_px=c.sigma_px, min_points=c.min_landmarks)
-        self.madgwick = Madgwick(beta=c.madgwick_beta, yaw_gain=c.yaw_gain)
+        self.madgwick = Madgwick(beta=c.madgwick_beta, yaw_gain=c.yaw_gain, gyro_bias_gain=c.madgwick_gyro_bias_gain)
         self.tdkf = Tdkf(accel_noise_density=c.accel_noise_density, accel_bias_random_walk=c.accel_bias_random_walk)
         self.initialised = False
         self.t_s: float | None = None

@@ -127,6 +127,10 @@ def _summary(res) -> str:
         f"({res.realtime_factor:.1f}x real time)",
         f"NVBMs: {res.n_nvbm:,} rows, tracks: {res.n_track_rows:,} rows",
     ]
+    from station.report import table_i_rows
+
+    if any(r.get(f"{n}_metrics", {}).get("n") for n in ("tdkf", "smoother", "batch")):
+        lines += ["", "Relative localization vs the paper's Table I (after 1 s of convergence):", ""] + table_i_rows(r)
     m = r.get("frontend_metrics")
     if m:
         lines += [
