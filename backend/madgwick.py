@@ -48,7 +48,7 @@ import math
 
 import numpy as np
 
-from .geometry import quat_xyzw_from_R, so3_exp, so3_log, wrap_angle
+from .geometry import quat_xyzw_from_R, wrap_angle
 
 __all__ = ["Madgwick"]
 
@@ -287,15 +287,36 @@ class Madgwick:
         if not self._aligned:
             self.reset(quat_xyzw_from_R(R_meas))
             return
-        R = self.R_LB
-        dtheta = so3_log(R_meas @ R.T)  # error rotation in L
-        if bias_gain > 0.0 and float(np.linalg.norm(dtheta)) < self.yaw_bias_window_rad:
-            db = R.T @ dtheta * bias_gain
+        # scalar quaternion algebra (scipy Rotation costs ~50 us per conversion here)
+        mw, mx, my, mz = _quat_from_R(R_meas)
+        w, x, y, z = self._q
+        # q_err = q_meas * conj(q_est): the error rotation expressed in L
+        ew = mw * w + mx * x + my * y + mz * z
+        ex = -mw * x + mx * w - my * z + mz * y
+        ey = -mw * y + mx * z + my * w - mz * x
+        ez = -mw * z - mx * y + my * x + mz * w
+        if ew < 0.0:
+            ew, ex, ey, ez = -ew, -ex, -ey, -ez
+        sn = math.sqrt(ex * ex + ey * ey + ez * ez)
+        angle = 2.0 * math.atan2(sn, ew)
+        k = angle / sn if sn > 1e-12 else 2.0
+        dx, dy, dz = k * ex, k * ey, k * ez  # dtheta = log(R_meas R^T), rad, in L
+        if bias_gain > 0.0 and angle < self.yaw_bias_window_rad:
+            R = self.R_LB
+            db = R.T @ np.array([dx, dy, dz]) * bias_gain
             bx, by, bz = self._b
             self._b = (bx - db[0], by - db[1], bz - db[2])
-        R_new = so3_exp(gain * dtheta) @ R
-        x, y, z, w = quat_xyzw_from_R(R_new).tolist()
-        self._q = (w, x, y, z)
+        # q <- exp(gain dtheta / 2) * q
+        half = 0.5 * gain * angle
+        c = math.cos(half)
+        sc = math.sin(half) / angle if angle > 1e-12 else 0.5 * gain
+        rx, ry, rz = sc * dx, sc * dy, sc * dz
+        nw = c * w - rx * x - ry * y - rz * z
+        nx = c * x + rx * w + ry * z - rz * y
+        ny = c * y - rx * z + ry * w + rz * x
+        nz = c * z + rx * y - ry * x + rz * w
+        n = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        self._q = (nw * n, nx * n, ny * n, nz * n)
         self._yaw_set = True
 
     def accel_L(self, accel_B, gravity: float) -> np.ndarray:
@@ -308,6 +329,23 @@ class Madgwick:
         a = self.R_LB @ np.asarray(accel_B, dtype=np.float64)
         a[2] -= gravity
         return a
+
+
+def _quat_from_R(R: np.ndarray) -> tuple[float, float, float, float]:
+    """Rotation matrix -> unit quaternion (w, x, y, z), Shepperd's method on floats."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    tr = r00 + r11 + r22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        return 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    if r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        return (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    if r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        return (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+    s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+    return (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
 
 
 def _vec3(v, name: str) -> tuple[float, float, float]:
