@@ -6,6 +6,9 @@ its image moments for the centre ``c_j = [u, v]``. Here:
 - the image is built over the points' bounding box only (a full 640x480 frame costs ~0.8 ms in
   ``cv2.connectedComponentsWithStats``, a 40x40 box ~13 us); when the box is large (outliers far
   apart) a coarse pass on 8x8-pixel cells first keeps the cell blob holding most transitions;
+- dilation and labelling are one compiled (numba) pass, an 8-connected flood fill numbering the
+  blobs in OpenCV's order, so the blob chosen, ties included, is the one OpenCV's
+  ``dilate`` + ``connectedComponents`` gave (tested): ~5 us per landmark against ~23 us;
 - the binary image is dilated by ``dilate_px`` (3x3 for 1) before the 8-connected components, so a
   sparse spot whose lit pixels are one pixel apart is still one blob; the blob's pixels are the
   original ones (the dilation only decides connectivity);
@@ -24,52 +27,100 @@ Coordinates are raw sensor pixels, pixel centres at integer coordinates.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
+from numba import njit
 
 _COARSE_CELL = 8  # px
 _MAX_BOX = 128  # px: above this box side, a coarse pass first
-_KERNELS: dict[int, np.ndarray] = {}  # dilation kernels by dilate_px
 
 
 def largest_blob(x: np.ndarray, y: np.ndarray, *, dilate_px: int = 1) -> np.ndarray:
     """(N,) bool: which of the points ``(x, y)`` (pixel columns/rows, (N,) each, repeats allowed)
     belong to the blob holding the most of them (8-connectivity after a ``dilate_px`` dilation)."""
-    xi = np.asarray(x, dtype=np.int64)
-    yi = np.asarray(y, dtype=np.int64)
-    keep = np.ones(xi.size, dtype=bool)
+    xi = np.ascontiguousarray(x, dtype=np.int64)
+    yi = np.ascontiguousarray(y, dtype=np.int64)
     if xi.size == 0:
-        return keep
-    if max(int(xi.max() - xi.min()), int(yi.max() - yi.min())) >= _MAX_BOX:
+        return np.ones(0, dtype=bool)
+    return _largest_blob(xi, yi, int(dilate_px))
+
+
+@njit(cache=True)
+def _largest_blob(xi, yi, dilate_px):  # pragma: no cover (compiled)
+    """:func:`largest_blob` on int64 ``xi, yi`` (N >= 1): the coarse pass on cells if the box is large."""
+    if max(xi.max() - xi.min(), yi.max() - yi.min()) >= _MAX_BOX:
         keep = _blob_mask(xi // _COARSE_CELL, yi // _COARSE_CELL, 1)
-        xi_k, yi_k = xi[keep], yi[keep]
-        sub = _blob_mask(xi_k, yi_k, dilate_px)
-        keep[np.flatnonzero(keep)[~sub]] = False
+        idx = np.flatnonzero(keep)
+        sub = _blob_mask(xi[idx], yi[idx], dilate_px)
+        for i in range(idx.size):
+            if not sub[i]:
+                keep[idx[i]] = False
         return keep
     return _blob_mask(xi, yi, dilate_px)
 
 
-def _blob_mask(xi: np.ndarray, yi: np.ndarray, dilate_px: int) -> np.ndarray:
+@njit(cache=True)
+def _blob_mask(xi, yi, dilate_px):  # pragma: no cover (compiled)
+    """Blob holding the most points, on the points' bounding box (plus a margin).
+
+    The count image is dilated by a (2 d + 1)^2 square and labelled by an 8-connected flood fill
+    started at each unlabelled pixel in OpenCV's order, so labels come in the order
+    ``cv2.connectedComponents`` gives them, and a tie in support goes to the first (lowest)
+    label as ``np.argmax`` gave it on OpenCV's labels (tests compare with OpenCV).
+    """
+    n = xi.size
     pad = 1 + dilate_px
-    x0, y0 = int(xi.min()) - pad, int(yi.min()) - pad
-    w = int(xi.max()) - x0 + 1 + pad
-    h = int(yi.max()) - y0 + 1 + pad
+    x0, y0 = xi.min() - pad, yi.min() - pad
+    w = xi.max() - x0 + 1 + pad
+    h = yi.max() - y0 + 1 + pad
     flat = (yi - y0) * w + (xi - x0)
-    cnt = np.bincount(flat, minlength=w * h)
-    img = (cnt > 0).astype(np.uint8).reshape(h, w)
-    if dilate_px > 0:
-        kern = _KERNELS.get(dilate_px)
-        if kern is None:
-            kern = _KERNELS[dilate_px] = np.ones((2 * dilate_px + 1, 2 * dilate_px + 1), np.uint8)
-        img = cv2.dilate(img, kern)
-    n_lab, lab = cv2.connectedComponents(img, connectivity=8, ltype=cv2.CV_32S)
-    if n_lab <= 2:
-        return np.ones(xi.size, dtype=bool)
-    lab = lab.ravel()
-    support = np.bincount(lab, weights=cnt, minlength=n_lab)
-    support[0] = -1.0
-    best = int(np.argmax(support))
-    return lab[flat] == best
+    cnt = np.zeros(w * h, dtype=np.int64)
+    for i in range(n):
+        cnt[flat[i]] += 1
+    img = np.zeros(w * h, dtype=np.uint8)
+    for q in range(w * h):
+        if cnt[q] > 0:
+            qy, qx = q // w, q % w
+            for dy in range(-dilate_px, dilate_px + 1):
+                row = (qy + dy) * w + qx
+                for dx in range(-dilate_px, dilate_px + 1):
+                    img[row + dx] = 1
+    lab = np.zeros(w * h, dtype=np.int64)
+    stack = np.empty(w * h, dtype=np.int64)
+    n_lab = 0
+    best, best_support = 0, -1
+    # OpenCV's (block-based) labelling numbers the components in the raster order of the first
+    # 2x2 pixel block they touch (a block is one component in 8-connectivity): the flood fills
+    # start from the blocks in that order
+    for by in range(0, h, 2):
+        for bx in range(0, w, 2):
+            for q0 in (by * w + bx, by * w + bx + 1, (by + 1) * w + bx, (by + 1) * w + bx + 1):
+                if q0 >= w * h or img[q0] == 0 or lab[q0] != 0:
+                    continue  # (past the right edge: the empty margin column 0 of the next row)
+                n_lab += 1
+                lab[q0] = n_lab
+                stack[0] = q0
+                top = 1
+                support = 0
+                while top > 0:
+                    top -= 1
+                    q = stack[top]
+                    support += cnt[q]
+                    qy, qx = q // w, q % w
+                    for dy in range(-1, 2):  # the margin keeps every neighbour inside the image
+                        for dx in range(-1, 2):
+                            r = (qy + dy) * w + qx + dx
+                            if img[r] != 0 and lab[r] == 0:
+                                lab[r] = n_lab
+                                stack[top] = r
+                                top += 1
+                if support > best_support:
+                    best, best_support = n_lab, support
+    keep = np.ones(n, dtype=np.bool_)
+    if n_lab <= 1:
+        return keep
+    for i in range(n):
+        keep[i] = lab[flat[i]] == best
+    return keep
 
 
 def blob_centroid(
@@ -100,16 +151,34 @@ def blob_centroid(
         raise ValueError(f"blob_centroid: x and y must be 1-D of one length, got {xi.shape} and {yi.shape}")
     if xi.size == 0:
         return None
-    if int(xi.min()) < 0 or int(yi.min()) < 0 or int(xi.max()) >= width or int(yi.max()) >= height:
+    u, v, n_pix = _centroid(
+        np.ascontiguousarray(xi, dtype=np.int64), np.ascontiguousarray(yi, dtype=np.int64), int(width),
+        int(height), bool(weighted), int(dilate_px), bool(find_blob),
+    )
+    if n_pix < 0:
         raise ValueError(f"blob_centroid: pixels outside the {width}x{height} sensor")
+    return u, v, n_pix
+
+
+@njit(cache=True)
+def _centroid(xi, yi, width, height, weighted, dilate_px, find_blob):  # pragma: no cover (compiled)
+    """:func:`blob_centroid` on int64 ``xi, yi`` (N >= 1); ``n_pixels = -1`` for a pixel off the sensor."""
+    if xi.min() < 0 or yi.min() < 0 or xi.max() >= width or yi.max() >= height:
+        return np.nan, np.nan, -1
     if find_blob:
-        m = largest_blob(xi, yi, dilate_px=dilate_px)
+        m = _largest_blob(xi, yi, dilate_px)
         xi, yi = xi[m], yi[m]
-    bx = xi.astype(np.int64)
-    by = yi.astype(np.int64)
-    key = np.unique(by * width + bx)
-    if weighted:
-        u, v = float(bx.mean()), float(by.mean())  # m10/m00, m01/m00 of the count image
-    else:
-        u, v = float((key % width).mean()), float((key // width).mean())  # of the binary mask
-    return u, v, int(key.size)
+    key = np.sort(yi * width + xi)
+    n = key.size
+    n_pix = 1
+    for i in range(1, n):
+        n_pix += key[i] != key[i - 1]
+    # integer sums: exact, so the same whatever the summation order
+    if weighted:  # m10/m00, m01/m00 of the count image
+        return float(xi.sum()) / n, float(yi.sum()) / n, n_pix
+    su, sv = key[0] % width, key[0] // width  # of the binary mask: each distinct pixel once
+    for i in range(1, n):
+        if key[i] != key[i - 1]:
+            su += key[i] % width
+            sv += key[i] // width
+    return float(su) / n_pix, float(sv) / n_pix, n_pix

@@ -38,7 +38,12 @@ clusters where scikit-learn stops early at its tol and the fast fit has the same
 BIC. With mains and isolated outliers the BIC optimum has degenerate one-point components and
 both fits are local optima that often differ in J; the fast one was not worse (BIC + 2) on
 9-10 of 10 windows, and every landmark had its component. ``bench/clustering.py`` prints the
-latencies (about 1 ms per window at N = 1000 against 0.2-0.7 s).
+latencies (about 1 ms per window at N = 1000 against 0.2-0.7 s). The histogram peaks, the
+seeding and the identifier's per-window steps (labels of the short chains, pixel vote, outlier
+cut, pooled statistics, members' blob and median period) are compiled too (numba): on the
+1200 windows of a 12 s paper-square recording (N ~ 240, 7 landmarks) the identifier takes
+0.74 ms median, 1.1 ms p99 per window against 1.44 / 2.1 ms for the numpy version, with the same
+labels, members and fits (frequencies within 1e-10 Hz: only summation orders differ).
 
 Identification (:class:`LandmarkIdentifier`, see its docstring for the steps). Transitions under
 ``fd_hz`` are ignored, and so are those out of the band where a landmark could match; the GMM is
@@ -61,7 +66,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .centroids import largest_blob
+from .centroids import _largest_blob
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _SETTLE_BIC = 30.0  # BIC lead beyond which a still-improving model is settled (see fit_gmm_bic)
@@ -340,7 +345,8 @@ def _em_all_models(xc, w, s_in, mu, var, pi, offs, n, max_iter, tol, reg_covar):
     return ll
 
 
-def _period_peaks(u: np.ndarray, smooth_s: float) -> tuple[np.ndarray, np.ndarray, float]:
+@njit(cache=True)
+def _period_peaks(u: np.ndarray, smooth_s: float):  # pragma: no cover (compiled)
     """Peaks of the smoothed period histogram: positions (s) and masses (points within two
     spreads), tallest first, and the clusters' period spread (s).
 
@@ -348,40 +354,66 @@ def _period_peaks(u: np.ndarray, smooth_s: float) -> tuple[np.ndarray, np.ndarra
     spread is the narrowest half-width at half maximum (as a Gaussian sigma, the kernel removed)
     among the peaks at least a quarter as tall as the tallest: transition jitter is a period
     jitter, so the landmark clusters share one spread in period space whatever their frequency.
+    (Counts are integers, so the running sums are exact whatever their order.)
     """
-    lo, hi = float(u.min()), float(u.max())
+    lo, hi = u.min(), u.max()
     fine = max(2e-6, (hi - lo) / 20_000.0)
     sk = smooth_s / fine
     k = max(1, int(round((np.sqrt(6.0 * sk * sk + 1.0) - 1.0) / 2.0)))  # two boxes of 2k+1 bins
     var_k = ((2 * k + 1) ** 2 - 1) / 6.0
     pad = 2 * k + 2
     ub = np.floor((u - lo) / fine).astype(np.int64) + pad
-    h = np.bincount(ub, minlength=int(ub.max()) + pad + 1).astype(np.float64)
-    z0, z1 = np.zeros(k + 1), np.zeros(k)
-    ch = np.cumsum(np.concatenate([z0, h, z1]))
-    hs = ch[2 * k + 1 :] - ch[: -2 * k - 1]  # moving sum over 2k+1 bins
-    c2 = np.cumsum(np.concatenate([z0, hs, z1]))
-    hs = c2[2 * k + 1 :] - c2[: -2 * k - 1]
-    pk = np.flatnonzero((hs[1:-1] > hs[:-2]) & (hs[1:-1] >= hs[2:])) + 1
-    if pk.size == 0:
-        pk = np.array([int(np.argmax(hs))])
-    pk = pk[np.argsort(-hs[pk], kind="stable")][:64]
-    big = pk[hs[pk] >= 0.25 * hs[pk[0]]][:5]
-    # half width at half maximum of each big peak, searched within +-win bins
+    L = ub.max() + pad + 1
+    ch = np.zeros(L + 2 * k + 1)  # cumulative sum of the histogram, k + 1 zeros before, k after
+    for i in range(ub.size):
+        ch[ub[i] + k + 1] += 1.0
+    for i in range(1, ch.size):
+        ch[i] += ch[i - 1]
+    c2 = np.zeros(L + 2 * k + 1)  # moving sum over 2k+1 bins, twice
+    for i in range(L):
+        c2[i + k + 1] = ch[i + 2 * k + 1] - ch[i]
+    for i in range(1, c2.size):
+        c2[i] += c2[i - 1]
+    hs = np.empty(L)
+    for i in range(L):
+        hs[i] = c2[i + 2 * k + 1] - c2[i]
+    n_pk = 0
+    pk = np.empty(L, dtype=np.int64)
+    for i in range(1, L - 1):
+        if hs[i] > hs[i - 1] and hs[i] >= hs[i + 1]:
+            pk[n_pk] = i
+            n_pk += 1
+    if n_pk == 0:
+        pk[0] = np.argmax(hs)
+        n_pk = 1
+    pk = pk[:n_pk]
+    pk = pk[np.argsort(-hs[pk], kind="mergesort")][:64]
+    # half width at half maximum of each big peak (>= 1/4 of the tallest, the first 5), within +-win bins
     win = 8 * k + 64
-    steps = np.arange(1, win + 1)[None, :]
-    half = 0.5 * hs[big][:, None]
-    below_r = hs[np.minimum(big[:, None] + steps, hs.size - 1)] < half
-    below_l = hs[np.maximum(big[:, None] - steps, 0)] < half
-    r = np.where(below_r.any(axis=1), below_r.argmax(axis=1) + 1, win)
-    l = np.where(below_l.any(axis=1), below_l.argmax(axis=1) + 1, win)
-    hw = 0.5 * (l + r) - 0.5
-    sd = float(np.sqrt(np.maximum((hw / 1.1774) ** 2 - var_k, 1.0)).min())
+    sd = np.inf
+    n_big = 0
+    for b in pk:
+        if n_big == 5 or hs[b] < 0.25 * hs[pk[0]]:
+            break
+        n_big += 1
+        half = 0.5 * hs[b]
+        r = win
+        for s in range(1, win + 1):
+            if hs[min(b + s, L - 1)] < half:
+                r = s
+                break
+        l = win
+        for s in range(1, win + 1):
+            if hs[max(b - s, 0)] < half:
+                l = s
+                break
+        hw = 0.5 * (l + r) - 0.5
+        sd = min(sd, np.sqrt(max((hw / 1.1774) ** 2 - var_k, 1.0)))
     # mass within +-2 spreads, from the first cumulative sum (h[i] is ch[i + k + 1] - ch[i + k])
     reach = max(1, int(round(2.0 * sd)))
-    top = np.minimum(pk + reach, h.size - 1) + k + 1
-    bot = np.maximum(pk - reach, 0) + k
-    mass = ch[top] - ch[bot]
+    mass = np.empty(pk.size)
+    for i in range(pk.size):
+        mass[i] = ch[min(pk[i] + reach, L - 1) + k + 1] - ch[max(pk[i] - reach, 0) + k]
     return lo + (pk - pad + 0.5) * fine, mass, sd * fine
 
 
@@ -392,45 +424,63 @@ def _candidates(init, peaks_u, peaks_m, sd_u, ub, jm, n) -> np.ndarray:
     holding at least ``max(5, 2 % of N)`` points (tallest first, each more than two spreads from
     those before), then farthest-first bins (``ub``: bin periods, s): the bin farthest in f from
     every candidate so far, so that isolated outliers get a component as k-means++ seeding gives
-    them, then the remaining peaks, then quantiles. (Python floats: the lists are short.)
+    them, then the remaining peaks, then quantiles.
     """
+    init_a = np.empty(0) if init is None else np.ascontiguousarray(init, dtype=np.float64).ravel()
+    cu, nc = _candidates_kernel(init_a, peaks_u, peaks_m, float(sd_u), ub, int(jm), float(n))
+    cu = cu[:nc]
+    if nc < jm:  # fewer distinct places than components: spread the rest over the quantiles
+        cu = np.concatenate([cu, np.quantile(ub, (np.arange(jm - nc) + 0.5) / (jm - nc))])
+    return 1.0 / cu
+
+
+@njit(cache=True)
+def _candidates_kernel(init, pk, peaks_m, sd_u, ub, jm, n):  # pragma: no cover (compiled)
+    """:func:`_candidates` up to the quantiles: (jm,) candidate periods (s) and how many are set."""
     sep = 2.0 * sd_u
-    pk = peaks_u.tolist()
-    cu: list[float] = []
-    if init is not None:
-        for v in np.asarray(init, dtype=np.float64).ravel().tolist():
-            if np.isfinite(v) and v > 0 and len(cu) < jm:
-                c = 1.0 / v
-                # a stale warm-start mean (its landmark gone from view) is dropped
-                if min(abs(p - c) for p in pk) <= sep:
-                    cu.append(c)
-    big = (peaks_m >= max(5.0, 0.02 * n)).tolist()
-    for p, b in zip(pk, big):
-        if len(cu) >= jm:
+    cu = np.empty(jm)
+    nc = 0
+    for v in init:
+        if np.isfinite(v) and v > 0 and nc < jm:
+            c = 1.0 / v
+            # a stale warm-start mean (its landmark gone from view) is dropped
+            if np.min(np.abs(pk - c)) <= sep:
+                cu[nc] = c
+                nc += 1
+    thr = max(5.0, 0.02 * n)
+    for i in range(pk.size):
+        if nc >= jm:
             break
-        if b and (not cu or min(abs(c - p) for c in cu) > sep):
-            cu.append(p)
-    if not cu:
-        cu.append(pk[0])
-    if len(cu) < jm:
+        if peaks_m[i] >= thr and (nc == 0 or np.min(np.abs(cu[:nc] - pk[i])) > sep):
+            cu[nc] = pk[i]
+            nc += 1
+    if nc == 0:
+        cu[0] = pk[0]
+        nc = 1
+    if nc < jm:
         # farthest-first in f (k-means++ seeding measures D^2 in f): isolated outliers first
         fb = 1.0 / ub
-        dist = np.abs(fb[:, None] - 1.0 / np.asarray(cu)[None, :]).min(axis=1)
-        while len(cu) < jm:
-            i = int(np.argmax(dist))
-            c = float(ub[i])
-            if min(abs(c - q) for q in cu) <= sep:
+        dist = np.full(ub.size, np.inf)
+        for j in range(nc):
+            fc = 1.0 / cu[j]
+            for b in range(ub.size):
+                dist[b] = min(dist[b], abs(fb[b] - fc))
+        while nc < jm:
+            i = np.argmax(dist)
+            c = ub[i]
+            if np.min(np.abs(cu[:nc] - c)) <= sep:
                 break
-            cu.append(c)
-            np.minimum(dist, np.abs(fb - fb[i]), out=dist)
-    for p, b in zip(pk, big):
-        if len(cu) >= jm:
+            cu[nc] = c
+            nc += 1
+            for b in range(ub.size):
+                dist[b] = min(dist[b], abs(fb[b] - fb[i]))
+    for i in range(pk.size):
+        if nc >= jm:
             break
-        if not b and min(abs(c - p) for c in cu) > 0.5 * sep:
-            cu.append(p)
-    if len(cu) < jm:  # fewer distinct places than components: spread the rest over the quantiles
-        cu.extend(np.quantile(ub, (np.arange(jm - len(cu)) + 0.5) / (jm - len(cu))).tolist())
-    return 1.0 / np.asarray(cu[:jm])
+        if peaks_m[i] < thr and np.min(np.abs(cu[:nc] - pk[i])) > 0.5 * sep:
+            cu[nc] = pk[i]
+            nc += 1
+    return cu, nc
 
 
 def _hard_init(cand, x, w, s_in, sd_u, reg_covar, x_ref):
@@ -658,23 +708,14 @@ class LandmarkIdentifier:
         fit = fit_gmm_bic(f[longp], self.j_max, init=self._prev_means if self.warm_start else None)
         self.last_fit = fit
         self._prev_means = fit.means
-        if longp.all():
-            labels = fit.labels
-        else:
-            labels = np.empty(kept.size, dtype=np.intp)
-            labels[longp] = fit.labels
-            labels[~longp] = fit.predict(f[~longp])
+        # ---- labels (the mixture's for the short chains too), pixel vote, outlier cut, pooled statistics
         x_k = transitions["x"][kept]
         y_k = transitions["y"][kept]
-        if self.pixel_vote and fit.n_components > 1:
-            labels = self._vote(x_k, y_k, labels, fit.n_components)
-        widen = np.maximum(1.0, self.cluster_min_periods / kp)
-        labels = np.where(np.abs(f - fit.means[labels]) > 5.0 * fit.stds[labels] * widen, -1, labels)
-        # ---- per-cluster statistics; frequency = total periods / total time (unbiased in 1/f)
         J = fit.n_components
-        ok = labels >= 0
-        lab = labels[ok]
-        cnt, f_win, std = _pooled(lab, kp[ok], f[ok], J)
+        labels, cnt, f_win, std = _window_labels(
+            f, kp, x_k, y_k, longp, fit.labels, fit.means, fit.stds, fit.weights,
+            self.pixel_vote and J > 1, float(self.cluster_min_periods),
+        )
         # ---- match clusters to rig frequencies
         near = np.argmin(np.abs(f_win[:, None] - self.frequencies_hz[None, :]), axis=1)
         groups: dict[int, list[int]] = {}
@@ -696,24 +737,12 @@ class LandmarkIdentifier:
             lid = int(self.landmark_ids[kk])
             F = float(self.frequencies_hz[kk])
             js = groups[kk]
-            sel = np.flatnonzero(g_of == kk)
-            if self.spatial_refine:
-                sel = sel[largest_blob(x_k[sel], y_k[sel])]
+            sel, f_j, std_j = _members(
+                g_of, kk, x_k, y_k, kp, f, self.spatial_refine, float(self.cluster_min_periods), self.min_transitions
+            )
             n_j = int(sel.size)
             if n_j < self.min_transitions:
                 continue
-            km, fm = kp[sel], f[sel]
-            sk = float(km.sum())
-            # the estimate: 1 / median period over the members measured over >= cluster_min_periods
-            # periods. Short chains come from pixels the spot's edge is crossing: their brightness,
-            # hence latency, drifts and biases their periods (all members pooled: window errors
-            # of 2-3 Hz rms at 500-600 Hz on the simulator's hover; this way 0.7-1.0 Hz)
-            longm = km >= self.cluster_min_periods
-            if np.count_nonzero(longm) < self.min_transitions:
-                longm = np.ones(n_j, dtype=bool)
-            f_j = float(1.0 / np.median(1.0 / fm[longm]))
-            mf = float(np.dot(km, fm)) / sk
-            std_j = float(np.sqrt(max(float(np.dot(km, fm * fm)) / sk - mf * mf, 0.0)))
             if abs(f_j - F) > self._tol(kk, std_j, n_j) or std_j > self.max_std_rel * F:
                 continue
             member = np.zeros(n_all, dtype=bool)
@@ -724,14 +753,6 @@ class LandmarkIdentifier:
         return out
 
     # ------------------------------------------------------------------ internals
-
-    @staticmethod
-    def _vote(x: np.ndarray, y: np.ndarray, labels: np.ndarray, J: int) -> np.ndarray:
-        """Each transition takes the majority label of its pixel (ties: the lower label)."""
-        key = (y.astype(np.int64) << 16) | x
-        _, inv = np.unique(key, return_inverse=True)
-        votes = np.bincount(inv * J + labels, minlength=(int(inv.max()) + 1) * J).reshape(-1, J)
-        return votes.argmax(axis=1)[inv]
 
     def _track(self, lid: int, z: float, R: float, F: float) -> float:
         """Fuse a window estimate ``z`` (variance ``R``, Hz^2) into the landmark's frequency track."""
@@ -756,15 +777,110 @@ class LandmarkIdentifier:
         return tr.f
 
 
-def _pooled(lab: np.ndarray, k: np.ndarray, f: np.ndarray, J: int):
-    """Per label: count, frequency (sum of periods / sum of their durations, Hz) and the
-    period-weighted spread of f (Hz)."""
-    cnt = np.bincount(lab, minlength=J).astype(np.float64)
-    s_k = np.bincount(lab, weights=k, minlength=J)
-    s_t = np.bincount(lab, weights=k / f, minlength=J)
-    s_f = np.bincount(lab, weights=k * f, minlength=J)
-    s_ff = np.bincount(lab, weights=k * f * f, minlength=J)
-    f_win = s_k / np.where(s_t > 0, s_t, np.inf)
-    sk = np.maximum(s_k, 1e-300)
-    std = np.sqrt(np.maximum(s_ff / sk - (s_f / sk) ** 2, 0.0))
-    return cnt, f_win, std
+@njit(cache=True, error_model="numpy")
+def _window_labels(f, kp, x, y, longp, fit_labels, means, stds, weights, vote, min_periods):  # pragma: no cover
+    """Steps 2-3 of :class:`LandmarkIdentifier` and the clusters' pooled statistics, compiled.
+
+    ``f, kp, x, y``: (N,) frequencies (Hz), periods, pixel columns and rows of the in-band
+    transitions; ``longp``: (N,) those the mixture was fitted on, ``fit_labels`` their labels;
+    the others take the most probable component (:meth:`GmmFit.predict`). ``vote``: each
+    transition takes its pixel's majority label (ties: the lower label); then members further
+    than ``5 std * max(1, min_periods / k)`` from their component's mean get -1. Returns the
+    (N,) labels and per component (J,) the count, the frequency (total periods / total time, Hz:
+    unbiased in 1/f) and the period-weighted spread of f (Hz).
+    """
+    n = f.size
+    J = means.size
+    labels = np.empty(n, dtype=np.int64)
+    var = stds * stds
+    c = np.log(weights) - 0.5 * (_LOG_2PI + np.log(var))
+    m = 0
+    for i in range(n):
+        if longp[i]:
+            labels[i] = fit_labels[m]
+            m += 1
+        else:  # argmax of the log weighted densities, the first on ties (as np.argmax)
+            best, zb = 0, -np.inf
+            for j in range(J):
+                d = f[i] - means[j]
+                z = d * d * (-0.5 / var[j]) + c[j]
+                if z > zb or (j == 0):
+                    best, zb = j, z
+            labels[i] = best
+    if vote:
+        key = (y.astype(np.int64) << 16) | x.astype(np.int64)
+        order = np.argsort(key)
+        votes = np.zeros(J, dtype=np.int64)
+        a = 0
+        while a < n:
+            b = a
+            while b < n and key[order[b]] == key[order[a]]:
+                votes[labels[order[b]]] += 1
+                b += 1
+            win = np.argmax(votes)
+            for i in range(a, b):
+                labels[order[i]] = win
+            votes[:] = 0
+            a = b
+    cnt = np.zeros(J)
+    s_k = np.zeros(J)
+    s_t = np.zeros(J)
+    s_f = np.zeros(J)
+    s_ff = np.zeros(J)
+    for i in range(n):
+        l = labels[i]
+        widen = max(1.0, min_periods / kp[i])
+        if abs(f[i] - means[l]) > 5.0 * stds[l] * widen:
+            labels[i] = -1
+            continue
+        k = kp[i]
+        cnt[l] += 1.0
+        s_k[l] += k
+        s_t[l] += k / f[i]
+        s_f[l] += k * f[i]
+        s_ff[l] += k * f[i] * f[i]
+    f_win = np.empty(J)
+    std = np.empty(J)
+    for j in range(J):
+        f_win[j] = s_k[j] / (s_t[j] if s_t[j] > 0 else np.inf)
+        sk = max(s_k[j], 1e-300)
+        std[j] = np.sqrt(max(s_ff[j] / sk - (s_f[j] / sk) ** 2, 0.0))
+    return labels, cnt, f_win, std
+
+
+@njit(cache=True)
+def _members(g_of, kk, x, y, kp, f, refine, min_periods, min_transitions):  # pragma: no cover (compiled)
+    """Steps 5-6 of :class:`LandmarkIdentifier` for rig index ``kk``: the indices of its members
+    (``g_of == kk``; cut to their largest blob when ``refine``), the window estimate (1 / median
+    period of the members with >= ``min_periods`` periods, all members if fewer than
+    ``min_transitions``) and the period-weighted spread of f (Hz); NaN for both under
+    ``min_transitions`` members.
+
+    Short chains come from pixels the spot's edge is crossing: their brightness, hence latency,
+    drifts and biases their periods (all members pooled: window errors of 2-3 Hz rms at 500-600
+    Hz on the simulator's hover; this way 0.7-1.0 Hz).
+    """
+    sel = np.flatnonzero(g_of == kk)
+    if refine and sel.size > 0:
+        sel = sel[_largest_blob(x[sel].astype(np.int64), y[sel].astype(np.int64), 1)]
+    n = sel.size
+    if n < min_transitions:
+        return sel, np.nan, np.nan
+    n_long = 0
+    for i in sel:
+        n_long += kp[i] >= min_periods
+    use_all = n_long < min_transitions
+    per = np.empty(n if use_all else n_long)
+    m = 0
+    sk = skf = skff = 0.0
+    for i in sel:
+        if use_all or kp[i] >= min_periods:
+            per[m] = 1.0 / f[i]
+            m += 1
+        sk += kp[i]
+        skf += kp[i] * f[i]
+        skff += kp[i] * (f[i] * f[i])
+    per.sort()
+    med = per[m // 2] if m % 2 else (per[m // 2 - 1] + per[m // 2]) / 2.0
+    mf = skf / sk
+    return sel, 1.0 / med, np.sqrt(max(skff / sk - mf * mf, 0.0))

@@ -98,3 +98,34 @@ def test_empty_and_checks():
         blob_centroid(np.array([640]), np.array([0]), 640, 480)
     with pytest.raises(ValueError):
         blob_centroid(np.array([1, 2]), np.array([1]), 640, 480)
+
+
+def test_largest_blob_matches_opencv_labelling_ties_included():
+    """The compiled labelling picks the blob OpenCV's connectedComponents + argmax picked, ties too."""
+    cv2 = pytest.importorskip("cv2")
+
+    def reference(x, y, d):
+        pad = 1 + d
+        x0, y0 = int(x.min()) - pad, int(y.min()) - pad
+        w, h = int(x.max()) - x0 + 1 + pad, int(y.max()) - y0 + 1 + pad
+        flat = (y - y0) * w + (x - x0)
+        cnt = np.bincount(flat, minlength=w * h)
+        img = cv2.dilate((cnt > 0).astype(np.uint8).reshape(h, w), np.ones((2 * d + 1, 2 * d + 1), np.uint8))
+        n_lab, lab = cv2.connectedComponents(img, connectivity=8, ltype=cv2.CV_32S)
+        if n_lab <= 2:
+            return np.ones(x.size, dtype=bool)
+        support = np.bincount(lab.ravel(), weights=cnt, minlength=n_lab)
+        support[0] = -1.0
+        return lab.ravel()[flat] == int(np.argmax(support))
+
+    rng = np.random.default_rng(5)
+    ties = 0
+    for _ in range(400):
+        n = int(rng.integers(1, 60))
+        x = rng.integers(0, 40, n).astype(np.int64) + 100
+        y = rng.integers(0, 40, n).astype(np.int64) + 100
+        d = int(rng.integers(0, 3))
+        ref = reference(x, y, d)
+        ties += int(ref.sum() < n)
+        assert np.array_equal(largest_blob(x, y, dilate_px=d), ref)
+    assert ties > 50  # the draw does exercise several blobs (and equal supports)
