@@ -20,6 +20,27 @@ and ``u' = fx x'``, ``v' = fy y'``, which is the paper's matrix written in pixel
 principal point. ``w_C = R_CB w_B`` comes from the gyro; ``v_C`` (the camera's velocity in C, lever
 arm included) and the depths ``Z_j`` come from the back end's latest estimate.
 
+Control from the rate's integral, re-predicted since the last correction. With ``F = I`` the
+prediction is additive: the state at ``t`` after a track's last correction at ``t_a`` is
+``c(t) = c(t_a) + int_{t_a}^{t} L_s [v_C; w_C] dt``. The caller may hand :meth:`Ltkf.set_control`
+``theta``, the integral ``Theta(t)`` of ``w_C`` reconstructed from the gyro samples so far (and
+``lever_C``, see below); the mean is then recomputed at every prediction from the track's
+corrected state ``c(t_a)``::
+
+    c(t) = c(t_a) + L_s(c_mid, Z) [v_C (t - t_a) + (Theta(t) - Theta(t_a)) x r_C;  Theta(t) - Theta(t_a)]
+
+(``L_s`` at the midpoint ``c_mid`` of the displacement, ``r_C`` the camera centre relative to the
+body origin, in C). This is still eq. 16 with ``F = I``: the sum of the per-step controls ``B u_k``
+since the last correction, where each past step's control is the *current* best estimate of the
+rate's integral over it. Why: the gyro samples a band-limited rate at 200 Hz while the motor
+vibration sits at 20-60 Hz (3-10 samples a period); a step's integral from its two end samples
+(trapezoid, or the control held from the previous sample) is off by up to ~30 % at 60 Hz, and
+the samples that arrive after a step fix its integral. Measured on the simulated paper-square
+(seed 5, 6 s, exact truth): mean track error 0.54 px with the per-step trapezoid, 0.43 px with
+the exact piecewise-linear integral, 0.26 px with the re-predicted causal spline (centroids
+0.42 px; 0.16 px with the true twist). ``P`` is propagated step by step (``P += Q dt``) as before. Without ``theta`` the held
+``w_C`` is integrated step by step (zero-order hold), as in the paper.
+
 Gyro-only mode. The rotational columns of ``L_s`` do not depend on Z: when no back-end estimate is
 fresh (start-up, link loss, or older than ``stale_s``), the prediction uses ``w`` alone, the
 translational pixel motion is treated as process noise (``q_gyro_only_px2_per_s``), and
@@ -29,6 +50,7 @@ translational pixel motion is treated as process noise (``q_gyro_only_px2_per_s`
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -103,7 +125,11 @@ def pixel_motion(camera: Camera, uv, Z: float | None, v_C, w_C) -> tuple[float, 
 
 @dataclass
 class Track:
-    """One landmark's filter: state (2,) undistorted px, covariance (2, 2) px^2."""
+    """One landmark's filter: state (2,) undistorted px, covariance (2, 2) px^2.
+
+    ``x_anchor`` (2,) is the state at ``t_anchor_s``, the last correction (or, after a prediction
+    without ``theta``, the last prediction): the mean is re-predicted from it (module doc).
+    """
 
     landmark_id: int
     x: np.ndarray
@@ -111,6 +137,16 @@ class Track:
     t_created_s: float
     t_updated_s: float
     n_updates: int = 1
+    x_anchor: np.ndarray | None = None
+    t_anchor_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.x_anchor is None:
+            self.x_anchor = self.x.copy()
+            self.t_anchor_s = self.t_updated_s
+
+
+Theta = Callable[[np.ndarray], np.ndarray]  # (M,) times (s) -> (M, 3) integral of w_C (rad)
 
 
 @dataclass
@@ -118,6 +154,8 @@ class _Control:
     w_C: np.ndarray = field(default_factory=lambda: np.zeros(3))
     v_C: np.ndarray | None = None
     depths: dict[int, float] | None = None
+    theta: Theta | None = None
+    lever_C: np.ndarray | None = None
 
 
 class Ltkf:
@@ -145,20 +183,37 @@ class Ltkf:
         """The held control ``(w_C, v_C, depths)``; ``v_C``/``depths`` are None in gyro-only mode."""
         return self._u.w_C, self._u.v_C, self._u.depths
 
-    def set_control(self, w_C: np.ndarray, v_C: np.ndarray | None = None, depths: dict[int, float] | None = None) -> None:
+    def set_control(
+        self,
+        w_C: np.ndarray,
+        v_C: np.ndarray | None = None,
+        depths: dict[int, float] | None = None,
+        *,
+        theta: Theta | None = None,
+        lever_C: np.ndarray | None = None,
+    ) -> None:
         """Set the control input held until the next call.
 
         Args:
             w_C: (3,) camera angular rate in C, rad/s.
-            v_C: (3,) camera linear velocity in C, m/s, or None (gyro-only).
+            v_C: (3,) linear velocity in C, m/s, or None (gyro-only): of the camera centre; with
+                ``lever_C``, of the body origin (the rotation's share is then added from ``theta``).
             depths: landmark id -> depth Z in C (m); required with ``v_C``.
+            theta: optional ``Theta(t)``, (M,) times -> (M, 3) integral of ``w_C`` (rad, any
+                origin), covering every track's last correction up to the prediction times: the
+                mean is then re-predicted from each track's last correction (module doc).
+            lever_C: (3,) camera centre relative to the body origin, in C (m); used with ``theta``.
         """
         w_C = np.asarray(w_C, dtype=np.float64).reshape(3)
         if v_C is not None:
             v_C = np.asarray(v_C, dtype=np.float64).reshape(3)
             if depths is None:
                 raise ValueError("set_control: depths are required with v_C")
-        self._u = _Control(w_C, v_C, depths)
+        if lever_C is not None:
+            if theta is None:
+                raise ValueError("set_control: lever_C needs theta")
+            lever_C = np.asarray(lever_C, dtype=np.float64).reshape(3)
+        self._u = _Control(w_C, v_C, depths, theta, lever_C)
 
     def predict_to(self, t_s: float) -> None:
         """Advance every track to ``t_s`` with the held control (eq. 16)."""
@@ -178,14 +233,40 @@ class Ltkf:
         q_dt = (self.config.q_px2_per_s if full else self.config.q_gyro_only_px2_per_s) * dt
         # 2-vectors and 2x2 matrices as Python floats: numpy's per-call overhead on arrays this
         # small is ~10x the arithmetic
-        w = u.w_C.tolist()
-        v = u.v_C.tolist() if full else None
-        for k, tr in enumerate(tracks):
-            du, dv = pixel_motion(self.camera, tr.x, Z[k] if full else None, v, w)  # eq. 15
-            x0, x1 = tr.x.tolist()
-            tr.x = np.array([x0 + dt * du, x1 + dt * dv])  # x = F x + B u, F = I, B = dt I
+        if u.theta is not None:
+            self._repredict(tracks, t_s, Z if full else None)
+        else:
+            w = u.w_C.tolist()
+            v = u.v_C.tolist() if full else None
+            for k, tr in enumerate(tracks):
+                du, dv = pixel_motion(self.camera, tr.x, Z[k] if full else None, v, w)  # eq. 15
+                x0, x1 = tr.x.tolist()
+                tr.x = np.array([x0 + dt * du, x1 + dt * dv])  # x = F x + B u, F = I, B = dt I
+                tr.x_anchor, tr.t_anchor_s = tr.x, t_s
+        for tr in tracks:
             (p00, p01), (p10, p11) = tr.P.tolist()
             tr.P = np.array([[p00 + q_dt, p01], [p10, p11 + q_dt]])  # P = F P F' + Q dt
+
+    def _repredict(self, tracks: list[Track], t_s: float, Z: list[float] | None) -> None:
+        """Mean at ``t_s`` from each track's anchor with the rate integral ``theta`` (module doc)."""
+        u = self._u
+        t_a = np.array([tr.t_anchor_s for tr in tracks])
+        th = u.theta(np.append(t_a, t_s))
+        dth = th[-1] - th[:-1]  # (N, 3) rotation since each anchor, rad
+        cam = self.camera
+        for k, tr in enumerate(tracks):
+            d = dth[k].tolist()
+            z, vdt = None, None
+            if Z is not None:
+                z = Z[k]
+                vdt = u.v_C * (t_s - tr.t_anchor_s)
+                if u.lever_C is not None:
+                    vdt = vdt + np.cross(dth[k], u.lever_C)  # camera centre: + dTheta x r_C
+                vdt = vdt.tolist()
+            a0, a1 = tr.x_anchor.tolist()
+            du, dv = pixel_motion(cam, (a0, a1), z, vdt, d)  # L_s displacement, eq. 15 integrated
+            du, dv = pixel_motion(cam, (a0 + 0.5 * du, a1 + 0.5 * dv), z, vdt, d)  # L_s at the midpoint
+            tr.x = np.array([a0 + du, a1 + dv])
 
     def pixel_velocity(self, landmark_id: int) -> np.ndarray:
         """(2,) the current predicted pixel velocity of a track (px/s), zeros if unknown."""
@@ -195,7 +276,8 @@ class Ltkf:
         u = self._u
         w = u.w_C.tolist()
         if u.v_C is not None and u.depths is not None and landmark_id in u.depths:
-            return np.array(pixel_motion(self.camera, tr.x, u.depths[landmark_id], u.v_C.tolist(), w))
+            v = u.v_C if u.lever_C is None else u.v_C + np.cross(u.w_C, u.lever_C)
+            return np.array(pixel_motion(self.camera, tr.x, u.depths[landmark_id], v.tolist(), w))
         return np.array(pixel_motion(self.camera, tr.x, None, None, w))
 
     def update(self, landmark_id: int, z_uv: np.ndarray | None, t_s: float, r_px2: float | None = None) -> Track | None:
@@ -212,6 +294,7 @@ class Ltkf:
         if tr is None:
             p0 = self.config.p0_px2
             tr = Track(landmark_id, np.array([z0, z1]), np.array([[p0, 0.0], [0.0, p0]]), t_s, t_s)
+            tr.t_anchor_s = self.t_s
             self.tracks[landmark_id] = tr
             return tr
         (p00, p01), (p10, p11) = tr.P.tolist()
@@ -231,6 +314,7 @@ class Ltkf:
         n11 = -k10 * p01 + (1.0 - k11) * p11
         off = 0.5 * (n01 + n10)
         tr.P = np.array([[n00, off], [off, n11]])
+        tr.x_anchor, tr.t_anchor_s = tr.x, self.t_s  # the state is at the filter's time
         tr.t_updated_s = t_s
         tr.n_updates += 1
         return tr

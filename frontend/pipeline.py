@@ -17,10 +17,22 @@ it locates the landmark near the mean time of its transitions, not at the window
 vibration (tenths of a degree at 20-60 Hz, i.e. a pixel or more) smears it. With motion
 compensation on (default) every transition is carried to the window's end along the pixel motion
 predicted by the interaction matrix: ``d_k = L_s(c) [v_C (t_end - t_k); Theta(t_end) - Theta(t_k)]``
-with ``Theta`` the integral of the (piecewise-linear) gyro rate in C, and the centroid is the mean
+with ``Theta`` the integral of the gyro rate in C (:class:`_GyroIntegral`), and the centroid is the mean
 of the carried transitions, so that ``t`` and ``(u, v)`` of an NVBM agree. ``L_s`` is held at the
 centroid over the window (the spot moves a few pixels at most), so only the means of
 ``t_end - t_k`` and of ``Theta(t_end) - Theta(t_k)`` over the blob are needed.
+
+LTKF control. At each IMU sample the rate history (bias-corrected, in C) is rebuilt into
+``Theta`` once and handed to the LTKF with the back end's velocity of the body origin in C, the
+depths and the lever arm ``r_C = R_CB t_BC`` (camera centre relative to B, in C); the LTKF
+re-predicts each track from its last correction with it (``frontend/ltkf.py``: the camera
+centre's displacement is ``R_CL v_L dt + dTheta x r_C``, i.e. ``v_cam = v_B + R_LB (w_B x t_BC)``
+integrated). The windows this sample closes are corrected with the same ``Theta``, which then
+covers their ends. The centroid carry keeps the Catmull-Rom :class:`_GyroIntegral` and the
+camera velocity held from the previous sample it was measured with: on the simulated
+paper-square the more exact carry (natural spline, lever arm from ``dTheta``) makes the
+centroids worse (0.42 -> 0.47-0.49 px), a sign that the transitions' effective time
+``t_eff`` is what needs revisiting there, not the integral.
 """
 
 from __future__ import annotations
@@ -30,6 +42,7 @@ from dataclasses import dataclass, field
 from typing import Callable, ContextManager, NamedTuple
 
 import numpy as np
+from scipy.linalg import solve_banded
 
 from messages.camera import distort_pixels, undistort_pixels
 from messages.events import NVBM_DTYPE, TRACK_DTYPE
@@ -49,7 +62,7 @@ class FrontEndConfig:
     j_max: int = 10  # GMM components swept by BIC
     motion_compensation: bool = True
     imu_wait_s: float = 0.02  # close windows on events alone when the IMU is this late
-    gyro_history_s: float = 0.1
+    gyro_history_s: float = 0.15  # >= the LTKF's max_unseen_s: Theta covers every track's last correction
     ltkf: LtkfConfig = field(default_factory=LtkfConfig)
 
     def __post_init__(self) -> None:
@@ -89,6 +102,9 @@ class FrontEnd:
         self._R_CB = rig.camera_imu.R_CB
         self._t_CB = rig.camera_imu.t_CB
         self._t_BC = -self._R_CB.T @ self._t_CB  # camera centre in B
+        self._lever_C = self._R_CB @ self._t_BC  # ... relative to B's origin, in C (= -t_CB)
+        self._theta: _SplineGyroIntegral | None = None  # the LTKF's rate integral, rebuilt per sample
+        self._carry_u: tuple | None = None  # (v_cam_C, depths) for the centroid carry (see _carry_to)
         self._positions = {lm.id: lm.position for lm in rig.landmarks}
         self._pending: list[np.ndarray] = []
         self._window_start: float | None = None
@@ -144,18 +160,18 @@ class FrontEnd:
             if not ok or (self._gyro_t and t_cam <= self._gyro_t[-1]):
                 continue  # a bad or repeated sample is skipped, never propagated
             self._imu_seen = True
-            w_prev = self._gyro_w[-1] if self._gyro_w else None
             w_C = self._R_CB @ (gyro_B - self._gyro_bias())
             self._gyro_t.append(t_cam)
             self._gyro_w.append(w_C)
             while self._gyro_t[0] < t_cam - self.config.gyro_history_s:
                 del self._gyro_t[0], self._gyro_w[0]
-            nvbms.append(self._close_windows(t_cam))
             with self._profile("ltkf_predict"):
-                if w_prev is not None:  # trapezoid: the mean rate over the step
-                    self._set_control(t_cam, 0.5 * (w_prev + w_C))
-                self.ltkf.predict_to(t_cam)
+                self._theta = _SplineGyroIntegral(np.asarray(self._gyro_t), np.asarray(self._gyro_w))
+                self._carry_u = self._cam_velocity()  # the previous sample's, as the carry was measured with
                 self._set_control(t_cam, w_C)
+            nvbms.append(self._close_windows(t_cam))  # corrections at the window ends, with this Theta
+            with self._profile("ltkf_predict"):
+                self.ltkf.predict_to(t_cam)
                 self.ltkf.prune()
             self.stats["imu"] += 1
             if self.ltkf.mode != "full":
@@ -189,16 +205,22 @@ class FrontEnd:
     def _set_control(self, t_cam: float, w_C: np.ndarray) -> None:
         fb = self._fresh_feedback(t_cam)
         if fb is None:
-            self.ltkf.set_control(w_C)
+            self.ltkf.set_control(w_C, theta=self._theta)
             return
-        gyro_B = self._R_CB.T @ w_C
-        # camera centre velocity in L: v_B + R_LB (w_B x t_BC); expressed in C
-        v_cam_L = fb.v_L + fb.R_LB @ np.cross(gyro_B, self._t_BC)
+        # camera centre velocity in L: v_B + R_LB (w_B x t_BC); in C: R_CL v_B + w_C x r_C, the
+        # rotation's share integrated by the LTKF from Theta
         R_CL = self._R_CB @ fb.R_LB.T
-        v_C = R_CL @ v_cam_L
+        v_C = R_CL @ fb.v_L
         p_cam_L = fb.p_LB + fb.R_LB @ self._t_BC
         depths = {i: float(R_CL[2] @ (X - p_cam_L)) for i, X in self._positions.items()}
-        self.ltkf.set_control(w_C, v_C, depths)
+        self.ltkf.set_control(w_C, v_C, depths, theta=self._theta, lever_C=self._lever_C)
+
+    def _cam_velocity(self) -> tuple[np.ndarray | None, dict[int, float] | None]:
+        """The held control's camera-centre velocity in C (m/s, lever arm with the held rate) and depths."""
+        w_C, v_C, depths = self.ltkf.control
+        if v_C is None:
+            return None, None
+        return v_C + np.cross(w_C, self._lever_C), depths
 
     def _carry_to(
         self, uv_und: np.ndarray, landmark_id: int, t_end: float, dt_mean: float, dtheta: np.ndarray
@@ -208,7 +230,7 @@ class FrontEnd:
         ``dt_mean``: mean of ``t_end - t_k`` over the blob (s); ``dtheta``: (3,) mean of
         ``Theta(t_end) - Theta(t_k)`` over the blob (rad).
         """
-        _w, v_C, depths = self.ltkf.control
+        v_C, depths = self._carry_u if self._carry_u is not None else (None, None)
         fresh = self._fresh_feedback(t_end)
         dth = dtheta.tolist()
         if fresh is not None and v_C is not None and depths is not None and depths.get(landmark_id, 0.0) > 0.05:
@@ -290,6 +312,57 @@ class FrontEnd:
             self.stats["windows_with_nvbm"] += 1
             self.stats["nvbms"] += len(out)
         return np.array(out, dtype=NVBM_DTYPE)
+
+
+class _SplineGyroIntegral:
+    """Integral ``Theta(t)`` of the gyro rate in C over the recent history (rad), ``Theta(t_0) = 0``.
+
+    The natural cubic spline through the rate samples (the smoothest interpolant: least
+    integrated squared second derivative, zero curvature at both ends), integrated in closed
+    form. Motor vibration at 20-60 Hz is sampled only 3-10 times a period at 200 Hz: a
+    piecewise-linear rate under-estimates its excursions (the trapezoid's gain on a 60 Hz
+    sine over 5 ms is ~0.7), and the newest step, which has no sample after it, is where a
+    causal interpolant errs most. Measured on the simulated paper-square (seed 5, noise-free
+    samples, rotation since a window end, in px at fx = 772.5): 3.2 ms later 0.33 px (linear),
+    0.25 px (Catmull-Rom with a one-sided end slope, or not-a-knot spline), 0.21 px (natural
+    spline); 8.2 ms later 0.54 / 0.21 / 0.19 px. Outside the samples the rate is held (zero order).
+    """
+
+    def __init__(self, t_hist: np.ndarray, w_hist: np.ndarray):
+        self.t, self.w = t_hist, w_hist
+        n = t_hist.shape[0]
+        if n < 2:
+            return
+        h = np.diff(t_hist)
+        M = np.zeros_like(w_hist)  # second derivatives at the samples, zero at the ends
+        if n > 2:
+            # h_{i-1} M_{i-1} + 2 (h_{i-1} + h_i) M_i + h_i M_{i+1} = 6 (d_i - d_{i-1}), i = 1..n-2
+            ab = np.zeros((3, n - 2))
+            ab[0, 1:] = h[1:-1]
+            ab[1] = 2.0 * (h[:-1] + h[1:])
+            ab[2, :-1] = h[1:-1]
+            d = np.diff(w_hist, axis=0) / h[:, None]
+            M[1:-1] = solve_banded((1, 1), ab, 6.0 * (d[1:] - d[:-1]))
+        self.h, self.M = h, M
+        seg = 0.5 * h[:, None] * (w_hist[:-1] + w_hist[1:]) - (h**3)[:, None] / 24.0 * (M[:-1] + M[1:])
+        self.cum = np.vstack([np.zeros(3), np.cumsum(seg, axis=0)])
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        """(M, 3) ``Theta`` at (M,) times ``t`` (s)."""
+        t = np.asarray(t, dtype=np.float64)
+        n = self.t.shape[0]
+        if n < 2:
+            return (t - self.t[0])[:, None] * self.w[0]
+        t0, t1 = self.t[0], self.t[-1]
+        tc = np.clip(t, t0, t1)
+        i = np.clip(np.searchsorted(self.t, tc, side="right") - 1, 0, n - 2)
+        h = self.h[i][:, None]
+        s = (tc - self.t[i])[:, None]
+        w, M = self.w, self.M
+        slope = (w[i + 1] - w[i]) / h - h * (2.0 * M[i] + M[i + 1]) / 6.0
+        out = self.cum[i] + s * (w[i] + s * (0.5 * slope + s * (M[i] / 6.0 + s * (M[i + 1] - M[i]) / (24.0 * h))))
+        out += (t - tc)[:, None] * np.where((t < t0)[:, None], w[0], w[-1])
+        return out
 
 
 class _GyroIntegral:

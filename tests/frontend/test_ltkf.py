@@ -104,3 +104,79 @@ def test_depths_required_with_velocity():
         Ltkf(CAM).set_control(np.zeros(3), np.zeros(3))
     with pytest.raises(ValueError, match="r_px2"):
         LtkfConfig(r_px2=0.0)
+
+
+def _vibrating_pan(ltkf: Ltkf, theta_fn, *, seed=0, sigma_px=0.3, T=1.0, f_vib=40.0):
+    """A camera panning about its y axis with a 0.1 deg vibration at ``f_vib``; a point at 5 m.
+
+    Gyro at 200 Hz offset 3.2 ms from the 100 Hz centroids (as in the simulated rig). ``theta_fn``
+    maps the gyro history (t, w) to a ``Theta`` callable, or is None (held rate, step by step).
+    Returns the mean track error (px) at the IMU samples after 0.2 s.
+    """
+    rng = np.random.default_rng(seed)
+    amp = np.deg2rad(0.1)
+    om = 2 * np.pi * f_vib
+
+    def angle(t):
+        return 0.2 * t + amp * np.sin(om * t)
+
+    def rate(t):
+        return 0.2 + amp * om * np.cos(om * t)
+
+    def truth(t):
+        a = angle(t)
+        X_C = np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]]) @ np.array([0.3, 0.2, 5.0])
+        return project_camera_points(CAM, X_C[None], distort=False)[0]
+
+    t_imu = 0.0032 + np.arange(int(T * 200)) / 200.0
+    hist_t, hist_w, errs = [], [], []
+    next_win = 0.01
+    for t in t_imu:
+        w = np.array([0.0, rate(t), 0.0])  # X_C = R_y(angle)^T X_L: the camera turns at +rate about y
+        hist_t.append(t)
+        hist_w.append(w)
+        th = theta_fn(np.array(hist_t[-30:]), np.array(hist_w[-30:])) if theta_fn is not None else None
+        ltkf.set_control(w, theta=th)
+        while next_win <= t:
+            ltkf.update(1, truth(next_win) + rng.normal(0, sigma_px, 2), next_win)
+            next_win += 0.01
+        ltkf.predict_to(t)
+        if t > 0.2 and 1 in ltkf.tracks:
+            errs.append(np.linalg.norm(ltkf.tracks[1].x - truth(t)))
+    return float(np.mean(errs))
+
+
+def test_repredicting_with_the_spline_integral_beats_the_held_rate_under_vibration():
+    from frontend.pipeline import _SplineGyroIntegral
+
+    cfg = LtkfConfig(q_px2_per_s=2.0, q_gyro_only_px2_per_s=2.0, r_px2=0.09)
+    held = _vibrating_pan(Ltkf(CAM, cfg), None)
+    spline = _vibrating_pan(Ltkf(CAM, cfg), _SplineGyroIntegral)
+    # the held rate integrates a 40 Hz, 0.1 deg (1.35 px) wobble from one sample per 5 ms
+    assert spline < 0.7 * held, (held, spline)
+    # noise-free centroids: what is left is the causal integral's error alone (< 0.15 px)
+    exact = _vibrating_pan(Ltkf(CAM, cfg), _SplineGyroIntegral, sigma_px=1e-6)
+    assert exact < 0.15, exact
+
+
+def test_spline_gyro_integral():
+    from frontend.pipeline import _SplineGyroIntegral
+
+    t = np.arange(0, 0.1, 0.005)
+    w = np.stack([0.3 + 2.0 * t, -t, np.full_like(t, 0.5)], -1)  # linear rates: integrated exactly
+    F = _SplineGyroIntegral(t, w)
+    x = np.array([0.0, 0.0123, 0.05, t[-1], t[-1] + 0.002])
+    expect = np.stack([0.3 * x + x**2, -0.5 * x**2, 0.5 * x], -1)
+    expect[-1] = expect[-2] + 0.002 * w[-1]  # held after the last sample
+    np.testing.assert_allclose(F(x) - F(np.zeros(1)), expect, atol=1e-12)
+    # a 50 Hz rate sampled at 200 Hz: over the newest 3.2 ms (no sample after it) the natural
+    # spline's integral error is well under the piecewise-linear one's (measured ~0.4x)
+    om = 2 * np.pi * 50
+    ws = np.cos(om * t)[:, None] * np.ones(3)
+    G = _SplineGyroIntegral(t, ws)
+    a, b = t[-1] - 0.0032, t[-1]
+    exact = (np.sin(om * b) - np.sin(om * a)) / om
+    lin_w = np.interp([a, b], t, ws[:, 0])
+    lin = 0.5 * (lin_w[0] + lin_w[1]) * (b - a)
+    spl = (G(np.array([b])) - G(np.array([a])))[0, 0]
+    assert abs(spl - exact) < 0.6 * abs(lin - exact), (exact, lin, spl)
