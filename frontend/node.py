@@ -10,6 +10,11 @@ tracks first and the smoother's keyframe comes after. The back end's latest esti
 to the LTKF before each sample; the :class:`FrontEnd` itself falls back to the gyro-only
 prediction when it is older than ``LtkfConfig.stale_s`` (start-up, back-end restart, link loss),
 and the estimate is forgotten when the back end's liveliness token goes away.
+
+Sync: offline, the estimate of sample j is in the LTKF before sample j+1. Live, the node waits
+up to ``sync_s`` (10 ms) for it before processing j+1, while the back end answers at all; so
+live and offline give the same numbers when the loop keeps up, and a slow or dead back end costs
+at most ``sync_s`` per sample (``sync_timeouts`` counts them).
 """
 
 from __future__ import annotations
@@ -53,24 +58,34 @@ class FrontendStats:
     feedback_rx: int = 0
     gyro_only_imu: int = 0
     process_ms_max: float = 0.0
-    imu_unordered: int = 0  # IMU processed without its event packet (lost or > hold)
+    sync_timeouts: int = 0  # samples processed without the back end's answer to the previous one
+    unordered: int = 0  # messages processed without their predecessor (lost or later than hold)
     errors: int = 0
 
 
 class FrontendNode:
     """The node's state: one :class:`FrontEnd` fed from ``local`` and published on ``link``."""
 
-    def __init__(self, rig: Rig, keys: Keys, local: NodeIO, link: NodeIO, config: FrontEndConfig | None = None):
+    def __init__(self, rig: Rig, keys: Keys, local: NodeIO, link: NodeIO, config: FrontEndConfig | None = None,
+                 sync_s: float = 0.01):
         self.fe = FrontEnd(rig, config)
         self.keys = keys
         self.local, self.link = local, link
         self.stats = FrontendStats()
         self._feedback: BackendFeedback | None = None
         self._fb_lock = threading.Lock()
+        self._fb_cond = threading.Condition(self._fb_lock)
+        self._answered_t = -float("inf")  # newest sample time the back end answered (camera clock)
+        self._answered_wall = -float("inf")
+        self._last_t = None
+        self.sync_s = sync_s
         self._seq = {"imu": 0, "tracks": 0, "nvbm": 0}
-        self.put_imu = link.publisher("imu", keys.imu)
-        self.put_tracks = link.publisher("tracks", keys.tracks)
-        self.put_nvbm = link.publisher("nvbm", keys.nvbm)
+        # DROP on the vehicle link: during an outage a blocked put would stall the front end, and
+        # old samples are worth nothing to a real-time estimator (a full queue waits
+        # DROP_WAIT_US first, so a lossy TCP link's retransmissions do not drop data)
+        self.put_imu = link.publisher("imu", keys.imu, drop=True)
+        self.put_tracks = link.publisher("tracks", keys.tracks, drop=True)
+        self.put_nvbm = link.publisher("nvbm", keys.nvbm, drop=True)
         local.subscribe("events", keys.events, EventPacket)
         local.subscribe("imu", keys.imu, ImuBatch)
         link.subscribe("tdkf", keys.estimate("tdkf"), Estimate, callback=self._on_estimate)
@@ -78,9 +93,29 @@ class FrontendNode:
 
     def _on_estimate(self, r: Received) -> None:
         fb = feedback_from_estimate(r.msg)
-        with self._fb_lock:
+        with self._fb_cond:
             self._feedback = fb
+            self._answered_t = max(self._answered_t, r.msg.t_s)
+            self._answered_wall = time.monotonic()
+            self._fb_cond.notify_all()
         self.stats.feedback_rx += 1
+
+    def _wait_answer(self, t_prev: float, sync_s: float) -> None:
+        """Wait (at most ``sync_s``) for the back end's answer to the sample at ``t_prev``, as the offline
+        runner has it before the next sample -- only while the back end answers at all (not at start-up,
+        during an outage or a restart: then the LTKF runs on what it has)."""
+        if sync_s <= 0:
+            return
+        with self._fb_cond:
+            if time.monotonic() - self._answered_wall > 0.5:
+                return
+            t_end = time.monotonic() + sync_s
+            while self._answered_t < t_prev - 1e-6:
+                left = t_end - time.monotonic()
+                if left <= 0:
+                    self.stats.sync_timeouts += 1
+                    return
+                self._fb_cond.wait(left)
 
     def _on_alive(self, role: str, name: str, alive: bool) -> None:
         if role == "backend" and not alive:
@@ -103,10 +138,13 @@ class FrontendNode:
             samples = r.msg.samples()
             offset = self.fe.rig.camera_imu.time_offset_s
             for j in range(samples.shape[0]):
+                if self._last_t is not None:
+                    self._wait_answer(self._last_t, self.sync_s)
                 with self._fb_lock:
                     fb = self._feedback
                 self.fe.set_estimate(fb)
                 s = samples[j : j + 1]
+                self._last_t = float(s["t"][0]) + offset
                 out = self.fe.process_imu(s)
                 stamp = time.time_ns()
                 self.put_imu(imu_batch(s, self._next("imu"), stamp))
@@ -130,38 +168,54 @@ class FrontendNode:
     def counters(self) -> dict[str, float]:
         s = self.stats
         return {"events": s.events, "imu": s.imu, "nvbm_windows": s.nvbm_windows, "tracks": s.tracks,
-                "feedback_rx": s.feedback_rx, "gyro_only_imu": s.gyro_only_imu, "process_ms_max": s.process_ms_max, "imu_unordered": s.imu_unordered, "errors": s.errors,
+                "feedback_rx": s.feedback_rx, "gyro_only_imu": s.gyro_only_imu, "process_ms_max": s.process_ms_max, "unordered": s.unordered, "sync_timeouts": s.sync_timeouts, "errors": s.errors,
                 "ltkf_full": float(self.fe.ltkf.mode == "full")}
 
     def run(self, stop: threading.Event, hold_s: float = 0.05) -> None:
         """Process the local inbox until ``stop`` is set; heartbeats once a second.
 
-        An IMU message waits (at most ``hold_s``) for the event packet it names (``events_seq``):
-        Zenoh does not keep the order across the two keys.
+        Zenoh does not keep the order across the ``events`` and ``imu`` keys: each message names
+        the last one of the other stream that preceded it (``events_seq`` / ``imu_seq``) and waits
+        for it (at most ``hold_s``), so that the :class:`FrontEnd` sees the player's order.
         """
         last_hb = 0.0
         t_data = 0.0
-        ev_seq = 0
-        waiting: deque[Received] = deque()
+        done = {"events": 0, "imu": 0}
+        q: dict[str, deque[Received]] = {"events": deque(), "imu": deque()}
+        after = {"events": "imu", "imu": "events"}  # which stream's seq a message waits for
         while not stop.is_set():
-            for r in drain(self.local.inbox, 0.005 if waiting else 0.05):
-                if r.stream == "events":
-                    ev_seq = max(ev_seq, r.msg.seq)
-                    self._safely(r)
-                elif r.stream == "imu":
-                    waiting.append(r)
+            for r in drain(self.local.inbox, 0.005 if (q["events"] or q["imu"]) else 0.05):
+                if r.stream in q:
+                    q[r.stream].append(r)
             now_ns = time.time_ns()
-            while waiting and (waiting[0].msg.events_seq <= ev_seq or now_ns - waiting[0].recv_ns > hold_s * 1e9):
-                r = waiting.popleft()
-                if r.msg.events_seq > ev_seq:
-                    self.stats.imu_unordered += 1
+            while not stop.is_set():
+                r = self._next_in_order(q, done, after, now_ns, hold_s)
+                if r is None:
+                    break
+                done[r.stream] = max(done[r.stream], r.msg.seq)
                 self._safely(r)
-                if r.msg.t:
+                if r.stream == "imu" and r.msg.t:
                     t_data = r.msg.t[-1]
             now = time.monotonic()
             if now - last_hb >= 1.0:
                 last_hb = now
                 self.link.heartbeat("running", t_data, self.counters())
+
+    def _next_in_order(self, q, done, after, now_ns: int, hold_s: float) -> Received | None:
+        """The next message whose predecessor is processed; else the oldest one past ``hold_s``."""
+        for stream in ("imu", "events"):
+            if q[stream]:
+                r = q[stream][0]
+                need = r.msg.events_seq if stream == "imu" else r.msg.imu_seq
+                if need <= done[after[stream]]:
+                    return q[stream].popleft()
+        heads = [q[s][0] for s in ("imu", "events") if q[s]]
+        if heads:
+            r = min(heads, key=lambda x: x.recv_ns)
+            if now_ns - r.recv_ns > hold_s * 1e9:
+                self.stats.unordered += 1  # what it waits for is lost or very late
+                return q[r.stream].popleft()
+        return None
 
     def _safely(self, r: Received) -> None:
         try:

@@ -187,6 +187,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--imu-topic", default=None)
     c.add_argument("--overwrite", action="store_true", help="replace an existing output")
 
+    from .distributed import add_commands  # play, frontend, backend, station, up (Zenoh nodes)
+
+    add_commands(sub)
+
     d = sub.add_parser("demo", help="simulate paper-square, run it, print the results")
     d.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     d.add_argument("--seed", type=int, default=0)
@@ -213,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
                                imu_topic=args.imu_topic, overwrite=args.overwrite, progress=progress)
         if args.command == "demo":
             return cmd_demo(args.out, seed=args.seed, duration_s=args.duration, progress=progress)
+        if getattr(args, "func", None) is not None:
+            return int(args.func(args))
         parser.print_help()
         return 0 if args.command is None else 2
     except NvbmError as exc:

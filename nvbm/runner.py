@@ -10,8 +10,9 @@ end's windows are closed by the IMU samples, in time order). Per IMU sample:
 3. the fixed-lag smoother integrates the sample, then makes a keyframe per NVBM window;
 4. the front end gets the back end's estimate back (TDKF, else the smoother) for its LTKF.
 
-Outputs are streamed to disk as they are produced (``nvbm.csv``, ``tracks.csv``); estimates are
-kept (200 rows/s) for the TUM files and the report.
+Outputs are streamed to disk as they are produced (``nvbm.csv``, ``tracks.csv``, and the same rows
+in ``run.mcap`` with JSON schemas); estimates are kept (200 rows/s) for the TUM files, the MCAP
+file and the report.
 """
 
 from __future__ import annotations
@@ -216,7 +217,10 @@ def run_offline(
     n_events = 0
     hist = _HistogramProbe(t_first + 0.5 * total)
     wall0 = time.perf_counter()
-    with nvbm_writer(files["nvbm"]) as nw, tracks_writer(files["tracks"]) as tw:
+    from station.mcap_out import RunMcapWriter
+
+    files["mcap"] = out_dir / "run.mcap"
+    with nvbm_writer(files["nvbm"]) as nw, tracks_writer(files["tracks"]) as tw, RunMcapWriter(files["mcap"]) as mc:
 
         pending: list[FrontEndOutput] = []
 
@@ -225,8 +229,12 @@ def run_offline(
 
         def flush() -> None:  # one formatted write per event batch, not per IMU sample
             if pending:
-                nw.write(np.concatenate([o.nvbms for o in pending]))
-                tw.write(np.concatenate([o.tracks for o in pending]))
+                nv = np.concatenate([o.nvbms for o in pending])
+                tk = np.concatenate([o.tracks for o in pending])
+                nw.write(nv)
+                tw.write(tk)
+                mc.write_rows("/nvbm", nv)
+                mc.write_rows("/tracks", tk)
                 pending.clear()
 
         def imu_step(j: int) -> None:
@@ -262,17 +270,19 @@ def run_offline(
         flush()
         n_nvbm, n_tracks = nw.rows, tw.rows
 
-    results: dict[str, np.ndarray] = {}
-    if est.tdkf is not None:
-        results["tdkf"] = est.estimates("tdkf")
-    if est.smoother is not None:
-        results["smoother"] = est.estimates("smoother")
-    if est.batch is not None:
-        try:
-            results["batch"] = est.solve_batch()
-        except NvbmError as exc:
-            log.warning("batch smoother failed: %s", exc)
-            results["batch"] = np.empty(0, ESTIMATE_DTYPE)
+        results: dict[str, np.ndarray] = {}
+        if est.tdkf is not None:
+            results["tdkf"] = est.estimates("tdkf")
+        if est.smoother is not None:
+            results["smoother"] = est.estimates("smoother")
+        if est.batch is not None:
+            try:
+                results["batch"] = est.solve_batch()
+            except NvbmError as exc:
+                log.warning("batch smoother failed: %s", exc)
+                results["batch"] = np.empty(0, ESTIMATE_DTYPE)
+        for name, rows in results.items():
+            mc.write_estimates(name, rows)
     wall = time.perf_counter() - wall0
     names = {"tdkf": "tdkf.tum", "smoother": "smoother.tum", "batch": "smoother_batch.tum"}
     for name, rows in results.items():
@@ -300,11 +310,18 @@ def run_offline(
         report["smoother"] = {k: v for k, v in st.items() if isinstance(v, (int, float, str))}
     gt = rec.groundtruth()
     if gt is not None and gt.shape[0] >= 2:
-        from station.metrics import frontend_metrics, pose_metrics
+        from station.metrics import PixelTruth, frontend_metrics, pose_metrics
 
+        pixel_truth = None
+        truth_file = Path(rec.path) / "truth_projections.npz"  # the simulator's, when present
+        if truth_file.is_file():
+            try:
+                pixel_truth = PixelTruth.load(truth_file)
+            except (OSError, KeyError, ValueError) as exc:
+                log.warning("%s: unreadable, scoring tracks against the interpolated ground truth (%s)", truth_file, exc)
         report["frontend_metrics"] = frontend_metrics(
             rec.rig, gt, read_nvbm_csv(files["nvbm"]), read_tracks_csv(files["tracks"]),
-            window_s=fe.config.window_s, t_range=(t_first + fe.config.window_s, t_last),
+            window_s=fe.config.window_s, t_range=(t_first + fe.config.window_s, t_last), pixel_truth=pixel_truth,
         )
         for name, rows in results.items():
             report[f"{name}_metrics"] = pose_metrics(gt, estimates_to_poses(rows), t_start_s=t_first)

@@ -60,15 +60,47 @@ def true_projections(rig: Rig, interp: PoseInterpolator, t: np.ndarray, *, disto
     return uv, vis
 
 
+@dataclass
+class PixelTruth:
+    """True undistorted pixels of the landmarks at a high rate (the simulator's ``truth_projections.npz``).
+
+    Ground truth at 200 Hz, interpolated, misses motor vibration (20-60 Hz, about a pixel) between
+    its samples; the 200 Hz tracks sit between them (the 10 ms centroids do not), so with this
+    reference the tracks are scored against what really happened.
+    """
+
+    t: np.ndarray  # (T,) s, camera clock
+    landmark_ids: np.ndarray  # (M,)
+    u: np.ndarray  # (T, M) undistorted px
+    v: np.ndarray
+
+    @classmethod
+    def load(cls, path) -> "PixelTruth":
+        z = np.load(path)
+        return cls(z["t"], z["landmark_ids"], z["u_ideal"], z["v_ideal"])
+
+    def at(self, t: np.ndarray, landmark_ids: np.ndarray) -> np.ndarray:
+        """(N, 2) true undistorted pixels of ``landmark_ids[i]`` at ``t[i]``."""
+        col = {int(i): k for k, i in enumerate(self.landmark_ids)}
+        k = np.array([col[int(i)] for i in landmark_ids], dtype=int)
+        out = np.empty((t.shape[0], 2))
+        for j in np.unique(k):
+            m = k == j
+            out[m, 0] = np.interp(t[m], self.t, self.u[:, j])
+            out[m, 1] = np.interp(t[m], self.t, self.v[:, j])
+        return out
+
+
 def frontend_metrics(rig: Rig, groundtruth: np.ndarray, nvbms: np.ndarray, tracks: np.ndarray | None = None,
                      *, n_windows: int | None = None, window_s: float = 0.01, t_range: tuple[float, float] | None = None,
-                     wrong_px: float = 5.0, visible_margin_px: float = 3.0) -> dict:
+                     wrong_px: float = 5.0, visible_margin_px: float = 3.0, pixel_truth: PixelTruth | None = None) -> dict:
     """Identification, frequency, centroid and LTKF errors against ground truth.
 
     A window's NVBM is *wrong* when its centroid lies more than ``wrong_px`` from its landmark's
     true projection (``mislabelled`` when it lies within ``wrong_px`` of another landmark's).
     The identification rate counts (window, landmark in view) pairs, a landmark being in view when
     its true projection is at least ``visible_margin_px`` inside the sensor at the window's end.
+    Track errors use ``pixel_truth`` when given (``track_reference`` says which was used).
     """
     interp = PoseInterpolator.from_poses(groundtruth)
     ids = rig.landmark_ids
@@ -127,9 +159,17 @@ def frontend_metrics(rig: Rig, groundtruth: np.ndarray, nvbms: np.ndarray, track
     if tracks is not None and tracks.shape[0]:
         tk = tracks[interp.covers(tracks["t"])]
         if tk.shape[0]:
-            kk = np.array([col[int(i)] for i in tk["landmark_id"]])
-            uv_true_u, _ = true_projections(rig, interp, tk["t"], distort=False)
-            e = np.linalg.norm(np.stack([tk["u_px"], tk["v_px"]], -1) - uv_true_u[np.arange(tk.shape[0]), kk], axis=-1)
+            if pixel_truth is not None:
+                ok_t = (tk["t"] >= pixel_truth.t[0]) & (tk["t"] <= pixel_truth.t[-1])
+                tk = tk[ok_t]
+                ref = pixel_truth.at(tk["t"], tk["landmark_id"])
+                out["track_reference"] = "pixel truth (truth_projections.npz)"
+            else:
+                kk = np.array([col[int(i)] for i in tk["landmark_id"]])
+                uv_true_u, _ = true_projections(rig, interp, tk["t"], distort=False)
+                ref = uv_true_u[np.arange(tk.shape[0]), kk]
+                out["track_reference"] = "ground truth poses, interpolated"
+            e = np.linalg.norm(np.stack([tk["u_px"], tk["v_px"]], -1) - ref, axis=-1)
             good = e < 50.0  # a track that jumped to clutter is counted apart, not averaged in
             out.update(track_error_mean_px=float(e[good].mean()) if good.any() else float("nan"),
                        track_error_p95_px=float(np.percentile(e[good], 95)) if good.any() else float("nan"),

@@ -32,10 +32,9 @@ def test_frontend_targets_on_paper_square(square):
     assert m["identification_rate"] >= 0.95
     assert m["freq_error_max_hz"] <= 3.21  # the paper's figure
     assert m["centroid_error_mean_px"] <= 0.5
-    # The LTKF's 200 Hz predictions between windows carry the motor vibration (20-60 Hz) the gyro
-    # samples only 3-10 times per period: they stay within a pixel, but are not yet closer to the
-    # truth than the window-end centroids (an open target of issue 3, see README).
-    assert m["track_error_mean_px"] < 0.8
+    # LTKF closer to the truth than the raw centroids (scored against the simulator's 1 kHz pixel truth)
+    assert m["track_reference"].startswith("pixel truth")
+    assert m["track_error_mean_px"] < m["centroid_error_mean_px"]
     assert m["track_outliers"] == 0
 
 
@@ -54,6 +53,13 @@ def test_output_files_have_the_documented_columns(square):
         assert traj.shape[0] > 0 and np.all(np.isfinite(traj["px"]))
     assert np.median(np.diff(read_tum(res.files["tdkf"])["t"])) == pytest.approx(0.005, abs=1e-6)  # 200 Hz
     assert np.median(np.diff(read_tum(res.files["smoother"])["t"])) <= 0.0101
+    from mcap.reader import make_reader
+
+    with open(res.files["mcap"], "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    counts = {c.topic: summary.statistics.channel_message_counts[i] for i, c in summary.channels.items()}
+    assert counts["/nvbm"] == res.n_nvbm and counts["/tracks"] == res.n_track_rows
+    assert counts["/estimate/tdkf"] == read_tum(res.files["tdkf"]).shape[0]
     report = json.loads(res.files["report"].read_text())
     assert report["tdkf_metrics"]["all_finite"]
     assert "Table I" in res.files["report_md"].read_text()

@@ -1,0 +1,263 @@
+"""The back-end node (rover): IMU, tracks and NVBMs from the UAV in; filter and smoother estimates out.
+
+The session is the hub (a router, DESIGN.md). Decoded messages land in one inbox; the filter
+(IMU, tracks -> :class:`BackEnd`, the TDKF, one estimate per IMU sample, 200 Hz) runs first, the
+smoother (IMU, NVBMs -> :class:`FixedLagSmoother`, one keyframe estimate per NVBM window) only
+when the inbox is empty. A smoother update (1-7 ms, more on a loaded machine) still holds the
+thread (GTSAM keeps the GIL), so where the filter's latency matters run the two estimators as two
+processes (``--estimators tdkf`` on the hub, ``--estimators smoother`` as a client), as ``nvbm up``
+does. A smoother that falls behind drops NVBM windows older than ``max_backlog_s`` behind the
+newest one (``smoother_dropped``) instead of lagging further.
+
+Order: Zenoh keeps the order of one key only, so the filter pairs samples and tracks by time:
+sample j waits (``hold_s``) for its tracks before sample j+1 is predicted; an NVBM waits for the
+IMU sample that closed its window.
+
+The TDKF wiring is the offline runner's: per IMU sample ``process_imu`` then ``process_tracks``
+with the tracks of that sample; the published row is the corrected one if there is one, else the
+prediction (also when that sample's tracks never arrive). An IMU gap longer than ``gap_reset_s``
+(link outage, front-end restart) starts a fresh :class:`BackEnd`: re-initialised from the next
+PnP fix instead of coasting seconds on a stale velocity. The smoother resets itself after its
+``max_keyframe_gap_s``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from messages.camera import undistort_pixels
+from messages.events import ESTIMATE_DTYPE, STATUS_OK
+from messages.keys import Keys
+from messages.rig import Rig
+from messages.transport import NodeIO, Received
+from messages.wire import ImuBatch, NvbmBatch, TrackSet, estimate_from_row
+
+from .pipeline import BackEnd, BackEndConfig
+
+log = logging.getLogger(__name__)
+
+ESTIMATORS = ("tdkf", "smoother")
+
+
+@dataclass(frozen=True)
+class BackendNodeOptions:
+    estimators: tuple[str, ...] = ESTIMATORS
+    gap_reset_s: float = 0.5
+    hold_s: float = 0.02  # how long a message waits for the one that must precede it
+    max_backlog_s: float = 0.1  # the smoother drops NVBM windows this much older than the newest (stays real time)
+
+    def __post_init__(self) -> None:
+        bad = [e for e in self.estimators if e not in ESTIMATORS]
+        if bad or not self.estimators:
+            raise ValueError(f"BackendNodeOptions.estimators: expected a non-empty subset of {ESTIMATORS}, got "
+                             f"{self.estimators!r}")
+
+
+def smoother_row(est) -> np.ndarray:
+    """An ``ESTIMATE_DTYPE`` row of a :class:`backend.smoother.SmootherEstimate`."""
+    out = np.zeros(1, ESTIMATE_DTYPE)
+    var = np.full(3, np.nan) if est.cov_pose is None else np.diag(est.cov_pose)[3:6]
+    out[0] = (est.t_s, *est.p_LB, *est.q_xyzw, *est.v_L, *var, STATUS_OK, 0)
+    return out
+
+
+class BackendNode:
+    def __init__(self, rig: Rig, keys: Keys, io: NodeIO, options: BackendNodeOptions = BackendNodeOptions(),
+                 config: BackEndConfig | None = None, smoother_config=None):
+        self.rig, self.keys, self.io, self.options = rig, keys, io, options
+        self._config = config
+        self.be = BackEnd(rig, config) if "tdkf" in options.estimators else None
+        self.smoother = None
+        if "smoother" in options.estimators:
+            from .smoother import FixedLagSmoother, SmootherConfig
+
+            self.smoother = FixedLagSmoother(rig, smoother_config or SmootherConfig())
+        self.offset = rig.camera_imu.time_offset_s
+        self.put = {name: io.publisher(name, keys.estimate(name), drop=True) for name in options.estimators}
+        self.seq = {name: 0 for name in options.estimators}
+        self.imu_q: deque = deque()  # (sample, t_cam, stamp_ns) not yet in the filter
+        self.tracks_by_t: dict[int, TrackSet] = {}  # by t_cam in us
+        self.slow_imu: deque[ImuBatch] = deque()
+        self.slow_nvbm: deque[Received] = deque()
+        self._sm_imu_t = -np.inf
+        # (t_cam, prediction, compute ms, wall ns processed, imu stamp): the sample waiting for its tracks
+        self._pending: tuple | None = None
+        self._last_imu_t: float | None = None
+        self.t_data = 0.0
+        self.counters: dict[str, float] = {"imu": 0, "tracks": 0, "tracks_late": 0, "tracks_missing": 0,
+                                           "nvbm": 0, "smoother_dropped": 0, "gap_resets": 0, "tdkf_ms_max": 0.0, "smoother_ms_max": 0.0,
+                                           "errors": 0}
+        io.subscribe("imu", keys.imu, ImuBatch)
+        io.subscribe("tracks", keys.tracks, TrackSet)
+        if self.smoother is not None:
+            io.subscribe("nvbm", keys.nvbm, NvbmBatch)
+
+    # ------------------------------------------------------------------ the filter (fast queue)
+    def _publish(self, name: str, row: np.ndarray, compute_ms: float, origin_ns: int, **kw) -> None:
+        self.seq[name] += 1
+        self.put[name](estimate_from_row(row, name, self.seq[name], time.time_ns(), compute_ms=compute_ms,
+                                         origin_stamp_ns=origin_ns, **kw))
+
+    def _publish_tdkf(self, row: np.ndarray, compute_ms: float, origin_ns: int) -> None:
+        if row.shape[0] == 0:
+            return
+        fb = self.be.feedback()
+        self._publish("tdkf", row[-1:], compute_ms, origin_ns, feedback=fb is not None,
+                      gyro_bias_B=None if fb is None else fb.gyro_bias_B)
+        self.counters["tdkf_ms_max"] = max(self.counters["tdkf_ms_max"], compute_ms)
+
+    def on_imu(self, msg: ImuBatch) -> None:
+        samples = msg.samples()
+        for j in range(samples.shape[0]):
+            self.counters["imu"] += 1
+            self.imu_q.append((samples[j : j + 1], float(samples["t"][j]) + self.offset, msg.stamp_ns))
+
+    def on_tracks(self, msg: TrackSet) -> None:
+        self.counters["tracks"] += 1
+        self.tracks_by_t[round(msg.t_s * 1e6)] = msg
+
+    def step_filter(self, now_ns: int) -> None:
+        """Run the filter as far as the order allows: sample j's tracks before sample j+1.
+
+        A sample waits at most ``hold_s`` for its tracks (then its prediction is published).
+        """
+        hold_ns = self.options.hold_s * 1e9
+        while True:
+            if self._pending is not None:
+                t, pred, ms, since_ns, stamp = self._pending
+                ts = self.tracks_by_t.pop(round(t * 1e6), None)
+                if ts is not None:
+                    self._pending = None
+                    t0 = time.perf_counter()
+                    corr = self.be.process_tracks(ts.rows())
+                    ms += (time.perf_counter() - t0) * 1e3
+                    self._publish_tdkf(corr if corr.shape[0] else pred, ms, ts.stamp_ns)
+                    continue
+                if now_ns - since_ns > hold_ns:
+                    self._pending = None
+                    self.counters["tracks_missing"] += 1
+                    self._publish_tdkf(pred, ms, stamp)
+                    continue
+                break
+            if not self.imu_q:
+                break
+            s, t, stamp = self.imu_q.popleft()
+            if self._last_imu_t is not None and t <= self._last_imu_t:
+                continue  # a repeated or older sample
+            if self._last_imu_t is not None and t - self._last_imu_t > self.options.gap_reset_s:
+                log.info("backend: %.2f s without IMU; the filter re-initialises from the next fix", t - self._last_imu_t)
+                self.be = BackEnd(self.rig, self._config)
+                self.counters["gap_resets"] += 1
+            self._last_imu_t = t
+            t0 = time.perf_counter()
+            pred = self.be.process_imu(s)
+            self._pending = (t, pred, (time.perf_counter() - t0) * 1e3, now_ns, stamp)
+            self.t_data = t
+        if self._last_imu_t is not None and self.tracks_by_t:
+            current = round(self._last_imu_t * 1e6)
+            for k in [k for k in self.tracks_by_t if k < current]:
+                del self.tracks_by_t[k]
+                self.counters["tracks_late"] += 1
+
+    # ------------------------------------------------------------------ the smoother (slow queue)
+    def step_smoother(self, now_ns: int, budget: int = 1) -> None:
+        """Feed the smoother: every waiting IMU sample, then at most ``budget`` NVBM windows -- each once
+        the IMU sample that closed its window is in (or after ``hold_s``)."""
+        sm = self.smoother
+        while self.slow_imu:
+            msg = self.slow_imu.popleft()
+            s = msg.samples()
+            for j in range(s.shape[0]):
+                t = float(s["t"][j]) + self.offset
+                sm.add_imu(t, np.array([s["ax"][j], s["ay"][j], s["az"][j]]), np.array([s["gx"][j], s["gy"][j], s["gz"][j]]))
+                self._sm_imu_t = max(self._sm_imu_t, t)
+        while budget > 0 and self.slow_nvbm:
+            r = self.slow_nvbm[0]
+            if r.msg.t_s > self._sm_imu_t + 1e-6 and now_ns - r.recv_ns < self.options.hold_s * 1e9:
+                return
+            self.slow_nvbm.popleft()
+            if self.slow_nvbm and self.slow_nvbm[-1].msg.t_s - r.msg.t_s > self.options.max_backlog_s:
+                self.counters["smoother_dropped"] += 1  # behind: skip windows rather than lag further
+                continue
+            budget -= 1
+            self._safely(self.on_nvbm, r)
+
+    def on_nvbm(self, r: Received) -> None:
+        msg: NvbmBatch = r.msg
+        self.counters["nvbm"] += 1
+        rows = msg.rows()
+        uv = undistort_pixels(self.rig.camera, np.stack([rows["u_px"], rows["v_px"]], axis=-1))
+        est = self.smoother.add_nvbm(msg.t_s, rows["landmark_id"].astype(np.int64), uv)
+        if est is None:
+            return
+        row = smoother_row(est)
+        row["n_landmarks"] = min(rows.shape[0], 255)
+        cov_p = None if est.cov_pose is None else est.cov_pose[3:6, 3:6]
+        self._publish("smoother", row, est.update_ms, msg.stamp_ns, cov_p_m2=cov_p, cov_pose=est.cov_pose)
+        self.counters["smoother_ms_max"] = max(self.counters["smoother_ms_max"], est.update_ms)
+
+    # ------------------------------------------------------------------ loop
+    def all_counters(self) -> dict[str, float]:
+        """The node's counters and its estimators' statistics."""
+        c = dict(self.counters)
+        if self.be is not None:
+            c.update({f"tdkf.{k}": v for k, v in self.be.stats.items()})
+        if self.smoother is not None:
+            c.update({f"smoother.{k}": v for k, v in self.smoother.stats.items() if isinstance(v, (int, float))})
+        return c
+
+    def route(self, r: Received) -> None:
+        if r.stream == "imu":
+            if self.be is not None:
+                self.on_imu(r.msg)
+            if self.smoother is not None:
+                self.slow_imu.append(r.msg)
+        elif r.stream == "tracks" and self.be is not None:
+            self.on_tracks(r.msg)
+        elif r.stream == "nvbm" and self.smoother is not None:
+            self.slow_nvbm.append(r)
+
+    def _safely(self, fn, *args) -> None:
+        try:
+            fn(*args)
+        except Exception:  # one bad message never ends the node
+            self.counters["errors"] += 1
+            log.exception("backend: %s failed", getattr(fn, "__name__", fn))
+
+    def run(self, stop: threading.Event) -> None:
+        import queue
+
+        inbox = self.io.inbox
+        last_hb = 0.0
+        while not stop.is_set():
+            busy = self._pending is not None or self.slow_nvbm
+            try:
+                self.route(inbox.get(timeout=0.002 if busy else 0.05))
+            except queue.Empty:
+                pass
+            while True:  # take all that waits
+                try:
+                    self.route(inbox.get_nowait())
+                except queue.Empty:
+                    break
+            if self.be is not None:
+                self._safely(self.step_filter, time.time_ns())
+            if self.smoother is not None and inbox.empty():
+                self._safely(self.step_smoother, time.time_ns())
+            now = time.monotonic()
+            if now - last_hb >= 1.0:
+                last_hb = now
+                c = self.all_counters()
+                for n, k in self.seq.items():
+                    c[f"published.{n}"] = k
+                if self.smoother is not None:
+                    c["smoother_keyframes"] = self.smoother.stats["keyframes"]
+                    c["smoother_resets"] = self.smoother.stats["resets"]
+                    c["slow_queue"] = len(self.slow_nvbm)
+                self.io.heartbeat("running", self.t_data, c)

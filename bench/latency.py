@@ -1,0 +1,138 @@
+"""End-to-end latency of the distributed system and the wire codec's size and speed.
+
+    python bench/latency.py                      # codec figures + loopback run (nvbm up, 5 s paper-square)
+    python bench/latency.py --netns              # ... and the same across the uav/rover/ground namespaces (root)
+    python bench/latency.py --codec-only
+
+Latency: from the window close on the UAV (the ``stamp_ns`` of the tracks / NVBM the front end
+publishes right after the IMU sample that closes the window) to the estimate's arrival at the
+station, p50/p99/max per estimator; ``to_publish`` is the part up to the estimator's publish.
+Per stream: messages, mean size, rate and bandwidth as received by the station -- i.e. what
+crosses the vehicle links (raw events never do). Prints figures; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+
+
+def _time_us(fn, n: int) -> float:
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def codec_figures() -> None:
+    from messages import wire
+    from messages.events import ESTIMATE_DTYPE, EVENT_DTYPE, NVBM_DTYPE, TRACK_DTYPE, make_imu
+
+    rng = np.random.default_rng(0)
+    imu = make_imu([0.1], rng.normal(size=(1, 3)), rng.normal(size=(1, 3)))
+    tr = np.zeros(7, TRACK_DTYPE)
+    tr["t"], tr["landmark_id"], tr["u_px"], tr["v_px"], tr["var_px2"] = 0.1, np.arange(1, 8), rng.uniform(0, 640, 7), rng.uniform(0, 480, 7), 0.1
+    nv = np.zeros(7, NVBM_DTYPE)
+    nv["t"], nv["window_s"], nv["landmark_id"], nv["freq_hz"] = 0.1, 0.01, np.arange(1, 8), 200.0
+    nv["u_px"], nv["v_px"], nv["n_transitions"] = rng.uniform(0, 640, 7), rng.uniform(0, 480, 7), 100
+    est = np.zeros(1, ESTIMATE_DTYPE)
+    ev = np.zeros(2600, EVENT_DTYPE)
+    ev["t"] = np.sort(rng.uniform(0, 0.005, ev.size))
+    cases = {
+        "imu (1 sample)": (wire.imu_batch(imu, 1, 1), imu),
+        "tracks (7)": (wire.track_set(tr, 0.1, 1, 1), tr),
+        "nvbm (7)": (wire.nvbm_batch(nv, 1, 1), nv),
+        "estimate": (wire.estimate_from_row(est, "tdkf", 1, 1, compute_ms=1, origin_stamp_ns=1, feedback=True,
+                                            gyro_bias_B=np.zeros(3)), est),
+        "events (2600, 5 ms)": (wire.event_packet(ev, 1, 1), ev),
+    }
+    print("| message | msgspec B | enc+dec us | json B | json us | pickle(numpy) B | pickle us |")
+    print("|---|---|---|---|---|---|---|")
+    for name, (msg, rows) in cases.items():
+        data = wire.encode(msg)
+        t_ms = _time_us(lambda: wire.decode(wire.encode(msg)), 2000 if rows.size < 100 else 200)
+        d = wire.to_builtins(msg) if not isinstance(msg, wire.EventPacket) else {
+            k: rows[k].tolist() for k in rows.dtype.names}
+        js = json.dumps(d)
+        t_js = _time_us(lambda: json.loads(json.dumps(d)), 500 if rows.size < 100 else 20)
+        pk = pickle.dumps(rows)
+        t_pk = _time_us(lambda: pickle.loads(pickle.dumps(rows)), 2000)
+        print(f"| {name} | {len(data)} | {t_ms:.1f} | {len(js)} | {t_js:.1f} | {len(pk)} | {t_pk:.1f} |")
+
+
+def live_figures(report: dict, wall_s: float) -> None:
+    lat = report.get("latency_ms", {})
+    print("| estimator | n | latency p50 ms | p99 ms | max ms | to publish p50 / p99 ms | compute p50 / p99 ms |")
+    print("|---|---|---|---|---|---|---|")
+    for name, l in lat.items():
+        print(f"| {name} | {l['n']} | {l['p50']:.2f} | {l['p99']:.2f} | {l['max']:.2f} | {l['to_publish_p50']:.2f} / "
+              f"{l['to_publish_p99']:.2f} | {l['compute_p50']:.2f} / {l['compute_p99']:.2f} |")
+    dur = max(report.get("wall_s", wall_s), 1e-9)
+    print("\n| stream (at the station) | messages | mean B | rate Hz | kB/s |")
+    print("|---|---|---|---|---|")
+    total = 0.0
+    for name, s in report.get("streams", {}).items():
+        total += s["bytes"] / dur
+        print(f"| {name} | {s['rx']} | {s['mean_bytes']:.0f} | {s['rx'] / dur:.1f} | {s['bytes'] / dur / 1e3:.2f} |")
+    print(f"| all | | | | {total / 1e3:.2f} |  (averaged over the station's {dur:.1f} s, start-up included)")
+    for name, e in report.get("estimates", {}).items():
+        print(f"{name}: {e['received']} / {e['expected']} estimates received")
+
+
+def run_loopback(rec: Path, rate: float, out: Path) -> dict:
+    from nvbm.distributed import cmd_up
+
+    cmd_up(str(rec), out, rate=rate, estimators="tdkf,smoother", offline=False, timeout_s=120)
+    return json.loads((out / "live" / "report.json").read_text())
+
+
+def run_netns(rec: Path, rate: float, out: Path) -> dict:
+    env = dict(os.environ, NVBM_NS_PREFIX=f"nvb{os.getpid() % 1000}-", NVBM_PYTHON=sys.executable)
+    subprocess.run(["bash", str(REPO / "deploy" / "netns" / "nvbm-netns.sh"), "demo", str(rec), str(out), str(rate)],
+                   env=env, check=True, timeout=300, stdout=subprocess.DEVNULL)
+    return json.loads((out / "station" / "report.json").read_text())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="paper-square")
+    ap.add_argument("--duration", type=float, default=5.0)
+    ap.add_argument("--rate", type=float, default=1.0)
+    ap.add_argument("--netns", action="store_true", help="also across network namespaces (root, iproute2)")
+    ap.add_argument("--codec-only", action="store_true")
+    a = ap.parse_args()
+    print("## wire codec (msgspec msgpack, array-like structs) vs json and pickle of the numpy rows\n")
+    codec_figures()
+    if a.codec_only:
+        return 0
+    from sim.generate import run_sim
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        rec = Path(run_sim(a.scenario, tmp / "rec", seed=0, duration_s=a.duration, fmt="npz", progress=False))
+        print(f"\n## loopback: nvbm up, {a.scenario} {a.duration:g} s at {a.rate:g}x "
+              f"(load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores)\n")
+        t0 = time.perf_counter()
+        live_figures(run_loopback(rec, a.rate, tmp / "loop"), time.perf_counter() - t0)
+        if a.netns:
+            print("\n## across the uav / rover / ground namespaces (veth, TCP)\n")
+            t0 = time.perf_counter()
+            live_figures(run_netns(rec, a.rate, tmp / "ns"), time.perf_counter() - t0)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

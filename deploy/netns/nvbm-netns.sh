@@ -1,0 +1,129 @@
+#!/usr/bin/env bash
+# Three "hosts" on one machine: network namespaces uav, rover and ground joined by veth links,
+# with addresses that exist only inside them (needs root and iproute2; nftables for `loss`).
+#
+#   uav  10.77.1.2 ── veth ── 10.77.1.1  rover  10.77.2.1 ── veth ── 10.77.2.2  ground
+#
+# The rover's router listens on tcp/0.0.0.0:7447 inside its namespace; the UAV and the ground
+# station connect to it over their own link. Each namespace has its own loopback (the UAV's
+# same-host bus for raw events lives there and nowhere else).
+#
+# Usage (NVBM_NS_PREFIX, default "nvbm-", names the namespaces: ${P}uav ${P}rover ${P}ground):
+#   nvbm-netns.sh up                      create the namespaces and links
+#   nvbm-netns.sh down                    delete them (idempotent)
+#   nvbm-netns.sh exec ROLE CMD...        run CMD inside uav|rover|ground
+#   nvbm-netns.sh link-down | link-up     cut / restore the uav-rover link (on both ends)
+#   nvbm-netns.sh loss PCT | loss-clear   drop PCT % of packets on the uav-rover link (nft numgen)
+#   nvbm-netns.sh demo RECORDING OUT [RATE]
+#                                         up, run backend (rover), station (ground), frontend and
+#                                         play (uav), wait for the player, stop all, down
+set -euo pipefail
+
+P="${NVBM_NS_PREFIX:-nvbm-}"
+HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+REPO="$(cd "$HERE/../.." && pwd)"
+PY="${NVBM_PYTHON:-$REPO/.venv/bin/python}"
+UAV_IP=10.77.1.2
+ROVER_UAV_IP=10.77.1.1
+ROVER_GROUND_IP=10.77.2.1
+GROUND_IP=10.77.2.2
+PORT=7447
+
+ns() { echo "${P}$1"; }
+
+up() {
+  down >/dev/null 2>&1 || true
+  for r in uav rover ground; do
+    ip netns add "$(ns $r)"
+    ip -n "$(ns $r)" link set lo up
+  done
+  ip link add "${P}u0" type veth peer name "${P}r0"
+  ip link set "${P}u0" netns "$(ns uav)"
+  ip link set "${P}r0" netns "$(ns rover)"
+  ip link add "${P}r1" type veth peer name "${P}g0"
+  ip link set "${P}r1" netns "$(ns rover)"
+  ip link set "${P}g0" netns "$(ns ground)"
+  ip -n "$(ns uav)" addr add "$UAV_IP/24" dev "${P}u0"
+  ip -n "$(ns rover)" addr add "$ROVER_UAV_IP/24" dev "${P}r0"
+  ip -n "$(ns rover)" addr add "$ROVER_GROUND_IP/24" dev "${P}r1"
+  ip -n "$(ns ground)" addr add "$GROUND_IP/24" dev "${P}g0"
+  ip -n "$(ns uav)" link set "${P}u0" up
+  ip -n "$(ns rover)" link set "${P}r0" up
+  ip -n "$(ns rover)" link set "${P}r1" up
+  ip -n "$(ns ground)" link set "${P}g0" up
+}
+
+down() {
+  for r in uav rover ground; do
+    ip netns del "$(ns $r)" 2>/dev/null || true   # deleting a namespace removes its veth ends
+  done
+}
+
+in_ns() { local r="$1"; shift; ip netns exec "$(ns "$r")" "$@"; }
+
+link() {  # link-down / link-up: both ends of the uav-rover veth
+  ip -n "$(ns uav)" link set "${P}u0" "$1"
+  ip -n "$(ns rover)" link set "${P}r0" "$1"
+}
+
+loss() {
+  loss_clear
+  for side in "uav ${P}u0" "rover ${P}r0"; do
+    set -- $side
+    in_ns "$1" nft -f - <<EOF
+table inet nvbm_loss {
+  chain in { type filter hook input priority 0; iifname "$2" numgen random mod 100 < $PCT drop; }
+  chain out { type filter hook output priority 0; oifname "$2" numgen random mod 100 < $PCT drop; }
+}
+EOF
+  done
+}
+
+loss_clear() {
+  for r in uav rover; do in_ns "$r" nft delete table inet nvbm_loss 2>/dev/null || true; done
+}
+
+demo() {
+  local rec="$1" out="$2" rate="${3:-1}"
+  local rig="$rec/rig.toml" node=("$PY" -m nvbm.distributed) pids=()
+  mkdir -p "$out/logs"
+  up
+  # `ip netns exec` execs the node, so $! is the node itself; SIGTERM (background jobs of a
+  # script ignore SIGINT) makes each close its session and exit
+  trap 'kill -TERM "${pids[@]}" 2>/dev/null || true; sleep 3; kill -KILL "${pids[@]}" 2>/dev/null || true; down' EXIT
+  ip netns exec "$(ns rover)" "${node[@]}" backend --zenoh "$REPO/deploy/rover.json5" --rig "$rig" \
+    >"$out/logs/backend.log" 2>&1 &
+  pids+=($!)
+  sleep 3
+  ip netns exec "$(ns ground)" "${node[@]}" station --zenoh "$REPO/deploy/ground.json5" \
+    --connect "tcp/$ROVER_GROUND_IP:$PORT" --out "$out/station" --view none >"$out/logs/station.log" 2>&1 &
+  pids+=($!)
+  ip netns exec "$(ns uav)" "${node[@]}" frontend --zenoh "$REPO/deploy/uav.json5" --connect "tcp/$ROVER_UAV_IP:$PORT" \
+    --rig "$rig" >"$out/logs/frontend.log" 2>&1 &
+  pids+=($!)
+  ip netns exec "$(ns uav)" "${node[@]}" play "$rec" --rate "$rate" --zenoh "$REPO/deploy/uav.json5" \
+    --connect "tcp/$ROVER_UAV_IP:$PORT" --wait-for frontend,backend,station >"$out/logs/play.log" 2>&1
+  sleep 1
+  for i in 2 0 1; do  # frontend, backend, then the station (it writes its report on the way out)
+    kill -TERM "${pids[$i]}" 2>/dev/null || true
+    wait "${pids[$i]}" || true
+  done
+  trap - EXIT
+  down
+  "$PY" -c 'import json,sys; r=json.load(open(sys.argv[1])); print(json.dumps({k: r.get(k) for k in ("estimates","latency_ms")}, indent=1))' \
+    "$out/station/report.json"
+}
+
+cmd="${1:-}"; shift || true
+case "$cmd" in
+  up) up ;;
+  down) down ;;
+  exec) r="$1"; shift; in_ns "$r" "$@" ;;
+  link-down) link down ;;
+  link-up) link up ;;
+  loss) PCT="$1"; loss ;;
+  loss-clear) loss_clear ;;
+  addresses) echo "uav=$UAV_IP rover_uav=$ROVER_UAV_IP rover_ground=$ROVER_GROUND_IP ground=$GROUND_IP port=$PORT" ;;
+  demo) demo "$@" ;;
+  *) sed -n '2,22p' "$0"; exit 2 ;;
+esac

@@ -1,0 +1,115 @@
+"""Zenoh key expressions of nvbm (DESIGN.md, "Messages and keys"), all under a configurable prefix.
+
+```
+<prefix>/<uav>/events                 raw event packets -- same host only, never on a vehicle link
+<prefix>/<uav>/imu                    IMU batches (front end -> back end)
+<prefix>/<uav>/nvbm                   NVBM windows
+<prefix>/<uav>/tracks                 LTKF tracks at the IMU rate
+<prefix>/<rover>/estimate/tdkf        filter estimates
+<prefix>/<rover>/estimate/smoother    smoother estimates
+<prefix>/truth/<uav>                  ground truth (a player of a recording that has it)
+<prefix>/status/<role>/<name>         heartbeats
+<prefix>/alive/<role>/<name>          liveliness tokens
+```
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from .errors import NvbmError
+
+ROLES = ("play", "frontend", "backend", "station")
+_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+class KeysError(NvbmError):
+    """A prefix or vehicle name is not a valid single key chunk."""
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key expressions for one UAV / rover pair.
+
+    Args:
+        prefix: first chunk(s) of every key (``"nvbm"``; may contain ``/``).
+        uav, rover: vehicle names (one chunk each: letters, digits, ``_``, ``-``).
+    """
+
+    prefix: str = "nvbm"
+    uav: str = "uav"
+    rover: str = "rover"
+
+    def __post_init__(self) -> None:
+        chunks = self.prefix.split("/")
+        for what, names in (("prefix", chunks), ("uav", [self.uav]), ("rover", [self.rover])):
+            for n in names:
+                if not _NAME.match(n):
+                    raise KeysError(f"key {what} {n!r}: expected letters, digits, '_' or '-' (no wildcards, no '/')")
+
+    @property
+    def events(self) -> str:
+        return f"{self.prefix}/{self.uav}/events"
+
+    @property
+    def imu(self) -> str:
+        return f"{self.prefix}/{self.uav}/imu"
+
+    @property
+    def nvbm(self) -> str:
+        return f"{self.prefix}/{self.uav}/nvbm"
+
+    @property
+    def tracks(self) -> str:
+        return f"{self.prefix}/{self.uav}/tracks"
+
+    def estimate(self, source: str) -> str:
+        return f"{self.prefix}/{self.rover}/estimate/{source}"
+
+    @property
+    def estimates(self) -> str:
+        """Every estimator's estimates (wildcard)."""
+        return f"{self.prefix}/{self.rover}/estimate/*"
+
+    @property
+    def truth(self) -> str:
+        return f"{self.prefix}/truth/{self.uav}"
+
+    def status(self, role: str, name: str) -> str:
+        return f"{self.prefix}/status/{role}/{name}"
+
+    @property
+    def all_status(self) -> str:
+        return f"{self.prefix}/status/**"
+
+    def alive(self, role: str, name: str) -> str:
+        return f"{self.prefix}/alive/{role}/{name}"
+
+    @property
+    def all_alive(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    def link_streams(self) -> dict[str, str]:
+        """The streams that cross vehicle links (name -> key): never ``events``."""
+        return {"imu": self.imu, "nvbm": self.nvbm, "tracks": self.tracks, "tdkf": self.estimate("tdkf"),
+                "smoother": self.estimate("smoother"), "truth": self.truth}
+
+    def parse_alive(self, key: str) -> tuple[str, str] | None:
+        """``(role, name)`` of a liveliness key, or ``None``."""
+        head = f"{self.prefix}/alive/"
+        if not key.startswith(head):
+            return None
+        parts = key[len(head):].split("/")
+        return (parts[0], parts[1]) if len(parts) == 2 else None
+
+    def stream_of(self, key: str) -> str:
+        """The stream name of a key (``imu``, ``tdkf``, ``status`` ...), ``"?"`` when foreign."""
+        for name, k in self.link_streams().items():
+            if key == k:
+                return name
+        if key == self.events:
+            return "events"
+        if key.startswith(f"{self.prefix}/status/"):
+            return "status"
+        return "?"

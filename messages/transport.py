@@ -1,0 +1,293 @@
+"""Zenoh sessions for the nvbm nodes: config from JSON5, typed publishers, counted decoding.
+
+The only module besides ``*/node.py`` that imports zenoh (lazily: importing this module does not
+load zenoh until a config is built). Facts this follows (DESIGN.md, "Measured on this machine"):
+a Python session in ``router`` mode is the hub (the rover); TCP links; a 2 s lease so that a dead
+link is noticed in ~1.5 s; every session is closed (``with open_session(...)``) or the interpreter
+can hang at exit; never ``fork`` after opening one.
+
+:class:`NodeIO` is what a node holds: its liveliness token, a heartbeat publisher, encoding
+publishers, and subscribers that decode payloads into an inbox queue -- a payload that fails to
+decode (malformed, unknown schema or version) is counted per stream and logged (rate-limited),
+never raised into the node.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+from .errors import NvbmError
+from .keys import Keys
+from .wire import Message, Status, WireError, decode, encode
+
+log = logging.getLogger(__name__)
+
+DEFAULT_LEASE_MS = 2000
+#: How long a DROP publisher waits for room in a full link queue before dropping (us; zenoh's
+#: default is 1 ms). Measured in tests/distributed/test_netns_faults.py: with 1 ms, 20 % packet
+#: loss on a TCP link dropped a third of the IMU samples; 50 ms keeps >= 95 % and still never
+#: stalls a node for long during an outage.
+DROP_WAIT_US = 50_000
+
+
+class TransportError(NvbmError):
+    """A Zenoh config could not be read or a session could not be opened."""
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """Overrides applied on top of a JSON5 config file (``None`` keeps the file's value).
+
+    ``mode``: "router" | "peer" | "client"; ``listen``/``connect``: endpoints such as
+    ``tcp/127.0.0.1:7447``; ``shared_memory``: False to behave like separate hosts;
+    ``multicast_scouting``: False (default) so that nodes only meet through configured endpoints.
+    """
+
+    mode: str | None = None
+    listen: tuple[str, ...] | None = None
+    connect: tuple[str, ...] | None = None
+    shared_memory: bool | None = None
+    multicast_scouting: bool | None = False
+    lease_ms: int | None = None
+
+
+def make_config(path: str | Path | None = None, options: SessionOptions = SessionOptions()):
+    """A ``zenoh.Config`` from a JSON5 file (or the defaults) with ``options`` applied.
+
+    The defaults (no file): 2 s lease; opening waits up to 30 s for the ``connect`` endpoints
+    (then raises), and a lost connection is retried every 0.25-1 s, so a restarted hub is found again.
+    """
+    import zenoh
+
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise TransportError(f"{p}: zenoh config not found (expected a JSON5 file, see deploy/)")
+        try:
+            cfg = zenoh.Config.from_file(str(p))
+        except Exception as exc:  # zenoh raises ZError with the parser's message
+            raise TransportError(f"{p}: invalid zenoh JSON5 config ({exc})") from None
+    else:
+        cfg = zenoh.Config()
+        cfg.insert_json5("transport/link/tx/lease", str(DEFAULT_LEASE_MS))
+        # wait up to 30 s for the connect endpoints at start (then fail clearly); once connected,
+        # keep retrying a lost one (a restarted hub is found again)
+        cfg.insert_json5("connect/exit_on_failure", "true")
+        cfg.insert_json5("connect/timeout_ms", "30000")
+        cfg.insert_json5("connect/retry", "{period_init_ms: 250, period_max_ms: 1000, period_increase_factor: 2}")
+    o = options
+    try:
+        if o.mode is not None:
+            if o.mode not in ("router", "peer", "client"):
+                raise TransportError(f"zenoh mode {o.mode!r}: expected router, peer or client")
+            cfg.insert_json5("mode", json.dumps(o.mode))
+        if o.listen is not None:
+            cfg.insert_json5("listen/endpoints", json.dumps(list(o.listen)))
+        if o.connect is not None:
+            cfg.insert_json5("connect/endpoints", json.dumps(list(o.connect)))
+        if o.shared_memory is not None:
+            cfg.insert_json5("transport/shared_memory/enabled", json.dumps(o.shared_memory))
+        if o.multicast_scouting is not None:
+            cfg.insert_json5("scouting/multicast/enabled", json.dumps(o.multicast_scouting))
+        cfg.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(DROP_WAIT_US))
+        if o.lease_ms is not None:
+            cfg.insert_json5("transport/link/tx/lease", str(int(o.lease_ms)))
+    except TransportError:
+        raise
+    except Exception as exc:
+        raise TransportError(f"zenoh config override failed ({exc})") from None
+    return cfg
+
+
+def open_session(config):
+    """Open a session (use as ``with open_session(cfg) as session:`` so that it is always closed)."""
+    import zenoh
+
+    try:
+        return zenoh.open(config)
+    except Exception as exc:
+        raise TransportError(f"cannot open a zenoh session ({exc})") from None
+
+
+@dataclass
+class Received:
+    """One decoded message in a node's inbox."""
+
+    stream: str
+    msg: Message
+    recv_ns: int
+    size: int
+
+
+@dataclass
+class StreamStats:
+    rx: int = 0
+    rx_bytes: int = 0
+    rx_errors: int = 0
+    tx: int = 0
+    tx_bytes: int = 0
+
+
+class NodeIO:
+    """A node's Zenoh plumbing over an open session (see the module docstring).
+
+    Args:
+        session: an open ``zenoh.Session``.
+        keys: the key expressions.
+        role, name: this node (its liveliness token is ``keys.alive(role, name)``).
+        inbox: the queue decoded messages go to (a new one by default).
+    """
+
+    def __init__(self, session, keys: Keys, role: str, name: str, inbox: "queue.Queue[Received] | None" = None):
+        import zenoh
+
+        self._zenoh = zenoh
+        self.session = session
+        self.keys = keys
+        self.role, self.name = role, name
+        self.inbox: queue.Queue[Received] = inbox if inbox is not None else queue.Queue()
+        self.stats: dict[str, StreamStats] = {}
+        self._lock = threading.Lock()
+        self._last_log = 0.0
+        self._entities: list[Any] = []
+        self._pubs: dict[str, Any] = {}
+        self._status_seq = 0
+        self.token = None
+        self._status_pub = session.declare_publisher(keys.status(role, name))
+        self.matching: dict[str, Callable[[], bool]] = {}
+
+    def announce(self) -> None:
+        """Declare this node's liveliness token: call it once its subscribers are declared, so that
+        whoever waits for the token finds them in place."""
+        if self.token is None:
+            self.token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.name))
+
+    def _stats(self, stream: str) -> StreamStats:
+        s = self.stats.get(stream)
+        if s is None:
+            s = self.stats.setdefault(stream, StreamStats())
+        return s
+
+    # ---------------------------------------------------------------- publish
+    def publisher(self, stream: str, key: str, *, express: bool = True, drop: bool = False) -> Callable[[Message], int]:
+        """A function ``put(msg) -> bytes sent`` that encodes and publishes on ``key``.
+
+        ``drop``: congestion control DROP (real-time streams) instead of BLOCK.
+        """
+        z = self._zenoh
+        cc = z.CongestionControl.DROP if drop else z.CongestionControl.BLOCK
+        pub = self.session.declare_publisher(key, express=express, congestion_control=cc)
+        self._entities.append(pub)
+        self.matching[stream] = lambda: bool(pub.matching_status.matching)
+        st = self._stats(stream)
+
+        def put(msg: Message) -> int:
+            data = encode(msg)
+            pub.put(data)
+            st.tx += 1
+            st.tx_bytes += len(data)
+            return len(data)
+
+        return put
+
+    def heartbeat(self, state: str, t_s: float, counters: dict[str, float]) -> None:
+        """Publish this node's :class:`Status` (call about once a second)."""
+        c = dict(counters)
+        for stream, s in self.stats.items():
+            c[f"rx.{stream}"] = s.rx
+            c[f"rx_errors.{stream}"] = s.rx_errors
+            c[f"tx.{stream}"] = s.tx
+        self._status_seq += 1
+        self._status_pub.put(encode(Status(self._status_seq, time.time_ns(), self.role, self.name, state,
+                                           float(t_s), {k: float(v) for k, v in c.items()})))
+
+    # ---------------------------------------------------------------- subscribe
+    def subscribe(self, stream: str, key: str, expect: type[Message] | None = None,
+                  callback: Callable[[Received], None] | None = None) -> None:
+        """Decode every sample on ``key`` into the inbox (or hand it to ``callback``, in zenoh's thread)."""
+        st = self._stats(stream)
+        sink = callback or self.inbox.put
+
+        def on_sample(sample) -> None:
+            recv_ns = time.time_ns()
+            data = sample.payload.to_bytes()
+            try:
+                msg = decode(data, expect)
+            except WireError as exc:
+                st.rx_errors += 1
+                self._log_bad(stream, str(sample.key_expr), exc)
+                return
+            st.rx += 1
+            st.rx_bytes += len(data)
+            try:
+                sink(Received(stream, msg, recv_ns, len(data)))
+            except Exception:  # a node's callback bug must not kill zenoh's thread silently
+                log.exception("%s/%s: handler for %s failed", self.role, self.name, stream)
+
+        self._entities.append(self.session.declare_subscriber(key, on_sample))
+
+    def watch_alive(self, callback: Callable[[str, str, bool], None]) -> None:
+        """``callback(role, name, alive)`` for every liveliness token, present ones first."""
+        z = self._zenoh
+
+        def on_token(sample) -> None:
+            rn = self.keys.parse_alive(str(sample.key_expr))
+            if rn is not None:
+                callback(rn[0], rn[1], sample.kind == z.SampleKind.PUT)
+
+        self._entities.append(self.session.liveliness().declare_subscriber(self.keys.all_alive, on_token, history=True))
+
+    def _log_bad(self, stream: str, key: str, exc: Exception) -> None:
+        now = time.monotonic()
+        if now - self._last_log > 1.0:  # rate-limited: a flood of garbage must not flood the log
+            self._last_log = now
+            log.warning("%s/%s: dropped a bad payload on %s (%s): %s [%d so far on this stream]", self.role,
+                        self.name, stream, key, exc, self._stats(stream).rx_errors)
+
+    def rx_errors(self) -> int:
+        return sum(s.rx_errors for s in self.stats.values())
+
+    def close(self) -> None:
+        """Undeclare everything (the session itself is closed by its ``with``)."""
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        self._entities.clear()
+        for e in (self._status_pub, self.token):
+            try:
+                if e is not None:
+                    e.undeclare()
+            except Exception:
+                pass
+
+
+def drain(inbox: "queue.Queue[Received]", timeout_s: float, max_items: int = 1000) -> Iterator[Received]:
+    """Yield what is in ``inbox``: waits up to ``timeout_s`` for the first item, then takes the rest without waiting."""
+    try:
+        first = inbox.get(timeout=timeout_s)
+    except queue.Empty:
+        return
+    yield first
+    for _ in range(max_items - 1):
+        try:
+            yield inbox.get_nowait()
+        except queue.Empty:
+            return
+
+
+def endpoints(spec: str | Sequence[str] | None) -> tuple[str, ...] | None:
+    """Endpoints from a comma list (``None`` stays ``None``)."""
+    if spec is None:
+        return None
+    if isinstance(spec, str):
+        return tuple(s.strip() for s in spec.split(",") if s.strip())
+    return tuple(spec)

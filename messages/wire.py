@@ -1,0 +1,326 @@
+"""Wire types and the one codec every nvbm process speaks over Zenoh.
+
+Every payload is a msgpack array ``[schema, version, body]``: ``schema`` names the message type
+(``"nvbm.ImuBatch"`` ...), ``version`` its integer schema version, ``body`` the message struct
+encoded as a msgpack array (msgspec ``array_like``: no field names on the wire). The header is
+read first and the body is decoded with the decoder of that schema only once the version is
+known, so an unknown schema, an unknown version and a malformed body are three distinct
+:class:`WireError` messages -- a receiver counts and logs them and keeps running.
+
+Numbers are columns (one list per field) so that a numpy structured array converts with
+``.tolist()`` and back with one ``np.array`` per field; raw events (hundreds of thousands per
+second, same host only) travel as the packed little-endian bytes of ``EVENT_DTYPE`` (13 B/event).
+
+Measured on this machine (``bench/latency.py --codec``): an IMU sample 94 B, 1.6 us encode +
+decode; tracks of 7 landmarks 266 B, 5 us; an estimate 236 B, 3.6 us; against ``json`` 2-3x
+larger and 3-6x slower and ``pickle`` of the numpy rows 3-4x larger.
+
+Ordering: Zenoh keeps the order of one key, not across keys (subscriber callbacks of different
+keys run on different threads), so where the order of two streams matters it is in the data:
+``ImuBatch.events_seq`` / ``EventPacket.imu_seq`` name the last message of the other stream
+that precedes it (the front end replays them in the player's order), and tracks, IMU
+and NVBMs carry their data times.
+
+Times: ``stamp_ns`` is the publisher's wall clock (``time.time_ns()``) when the message was
+made -- used only for latencies and link monitoring; ``t_s`` / ``t`` are the data clocks
+(camera clock, except ``ImuBatch.t`` which is the IMU clock, as recorded).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import msgspec
+import numpy as np
+
+from .errors import NvbmError
+from .events import ESTIMATE_DTYPE, EVENT_DTYPE, IMU_DTYPE, NVBM_DTYPE, POSE_DTYPE, TRACK_DTYPE
+
+__all__ = [
+    "WireError", "Message", "EventPacket", "ImuBatch", "NvbmBatch", "TrackSet", "Estimate", "TruthBatch",
+    "Status", "encode", "decode", "SCHEMAS", "imu_batch", "event_packet", "nvbm_batch", "track_set",
+    "truth_batch", "estimate_from_row", "ESTIMATE_SOURCES",
+]
+
+_EVENT_LE = EVENT_DTYPE.newbyteorder("<")
+
+
+class WireError(NvbmError):
+    """A payload could not be decoded: malformed, unknown schema, or unknown version."""
+
+
+class Message(msgspec.Struct, array_like=True, frozen=True):
+    """Base of every wire type; ``SCHEMA`` and ``VERSION`` go in the payload header."""
+
+    SCHEMA: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+
+
+class EventPacket(Message, frozen=True):
+    """A time-ordered packet of raw events (camera clock), same host only (never over a vehicle link)."""
+
+    SCHEMA: ClassVar[str] = "nvbm.EventPacket"
+    seq: int
+    stamp_ns: int
+    n: int
+    data: bytes  # n * 13 bytes, EVENT_DTYPE little-endian packed
+    imu_seq: int = 0  # seq of the last ImuBatch published before this packet (same-host ordering)
+
+    def events(self) -> np.ndarray:
+        """The ``EVENT_DTYPE`` array (a copy)."""
+        return np.frombuffer(self.data, dtype=_EVENT_LE, count=self.n).astype(EVENT_DTYPE)
+
+
+class ImuBatch(Message, frozen=True):
+    """IMU samples, IMU clock: ``t`` (N,) s, ``accel`` (N, 3) m/s^2 and ``gyro`` (N, 3) rad/s in B."""
+
+    SCHEMA: ClassVar[str] = "nvbm.ImuBatch"
+    seq: int
+    stamp_ns: int
+    t: list[float]
+    accel: list[tuple[float, float, float]]
+    gyro: list[tuple[float, float, float]]
+    events_seq: int = 0  # seq of the last EventPacket published before these samples (same-host ordering)
+
+    def samples(self) -> np.ndarray:
+        """The ``IMU_DTYPE`` rows."""
+        out = np.empty(len(self.t), IMU_DTYPE)
+        out["t"] = self.t
+        a = np.asarray(self.accel, dtype=np.float64).reshape(-1, 3)
+        w = np.asarray(self.gyro, dtype=np.float64).reshape(-1, 3)
+        for i, k in enumerate(("ax", "ay", "az")):
+            out[k] = a[:, i]
+        for i, k in enumerate(("gx", "gy", "gz")):
+            out[k] = w[:, i]
+        return out
+
+
+class NvbmBatch(Message, frozen=True):
+    """The NVBMs of one window (camera clock ``t_s`` = the window's end; raw sensor pixels)."""
+
+    SCHEMA: ClassVar[str] = "nvbm.NvbmBatch"
+    seq: int
+    stamp_ns: int
+    t_s: float
+    window_s: float
+    landmark_id: list[int]
+    freq_hz: list[float]
+    u_px: list[float]
+    v_px: list[float]
+    n_transitions: list[int]
+
+    def rows(self) -> np.ndarray:
+        """The ``NVBM_DTYPE`` rows."""
+        n = len(self.landmark_id)
+        out = np.empty(n, NVBM_DTYPE)
+        out["t"], out["window_s"] = self.t_s, self.window_s
+        for k in ("landmark_id", "freq_hz", "u_px", "v_px", "n_transitions"):
+            out[k] = getattr(self, k)
+        return out
+
+
+class TrackSet(Message, frozen=True):
+    """Every live LTKF track at one IMU sample (camera clock ``t_s``; undistorted pixels); may be empty."""
+
+    SCHEMA: ClassVar[str] = "nvbm.TrackSet"
+    seq: int
+    stamp_ns: int
+    t_s: float
+    landmark_id: list[int]
+    u_px: list[float]
+    v_px: list[float]
+    var_px2: list[float]
+    window_closed: bool = False  # True when an NVBM window closed at this sample (latency origin)
+
+    def rows(self) -> np.ndarray:
+        """The ``TRACK_DTYPE`` rows."""
+        out = np.empty(len(self.landmark_id), TRACK_DTYPE)
+        out["t"] = self.t_s
+        for k in ("landmark_id", "u_px", "v_px", "var_px2"):
+            out[k] = getattr(self, k)
+        return out
+
+
+ESTIMATE_SOURCES = ("tdkf", "smoother")
+
+
+class Estimate(Message, frozen=True):
+    """One state estimate of ``T_LB`` from ``source`` ("tdkf" or "smoother"), camera clock.
+
+    ``cov_p_m2``: position covariance (3x3 row-major, m^2); ``cov_pose``: optional 6x6
+    ``[dtheta_L, dp_L]`` (rad, m) row-major. ``compute_ms``: wall time the estimator spent on the
+    input that produced it. ``origin_stamp_ns``: ``stamp_ns`` of the input message (tracks or
+    NVBM) it answers, for end-to-end latency. ``gyro_bias_B`` (rad/s) and ``feedback`` (the
+    estimate is good enough to feed the front end's LTKF) serve the UAV.
+    """
+
+    SCHEMA: ClassVar[str] = "nvbm.Estimate"
+    seq: int
+    stamp_ns: int
+    source: str
+    t_s: float
+    p_LB: tuple[float, float, float]
+    q_xyzw: tuple[float, float, float, float]
+    v_L: tuple[float, float, float]
+    cov_p_m2: list[float]
+    status: int
+    n_landmarks: int
+    compute_ms: float
+    origin_stamp_ns: int
+    feedback: bool = False
+    gyro_bias_B: tuple[float, float, float] | None = None
+    cov_pose: list[float] | None = None
+
+    def row(self) -> np.ndarray:
+        """The ``ESTIMATE_DTYPE`` row (1,)."""
+        out = np.zeros(1, ESTIMATE_DTYPE)
+        c = list(self.cov_p_m2) + [float("nan")] * 9
+        out[0] = (self.t_s, *self.p_LB, *self.q_xyzw, *self.v_L, c[0], c[4], c[8], self.status,
+                  min(max(self.n_landmarks, 0), 255))
+        return out
+
+
+class TruthBatch(Message, frozen=True):
+    """Ground-truth poses ``T_LB`` (camera clock): ``t`` (N,), ``p`` (N, 3) m, ``q_xyzw`` (N, 4)."""
+
+    SCHEMA: ClassVar[str] = "nvbm.TruthBatch"
+    seq: int
+    stamp_ns: int
+    t: list[float]
+    p: list[tuple[float, float, float]]
+    q_xyzw: list[tuple[float, float, float, float]]
+
+    def poses(self) -> np.ndarray:
+        """The ``POSE_DTYPE`` rows."""
+        out = np.empty(len(self.t), POSE_DTYPE)
+        out["t"] = self.t
+        p = np.asarray(self.p, dtype=np.float64).reshape(-1, 3)
+        q = np.asarray(self.q_xyzw, dtype=np.float64).reshape(-1, 4)
+        for i, k in enumerate(("px", "py", "pz")):
+            out[k] = p[:, i]
+        for i, k in enumerate(("qx", "qy", "qz", "qw")):
+            out[k] = q[:, i]
+        return out
+
+
+class Status(Message, frozen=True):
+    """A node's heartbeat (1 Hz): its counters, state and the newest data time it handled.
+
+    ``state``: "running", "done" (a player at the end of its recording) or "stopping".
+    """
+
+    SCHEMA: ClassVar[str] = "nvbm.Status"
+    seq: int
+    stamp_ns: int
+    role: str
+    name: str
+    state: str
+    t_s: float
+    counters: dict[str, float]
+
+
+SCHEMAS: dict[str, type[Message]] = {
+    c.SCHEMA: c for c in (EventPacket, ImuBatch, NvbmBatch, TrackSet, Estimate, TruthBatch, Status)
+}
+
+_encoder = msgspec.msgpack.Encoder()
+_header = msgspec.msgpack.Decoder(tuple[str, int, msgspec.Raw])
+_decoders = {name: msgspec.msgpack.Decoder(cls) for name, cls in SCHEMAS.items()}
+
+
+def encode(msg: Message) -> bytes:
+    """The payload ``[schema, version, body]`` of a wire message."""
+    return _encoder.encode((msg.SCHEMA, msg.VERSION, msg))
+
+
+def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None = None) -> Message:
+    """Decode a payload; ``expect`` restricts it to one type.
+
+    Raises:
+        WireError: malformed header or body, unknown schema, unknown version, unexpected type.
+    """
+    try:
+        schema, version, body = _header.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+        raise WireError(f"malformed payload ({len(payload)} B): expected [schema, version, body] ({exc})") from None
+    cls = SCHEMAS.get(schema)
+    if cls is None:
+        raise WireError(f"unknown schema {schema!r}: expected one of {sorted(SCHEMAS)}")
+    if version != cls.VERSION:
+        raise WireError(f"{schema}: unknown version {version}, this build reads version {cls.VERSION}")
+    if expect is not None and cls is not expect:
+        raise WireError(f"unexpected schema {schema!r}: expected {expect.SCHEMA!r}")
+    try:
+        msg = _decoders[schema].decode(body)
+    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+        raise WireError(f"{schema} v{version}: malformed body ({exc})") from None
+    if isinstance(msg, EventPacket) and len(msg.data) != msg.n * EVENT_DTYPE.itemsize:
+        raise WireError(f"{schema}: {len(msg.data)} data bytes for n={msg.n} events, expected {msg.n * 13}")
+    return msg
+
+
+def to_builtins(msg: Message) -> dict[str, Any]:
+    """A JSON-ready dict of a message (field names; event bytes summarised, not copied)."""
+    d = {f: getattr(msg, f) for f in msg.__struct_fields__}
+    if isinstance(msg, EventPacket):
+        ev = msg.events()
+        d["data"] = None
+        if ev.shape[0]:
+            d.update(t_first=float(ev["t"][0]), t_last=float(ev["t"][-1]))
+    return msgspec.to_builtins(d)
+
+
+# ------------------------------------------------------------------------ numpy -> wire
+
+
+def event_packet(events: np.ndarray, seq: int, stamp_ns: int, imu_seq: int = 0) -> EventPacket:
+    """An :class:`EventPacket` of ``EVENT_DTYPE`` events."""
+    return EventPacket(seq, stamp_ns, int(events.shape[0]), np.ascontiguousarray(events, dtype=_EVENT_LE).tobytes(),
+                       int(imu_seq))
+
+
+def imu_batch(imu: np.ndarray, seq: int, stamp_ns: int, events_seq: int = 0) -> ImuBatch:
+    """An :class:`ImuBatch` of ``IMU_DTYPE`` rows."""
+    a = np.stack([imu["ax"], imu["ay"], imu["az"]], axis=-1).tolist()
+    w = np.stack([imu["gx"], imu["gy"], imu["gz"]], axis=-1).tolist()
+    return ImuBatch(seq, stamp_ns, imu["t"].tolist(), [tuple(r) for r in a], [tuple(r) for r in w], int(events_seq))
+
+
+def nvbm_batch(rows: np.ndarray, seq: int, stamp_ns: int) -> NvbmBatch:
+    """An :class:`NvbmBatch` of ``NVBM_DTYPE`` rows of one window (same ``t``)."""
+    return NvbmBatch(seq, stamp_ns, float(rows["t"][0]), float(rows["window_s"][0]), rows["landmark_id"].tolist(),
+                     rows["freq_hz"].tolist(), rows["u_px"].tolist(), rows["v_px"].tolist(),
+                     rows["n_transitions"].tolist())
+
+
+def track_set(rows: np.ndarray, t_s: float, seq: int, stamp_ns: int, window_closed: bool = False) -> TrackSet:
+    """A :class:`TrackSet` of ``TRACK_DTYPE`` rows at ``t_s`` (camera clock)."""
+    return TrackSet(seq, stamp_ns, float(t_s), rows["landmark_id"].tolist(), rows["u_px"].tolist(),
+                    rows["v_px"].tolist(), rows["var_px2"].tolist(), window_closed)
+
+
+def truth_batch(poses: np.ndarray, seq: int, stamp_ns: int) -> TruthBatch:
+    """A :class:`TruthBatch` of ``POSE_DTYPE`` rows."""
+    p = np.stack([poses["px"], poses["py"], poses["pz"]], axis=-1).tolist()
+    q = np.stack([poses["qx"], poses["qy"], poses["qz"], poses["qw"]], axis=-1).tolist()
+    return TruthBatch(seq, stamp_ns, poses["t"].tolist(), [tuple(r) for r in p], [tuple(r) for r in q])
+
+
+def estimate_from_row(row: np.ndarray, source: str, seq: int, stamp_ns: int, *, compute_ms: float,
+                      origin_stamp_ns: int, feedback: bool = False, gyro_bias_B: np.ndarray | None = None,
+                      cov_pose: np.ndarray | None = None, cov_p_m2: np.ndarray | None = None) -> Estimate:
+    """An :class:`Estimate` from one ``ESTIMATE_DTYPE`` row (its variances fill a diagonal ``cov_p_m2``
+    unless a full (3, 3) ``cov_p_m2`` is given)."""
+    r = row.reshape(-1)[0]
+    if cov_p_m2 is None:
+        cov = [float(r["var_px"]), 0.0, 0.0, 0.0, float(r["var_py"]), 0.0, 0.0, 0.0, float(r["var_pz"])]
+    else:
+        cov = np.asarray(cov_p_m2, dtype=np.float64).reshape(9).tolist()
+    return Estimate(
+        seq, stamp_ns, source, float(r["t"]), (float(r["px"]), float(r["py"]), float(r["pz"])),
+        (float(r["qx"]), float(r["qy"]), float(r["qz"]), float(r["qw"])),
+        (float(r["vx"]), float(r["vy"]), float(r["vz"])), cov, int(r["status"]), int(r["n_landmarks"]),
+        float(compute_ms), int(origin_stamp_ns), bool(feedback),
+        None if gyro_bias_B is None else tuple(float(x) for x in np.asarray(gyro_bias_B).reshape(3)),
+        None if cov_pose is None else np.asarray(cov_pose, dtype=np.float64).reshape(36).tolist(),
+    )

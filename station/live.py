@@ -1,0 +1,217 @@
+"""The ground station's state and terminal view: rates, latencies, link state, running errors.
+
+:class:`StationState` is fed decoded messages (no Zenoh here) and keeps what the view and the
+final report need: the estimates of each source, the ground truth, per-stream counts and sizes,
+end-to-end latencies (station receive time minus the ``origin_stamp_ns`` of the UAV message the
+estimate answers -- the window close on the UAV for the filter's tracks and the smoother's
+NVBMs), liveliness changes and gaps. :func:`render` formats a snapshot as a text block.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from messages.events import ESTIMATE_DTYPE, POSE_DTYPE, STATUS_NAMES, estimates_to_poses
+from messages.wire import Estimate, Status, TruthBatch
+
+RATE_WINDOW_S = 2.0
+GAP_S = 0.5  # an estimate stream silent this long is an outage
+
+
+class _Rows:
+    """A growing structured array (amortised O(1) append)."""
+
+    def __init__(self, dtype: np.dtype):
+        self._a = np.empty(1024, dtype)
+        self.n = 0
+
+    def extend(self, rows: np.ndarray) -> None:
+        need = self.n + rows.shape[0]
+        if need > self._a.shape[0]:
+            a = np.empty(max(need, 2 * self._a.shape[0]), self._a.dtype)
+            a[: self.n] = self._a[: self.n]
+            self._a = a
+        self._a[self.n:need] = rows
+        self.n = need
+
+    @property
+    def view(self) -> np.ndarray:
+        return self._a[: self.n]
+
+
+@dataclass
+class _Stream:
+    rx: int = 0
+    bytes: int = 0
+    recent: list = field(default_factory=list)  # (recv_ns, size) in the rate window
+
+
+@dataclass
+class _Source:
+    rows: _Rows = field(default_factory=lambda: _Rows(ESTIMATE_DTYPE))
+    latency_ms: list = field(default_factory=list)
+    to_publish_ms: list = field(default_factory=list)  # origin -> the estimator's publish (UAV + rover)
+    compute_ms: list = field(default_factory=list)
+    recv_ns: list = field(default_factory=list)
+    runs: list = field(default_factory=list)  # last seq of each publisher run (a restart starts at 1)
+
+
+class StationState:
+    def __init__(self):
+        self.t0_ns = time.time_ns()
+        self.streams: dict[str, _Stream] = {}
+        self.sources: dict[str, _Source] = {}
+        self.truth = _Rows(POSE_DTYPE)
+        self.alive: dict[tuple[str, str], bool] = {}
+        self.link_events: list[dict] = []
+        self.nodes: dict[str, dict] = {}
+        self.rx_errors: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ inputs
+    def on_stream(self, stream: str, size: int, recv_ns: int) -> None:
+        s = self.streams.setdefault(stream, _Stream())
+        s.rx += 1
+        s.bytes += size
+        s.recent.append((recv_ns, size))
+        if len(s.recent) > 64 and s.recent[0][0] < recv_ns - RATE_WINDOW_S * 1e9:
+            cut = int(np.searchsorted([r[0] for r in s.recent], recv_ns - RATE_WINDOW_S * 1e9))
+            del s.recent[:cut]
+
+    def on_estimate(self, msg: Estimate, recv_ns: int) -> None:
+        src = self.sources.setdefault(msg.source, _Source())
+        if not src.runs or msg.seq <= src.runs[-1]:
+            src.runs.append(msg.seq)
+        else:
+            src.runs[-1] = msg.seq
+        src.rows.extend(msg.row())
+        src.latency_ms.append((recv_ns - msg.origin_stamp_ns) * 1e-6)
+        src.to_publish_ms.append((msg.stamp_ns - msg.origin_stamp_ns) * 1e-6)
+        src.compute_ms.append(msg.compute_ms)
+        src.recv_ns.append(recv_ns)
+
+    def on_truth(self, msg: TruthBatch) -> None:
+        poses = msg.poses()
+        if poses.shape[0] and (self.truth.n == 0 or poses["t"][0] > self.truth.view["t"][-1]):
+            self.truth.extend(poses)
+
+    def on_alive(self, role: str, name: str, alive: bool, recv_ns: int) -> None:
+        self.alive[(role, name)] = alive
+        self.link_events.append({"t_wall_s": (recv_ns - self.t0_ns) * 1e-9, "role": role, "name": name,
+                                 "alive": alive})
+
+    def on_status(self, msg: Status) -> None:
+        self.nodes[f"{msg.role}/{msg.name}"] = {"state": msg.state, "t_s": msg.t_s, **msg.counters}
+
+    def on_rx_error(self, stream: str, total: int) -> None:
+        self.rx_errors[stream] = total
+
+    # ------------------------------------------------------------------ outputs
+    def estimates(self, source: str) -> np.ndarray:
+        src = self.sources.get(source)
+        return src.rows.view.copy() if src else np.empty(0, ESTIMATE_DTYPE)
+
+    def position_errors(self, est: np.ndarray) -> np.ndarray:
+        """|p_est - p_truth| (m) at the estimates' times (NaN outside the truth received)."""
+        gt = self.truth.view
+        out = np.full(est.shape[0], np.nan)
+        if gt.shape[0] < 2 or est.shape[0] == 0:
+            return out
+        inside = (est["t"] >= gt["t"][0]) & (est["t"] <= gt["t"][-1])
+        p_gt = np.stack([np.interp(est["t"][inside], gt["t"], gt[k]) for k in ("px", "py", "pz")], -1)
+        p = np.stack([est[k][inside] for k in ("px", "py", "pz")], -1)
+        out[inside] = np.linalg.norm(p - p_gt, axis=1)
+        return out
+
+    def gaps(self, source: str, gap_s: float = GAP_S) -> list[dict]:
+        """Silences of an estimate stream longer than ``gap_s`` (wall seconds since the station started)."""
+        src = self.sources.get(source)
+        if not src or len(src.recv_ns) < 2:
+            return []
+        r = np.asarray(src.recv_ns, dtype=np.int64)
+        d = np.diff(r) * 1e-9
+        rows = src.rows.view
+        return [{"from_wall_s": (r[i] - self.t0_ns) * 1e-9, "duration_s": float(d[i]), "from_t_s": float(rows["t"][i]),
+                 "to_t_s": float(rows["t"][i + 1])} for i in np.flatnonzero(d > gap_s)]
+
+    def snapshot(self, now_ns: int | None = None) -> dict:
+        now_ns = now_ns or time.time_ns()
+        streams = {}
+        for name, s in sorted(self.streams.items()):
+            rec = [r for r in s.recent if r[0] >= now_ns - RATE_WINDOW_S * 1e9]
+            streams[name] = {"rx": s.rx, "rate_hz": len(rec) / RATE_WINDOW_S,
+                             "kB_per_s": sum(r[1] for r in rec) / RATE_WINDOW_S / 1e3,
+                             "errors": self.rx_errors.get(name, 0)}
+        sources = {}
+        for name, src in sorted(self.sources.items()):
+            rows = src.rows.view
+            lat = np.asarray(src.latency_ms[-400:])
+            tail = rows[rows["t"] >= rows["t"][-1] - 2.0] if rows.shape[0] else rows
+            err = self.position_errors(tail)
+            sources[name] = {
+                "n": int(rows.shape[0]),
+                "status": STATUS_NAMES.get(int(rows["status"][-1]), "?") if rows.shape[0] else "-",
+                "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
+                "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+                "err_rms_2s_mm": float(1e3 * np.sqrt(np.nanmean(err**2))) if np.isfinite(err).any() else None,
+                "silent_s": (now_ns - src.recv_ns[-1]) * 1e-9 if src.recv_ns else None,
+            }
+        return {"uptime_s": (now_ns - self.t0_ns) * 1e-9, "streams": streams, "sources": sources,
+                "alive": sorted(f"{r}/{n}" for (r, n), a in self.alive.items() if a),
+                "gone": sorted(f"{r}/{n}" for (r, n), a in self.alive.items() if not a)}
+
+    def report(self, *, t_start_s: float | None = None) -> dict:
+        """The final report: streams, estimates received vs published, latencies, links, errors vs truth."""
+        rep: dict = {"streams": {}, "estimates": {}, "latency_ms": {}, "links": self.link_events,
+                     "nodes": self.nodes, "rx_errors": dict(self.rx_errors), "outages": {}}
+        wall = max((time.time_ns() - self.t0_ns) * 1e-9, 1e-9)
+        for name, s in sorted(self.streams.items()):
+            rep["streams"][name] = {"rx": s.rx, "bytes": s.bytes, "mean_bytes": s.bytes / s.rx if s.rx else 0.0}
+        gt = self.truth.view
+        for name, src in sorted(self.sources.items()):
+            rows = src.rows.view
+            lat = np.asarray(src.latency_ms)
+            expected = int(sum(src.runs))
+            rep["estimates"][name] = {"received": int(rows.shape[0]), "expected": expected,
+                                      "ratio": rows.shape[0] / expected if expected else None,
+                                      "publisher_runs": len(src.runs),
+                                      "status": {v: int((rows["status"] == k).sum()) for k, v in STATUS_NAMES.items()}}
+            if lat.size:
+                rep["latency_ms"][name] = {"n": int(lat.size), "p50": float(np.percentile(lat, 50)),
+                                           "p99": float(np.percentile(lat, 99)), "max": float(lat.max()),
+                                           "to_publish_p50": float(np.percentile(src.to_publish_ms, 50)),
+                                           "to_publish_p99": float(np.percentile(src.to_publish_ms, 99)),
+                                           "compute_p50": float(np.percentile(src.compute_ms, 50)),
+                                           "compute_p99": float(np.percentile(src.compute_ms, 99))}
+            rep["outages"][name] = self.gaps(name)
+            if gt.shape[0] >= 2 and rows.shape[0]:
+                from .metrics import pose_metrics
+
+                rep[f"{name}_metrics"] = pose_metrics(gt, estimates_to_poses(rows), t_start_s=t_start_s)
+        rep["wall_s"] = wall
+        spans = [v.view["t"] for v in [self.truth] + [s.rows for s in self.sources.values()] if v.n]
+        rep["duration_s"] = float(max(t[-1] for t in spans) - min(t[0] for t in spans)) if spans else 0.0
+        rep["estimators"] = sorted(self.sources)
+        return rep
+
+
+def _f(v, fmt: str, dash: str = "-") -> str:
+    return dash if v is None else format(v, fmt)
+
+
+def render(snap: dict) -> str:
+    """A text block of a :meth:`StationState.snapshot`."""
+    lines = [f"nvbm station  up {snap['uptime_s']:6.1f} s   alive: {', '.join(snap['alive']) or '-'}"
+             + (f"   GONE: {', '.join(snap['gone'])}" if snap["gone"] else "")]
+    lines.append(f"{'stream':10s} {'rx':>8s} {'Hz':>7s} {'kB/s':>7s} {'bad':>5s}")
+    for name, s in snap["streams"].items():
+        lines.append(f"{name:10s} {s['rx']:8d} {s['rate_hz']:7.1f} {s['kB_per_s']:7.1f} {s['errors']:5d}")
+    lines.append(f"{'estimator':10s} {'n':>7s} {'status':>8s} {'lat p50':>8s} {'p99 ms':>7s} {'err 2s mm':>10s}")
+    for name, s in snap["sources"].items():
+        silent = s["silent_s"] is not None and s["silent_s"] > GAP_S
+        lines.append(f"{name:10s} {s['n']:7d} {('SILENT' if silent else s['status']):>8s} "
+                     f"{_f(s['latency_p50_ms'], '8.2f'):>8s} {_f(s['latency_p99_ms'], '7.2f'):>7s} "
+                     f"{_f(s['err_rms_2s_mm'], '10.2f'):>10s}")
+    return "\n".join(lines)

@@ -1,0 +1,128 @@
+"""The ground-station node: subscribes to every stream that reaches it, records, compares, reports.
+
+Subscribes to ``imu``, ``nvbm``, ``tracks``, both estimators, the ground truth, heartbeats and
+liveliness (never ``events``: they do not leave the UAV). Everything is recorded into
+``recording.mcap``; the terminal view (:mod:`station.live`) is redrawn once a second; at the end
+:meth:`StationNode.finish` writes ``tdkf.tum``, ``smoother.tum`` (the received estimates),
+``report.json`` and ``report.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+from messages.events import estimates_to_poses
+from messages.keys import Keys
+from messages.outputs import write_tum
+from messages.transport import NodeIO, Received, drain
+from messages.wire import Estimate, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch
+
+from .live import StationState, render
+from .recorder import McapRecorder
+
+log = logging.getLogger(__name__)
+
+
+class StationNode:
+    def __init__(self, keys: Keys, io: NodeIO, out_dir: str | Path, *, record: bool = True,
+                 view: Callable[[str], None] | None = None):
+        self.keys, self.io = keys, io
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.state = StationState()
+        self.recorder = McapRecorder(self.out / "recording.mcap") if record else None
+        self.view = view
+        self._lock = threading.Lock()
+        self._topics: dict[str, str] = {}
+        for stream, key, cls in (("imu", keys.imu, ImuBatch), ("nvbm", keys.nvbm, NvbmBatch),
+                                 ("tracks", keys.tracks, TrackSet), ("tdkf", keys.estimate("tdkf"), Estimate),
+                                 ("smoother", keys.estimate("smoother"), Estimate), ("truth", keys.truth, TruthBatch),
+                                 ("status", keys.all_status, Status)):
+            self._topics[stream] = key
+            io.subscribe(stream, key, cls)
+        io.watch_alive(self._on_alive)
+
+    def _on_alive(self, role: str, name: str, alive: bool) -> None:
+        now = time.time_ns()
+        with self._lock:
+            self.state.on_alive(role, name, alive, now)
+            if self.recorder is not None:
+                self.recorder.link_event(role, name, alive, now)
+        log.info("station: %s/%s %s", role, name, "alive" if alive else "GONE")
+
+    def handle(self, r: Received) -> None:
+        st = self.state
+        with self._lock:
+            st.on_stream(r.stream, r.size, r.recv_ns)
+            if isinstance(r.msg, Estimate):
+                st.on_estimate(r.msg, r.recv_ns)
+            elif isinstance(r.msg, TruthBatch):
+                st.on_truth(r.msg)
+            elif isinstance(r.msg, Status):
+                st.on_status(r.msg)
+            if self.recorder is not None:
+                topic = self._topics.get(r.stream, r.stream)
+                if r.stream == "status":
+                    topic = self.keys.status(r.msg.role, r.msg.name)
+                self.recorder.write(topic, r.msg, r.recv_ns)
+
+    def run(self, stop: threading.Event) -> None:
+        last_view = 0.0
+        while not stop.is_set():
+            for r in drain(self.io.inbox, 0.05):
+                try:
+                    self.handle(r)
+                except Exception:
+                    log.exception("station: failed on a %s message", r.stream)
+            now = time.monotonic()
+            if now - last_view >= 1.0:
+                last_view = now
+                for stream, s in self.io.stats.items():
+                    self.state.on_rx_error(stream, s.rx_errors)
+                if self.view is not None:
+                    self.view(render(self.state.snapshot()))
+        for r in drain(self.io.inbox, 0.0, max_items=1_000_000):
+            self.handle(r)
+
+    def finish(self) -> dict:
+        """Write the TUM files, the MCAP and the report; returns the report."""
+        for stream, s in self.io.stats.items():
+            self.state.on_rx_error(stream, s.rx_errors)
+        gt = self.state.truth.view
+        t_start = float(gt["t"][0]) if gt.shape[0] else None
+        rep = self.state.report(t_start_s=t_start)
+        files = {}
+        for name in ("tdkf", "smoother"):
+            est = self.state.estimates(name)
+            if est.shape[0]:
+                files[name] = str(self.out / f"{name}.tum")
+                write_tum(files[name], estimates_to_poses(est))
+        if self.recorder is not None:
+            self.recorder.close()
+            files["mcap"] = str(self.recorder.path)
+        rep["files"] = files
+        (self.out / "report.json").write_text(json.dumps(rep, indent=2, default=_json_default) + "\n")
+        try:
+            from .report import write_report_md
+
+            write_report_md(rep, self.out / "report.md")
+        except Exception as exc:  # the markdown table is a convenience; the JSON is the report
+            log.warning("station: report.md not written (%s)", exc)
+        return rep
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)

@@ -1,0 +1,138 @@
+"""MCAP recording of every stream the station receives, openable in Foxglove.
+
+One channel per stream topic (the Zenoh key), message encoding ``json``, schema encoding
+``jsonschema`` derived from the wire struct's fields (:func:`json_schema`). ``log_time`` is the
+station's receive time, ``publish_time`` the publisher's ``stamp_ns``. Each estimator also gets a
+``/<source>/pose`` channel in Foxglove's ``foxglove.PoseInFrame`` schema (frame ``L``, timestamp
+= the estimate's camera-clock time) so that the 3D and plot panels show the trajectories as is;
+ground truth likewise on ``/truth/pose``.
+
+Liveliness changes are recorded on ``/nvbm/links`` (role, name, alive).
+"""
+
+from __future__ import annotations
+
+import json
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from messages.wire import Message, to_builtins
+
+_PRIMS = {int: {"type": "integer"}, float: {"type": "number"}, str: {"type": "string"},
+          bool: {"type": "boolean"}, bytes: {"type": "string", "contentEncoding": "base64"}}
+
+POSE_IN_FRAME_SCHEMA = {
+    "title": "foxglove.PoseInFrame",
+    "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+        "frame_id": {"type": "string"},
+        "pose": {"type": "object", "properties": {
+            "position": {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}},
+            "orientation": {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}},
+        }},
+    },
+}
+LINK_SCHEMA = {"title": "nvbm.LinkEvent", "type": "object",
+               "properties": {"role": {"type": "string"}, "name": {"type": "string"}, "alive": {"type": "boolean"}}}
+
+
+def _type_schema(tp: Any) -> dict:
+    if tp in _PRIMS:
+        return dict(_PRIMS[tp])
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        opts = [_type_schema(a) for a in args if a is not type(None)]
+        s = opts[0] if len(opts) == 1 else {"anyOf": opts}
+        return {"anyOf": [s, {"type": "null"}]} if type(None) in args else s
+    if origin is list:
+        return {"type": "array", "items": _type_schema(args[0]) if args else {}}
+    if origin is tuple:
+        return {"type": "array", "items": _type_schema(args[0]) if args else {}, "minItems": len(args),
+                "maxItems": len(args)}
+    if origin is dict:
+        return {"type": "object", "additionalProperties": _type_schema(args[1]) if len(args) == 2 else {}}
+    return {}
+
+
+def json_schema(cls: type[Message]) -> dict:
+    """The JSON schema of a wire struct as :func:`messages.wire.to_builtins` writes it."""
+    props = {f.name: _type_schema(f.type) for f in msgspec.structs.fields(cls)}
+    return {"title": cls.SCHEMA, "description": f"{cls.SCHEMA} version {cls.VERSION}", "type": "object",
+            "properties": props}
+
+
+def pose_in_frame(t_s: float, p, q_xyzw, frame_id: str = "L") -> dict:
+    sec = int(t_s // 1)
+    return {"timestamp": {"sec": sec, "nsec": int(round((t_s - sec) * 1e9)) % 1_000_000_000}, "frame_id": frame_id,
+            "pose": {"position": dict(zip("xyz", map(float, p))), "orientation": dict(zip("xyzw", map(float, q_xyzw)))}}
+
+
+class McapRecorder:
+    """Write wire messages into an MCAP file (call :meth:`close`, or use ``with``)."""
+
+    def __init__(self, path: str | Path):
+        from mcap.writer import Writer
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "wb")
+        self._w = Writer(self._f)
+        self._w.start(profile="", library="nvbm")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self.messages = 0
+
+    def _channel(self, topic: str, title: str, schema: dict) -> int:
+        ch = self._channels.get(topic)
+        if ch is None:
+            sid = self._schemas.get(title)
+            if sid is None:
+                sid = self._w.register_schema(name=title, encoding="jsonschema", data=json.dumps(schema).encode())
+                self._schemas[title] = sid
+            ch = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._channels[topic] = ch
+        return ch
+
+    def _add(self, ch: int, log_ns: int, publish_ns: int, obj: dict) -> None:
+        k = self._seq.get(ch, 0) + 1
+        self._seq[ch] = k
+        self._w.add_message(ch, log_time=int(log_ns), data=json.dumps(obj).encode(), publish_time=int(publish_ns),
+                            sequence=k)
+        self.messages += 1
+
+    def write(self, topic: str, msg: Message, recv_ns: int) -> None:
+        """Record one message received on ``topic`` (plus its Foxglove pose view when it has one)."""
+        cls = type(msg)
+        ch = self._channel(topic, cls.SCHEMA, json_schema(cls))
+        stamp = getattr(msg, "stamp_ns", recv_ns)
+        self._add(ch, recv_ns, stamp, to_builtins(msg))
+        source = getattr(msg, "source", None)
+        if source is not None and hasattr(msg, "p_LB"):
+            pc = self._channel(f"/{source}/pose", "foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA)
+            self._add(pc, recv_ns, stamp, pose_in_frame(msg.t_s, msg.p_LB, msg.q_xyzw))
+        elif cls.SCHEMA == "nvbm.TruthBatch" and msg.t:
+            pc = self._channel("/truth/pose", "foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA)
+            self._add(pc, recv_ns, stamp, pose_in_frame(msg.t[-1], msg.p[-1], msg.q_xyzw[-1]))
+
+    def link_event(self, role: str, name: str, alive: bool, recv_ns: int) -> None:
+        ch = self._channel("/nvbm/links", LINK_SCHEMA["title"], LINK_SCHEMA)
+        self._add(ch, recv_ns, recv_ns, {"role": role, "name": name, "alive": bool(alive)})
+
+    def close(self) -> None:
+        if self._f.closed:
+            return
+        self._w.finish()
+        self._f.close()
+
+    def __enter__(self) -> "McapRecorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,97 @@
+"""Wire codec round trips, version/schema errors, key expressions (no Zenoh)."""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+import pytest
+
+from messages import wire
+from messages.events import ESTIMATE_DTYPE, EVENT_DTYPE, NVBM_DTYPE, POSE_DTYPE, TRACK_DTYPE, make_events, make_imu
+from messages.keys import Keys, KeysError
+
+
+def _rng():
+    return np.random.default_rng(7)
+
+
+def test_every_message_round_trips_with_schema_and_version():
+    rng = _rng()
+    ev = make_events(np.sort(rng.uniform(0, 1, 50)), rng.integers(0, 640, 50), rng.integers(0, 480, 50),
+                     rng.integers(0, 2, 50))
+    imu = make_imu(rng.uniform(0, 1, 3), rng.normal(size=(3, 3)), rng.normal(size=(3, 3)))
+    nv = np.zeros(3, NVBM_DTYPE)
+    nv["t"], nv["window_s"], nv["landmark_id"] = 0.5, 0.01, [1, 2, 3]
+    nv["freq_hz"], nv["u_px"], nv["v_px"], nv["n_transitions"] = [200, 250, 300], [1.5, 2.5, 3.5], [4.0, 5, 6], [9, 8, 7]
+    tr = np.zeros(2, TRACK_DTYPE)
+    tr["t"], tr["landmark_id"], tr["u_px"], tr["v_px"], tr["var_px2"] = 0.5, [4, 5], [10.25, 11], [12, 13.5], [0.1, 0.2]
+    est = np.zeros(1, ESTIMATE_DTYPE)
+    est[0] = (1.25, 1, 2, 3, 0, 0, 0, 1, 0.1, 0.2, 0.3, 1e-4, 2e-4, 3e-4, 2, 7)
+    gt = np.zeros(2, POSE_DTYPE)
+    gt["t"], gt["px"], gt["qw"] = [0.0, 0.005], [1.0, 1.1], 1.0
+    msgs = [
+        wire.event_packet(ev, 1, 10),
+        wire.imu_batch(imu, 2, 11, events_seq=1),
+        wire.nvbm_batch(nv, 3, 12),
+        wire.track_set(tr, 0.5, 4, 13, window_closed=True),
+        wire.estimate_from_row(est, "tdkf", 5, 14, compute_ms=0.5, origin_stamp_ns=9, feedback=True,
+                               gyro_bias_B=np.array([1e-3, 2e-3, 3e-3])),
+        wire.truth_batch(gt, 6, 15),
+        wire.Status(7, 16, "backend", "rover", "running", 1.0, {"imu": 3.0}),
+    ]
+    assert {type(m) for m in msgs} == set(wire.SCHEMAS.values())
+    for m in msgs:
+        data = wire.encode(m)
+        head = msgspec.msgpack.decode(data)
+        assert head[0] == m.SCHEMA and head[1] == m.VERSION
+        back = wire.decode(data)
+        assert back == m
+        assert wire.decode(data, type(m)) == m
+    np.testing.assert_array_equal(msgs[0].events(), ev)
+    np.testing.assert_array_equal(wire.decode(wire.encode(msgs[1])).samples(), imu)
+    np.testing.assert_array_equal(msgs[2].rows(), nv)
+    np.testing.assert_array_equal(msgs[3].rows(), tr)
+    np.testing.assert_array_equal(msgs[4].row(), est)
+    np.testing.assert_array_equal(msgs[5].poses(), gt)
+
+
+def test_bad_payloads_are_one_wire_error_each():
+    imu = wire.imu_batch(make_imu([0.0], [[0, 0, 9.81]], [[0, 0, 0]]), 1, 1)
+    good = wire.encode(imu)
+    body = msgspec.msgpack.decode(good)[2]
+    cases = {
+        "malformed payload": b"\x00garbage",
+        "unknown schema": msgspec.msgpack.encode(["nvbm.Nope", 1, []]),
+        "unknown version 2": msgspec.msgpack.encode(["nvbm.ImuBatch", 2, body]),
+        "malformed body": msgspec.msgpack.encode(["nvbm.ImuBatch", 1, ["x"]]),
+        "unexpected schema": wire.encode(wire.Status(1, 1, "a", "b", "running", 0.0, {})),
+        "truncated": good[:-5],
+    }
+    for what, data in cases.items():
+        with pytest.raises(wire.WireError):
+            wire.decode(data, wire.ImuBatch)
+    with pytest.raises(wire.WireError, match="unknown version 2"):
+        wire.decode(cases["unknown version 2"])
+    with pytest.raises(wire.WireError, match="data bytes"):
+        wire.decode(wire.encode(wire.EventPacket(1, 1, 5, b"\x00" * 13)))
+    assert issubclass(wire.WireError, wire.NvbmError)
+
+
+def test_event_packets_are_13_bytes_per_event():
+    ev = np.zeros(1000, EVENT_DTYPE)
+    assert len(wire.encode(wire.event_packet(ev, 1, 1))) < 1000 * 13 + 64
+
+
+def test_keys_follow_the_design():
+    k = Keys("nvbm", "uav1", "rover1")
+    assert k.events == "nvbm/uav1/events" and k.imu == "nvbm/uav1/imu" and k.nvbm == "nvbm/uav1/nvbm"
+    assert k.tracks == "nvbm/uav1/tracks" and k.truth == "nvbm/truth/uav1"
+    assert k.estimate("tdkf") == "nvbm/rover1/estimate/tdkf" and k.estimate("smoother") == "nvbm/rover1/estimate/smoother"
+    assert k.alive("frontend", "uav1") == "nvbm/alive/frontend/uav1"
+    assert k.parse_alive("nvbm/alive/backend/rover1") == ("backend", "rover1")
+    assert k.parse_alive("other/alive/x/y") is None
+    assert "events" not in k.link_streams() and k.events not in k.link_streams().values()
+    assert Keys("lab/test").imu == "lab/test/uav/imu"
+    for bad in ("a*", "a/**", "", "a b"):
+        with pytest.raises(KeysError):
+            Keys(bad)
