@@ -55,13 +55,22 @@ def table_i_rows(report: dict) -> list[str]:
 
 
 def write_report_md(report: dict, path: str | Path) -> None:
-    lines = [
-        f"# nvbm run: {Path(str(report.get('recording', ''))).name}",
-        "",
-        f"{report['duration_s']:.2f} s of recording, {report['events']:,} events, "
-        f"{report['wall_s']:.1f} s wall ({(report.get('realtime_factor') or 0):.1f}x real time).",
-        "",
-    ]
+    lines = [f"# nvbm: {Path(str(report.get('recording', ''))).name or 'live'}", ""]
+    if "events" in report:  # an offline run (the station's live report has no event count)
+        lines += [
+            f"{report['duration_s']:.2f} s of recording, {report['events']:,} events, "
+            f"{report['wall_s']:.1f} s wall ({(report.get('realtime_factor') or 0):.1f}x real time).",
+            "",
+        ]
+    st = report.get("station") or (report if "latency_ms" in report and "estimates" in report else None)
+    if st:
+        lines += ["## Received at the station", "", "| estimator | received / expected | latency p50 / p99 (ms) |",
+                  "|---|---|---|"]
+        for name, e in st.get("estimates", {}).items():
+            lat = st.get("latency_ms", {}).get(name, {})
+            lines.append(f"| {name} | {e.get('received')} / {e.get('expected')} | "
+                         f"{_f(lat.get('p50'), '.2f')} / {_f(lat.get('p99'), '.2f')} |")
+        lines.append("")
     if any(report.get(f"{n}_metrics", {}).get("n") for n in ("tdkf", "smoother", "batch")):
         lines += ["## Relative localization (Table I), after 1 s of convergence", ""] + table_i_rows(report) + [""]
     m = report.get("frontend_metrics")
