@@ -20,6 +20,8 @@ def test_up_matches_the_offline_run(square3, tmp_path):
     assert rc == 0, (out / "logs" / "station.log").read_text()[-2000:]
     live = json.loads((out / "live" / "report.json").read_text())
     off = json.loads((out / "offline" / "report.json").read_text())
+    md = (out / "live" / "report.md").read_text()  # the same report as `nvbm run`, in markdown too
+    assert "Table I" in md and "Received at the station" in md
     # every node gone: nothing still runs with this output folder in its command line
     ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
     assert str(out) not in ps
