@@ -39,7 +39,8 @@ BIC. With mains and isolated outliers the BIC optimum has degenerate one-point c
 both fits are local optima that often differ in J; the fast one was not worse (BIC + 2) on
 9-10 of 10 windows, and every landmark had its component. ``bench/clustering.py`` prints the
 latencies (about 1 ms per window at N = 1000 against 0.2-0.7 s). The histogram peaks, the
-seeding and the identifier's per-window steps (labels of the short chains, pixel vote, outlier
+binning, the seeding and the hard initialisation, the exact BIC and the bin labels, and the
+identifier's per-window steps (labels of the short chains, pixel vote, outlier
 cut, pooled statistics, members' blob and median period) are compiled too (numba): on the
 1200 windows of a 12 s paper-square recording (N ~ 240, 7 landmarks) the identifier takes
 0.74 ms median, 1.1 ms p99 per window against 1.44 / 2.1 ms for the numpy version, with the same
@@ -63,6 +64,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -70,6 +73,7 @@ from .centroids import _largest_blob
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _SETTLE_BIC = 30.0  # BIC lead beyond which a still-improving model is settled (see fit_gmm_bic)
+_EXP_ZERO = -750.0  # np.exp(x) == 0.0 exactly for x below this (float64 underflow at -745.13)
 _TRACK_RESTART = 3  # consecutive gated-out windows after which a frequency track restarts
 
 
@@ -188,29 +192,9 @@ def fit_gmm_bic(
     u = 1.0 / f
     peaks_u, peaks_m, sd_u = _period_peaks(u, smooth_s)
     # ---- bins in period space, bin_frac of the cluster spread: count, mean f, within-bin scatter
-    bw = max(bin_frac * sd_u, 1e-9)
-    ub = np.floor(u / bw).astype(np.int64)
-    ub0 = int(ub.min())
-    span = int(ub.max()) - ub0 + 1
-    if span <= 8 * n + 4096:
-        ub -= ub0
-        cnt = np.bincount(ub, minlength=span)
-        nz = np.flatnonzero(cnt)
-        remap = np.empty(span, dtype=np.int64)
-        remap[nz] = np.arange(nz.size)
-        inv = remap[ub]
-        cnt = cnt[nz]
-    else:
-        _, inv, cnt = np.unique(ub, return_inverse=True, return_counts=True)
-    w = cnt.astype(np.float64)
-    x = np.bincount(inv, weights=f) / w
-    dev = f - x[inv]
-    s_in = np.bincount(inv, weights=dev * dev)
-    x, w, s_in = x[::-1], w[::-1], s_in[::-1]  # ascending in f
+    x, w, s_in, inv = _period_bins(f, u, max(bin_frac * sd_u, 1e-9))  # ascending in f
     x_ref = float(np.dot(w, x) / n)  # centred frequencies keep the quadratic forms below exact
     xc = x - x_ref
-    X3 = np.stack([xc * xc, xc, np.ones_like(xc)])  # (3, B) for the E step's log densities
-    W4 = np.stack([w, w * xc, w * xc * xc + s_in, s_in], axis=1)  # (B, 4) for the M step's moments
 
     # ---- all models at once: model m (J = m + 1) owns components offs[m]:offs[m + 1]
     offs = np.concatenate([[0], np.cumsum(np.arange(1, jm + 1))])
@@ -225,23 +209,116 @@ def fit_gmm_bic(
     order_b = np.argsort(bic[:jm], kind="stable")[:2]
     close = order_b[bic[order_b] <= bic[order_b[0]] + max(exact_margin, 0.0)]
     fc = f - x_ref
-    F3 = np.stack([fc * fc, fc, np.ones_like(fc)])  # (3, N): log densities as one matrix product
     for m in close:
         sl = slice(offs[m], offs[m + 1])
-        iv = 1.0 / var[sl]
-        mc = mu[sl] - x_ref
-        c0 = np.log(pi[sl]) - 0.5 * (_LOG_2PI + np.log(var[sl]) + mc * mc * iv)
-        Qm = np.stack([-0.5 * iv, mc * iv, c0], axis=1)
-        bic[m] = -2.0 * _logsumexp0(Qm @ F3).sum() + _n_params(m + 1) * log_n
+        bic[m] = -2.0 * _exact_loglik(fc, mu[sl] - x_ref, var[sl], pi[sl]) + _n_params(m + 1) * log_n
     best = int(close[np.argmin(bic[close])])
     J = best + 1
     sl = slice(offs[best], offs[best + 1])
     order = np.argsort(mu[sl])
-    rank = np.empty(J, dtype=np.intp)
+    rank = np.empty(J, dtype=np.int64)
     rank[order] = np.arange(J)
     # labels: the most probable component at each bin (bins are a fraction of a spread wide)
-    labels = rank[np.argmax(_log_weighted_pdf(x, mu[sl], var[sl], pi[sl]), axis=0)][::-1][inv]
+    labels = _bin_labels(x, mu[sl], var[sl], pi[sl], rank, inv)
     return GmmFit(J, mu[sl][order], np.sqrt(var[sl][order]), pi[sl][order], bic, labels)
+
+
+@njit(cache=True)
+def _period_bins(f: np.ndarray, u: np.ndarray, bw: float):  # pragma: no cover (compiled)
+    """Bins of width ``bw`` (s) in period ``u = 1/f`` (N,): the non-empty ones, ascending in f.
+
+    Returns (B,) each bin's mean frequency (Hz), count, within-bin scatter ``sum (f - mean)^2``
+    (Hz^2), and (N,) each point's bin. Sums run in input order (as ``np.bincount``).
+    """
+    n = f.size
+    ub = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        ub[i] = np.int64(np.floor(u[i] / bw))
+    ub0 = ub.min()
+    span = ub.max() - ub0 + 1
+    inv = np.empty(n, dtype=np.int64)
+    if span <= 8 * n + 4096:  # counting
+        cnt = np.zeros(span, dtype=np.int64)
+        for i in range(n):
+            cnt[ub[i] - ub0] += 1
+        remap = np.empty(span, dtype=np.int64)
+        n_b = 0
+        for k in range(span - 1, -1, -1):  # descending period = ascending f
+            if cnt[k]:
+                remap[k] = n_b
+                n_b += 1
+        for i in range(n):
+            inv[i] = remap[ub[i] - ub0]
+    else:
+        uq = np.unique(ub)
+        n_b = uq.size
+        for i in range(n):
+            inv[i] = n_b - 1 - np.searchsorted(uq, ub[i])
+    w = np.zeros(n_b)
+    x = np.zeros(n_b)
+    s_in = np.zeros(n_b)
+    for i in range(n):
+        w[inv[i]] += 1.0
+        x[inv[i]] += f[i]
+    for b in range(n_b):
+        x[b] /= w[b]
+    for i in range(n):
+        d = f[i] - x[inv[i]]
+        s_in[inv[i]] += d * d
+    return x, w, s_in, inv
+
+
+@njit(cache=True, error_model="numpy")
+def _exact_loglik(fc: np.ndarray, mc: np.ndarray, var: np.ndarray, pi: np.ndarray) -> float:  # pragma: no cover
+    """Mixture log-likelihood of (N,) centred frequencies ``fc`` (Hz) under components (J,)
+    centred means ``mc`` (Hz), variances ``var`` (Hz^2), weights ``pi``; log-sum-exp per point."""
+    J = mc.size
+    q0 = np.empty(J)
+    q1 = np.empty(J)
+    q2 = np.empty(J)
+    for j in range(J):
+        iv = 1.0 / var[j]
+        q0[j] = -0.5 * iv
+        q1[j] = mc[j] * iv
+        q2[j] = np.log(pi[j]) - 0.5 * (_LOG_2PI + np.log(var[j]) + mc[j] * mc[j] * iv)
+    z = np.empty(J)
+    tot_ll = 0.0
+    for i in range(fc.size):
+        x = fc[i]
+        xx = x * x
+        zmax = -np.inf
+        for j in range(J):
+            z[j] = q0[j] * xx + q1[j] * x + q2[j]
+            zmax = max(zmax, z[j])
+        tot = 0.0
+        for j in range(J):
+            tot += np.exp(z[j] - zmax)
+        tot_ll += zmax + np.log(tot)
+    return tot_ll
+
+
+@njit(cache=True, error_model="numpy")
+def _bin_labels(x, mu, var, pi, rank, inv):  # pragma: no cover (compiled)
+    """(N,) ``rank`` of the most probable component (first on ties, as ``np.argmax``) of each
+    point's bin: ``x`` (B,) bin mean frequencies (Hz), ``mu, var, pi`` (J,) the mixture,
+    ``inv`` (N,) each point's bin."""
+    J = mu.size
+    c = np.empty(J)
+    for j in range(J):
+        c[j] = np.log(pi[j]) - 0.5 * (_LOG_2PI + np.log(var[j]))
+    lab_b = np.empty(x.size, dtype=np.int64)
+    for b in range(x.size):
+        best, zb = 0, -np.inf
+        for j in range(J):
+            d = x[b] - mu[j]
+            z = d * d * (-0.5 / var[j]) + c[j]
+            if j == 0 or z > zb:
+                best, zb = j, z
+        lab_b[b] = rank[best]
+    out = np.empty(inv.size, dtype=np.int64)
+    for i in range(inv.size):
+        out[i] = lab_b[inv[i]]
+    return out
 
 
 def _log_weighted_pdf(f: np.ndarray, mu: np.ndarray, var: np.ndarray, pi: np.ndarray) -> np.ndarray:
@@ -252,11 +329,6 @@ def _log_weighted_pdf(f: np.ndarray, mu: np.ndarray, var: np.ndarray, pi: np.nda
     with np.errstate(divide="ignore"):
         d += (np.log(pi) - 0.5 * (_LOG_2PI + np.log(var)))[:, None]
     return d
-
-
-def _logsumexp0(a: np.ndarray) -> np.ndarray:
-    m = a.max(axis=0)
-    return m + np.log(np.exp(a - m[None, :]).sum(axis=0))
 
 
 @njit(cache=True, error_model="numpy")
@@ -310,11 +382,15 @@ def _em_all_models(xc, w, s_in, mu, var, pi, offs, n, max_iter, tol, reg_covar):
                         zmax = z[j]
                 tot = 0.0
                 for j in range(J):
-                    z[j] = np.exp(z[j] - zmax)
+                    d = z[j] - zmax
+                    # exp underflows to exactly 0 below -745.2: skip it (and the zero moments below)
+                    z[j] = np.exp(d) if d > _EXP_ZERO else 0.0
                     tot += z[j]
                 lm += w[b] * (np.log(tot) + zmax)
                 wb, wx, wxx, sb = w[b], w[b] * x, w[b] * xx + s_in[b], s_in[b]
                 for j in range(J):
+                    if z[j] == 0.0:
+                        continue  # adds exact zeros to the moments
                     r = z[j] / tot  # responsibility
                     mom[j, 0] += r * wb
                     mom[j, 1] += r * wx
@@ -483,50 +559,52 @@ def _candidates_kernel(init, pk, peaks_m, sd_u, ub, jm, n):  # pragma: no cover 
     return cu, nc
 
 
-def _hard_init(cand, x, w, s_in, sd_u, reg_covar, x_ref):
-    """Means, variances, weights of every model (flat, model-major, ascending in f).
+@njit(cache=True)
+def _hard_init(cand, x, w, s_in, sd_u, reg_covar, x_ref):  # pragma: no cover (compiled)
+    """Means, variances, weights of every model (flat (C,), model-major, ascending in f), compiled.
 
     Model J starts from the first J candidates; each bin goes to its nearest one (``x``
     ascending, so the partition is into contiguous runs) and each component starts at its run's
     moments, as scikit-learn starts from k-means labels (Lloyd iterations on top were measured to
-    change nothing here). ``cand`` and ``x`` (bin mean frequencies) are centred on ``x_ref`` (Hz).
+    change nothing here). ``cand`` (J_max,) and ``x`` (B,) (bin mean frequencies) are centred on
+    ``x_ref`` (Hz); ``w, s_in`` (B,) the bins' counts and within-bin scatter (Hz^2); ``sd_u`` the
+    clusters' period spread (s). A component without bins keeps its candidate and the variance
+    of ``sd_u`` in f.
     """
     jm = cand.size
-    n = w.sum()
-    valid = _tri(jm)  # (M, K): model m has components 0..m
-    m0 = np.where(valid, cand[None, :], np.inf)
-    m0.sort(axis=1)
-    e = np.empty((jm, jm + 1), dtype=np.int64)
-    e[:, 0] = 0
-    e[:, jm] = x.size
-    if jm > 1:
-        with np.errstate(invalid="ignore"):
-            mid = 0.5 * (m0[:, 1:] + m0[:, :-1])  # inf (or nan) beyond a model's last component
-        mid[np.isnan(mid)] = np.inf
-        e[:, 1:jm] = np.searchsorted(x, mid.ravel()).reshape(jm, jm - 1)
+    nb = x.size
+    n = 0.0
+    for b in range(nb):
+        n += w[b]
     # prefix sums of count, first and second moments (with the within-bin scatter)
-    P = np.zeros((3, x.size + 1))
-    np.cumsum(np.stack([w, w * x, w * x * x + s_in]), axis=1, out=P[:, 1:])
-    S = np.diff(P[:, e], axis=2)[:, valid]  # (3, C): per run
-    nk, sx, sxx = S[0], S[1], S[2]
-    m0 = m0[valid]
-    ok = nk > 0
-    safe = np.where(ok, nk, 1.0)
-    mu = np.where(ok, sx / safe, m0)
-    v_default = ((m0 + x_ref) ** 2 * sd_u) ** 2  # sigma_f = f^2 sigma_u
-    v = np.where(nk > 1, sxx / safe - mu * mu, v_default)
-    v = np.maximum(v, 0.01 * v_default) + reg_covar
-    return mu, v, np.maximum(nk, 0.5) / n
-
-
-_TRI: dict[int, np.ndarray] = {}
-
-
-def _tri(j: int) -> np.ndarray:
-    t = _TRI.get(j)
-    if t is None:
-        t = _TRI[j] = np.tri(j, dtype=bool)
-    return t
+    P = np.zeros((3, nb + 1))
+    for b in range(nb):
+        P[0, b + 1] = P[0, b] + w[b]
+        P[1, b + 1] = P[1, b] + w[b] * x[b]
+        P[2, b + 1] = P[2, b] + (w[b] * x[b] * x[b] + s_in[b])
+    n_c = jm * (jm + 1) // 2
+    mu = np.empty(n_c)
+    v = np.empty(n_c)
+    pi = np.empty(n_c)
+    c = 0
+    for m in range(jm):
+        m0 = np.sort(cand[: m + 1])
+        lo = 0
+        for k in range(m + 1):
+            hi = nb if k == m else np.searchsorted(x, 0.5 * (m0[k + 1] + m0[k]))
+            nk = P[0, hi] - P[0, lo]
+            sx = P[1, hi] - P[1, lo]
+            sxx = P[2, hi] - P[2, lo]
+            safe = nk if nk > 0 else 1.0
+            mk = sx / safe if nk > 0 else m0[k]
+            v_default = ((m0[k] + x_ref) ** 2 * sd_u) ** 2  # sigma_f = f^2 sigma_u
+            vk = sxx / safe - mk * mk if nk > 1 else v_default
+            mu[c] = mk
+            v[c] = max(vk, 0.01 * v_default) + reg_covar
+            pi[c] = max(nk, 0.5) / n
+            c += 1
+            lo = hi
+    return mu, v, pi
 
 
 # --------------------------------------------------------------------------- identification
@@ -668,6 +746,9 @@ class LandmarkIdentifier:
             d = np.diff(self.frequencies_hz)
             gaps = np.minimum(np.concatenate([[np.inf], d]), np.concatenate([d, [np.inf]]))
         self._tol_cap = np.minimum(tol_gap * gaps, tol_max_rel * self.frequencies_hz)
+        # the per-cluster matching runs on Python floats (numpy scalars cost ~5x per operation)
+        self._F_list = self.frequencies_hz.tolist()
+        self._tol_cap_list = self._tol_cap.tolist()
         self.reset()
 
     def reset(self) -> None:
@@ -683,9 +764,9 @@ class LandmarkIdentifier:
         return None if tr is None else tr.f
 
     def _tol(self, kk: int, std: float, n: float) -> float:
-        F = self.frequencies_hz[kk]
-        tol = max(self.tol_k * std / np.sqrt(max(n, 1.0)), self.tol_floor_rel * F)
-        return float(min(tol, self._tol_cap[kk]))
+        F = self._F_list[kk]
+        tol = max(self.tol_k * std / math.sqrt(max(n, 1.0)), self.tol_floor_rel * F)
+        return min(tol, self._tol_cap_list[kk])
 
     def __call__(self, transitions: np.ndarray) -> list[Identification]:
         """Identify the landmarks in one window's ``TRANSITION_DTYPE`` array; sorted by landmark id."""
@@ -717,15 +798,16 @@ class LandmarkIdentifier:
             self.pixel_vote and J > 1, float(self.cluster_min_periods),
         )
         # ---- match clusters to rig frequencies
-        near = np.argmin(np.abs(f_win[:, None] - self.frequencies_hz[None, :]), axis=1)
+        near = np.argmin(np.abs(f_win[:, None] - self.frequencies_hz[None, :]), axis=1).tolist()
+        cnt_l, f_win_l, std_l = cnt.tolist(), f_win.tolist(), std.tolist()
         groups: dict[int, list[int]] = {}
         for j in range(J):
-            kk = int(near[j])
-            F = self.frequencies_hz[kk]
+            kk = near[j]
+            F = self._F_list[kk]
             if (
-                cnt[j] >= self.min_transitions
-                and std[j] <= self.max_std_rel * F
-                and abs(f_win[j] - F) <= self._tol(kk, std[j], cnt[j])
+                cnt_l[j] >= self.min_transitions
+                and std_l[j] <= self.max_std_rel * F
+                and abs(f_win_l[j] - F) <= self._tol(kk, std_l[j], cnt_l[j])
             ):
                 groups.setdefault(kk, []).append(j)
         out = []

@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+from numba import njit
 
 from messages.camera import distort_pixels, in_image
 from messages.rig import Camera
@@ -121,6 +122,42 @@ def pixel_motion(camera: Camera, uv, Z: float | None, v_C, w_C) -> tuple[float, 
         xd += (-v_C[0] + x * v_C[2]) * iz
         yd += (-v_C[1] + y * v_C[2]) * iz
     return camera.fx * xd, camera.fy * yd
+
+
+@njit(cache=True)
+def _repredict_means(anchors, t_a, t_s, dth, Z, v_C, lever_C, full, fx, fy, cx, cy):  # pragma: no cover
+    """(N, 2) means at ``t_s`` from (N, 2) anchors at (N,) ``t_a`` (:meth:`Ltkf._repredict`), compiled.
+
+    ``dth`` (N, 3) rotation since each anchor (rad); with ``full``, ``Z`` (N,) depths (m), ``v_C``
+    (3,) body-origin velocity in C (m/s) and ``lever_C`` (3,) the camera centre from it (m, zeros
+    for none): translation ``v_C (t_s - t_a) + dth x lever_C``. ``L_s`` at the displacement's
+    midpoint; the arithmetic of :func:`pixel_motion`.
+    """
+    n = anchors.shape[0]
+    out = np.empty((n, 2))
+    for k in range(n):
+        wx, wy, wz = dth[k, 0], dth[k, 1], dth[k, 2]
+        a0, a1 = anchors[k, 0], anchors[k, 1]
+        if full:
+            dt = t_s - t_a[k]
+            v0 = v_C[0] * dt + (wy * lever_C[2] - wz * lever_C[1])
+            v1 = v_C[1] * dt + (wz * lever_C[0] - wx * lever_C[2])
+            v2 = v_C[2] * dt + (wx * lever_C[1] - wy * lever_C[0])
+            iz = 1.0 / Z[k]
+        u0, u1 = a0, a1
+        for _ in range(2):  # the displacement, then L_s at its midpoint
+            x = (u0 - cx) / fx
+            y = (u1 - cy) / fy
+            xd = x * y * wx - (1.0 + x * x) * wy + y * wz
+            yd = (1.0 + y * y) * wx - x * y * wy - x * wz
+            if full:
+                xd += (-v0 + x * v2) * iz
+                yd += (-v1 + y * v2) * iz
+            du, dv = fx * xd, fy * yd
+            u0, u1 = a0 + 0.5 * du, a1 + 0.5 * dv
+        out[k, 0] = a0 + du
+        out[k, 1] = a1 + dv
+    return out
 
 
 @dataclass
@@ -252,21 +289,16 @@ class Ltkf:
         u = self._u
         t_a = np.array([tr.t_anchor_s for tr in tracks])
         th = u.theta(np.append(t_a, t_s))
-        dth = th[-1] - th[:-1]  # (N, 3) rotation since each anchor, rad
+        dth = np.ascontiguousarray(th[-1] - th[:-1], dtype=np.float64)  # (N, 3) rotation since each anchor, rad
+        anchors = np.array([tr.x_anchor for tr in tracks], dtype=np.float64).reshape(-1, 2)
         cam = self.camera
+        full = Z is not None
+        z = np.asarray(Z if full else np.zeros(len(tracks)), dtype=np.float64)
+        v_C = u.v_C if full else np.zeros(3)
+        lever = u.lever_C if (full and u.lever_C is not None) else np.zeros(3)
+        x = _repredict_means(anchors, t_a, float(t_s), dth, z, v_C, lever, full, cam.fx, cam.fy, cam.cx, cam.cy)
         for k, tr in enumerate(tracks):
-            d = dth[k].tolist()
-            z, vdt = None, None
-            if Z is not None:
-                z = Z[k]
-                vdt = u.v_C * (t_s - tr.t_anchor_s)
-                if u.lever_C is not None:
-                    vdt = vdt + np.cross(dth[k], u.lever_C)  # camera centre: + dTheta x r_C
-                vdt = vdt.tolist()
-            a0, a1 = tr.x_anchor.tolist()
-            du, dv = pixel_motion(cam, (a0, a1), z, vdt, d)  # L_s displacement, eq. 15 integrated
-            du, dv = pixel_motion(cam, (a0 + 0.5 * du, a1 + 0.5 * dv), z, vdt, d)  # L_s at the midpoint
-            tr.x = np.array([a0 + du, a1 + dv])
+            tr.x = x[k]
 
     def pixel_velocity(self, landmark_id: int) -> np.ndarray:
         """(2,) the current predicted pixel velocity of a track (px/s), zeros if unknown."""

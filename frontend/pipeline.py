@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 from typing import Callable, ContextManager, NamedTuple
 
 import numpy as np
-from scipy.linalg import solve_banded
+from numba import njit
 
 from messages.camera import distort_pixels, undistort_pixels
 from messages.events import NVBM_DTYPE, TRACK_DTYPE
@@ -290,28 +290,47 @@ class FrontEnd:
             # Theta at every transition of the window and at its end, once for all landmarks
             theta = _GyroIntegral(np.asarray(self._gyro_t), np.asarray(self._gyro_w))(np.append(t_eff, t1))
         out = []
+        x_all, y_all = tr["x"], tr["y"]
         for ident in ids:
-            members = tr[ident.member]
+            idx = np.flatnonzero(ident.member)
             with self._profile("centroids"):
-                c = blob_centroid(members["x"], members["y"], cam.width, cam.height, find_blob=find_blob)
+                c = blob_centroid(x_all[idx], y_all[idx], cam.width, cam.height, find_blob=find_blob)
             if c is None:
                 continue
             u, v, _n = c
             uv_raw = np.array([[u, v]])
             uv_und = undistort_pixels(cam, uv_raw)[0]
             if theta is not None:
-                dtheta = theta[-1] - theta[:-1][ident.member].mean(axis=0)
-                dt_mean = float(t1 - t_eff[ident.member].mean())
+                dt_mean, dtheta = _carry_means(idx, t1, t_eff, theta)
                 uv_und = uv_und + self._carry_to(uv_und, ident.landmark_id, t1, dt_mean, dtheta)
                 uv_raw = distort_pixels(cam, uv_und[None])
             with self._profile("ltkf_update"):
                 self.ltkf.update(ident.landmark_id, uv_und, t1)
             out.append((t1, self.config.window_s, ident.landmark_id, ident.freq_hz,
-                        float(uv_raw[0, 0]), float(uv_raw[0, 1]), int(members.shape[0])))
+                        float(uv_raw[0, 0]), float(uv_raw[0, 1]), int(idx.size)))
         if out:
             self.stats["windows_with_nvbm"] += 1
             self.stats["nvbms"] += len(out)
         return np.array(out, dtype=NVBM_DTYPE)
+
+
+@njit(cache=True)
+def _carry_means(idx: np.ndarray, t_end: float, t_eff: np.ndarray, theta: np.ndarray):  # pragma: no cover
+    """Over a blob's transitions ``idx`` (n,): the mean of ``t_end - t_eff`` (s) and (3,) the mean
+    of ``Theta(t_end) - Theta(t_eff)`` (rad); ``t_eff`` (N,) the window's effective transition
+    times, ``theta`` (N + 1, 3) ``Theta`` at them and, last, at ``t_end``."""
+    n = idx.size
+    st = 0.0
+    sth = np.zeros(3)
+    for i in idx:
+        st += t_eff[i]
+        for c in range(3):
+            sth[c] += theta[i, c]
+    last = theta.shape[0] - 1
+    dth = np.empty(3)
+    for c in range(3):
+        dth[c] = theta[last, c] - sth[c] / n
+    return t_end - st / n, dth
 
 
 class _SplineGyroIntegral:
@@ -326,43 +345,92 @@ class _SplineGyroIntegral:
     samples, rotation since a window end, in px at fx = 772.5): 3.2 ms later 0.33 px (linear),
     0.25 px (Catmull-Rom with a one-sided end slope, or not-a-knot spline), 0.21 px (natural
     spline); 8.2 ms later 0.54 / 0.21 / 0.19 px. Outside the samples the rate is held (zero order).
+
+    ``t_hist`` (n,) increasing sample times (s), ``w_hist`` (n, 3) rates (rad/s). Built once per
+    IMU sample: construction and evaluation are compiled (:func:`_spline_build`,
+    :func:`_spline_eval`).
     """
 
     def __init__(self, t_hist: np.ndarray, w_hist: np.ndarray):
-        self.t, self.w = t_hist, w_hist
-        n = t_hist.shape[0]
-        if n < 2:
-            return
-        h = np.diff(t_hist)
-        M = np.zeros_like(w_hist)  # second derivatives at the samples, zero at the ends
-        if n > 2:
-            # h_{i-1} M_{i-1} + 2 (h_{i-1} + h_i) M_i + h_i M_{i+1} = 6 (d_i - d_{i-1}), i = 1..n-2
-            ab = np.zeros((3, n - 2))
-            ab[0, 1:] = h[1:-1]
-            ab[1] = 2.0 * (h[:-1] + h[1:])
-            ab[2, :-1] = h[1:-1]
-            d = np.diff(w_hist, axis=0) / h[:, None]
-            M[1:-1] = solve_banded((1, 1), ab, 6.0 * (d[1:] - d[:-1]))
-        self.h, self.M = h, M
-        seg = 0.5 * h[:, None] * (w_hist[:-1] + w_hist[1:]) - (h**3)[:, None] / 24.0 * (M[:-1] + M[1:])
-        self.cum = np.vstack([np.zeros(3), np.cumsum(seg, axis=0)])
+        self.t = np.ascontiguousarray(t_hist, dtype=np.float64)
+        self.w = np.ascontiguousarray(w_hist, dtype=np.float64)
+        self.M, self.cum = _spline_build(self.t, self.w)
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         """(M, 3) ``Theta`` at (M,) times ``t`` (s)."""
-        t = np.asarray(t, dtype=np.float64)
-        n = self.t.shape[0]
+        return _spline_eval(self.t, self.w, self.M, self.cum, np.ascontiguousarray(t, dtype=np.float64))
+
+
+@njit(cache=True)
+def _spline_build(t: np.ndarray, w: np.ndarray):  # pragma: no cover (compiled)
+    """Natural cubic spline of (n,) ``t``, (n, 3) ``w``: second derivatives ``M`` (n, 3), zero at
+    the ends, and ``cum`` (n, 3) the integral from ``t[0]`` to each sample.
+
+    ``h_{i-1} M_{i-1} + 2 (h_{i-1} + h_i) M_i + h_i M_{i+1} = 6 (d_i - d_{i-1})``, i = 1..n-2 (``d``
+    the slopes of the chords), solved by the Thomas algorithm (diagonally dominant: no pivoting).
+    """
+    n = t.size
+    M = np.zeros((n, 3))
+    cum = np.zeros((n, 3))
+    if n < 2:
+        return M, cum
+    if n > 2:
+        m = n - 2
+        cp = np.empty(m)  # forward sweep: the normalised super-diagonal and right-hand sides
+        dp = np.empty((m, 3))
+        for i in range(m):
+            h0 = t[i + 1] - t[i]
+            h1 = t[i + 2] - t[i + 1]
+            b = 2.0 * (h0 + h1)
+            rhs0 = 6.0 * ((w[i + 2, 0] - w[i + 1, 0]) / h1 - (w[i + 1, 0] - w[i, 0]) / h0)
+            rhs1 = 6.0 * ((w[i + 2, 1] - w[i + 1, 1]) / h1 - (w[i + 1, 1] - w[i, 1]) / h0)
+            rhs2 = 6.0 * ((w[i + 2, 2] - w[i + 1, 2]) / h1 - (w[i + 1, 2] - w[i, 2]) / h0)
+            if i > 0:
+                b -= h0 * cp[i - 1]
+                rhs0 -= h0 * dp[i - 1, 0]
+                rhs1 -= h0 * dp[i - 1, 1]
+                rhs2 -= h0 * dp[i - 1, 2]
+            cp[i] = h1 / b
+            dp[i, 0] = rhs0 / b
+            dp[i, 1] = rhs1 / b
+            dp[i, 2] = rhs2 / b
+        for c in range(3):
+            M[m, c] = dp[m - 1, c]
+        for i in range(m - 2, -1, -1):
+            for c in range(3):
+                M[i + 1, c] = dp[i, c] - cp[i] * M[i + 2, c]
+    for i in range(n - 1):
+        h = t[i + 1] - t[i]
+        for c in range(3):
+            seg = 0.5 * h * (w[i, c] + w[i + 1, c]) - h * h * h / 24.0 * (M[i, c] + M[i + 1, c])
+            cum[i + 1, c] = cum[i, c] + seg
+    return M, cum
+
+
+@njit(cache=True)
+def _spline_eval(th: np.ndarray, w: np.ndarray, M: np.ndarray, cum: np.ndarray, t: np.ndarray):  # pragma: no cover
+    """(K, 3) the integral of the natural spline (:func:`_spline_build`) at (K,) times ``t``;
+    outside ``[th[0], th[-1]]`` the end rate is held."""
+    n = th.size
+    out = np.empty((t.size, 3))
+    for k in range(t.size):
+        tk = t[k]
         if n < 2:
-            return (t - self.t[0])[:, None] * self.w[0]
-        t0, t1 = self.t[0], self.t[-1]
-        tc = np.clip(t, t0, t1)
-        i = np.clip(np.searchsorted(self.t, tc, side="right") - 1, 0, n - 2)
-        h = self.h[i][:, None]
-        s = (tc - self.t[i])[:, None]
-        w, M = self.w, self.M
-        slope = (w[i + 1] - w[i]) / h - h * (2.0 * M[i] + M[i + 1]) / 6.0
-        out = self.cum[i] + s * (w[i] + s * (0.5 * slope + s * (M[i] / 6.0 + s * (M[i + 1] - M[i]) / (24.0 * h))))
-        out += (t - tc)[:, None] * np.where((t < t0)[:, None], w[0], w[-1])
-        return out
+            for c in range(3):
+                out[k, c] = (tk - th[0]) * w[0, c]
+            continue
+        tc = min(max(tk, th[0]), th[n - 1])
+        i = min(max(np.searchsorted(th, tc, side="right") - 1, 0), n - 2)
+        h = th[i + 1] - th[i]
+        s = tc - th[i]
+        for c in range(3):
+            slope = (w[i + 1, c] - w[i, c]) / h - h * (2.0 * M[i, c] + M[i + 1, c]) / 6.0
+            out[k, c] = cum[i, c] + s * (w[i, c] + s * (0.5 * slope + s * (M[i, c] / 6.0 + s * (M[i + 1, c] - M[i, c]) / (24.0 * h))))
+            if tk < th[0]:
+                out[k, c] += (tk - tc) * w[0, c]
+            elif tk > th[n - 1]:
+                out[k, c] += (tk - tc) * w[n - 1, c]
+    return out
 
 
 class _GyroIntegral:
@@ -373,42 +441,63 @@ class _GyroIntegral:
     piecewise-linear rate under-estimates its excursions (measured on the simulated paper
     scenarios: mean centroid error 1.10 px without compensation, 0.56 px with a linear rate,
     0.47 px with a cubic one). Outside the samples the rate is held (zero order).
+
+    ``t_hist`` (n,) increasing sample times (s), ``w_hist`` (n, 3) rates (rad/s); compiled
+    (:func:`_hermite_integral`).
     """
 
     def __init__(self, t_hist: np.ndarray, w_hist: np.ndarray):
-        self.t, self.w = t_hist, w_hist
-        n = t_hist.shape[0]
-        if n < 2:
-            return
-        h = np.diff(t_hist)
-        m = np.empty_like(w_hist)  # slopes: central differences, one-sided at the ends
-        m[0] = (w_hist[1] - w_hist[0]) / h[0]
-        m[-1] = (w_hist[-1] - w_hist[-2]) / h[-1]
-        if n > 2:
-            m[1:-1] = (w_hist[2:] - w_hist[:-2]) / (t_hist[2:] - t_hist[:-2])[:, None]
-        self.h, self.m = h, m
-        seg = 0.5 * h[:, None] * (w_hist[:-1] + w_hist[1:]) + (h**2)[:, None] / 12.0 * (m[:-1] - m[1:])
-        self.cum = np.vstack([np.zeros(3), np.cumsum(seg, axis=0)])
+        self.t = np.ascontiguousarray(t_hist, dtype=np.float64)
+        self.w = np.ascontiguousarray(w_hist, dtype=np.float64)
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
-        t = np.asarray(t, dtype=np.float64)
-        n = self.t.shape[0]
-        if n < 2:
-            return (t - self.t[0])[:, None] * self.w[0]
-        t0, t1 = self.t[0], self.t[-1]
-        tc = np.clip(t, t0, t1)
-        i = np.clip(np.searchsorted(self.t, tc, side="right") - 1, 0, n - 2)
-        h = self.h[i][:, None]
-        s = ((tc - self.t[i]) / self.h[i])[:, None]
-        s2, s3, s4 = s * s, s * s * s, s * s * s * s
+        """(M, 3) ``Theta`` at (M,) times ``t`` (s), ``Theta(t_hist[0]) = 0``."""
+        return _hermite_integral(self.t, self.w, np.ascontiguousarray(t, dtype=np.float64))
+
+
+@njit(cache=True)
+def _hermite_integral(th: np.ndarray, w: np.ndarray, t: np.ndarray):  # pragma: no cover (compiled)
+    """(K, 3) :class:`_GyroIntegral` at (K,) times ``t``: slopes from central differences
+    (one-sided at the ends), the Hermite basis integrated from each sample, held end rates outside."""
+    n = th.size
+    out = np.empty((t.size, 3))
+    if n < 2:
+        for k in range(t.size):
+            for c in range(3):
+                out[k, c] = (t[k] - th[0]) * w[0, c]
+        return out
+    m = np.empty((n, 3))
+    cum = np.zeros((n, 3))
+    for c in range(3):
+        m[0, c] = (w[1, c] - w[0, c]) / (th[1] - th[0])
+        m[n - 1, c] = (w[n - 1, c] - w[n - 2, c]) / (th[n - 1] - th[n - 2])
+    for i in range(1, n - 1):
+        for c in range(3):
+            m[i, c] = (w[i + 1, c] - w[i - 1, c]) / (th[i + 1] - th[i - 1])
+    for i in range(n - 1):
+        h = th[i + 1] - th[i]
+        for c in range(3):
+            cum[i + 1, c] = cum[i, c] + (0.5 * h * (w[i, c] + w[i + 1, c]) + h * h / 12.0 * (m[i, c] - m[i + 1, c]))
+    for k in range(t.size):
+        tk = t[k]
+        tc = min(max(tk, th[0]), th[n - 1])
+        i = min(max(np.searchsorted(th, tc, side="right") - 1, 0), n - 2)
+        h = th[i + 1] - th[i]
+        s = (tc - th[i]) / h
+        s2 = s * s
+        s3 = s2 * s
+        s4 = s3 * s
         H00 = s - s3 + 0.5 * s4  # integrals of the Hermite basis from 0 to s
         H10 = 0.5 * s2 - 2.0 / 3.0 * s3 + 0.25 * s4
         H01 = s3 - 0.5 * s4
         H11 = -s3 / 3.0 + 0.25 * s4
-        w, m = self.w, self.m
-        out = self.cum[i] + h * (H00 * w[i] + H10 * h * m[i] + H01 * w[i + 1] + H11 * h * m[i + 1])
-        out += (t - tc)[:, None] * np.where((t < t0)[:, None], w[0], w[-1])
-        return out
+        for c in range(3):
+            out[k, c] = cum[i, c] + h * (H00 * w[i, c] + H10 * h * m[i, c] + H01 * w[i + 1, c] + H11 * h * m[i + 1, c])
+            if tk < th[0]:
+                out[k, c] += (tk - tc) * w[0, c]
+            elif tk > th[n - 1]:
+                out[k, c] += (tk - tc) * w[n - 1, c]
+    return out
 
 
 def _cat(parts: list[np.ndarray], dtype: np.dtype) -> np.ndarray:

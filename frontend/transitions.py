@@ -147,12 +147,13 @@ class TransitionDetector:
         t = np.ascontiguousarray(events["t"])  # a field of a structured array is strided: gather once
         x = events["x"]
         y = events["y"]
-        self._check(t, x, y)
+        pix = np.empty(n, dtype=np.int64)
+        if not _pixels(t, x, y, int(self.width), int(self.height), float(self._t_end), pix):
+            self._check(t, x, y)  # raises, saying what is wrong
         kept = np.empty(n, dtype=np.int64)
         f = np.empty(n)
         f_half = np.empty(n)
         periods = np.empty(n, dtype=np.uint8)
-        pix = y.astype(np.int64) * self.width + x
         m = _detect(
             t, pix, np.ascontiguousarray(events["p"]).view(np.int8), self.tau_s, self.run_gap_s,
             self.period_ratio_tol, self.periods_max, self._last_pol, self._last_t, self._r1_t, self._r1_p,
@@ -182,6 +183,23 @@ class TransitionDetector:
                 f"TransitionDetector: event pixel outside the {self.width}x{self.height} sensor "
                 f"(max x {int(x.max())}, max y {int(y.max())})"
             )
+
+
+@njit(cache=True)
+def _pixels(t, x, y, width, height, t_prev, pix):  # pragma: no cover (compiled)
+    """Flat pixel indices ``y * width + x`` of (n,) events into ``pix``, in one pass with the
+    checks of :meth:`TransitionDetector._check`: False when ``t`` is not non-decreasing from
+    ``t_prev`` (NaN included) or a pixel is off the ``width`` x ``height`` sensor."""
+    ok = t[0] >= t_prev
+    for i in range(t.size):
+        if i > 0 and not t[i] >= t[i - 1]:
+            ok = False
+        xi = np.int64(x[i])
+        yi = np.int64(y[i])
+        if xi >= width or yi >= height:
+            ok = False
+        pix[i] = yi * width + xi
+    return ok
 
 
 @njit(cache=True, error_model="numpy")
