@@ -14,10 +14,18 @@ to 14 then 16 bytes) -- rosbags' deserializer would build one Python object per 
 (Prophesee ``event_array_msgs`` carry vendor-encoded EVT3 bytes: not read here.)
 
 Damage: rosbags needs a bag's index (ROS 1), an intact database (sqlite3) or the closing
-summary (mcap), so a truncated bag cannot be read partly: it is one RecordingError
-("not a readable ... bag ...; is it truncated?"). If rosbags fails part way through the
-messages, the stream ends there with a ``UserWarning`` and what was read is kept. A message that
-does not decode as an EventArray is a RecordingError naming the topic and message index.
+summary (mcap). When it cannot open a ROS 1 bag (truncated, or never indexed after a crash) or
+an mcap bag folder (truncated, or without ``metadata.yaml``), the file is read sequentially
+instead -- ROS 1 records (``#ROSBAG V2.0``, then header / data records; chunks none, bz2 or lz4)
+with rosbags' own record helpers, mcap through ``mcap``'s non-indexed ``StreamReader`` -- and the
+complete chunks before the damage are used, with one ``UserWarning`` (at open) naming the file,
+the messages, chunks, bag-time span and bytes recovered; the same decoders as the indexed path
+read them. A truncated sqlite3 database is not salvaged: SQLite refuses a cut file as malformed
+and its pages have no record structure to scan short of SQLite's own recovery, so it stays one
+RecordingError, as does a bag with no complete chunk ("not a readable ... bag ...; is it
+truncated? (no complete chunk either)"). If rosbags fails part way through the messages, the
+stream ends there with a ``UserWarning`` and what was read is kept. A message that does not
+decode as an EventArray is a RecordingError naming the topic and message index.
 """
 
 from __future__ import annotations
@@ -142,9 +150,154 @@ def decode_event_array(raw, cdr: bool) -> tuple[np.ndarray, int, int]:
         raise ValueError(f"{len(buf)} bytes are shorter than the EventArray they encode") from None
 
 
+# ---------------------------------------------------------------------------------------------
+# Damaged bags: the complete chunks, read in file order without the index / summary
+
+
+@dataclass(frozen=True)
+class _Conn:
+    id: object
+    topic: str
+    msgtype: str
+
+
+_Unit = tuple[list[_Conn], list[tuple[object, int, bytes]], int]  # (connections, (conn id, t ns, raw), bytes read)
+
+
+def _ros1_units(path: Path) -> Iterator[_Unit]:
+    """The records of a ROS 1 bag (v2.0) in file order, one unit per complete chunk (or top-level connection).
+
+    Stops, without raising, at the first record that is cut short or does not parse: that is
+    where the bag is truncated. Messages are stably sorted by bag time within each chunk (the
+    order the index gives them).
+    """
+    from io import BytesIO
+
+    from rosbags.rosbag1.reader import (Header, ReaderError, RecordType, decompressors, normalize, read_bytes,
+                                        read_uint32)
+    from rosbags.typesys.msg import normalize_msgtype
+
+    def conn_of(header, data: bytes) -> _Conn:
+        body = Header.read(BytesIO(len(data).to_bytes(4, "little") + data))
+        return _Conn(header.get_uint32("conn"), normalize(header.get_string("topic")),
+                     normalize_msgtype(body.get_string("type")))
+
+    with path.open("rb") as f:
+        if f.readline() != b"#ROSBAG V2.0\n":
+            return
+        while True:
+            try:
+                header = Header.read(f)
+                op = header.get_uint8("op")
+                data = read_bytes(f, read_uint32(f))
+                if op == RecordType.CONNECTION:
+                    yield [conn_of(header, data)], [], f.tell()
+                    continue
+                if op != RecordType.CHUNK:
+                    continue  # bag header, index data, chunk info: the index, not needed here
+                raw = decompressors[header.get_string("compression")](data)
+                src, conns, msgs = BytesIO(raw), [], []
+                while src.tell() < len(raw):
+                    rh = Header.read(src)
+                    rdata = read_bytes(src, read_uint32(src))
+                    rop = rh.get_uint8("op")
+                    if rop == RecordType.CONNECTION:
+                        conns.append(conn_of(rh, rdata))
+                    elif rop == RecordType.MSGDATA:
+                        msgs.append((rh.get_uint32("conn"), rh.get_time("time"), rdata))
+            except (ReaderError, KeyError, ValueError, OSError, EOFError, RuntimeError):
+                return  # cut short, an unknown compression or undecompressable data: the damaged tail
+            msgs.sort(key=lambda m: m[1])
+            yield conns, msgs, f.tell()
+
+
+def _mcap_units(files: list[Path]) -> Iterator[_Unit]:
+    """The records of ROS 2 ``.mcap`` files in file order, one unit per complete chunk, through
+    ``mcap``'s non-indexed ``StreamReader``; stops at the first damaged record (the truncation)."""
+    from mcap.records import Channel, Chunk, Message, Schema
+    from mcap.stream_reader import StreamReader, breakup_chunk
+    from rosbags.typesys.msg import normalize_msgtype
+
+    done = 0
+    for k, file in enumerate(files):
+        with file.open("rb") as f:
+            schemas: dict[int, str] = {}
+            records = StreamReader(f, emit_chunks=True).records
+            while True:
+                try:
+                    rec = next(records)
+                    recs = breakup_chunk(rec) if isinstance(rec, Chunk) else [rec]
+                except StopIteration:
+                    break
+                except Exception:  # mcap raises several types (EndOfFile, struct.error, ...) on a cut record
+                    return
+                conns, msgs = [], []
+                for r in recs:
+                    if isinstance(r, Schema):
+                        schemas[r.id] = normalize_msgtype(r.name)
+                    elif isinstance(r, Channel):
+                        conns.append(_Conn((k, r.id), r.topic, schemas.get(r.schema_id, "")))
+                    elif isinstance(r, Message):
+                        msgs.append(((k, r.channel_id), r.log_time, r.data))
+                msgs.sort(key=lambda m: m[1])
+                yield conns, msgs, done + f.tell()
+            done += f.tell()
+
+
+class _Scanned:
+    """The complete part of a truncated bag, read sequentially: the subset of rosbags' ``AnyReader``
+    used here (``connections``, ``messages``, ``deserialize``, ``is2``, ``start_time``, ``end_time``).
+
+    Opening reads the whole file once (a chunk at a time) for its connections and extent; each
+    ``messages`` call reads it again. Messages come chunk by chunk in file order, sorted by bag time
+    within a chunk; chunks that overlap in time (which recorders do not write) stay in file order,
+    and the event checks then report any event time that goes back.
+    """
+
+    def __init__(self, path: Path, is2: bool):
+        self.path, self.is2 = path, is2
+        self._files = sorted(path.glob("*.mcap")) if is2 else [path]
+        self.size = sum(f.stat().st_size for f in self._files)
+        conns: dict[object, _Conn] = {}
+        self.n_messages, self.n_units, self.bytes_read = 0, 0, 0
+        self.start_time, self.end_time = 2**63 - 1, 0
+        for cs, msgs, upto in self._units():
+            conns.update((c.id, c) for c in cs)
+            self.n_messages += len(msgs)
+            self.n_units += bool(msgs)
+            self.bytes_read = upto
+            if msgs:
+                self.start_time = min(self.start_time, msgs[0][1])
+                self.end_time = max(self.end_time, msgs[-1][1] + 1)  # exclusive, as rosbags
+        self.connections = list(conns.values())
+        self._store = None
+
+    def _units(self) -> Iterator[_Unit]:
+        return _mcap_units(self._files) if self.is2 else _ros1_units(self.path)
+
+    def messages(self, connections=(), start: int | None = None, stop: int | None = None):
+        """(connection, bag time ns, raw bytes) of the complete chunks, in the order above."""
+        want = {c.id: c for c in (connections or self.connections)}
+        for _, msgs, _ in self._units():
+            for cid, t, raw in msgs:
+                if cid in want and (start is None or t >= start) and (stop is None or t < stop):
+                    yield want[cid], t, raw
+
+    def deserialize(self, raw: bytes, msgtype: str):
+        if self._store is None:
+            self._store = typestore(ros1=not self.is2)
+        if self.is2:
+            return self._store.deserialize_cdr(raw, msgtype)
+        return self._store.deserialize_ros1(raw, msgtype)
+
+    def close(self) -> None:
+        pass
+
+
 @contextmanager
-def _anyreader(path: Path):
-    """An open rosbags ``AnyReader``; failing to open is a RecordingError."""
+def _anyreader(path: Path, warn: bool = False):
+    """An open rosbags ``AnyReader`` or, when that fails, the bag's complete part read sequentially
+    (:class:`_Scanned`, a ``UserWarning`` when ``warn``); nothing readable is a RecordingError."""
     from rosbags.highlevel import AnyReader
 
     try:
@@ -152,11 +305,28 @@ def _anyreader(path: Path):
         reader.open()
     except Exception as exc:  # rosbags raises several unrelated types (ReaderError, AnyReaderError, ...)
         kind = "ROS 2 bag folder" if path.is_dir() else "ROS 1 bag"
-        raise RecordingError(f"{path}: not a readable {kind} ({type(exc).__name__}: {exc}); is it truncated?") from None
+        why = f"{path}: not a readable {kind} ({type(exc).__name__}: {exc})"
+        reader = _salvage(path, why, warn)
     try:
         yield reader
     finally:
         reader.close()
+
+
+def _salvage(path: Path, why: str, warn: bool) -> _Scanned:
+    # sqlite3 storage is not salvaged: a cut database has no readable record structure
+    # short of SQLite's own recovery, and sqlite3 refuses it as "malformed".
+    is2 = path.is_dir()
+    scanned = _Scanned(path, is2) if (not is2 or any(path.glob("*.mcap"))) else None
+    if scanned is None or scanned.n_messages == 0:
+        raise RecordingError(f"{why}; is it truncated? (no complete chunk either)") from None
+    if warn:
+        span = (scanned.end_time - 1 - scanned.start_time) / 1e9
+        warnings.warn(f"{why}; is it truncated? Reading its complete part sequentially: {scanned.n_messages} "
+                      f"messages in {scanned.n_units} chunks, {span:.3f} s of bag time, {scanned.bytes_read} of the "
+                      f"file's {scanned.size} bytes ({100 * scanned.bytes_read / max(scanned.size, 1):.0f} %)",
+                      stacklevel=4)
+    return scanned
 
 
 def _topics_of(reader, msgtype: str) -> list[str]:
@@ -298,7 +468,7 @@ def open_rosbag(path: str | Path, rig: Rig | str | Path | None = None, *, events
             another type), ``imu_topic`` missing, no rig.
     """
     path = Path(path)
-    with _anyreader(path) as reader:
+    with _anyreader(path, warn=True) as reader:
         ev_topic = _choose(reader, path, events_topic, EVENT_ARRAY, "events", required=True)
         imu = _choose(reader, path, imu_topic, IMU_MSG, "IMU", required=False)
         is2 = bool(reader.is2)

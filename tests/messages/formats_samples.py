@@ -132,11 +132,18 @@ def _messages(store, sim: SimRec, ros1: bool):
     return out
 
 
-def write_rosbag1(path: Path, sim: SimRec, *, imu: bool = True) -> Path:
+def write_rosbag1(path: Path, sim: SimRec, *, imu: bool = True, chunk_bytes: int | None = None,
+                  compression: str = "none") -> Path:
+    """``chunk_bytes``: the writer's chunk threshold (rosbags: 1 MiB); ``compression``: none, bz2 or lz4."""
     from rosbags.rosbag1 import Writer
 
     store = typestore(ros1=True)
-    with Writer(path) as w:
+    w = Writer(path)
+    if chunk_bytes is not None:
+        w.chunk_threshold = chunk_bytes
+    if compression != "none":
+        w.set_compression(Writer.CompressionFormat[compression.upper()])
+    with w:
         conns = {EVENTS_TOPIC: w.add_connection(EVENTS_TOPIC, EVENT_ARRAY, typestore=store)}
         if imu:
             conns[IMU_TOPIC] = w.add_connection(IMU_TOPIC, IMU_MSG, typestore=store)

@@ -88,19 +88,78 @@ def test_bag_without_imu_and_without_rig(tmp_path, sim_rec):
     assert rec.imu_topic is None and rec.imu().shape == (0,)
 
 
-def test_truncated_ros1_bag_is_one_clear_error(tmp_path, sim_rec):
-    bag = write_rosbag1(tmp_path / "rec.bag", sim_rec)
+def test_truncated_ros1_bag_inside_its_first_chunk_is_one_clear_error(tmp_path, sim_rec):
+    bag = write_rosbag1(tmp_path / "rec.bag", sim_rec)  # 1 MiB chunks: a cut at 25 % is inside the first
     data = bag.read_bytes()
-    bag.write_bytes(data[: len(data) // 2])
+    bag.write_bytes(data[: len(data) // 4])
+    with pytest.raises(RecordingError, match=r"rec\.bag: not a readable ROS 1 bag .*truncated\? \(no complete chunk"):
+        open_any(bag, sim_rec.folder / "rig.toml")
+
+
+def test_not_a_bag_is_one_clear_error(tmp_path, sim_rec):
+    bag = tmp_path / "rec.bag"
+    bag.write_bytes(b"#ROSBAG V2.0\n" + bytes(1000))  # the right magic, then nothing a record can be
     with pytest.raises(RecordingError, match=r"rec\.bag: not a readable ROS 1 bag"):
         open_any(bag, sim_rec.folder / "rig.toml")
 
 
-@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
-def test_truncated_ros2_bag_is_one_clear_error(storage, tmp_path, sim_rec):
-    bag = write_rosbag2(tmp_path / "bag", sim_rec, storage=storage)
-    (f,) = [p for p in bag.iterdir() if p.suffix in (".db3", ".mcap")]
+def _check_complete_part(rec, sim_rec):
+    """``rec``'s events and IMU are a prefix of the original, 35-65 % of it (a cut at 60 % of the bytes,
+    less the chunk it falls in), and the front end runs on it."""
+    assert (rec.events_topic, rec.imu_topic) == (EVENTS_TOPIC, IMU_TOPIC)
+    got = np.concatenate(list(rec.events(batch_events=20_000)))
+    ref = sim_rec.events
+    n = got.shape[0]
+    assert 0.35 * ref.shape[0] < n < 0.65 * ref.shape[0], (n, ref.shape[0])
+    np.testing.assert_allclose(got["t"], ref["t"][:n], rtol=0, atol=1e-9)  # a prefix, exact to the 1 ns stamps
+    for k in ("x", "y", "p"):
+        np.testing.assert_array_equal(got[k], ref[k][:n])
+    imu = rec.imu()
+    m = imu.shape[0]
+    assert 0 < m < sim_rec.imu.shape[0]
+    np.testing.assert_allclose(imu["t"], sim_rec.imu["t"][:m], rtol=0, atol=1e-9)
+    for k in ("ax", "ay", "az", "gx", "gy", "gz"):
+        np.testing.assert_array_equal(imu[k], sim_rec.imu[k][:m])
+    # messages are written in time order, so IMU and events both end in the last complete chunk
+    assert abs(imu["t"][-1] - got["t"][-1]) < 0.01
+    assert rec.duration_s() == pytest.approx((ref["t"][0], got["t"][-1]), abs=1e-9)
+    return got
+
+
+@pytest.mark.parametrize("compression", ["none", "bz2", "lz4"])
+def test_truncated_ros1_bag_gives_its_complete_chunks_with_a_warning(compression, tmp_path, sim_rec):
+    bag = write_rosbag1(tmp_path / "rec.bag", sim_rec, chunk_bytes=64 << 10, compression=compression)
+    data = bag.read_bytes()
+    bag.write_bytes(data[: int(len(data) * 0.6)])
+    with pytest.warns(UserWarning, match=r"rec\.bag: not a readable ROS 1 bag .*complete part sequentially: \d+ "
+                                         r"messages in \d+ chunks"):
+        rec = open_any(bag, sim_rec.folder / "rig.toml")
+    got = _check_complete_part(rec, sim_rec)
+    if compression == "none":
+        nvbm = front_end_nvbm(rec, tmp_path / "out")
+        assert nvbm.shape[0] < sim_rec.nvbm.shape[0]
+        # the front end is causal: the NVBMs of windows that closed before the cut are those of the full recording
+        cut = got["t"][-1] - 0.05
+        assert_same_nvbm(nvbm[nvbm["t"] <= cut], sim_rec.nvbm[sim_rec.nvbm["t"] <= cut])
+
+
+def test_truncated_ros2_sqlite3_bag_is_one_clear_error(tmp_path, sim_rec):
+    bag = write_rosbag2(tmp_path / "bag", sim_rec, storage="sqlite3")
+    (f,) = bag.glob("*.db3")
     data = f.read_bytes()
-    f.write_bytes(data[: len(data) // 2])
+    f.write_bytes(data[: int(len(data) * 0.6)])
     with pytest.raises(RecordingError, match=r"bag: not a readable ROS 2 bag folder .*is it truncated\?"):
+        open_any(bag, sim_rec.folder / "rig.toml")
+
+
+def test_truncated_ros2_mcap_bag_gives_its_complete_chunks_with_a_warning(tmp_path, sim_rec):
+    bag = write_rosbag2(tmp_path / "bag", sim_rec, storage="mcap")  # rosbags' fixed 1 MiB chunks
+    (f,) = bag.glob("*.mcap")
+    data = f.read_bytes()
+    f.write_bytes(data[: int(len(data) * 0.6)])
+    with pytest.warns(UserWarning, match=r"bag: not a readable ROS 2 bag folder .*complete part sequentially"):
+        rec = open_any(bag, sim_rec.folder / "rig.toml")
+    _check_complete_part(rec, sim_rec)
+    f.write_bytes(data[: len(data) // 4])  # inside the first chunk: nothing complete
+    with pytest.raises(RecordingError, match=r"bag: not a readable ROS 2 bag folder .*no complete chunk"):
         open_any(bag, sim_rec.folder / "rig.toml")
