@@ -106,10 +106,14 @@ class GmmFit:
         return GmmFit(0, z, z.copy(), z.copy(), np.full(j_max, np.inf), np.full(n, -1, dtype=np.intp))
 
 
-def _check_f(f_hz, j_max: int) -> np.ndarray:
-    f = np.asarray(f_hz, dtype=np.float64).ravel()
+def _check_j_max(j_max: int) -> None:
     if not (isinstance(j_max, (int, np.integer)) and 1 <= j_max <= 50):
         raise ValueError(f"j_max must be an int in 1..50, got {j_max!r}")
+
+
+def _check_f(f_hz, j_max: int) -> np.ndarray:
+    f = np.asarray(f_hz, dtype=np.float64).ravel()
+    _check_j_max(j_max)
     if f.size and not (np.all(np.isfinite(f)) and f.min() > 0.0):
         raise ValueError("f_hz must be finite and > 0 Hz")
     return f
@@ -185,6 +189,29 @@ def fit_gmm_bic(
     Input is not modified.
     """
     f = _check_f(f_hz, j_max)
+    return _fit_gmm_bic(f, j_max, init, bin_frac, smooth_s, max_iter, tol, reg_covar, exact_margin)
+
+
+_FIT_DEFAULTS = {k: v for k, v in fit_gmm_bic.__kwdefaults__.items() if k != "init"}
+
+
+def _model_offsets(jm: int) -> tuple[np.ndarray, np.ndarray]:
+    """For J = 1..jm: (jm + 1,) component offsets of the models (model m owns offs[m]:offs[m + 1])
+    and (jm,) their numbers of parameters (read-only); cached, not to be modified."""
+    got = _OFFSETS.get(jm)
+    if got is None:
+        offs = np.concatenate([[0], np.cumsum(np.arange(1, jm + 1))])
+        k = _n_params(np.arange(1, jm + 1)).astype(np.float64)
+        k.flags.writeable = False
+        got = _OFFSETS[jm] = (offs, k)
+    return got
+
+
+_OFFSETS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _fit_gmm_bic(f, j_max, init, bin_frac, smooth_s, max_iter, tol, reg_covar, exact_margin) -> GmmFit:
+    """:func:`fit_gmm_bic` on (N,) float64 ``f`` already checked (finite, > 0 Hz; ``j_max`` valid)."""
     n = f.size
     if n == 0:
         return GmmFit.empty(0, j_max)
@@ -197,14 +224,14 @@ def fit_gmm_bic(
     xc = x - x_ref
 
     # ---- all models at once: model m (J = m + 1) owns components offs[m]:offs[m + 1]
-    offs = np.concatenate([[0], np.cumsum(np.arange(1, jm + 1))])
+    offs, k_params = _model_offsets(jm)
     cand = _candidates(init, peaks_u, peaks_m, sd_u, 1.0 / x, jm, n)
     mu, var, pi = _hard_init(cand - x_ref, xc, w, s_in, sd_u, reg_covar, x_ref)
     ll = _em_all_models(xc, w, s_in, mu, var, pi, offs, float(n), int(max_iter), float(tol), float(reg_covar))
     mu = mu + x_ref
     bic = np.full(j_max, np.inf)
     log_n = np.log(n)
-    bic[:jm] = -2.0 * ll + _n_params(np.arange(1, jm + 1)) * log_n
+    bic[:jm] = -2.0 * ll + k_params * log_n
     # ---- exact BIC on the raw points for the winner and its closest contender (if close)
     order_b = np.argsort(bic[:jm], kind="stable")[:2]
     close = order_b[bic[order_b] <= bic[order_b[0]] + max(exact_margin, 0.0)]
@@ -618,7 +645,9 @@ class Identification:
     identified, this one included); ``std_hz``: spread of the members' frequencies (Hz);
     ``member``: (N,) bool over the window's transitions; ``n``: number of members;
     ``window_freq_hz``: this window's estimate (1 / median period of the members);
-    ``cluster_mean_hz``: the (first) matched GMM component's mean (Hz).
+    ``cluster_mean_hz``: the (first) matched GMM component's mean (Hz); ``index``: (n,) the
+    members' indices into the window's transitions, ascending (``np.flatnonzero(member)``), or
+    ``None`` when not given.
     """
 
     landmark_id: int
@@ -628,6 +657,7 @@ class Identification:
     n: int
     window_freq_hz: float = float("nan")
     cluster_mean_hz: float = float("nan")
+    index: np.ndarray | None = None
 
 
 @dataclass
@@ -786,7 +816,10 @@ class LandmarkIdentifier:
         longp = kp >= self.cluster_min_periods
         if np.count_nonzero(longp) < self.min_transitions:
             longp[:] = True
-        fit = fit_gmm_bic(f[longp], self.j_max, init=self._prev_means if self.warm_start else None)
+        # f is finite and > 0 (in the band, above fd_hz > 0): fit_gmm_bic's check of f is skipped
+        _check_j_max(self.j_max)
+        f_fit = np.asarray(f[longp], dtype=np.float64)
+        fit = _fit_gmm_bic(f_fit, self.j_max, self._prev_means if self.warm_start else None, **_FIT_DEFAULTS)
         self.last_fit = fit
         self._prev_means = fit.means
         # ---- labels (the mixture's for the short chains too), pixel vote, outlier cut, pooled statistics
@@ -827,11 +860,12 @@ class LandmarkIdentifier:
                 continue
             if abs(f_j - F) > self._tol(kk, std_j, n_j) or std_j > self.max_std_rel * F:
                 continue
+            index = kept[sel]  # ascending: kept and sel are
             member = np.zeros(n_all, dtype=bool)
-            member[kept[sel]] = True
+            member[index] = True
             R = self.track_r_scale * max(std_j * std_j / n_j, (self.track_r_floor_rel * F) ** 2)
             f_track = self._track(lid, f_j, R, F)
-            out.append(Identification(lid, f_track, std_j, member, n_j, f_j, float(fit.means[js[0]])))
+            out.append(Identification(lid, f_track, std_j, member, n_j, f_j, float(fit.means[js[0]]), index))
         return out
 
     # ------------------------------------------------------------------ internals

@@ -209,6 +209,8 @@ class Ltkf:
         self.tracks: dict[int, Track] = {}
         self.t_s: float | None = None
         self._u = _Control()
+        self._dist_of: Camera | None = None  # the camera `_distorted` was decided for
+        self._distorted = False
 
     @property
     def mode(self) -> str:
@@ -281,24 +283,28 @@ class Ltkf:
                 tr.x = np.array([x0 + dt * du, x1 + dt * dv])  # x = F x + B u, F = I, B = dt I
                 tr.x_anchor, tr.t_anchor_s = tr.x, t_s
         for tr in tracks:
-            (p00, p01), (p10, p11) = tr.P.tolist()
-            tr.P = np.array([[p00 + q_dt, p01], [p10, p11 + q_dt]])  # P = F P F' + Q dt
+            P = tr.P.copy()  # P = F P F' + Q dt
+            P[0, 0] += q_dt
+            P[1, 1] += q_dt
+            tr.P = P
 
     def _repredict(self, tracks: list[Track], t_s: float, Z: list[float] | None) -> None:
         """Mean at ``t_s`` from each track's anchor with the rate integral ``theta`` (module doc)."""
         u = self._u
-        t_a = np.array([tr.t_anchor_s for tr in tracks])
-        th = u.theta(np.append(t_a, t_s))
+        n = len(tracks)
+        t_q = np.array([tr.t_anchor_s for tr in tracks] + [t_s], dtype=np.float64)  # anchors, then t_s
+        t_a = t_q[:-1]
+        th = u.theta(t_q)
         dth = np.ascontiguousarray(th[-1] - th[:-1], dtype=np.float64)  # (N, 3) rotation since each anchor, rad
-        anchors = np.array([tr.x_anchor for tr in tracks], dtype=np.float64).reshape(-1, 2)
+        anchors = np.array([tr.x_anchor.tolist() for tr in tracks], dtype=np.float64).reshape(n, 2)
         cam = self.camera
         full = Z is not None
-        z = np.asarray(Z if full else np.zeros(len(tracks)), dtype=np.float64)
+        z = np.array(Z, dtype=np.float64) if full else np.zeros(n)
         v_C = u.v_C if full else np.zeros(3)
         lever = u.lever_C if (full and u.lever_C is not None) else np.zeros(3)
         x = _repredict_means(anchors, t_a, float(t_s), dth, z, v_C, lever, full, cam.fx, cam.fy, cam.cx, cam.cy)
-        for k, tr in enumerate(tracks):
-            tr.x = x[k]
+        for tr, xk in zip(tracks, x):
+            tr.x = xk
 
     def pixel_velocity(self, landmark_id: int) -> np.ndarray:
         """(2,) the current predicted pixel velocity of a track (px/s), zeros if unknown."""
@@ -337,8 +343,9 @@ class Ltkf:
         k01 = p00 * i01 + p01 * i11
         k10 = p10 * i00 + p11 * i10
         k11 = p10 * i01 + p11 * i11
-        e0, e1 = z0 - float(tr.x[0]), z1 - float(tr.x[1])
-        tr.x = np.array([tr.x[0] + k00 * e0 + k01 * e1, tr.x[1] + k10 * e0 + k11 * e1])  # x = x + K (z - H x)
+        x0, x1 = tr.x.tolist()
+        e0, e1 = z0 - x0, z1 - x1
+        tr.x = np.array([x0 + k00 * e0 + k01 * e1, x1 + k10 * e0 + k11 * e1])  # x = x + K (z - H x)
         # P = (I - K H) P, symmetrised
         n00 = (1.0 - k00) * p00 - k01 * p10
         n01 = (1.0 - k00) * p01 - k01 * p11
@@ -356,8 +363,19 @@ class Ltkf:
         if self.t_s is None or not self.tracks:
             return []
         ids = list(self.tracks)
-        X = np.array([self.tracks[i].x for i in ids])
-        inside = in_image(self.camera, distort_pixels(self.camera, X), self.config.view_margin_px)
+        cam = self.camera
+        if self._dist_of is not cam:  # the camera is frozen: decide the distortion once per camera
+            self._dist_of, self._distorted = cam, cam.has_distortion
+        if self._distorted:
+            X = np.array([self.tracks[i].x for i in ids])
+            inside = in_image(cam, distort_pixels(cam, X), self.config.view_margin_px).tolist()
+        else:  # messages.camera.in_image's test on Python floats (NaN is outside), for a few tracks
+            m = float(self.config.view_margin_px)
+            u_lo, u_hi, v_lo, v_hi = -0.5 + m, cam.width - 0.5 - m, -0.5 + m, cam.height - 0.5 - m
+            inside = []
+            for i in ids:
+                u, v = self.tracks[i].x.tolist()
+                inside.append(u_lo <= u <= u_hi and v_lo <= v <= v_hi)
         gone = [
             i
             for k, i in enumerate(ids)

@@ -82,8 +82,13 @@ class FrontEndOutput(NamedTuple):
 Profiler = Callable[[str], ContextManager]
 
 
+_ZERO3 = np.zeros(3)  # read only by convention: never handed out to be modified
+_ZERO3.flags.writeable = False
+_NULL_CONTEXT = nullcontext()  # reusable, and reentrant
+
+
 def _no_profile(_name: str) -> ContextManager:
-    return nullcontext()
+    return _NULL_CONTEXT
 
 
 class FrontEnd:
@@ -99,6 +104,7 @@ class FrontEnd:
             rig.frequencies_hz, rig.landmark_ids, fd_hz=1.0 / self.config.tau_s, j_max=self.config.j_max
         )
         self.ltkf = Ltkf(cam, self.config.ltkf)
+        self._cam_distorted = cam.has_distortion  # the camera is frozen: decide the (un)distortion once
         self._R_CB = rig.camera_imu.R_CB
         self._t_CB = rig.camera_imu.t_CB
         self._t_BC = -self._R_CB.T @ self._t_CB  # camera centre in B
@@ -154,7 +160,8 @@ class FrontEnd:
         offset = self.rig.camera_imu.time_offset_s
         imu = np.atleast_1d(imu)
         t_all = (imu["t"].astype(np.float64) + offset).tolist()
-        g_all = np.stack([imu["gx"], imu["gy"], imu["gz"]], axis=-1).astype(np.float64)
+        g_all = np.empty((imu.shape[0], 3))
+        g_all[:, 0], g_all[:, 1], g_all[:, 2] = imu["gx"], imu["gy"], imu["gz"]
         finite = np.isfinite(g_all).all(axis=1).tolist()
         for t_cam, gyro_B, ok in zip(t_all, g_all, finite):
             if not ok or (self._gyro_t and t_cam <= self._gyro_t[-1]):
@@ -200,7 +207,7 @@ class FrontEnd:
         fb = self._feedback
         if fb is not None and fb.gyro_bias_B is not None:
             return fb.gyro_bias_B  # the bias drifts slowly: an old estimate is still the best one
-        return np.zeros(3)
+        return _ZERO3
 
     def _set_control(self, t_cam: float, w_C: np.ndarray) -> None:
         fb = self._fresh_feedback(t_cam)
@@ -240,10 +247,15 @@ class FrontEnd:
 
     def _track_rows(self, t_cam: float) -> np.ndarray:
         tracks = self.ltkf.tracks
-        out = np.empty(len(tracks), TRACK_DTYPE)
-        for k, (i, tr) in enumerate(sorted(tracks.items())):
-            out[k] = (t_cam, i, tr.x[0], tr.x[1], 0.5 * (tr.P[0, 0] + tr.P[1, 1]))
-        return out
+        if not tracks:
+            return np.empty(0, TRACK_DTYPE)
+        rows = []
+        for i in sorted(tracks):
+            tr = tracks[i]
+            x0, x1 = tr.x.tolist()
+            (p00, _p01), (_p10, p11) = tr.P.tolist()
+            rows.append((t_cam, i, x0, x1, 0.5 * (p00 + p11)))
+        return np.array(rows, dtype=TRACK_DTYPE)
 
     def _close_windows(self, t_now: float) -> np.ndarray:
         if self._window_start is None:
@@ -288,30 +300,55 @@ class FrontEnd:
             # delays a moving spot's centroid by k/(2f), e.g. 2.5-10 ms at 200 Hz).
             t_eff = tr["t"] - tr["periods"] / (2.0 * tr["f"])
             # Theta at every transition of the window and at its end, once for all landmarks
-            theta = _GyroIntegral(np.asarray(self._gyro_t), np.asarray(self._gyro_w))(np.append(t_eff, t1))
+            sp = self._theta  # rebuilt at every accepted IMU sample, from the history as it is now
+            if sp is not None and sp.t.size == len(self._gyro_t) and sp.t[0] == self._gyro_t[0]:
+                t_hist, w_hist = sp.t, sp.w
+            else:
+                t_hist, w_hist = np.asarray(self._gyro_t), np.asarray(self._gyro_w)
+            theta = _GyroIntegral(t_hist, w_hist)(np.append(t_eff, t1))
         out = []
         x_all, y_all = tr["x"], tr["y"]
+        distorted = self._cam_distorted
+        window_s = self.config.window_s
+        if not find_blob:  # the members are one blob: its moments only (blob_centroid's, exact int sums)
+            x64, y64 = x_all.astype(np.int64), y_all.astype(np.int64)
         for ident in ids:
-            idx = np.flatnonzero(ident.member)
-            with self._profile("centroids"):
-                c = blob_centroid(x_all[idx], y_all[idx], cam.width, cam.height, find_blob=find_blob)
-            if c is None:
+            idx = ident.index if ident.index is not None else np.flatnonzero(ident.member)
+            if idx.size == 0:
                 continue
-            u, v, _n = c
+            with self._profile("centroids"):
+                if find_blob:
+                    c = blob_centroid(x_all[idx], y_all[idx], cam.width, cam.height, find_blob=True)
+                    u, v, _n = c
+                else:
+                    u, v = _weighted_mean_xy(idx, x64, y64)
             uv_raw = np.array([[u, v]])
-            uv_und = undistort_pixels(cam, uv_raw)[0]
+            uv_und = undistort_pixels(cam, uv_raw)[0] if distorted else uv_raw[0]
             if theta is not None:
                 dt_mean, dtheta = _carry_means(idx, t1, t_eff, theta)
                 uv_und = uv_und + self._carry_to(uv_und, ident.landmark_id, t1, dt_mean, dtheta)
-                uv_raw = distort_pixels(cam, uv_und[None])
+                uv_raw = distort_pixels(cam, uv_und[None]) if distorted else uv_und[None]
             with self._profile("ltkf_update"):
                 self.ltkf.update(ident.landmark_id, uv_und, t1)
-            out.append((t1, self.config.window_s, ident.landmark_id, ident.freq_hz,
+            out.append((t1, window_s, ident.landmark_id, ident.freq_hz,
                         float(uv_raw[0, 0]), float(uv_raw[0, 1]), int(idx.size)))
         if out:
             self.stats["windows_with_nvbm"] += 1
             self.stats["nvbms"] += len(out)
         return np.array(out, dtype=NVBM_DTYPE)
+
+
+@njit(cache=True)
+def _weighted_mean_xy(idx: np.ndarray, x: np.ndarray, y: np.ndarray):  # pragma: no cover (compiled)
+    """Mean ``(u, v)`` (px) of the (n >= 1,) points ``idx`` of int64 ``x, y`` (N,): the count-weighted
+    moments of :func:`~frontend.centroids.blob_centroid` with ``find_blob=False`` (exact integer sums)."""
+    sx = np.int64(0)
+    sy = np.int64(0)
+    for i in idx:
+        sx += x[i]
+        sy += y[i]
+    n = idx.size
+    return float(sx) / n, float(sy) / n
 
 
 @njit(cache=True)
