@@ -22,6 +22,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from frontend.clustering import LandmarkIdentifier, fit_gmm_bic, fit_gmm_bic_sklearn  # noqa: E402
+from frontend.pipeline import FrontEnd  # noqa: E402
 from frontend.transitions import TransitionDetector  # noqa: E402
 from messages.recording import open_recording  # noqa: E402
 from nvbm.runner import run_offline  # noqa: E402
@@ -40,9 +41,30 @@ def main() -> int:
                           progress=False)
         print(f"simulated paper-square {args.duration:g} s in {time.perf_counter() - t0:.1f} s")
         rec = open_recording(rec_dir)
+        # 1. the front end itself: events in memory, fed as the runner feeds it, CPU time, best of 3
+        batches = list(rec.events(batch_events=200_000))
+        imu = rec.imu()
+        t_imu = imu["t"] + rec.rig.camera_imu.time_offset_s
+        n_ev = sum(b.shape[0] for b in batches)
+        t_span = float(batches[-1]["t"][-1] - batches[0]["t"][0])
+        best = np.inf
+        for _ in range(3):
+            fe = FrontEnd(rec.rig)
+            c0, k = time.process_time(), 0
+            for b in batches:
+                fe.process_events(b, close_windows=False)
+                k_end = int(np.searchsorted(t_imu, float(b["t"][-1]), side="right"))
+                for j in range(k, k_end):
+                    fe.process_imu(imu[j : j + 1])
+                k = k_end
+            fe.flush()
+            best = min(best, time.process_time() - c0)
+        print(f"front end (events in memory, one core, CPU time best of 3): {n_ev:,} events in {best:.2f} s = "
+              f"{n_ev / best / 1e6:.2f} Mev/s, real-time factor {t_span / best:.1f}x (target >= 10x)")
+        # 2. the whole `nvbm run --estimators none`: reading the events, writing CSV and MCAP, the report
         res = run_offline(rec, Path(tmp) / "out", estimators=())
-        print(f"front end alone: {res.n_events:,} events in {res.wall_s:.2f} s = {res.n_events / res.wall_s / 1e6:.2f} Mev/s, "
-              f"real-time factor {res.realtime_factor:.1f}x (target >= 10x)")
+        print(f"nvbm run --estimators none (with file I/O, wall): {res.wall_s:.2f} s, "
+              f"real-time factor {res.realtime_factor:.1f}x")
         for name, t in res.report["timing_ms"].items():
             print(f"  {name:14s} calls {t['calls']:6d}  mean {t['mean_ms']:.3f} ms  p99 {t['p99_ms']:.3f} ms")
 
