@@ -128,9 +128,14 @@ def test_smoother_not_worse_than_the_filter(square):
     assert s["orientation_mean_axis_deg"] <= t["orientation_mean_axis_deg"]
 
 
-def test_mars_far_range_distortion_lever_arm(tmp_path):
-    """10 m and more, distorted lens, lever arm: <= 0.1 % of range on the mean, nothing diverges."""
-    rec = run_sim("mars-far", tmp_path / "rec", seed=7, duration_s=4.0, fmt="npz", progress=False)
+def test_mars_far_range_distortion_lever_arm_occlusion(tmp_path):
+    """10-11 m, distorted lens, lever arm, one landmark occluded for 1.5 s: <= 0.1 % of range, no divergence."""
+    from dataclasses import replace
+
+    from sim.scenarios import get_scenario
+
+    scenario = replace(get_scenario("mars-far"), occlusions=((2, 1.5, 3.0),))
+    rec = run_sim(scenario, tmp_path / "rec", seed=7, duration_s=4.0, fmt="npz", progress=False)
     r = open_recording(rec)
     assert r.rig.camera.has_distortion and np.linalg.norm(r.rig.camera_imu.t_CB) > 0
     res = run_offline(r, tmp_path / "out", estimators=("tdkf", "smoother"))
@@ -139,4 +144,6 @@ def test_mars_far_range_distortion_lever_arm(tmp_path):
         m = res.report[f"{name}_metrics"]
         assert m["range_m"][0] >= 10.0
         assert m["all_finite"] and m["position_pct_of_range_mean"] <= 0.1, (name, m["position_pct_of_range_mean"])
+        assert m["position_pct_of_range_max"] <= 0.2, name
         assert m["position_max_axis_m"] <= 0.03, name  # no divergence
+    assert res.report["tdkf_status"]["lost"] == 0
