@@ -306,18 +306,6 @@ class Ltkf:
         for tr, xk in zip(tracks, x):
             tr.x = xk
 
-    def pixel_velocity(self, landmark_id: int) -> np.ndarray:
-        """(2,) the current predicted pixel velocity of a track (px/s), zeros if unknown."""
-        tr = self.tracks.get(landmark_id)
-        if tr is None:
-            return np.zeros(2)
-        u = self._u
-        w = u.w_C.tolist()
-        if u.v_C is not None and u.depths is not None and landmark_id in u.depths:
-            v = u.v_C if u.lever_C is None else u.v_C + np.cross(u.w_C, u.lever_C)
-            return np.array(pixel_motion(self.camera, tr.x, u.depths[landmark_id], v.tolist(), w))
-        return np.array(pixel_motion(self.camera, tr.x, None, None, w))
-
     def update(self, landmark_id: int, z_uv: np.ndarray | None, t_s: float, r_px2: float | None = None) -> Track | None:
         """Correct (or create) a track with a centroid ``z_uv`` (2,) undistorted px at ``t_s``.
 

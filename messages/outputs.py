@@ -95,6 +95,15 @@ def read_tracks_csv(path: str | Path) -> np.ndarray:
     return out
 
 
+def json_default(o):
+    """``json.dumps(default=...)`` for numpy scalars and arrays in reports."""
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(type(o).__name__)
+
+
 def write_tum(path: str | Path, poses: np.ndarray) -> None:
     """Write ``POSE_DTYPE`` rows as a TUM trajectory file."""
     cols = np.column_stack([poses[k] for k in POSE_DTYPE.names])

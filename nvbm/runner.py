@@ -31,7 +31,7 @@ from messages.camera import undistort_pixels
 from messages.errors import NvbmError
 from messages.events import ESTIMATE_DTYPE, STATUS_NAMES, estimates_to_poses
 from messages.feedback import BackendFeedback
-from messages.outputs import nvbm_writer, read_nvbm_csv, read_tracks_csv, tracks_writer, write_tum
+from messages.outputs import json_default, nvbm_writer, read_nvbm_csv, read_tracks_csv, tracks_writer, write_tum
 from messages.recording import Recording
 
 from .profiling import BlockTimer
@@ -328,7 +328,7 @@ def run_offline(
     if hist.freqs is not None:
         report["histogram_window"] = {"t_s": hist.t, "freqs_hz": hist.freqs, "fit": hist.fit}
     files["report"] = out_dir / "report.json"
-    files["report"].write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
+    files["report"].write_text(json.dumps(report, indent=2, default=json_default) + "\n")
     from station.report import write_report_md
 
     files["report_md"] = out_dir / "report.md"
@@ -361,12 +361,3 @@ class _HistogramProbe:
         self.fit = {"means": np.asarray(fit.means).tolist(), "stds": np.asarray(fit.stds).tolist(),
                     "weights": np.asarray(fit.weights).tolist()}
 
-
-def _json_default(o):
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)

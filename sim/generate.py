@@ -30,6 +30,8 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from messages.outputs import json_default
+
 from .errors import SimError
 from .eventcam import (
     SRC_HOT,
@@ -183,14 +185,6 @@ def simulate(
     return SimResult(scn, seed, duration, traj, imu, bias, gt, truth, leds, maps, stream, progress)
 
 
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(type(o).__name__)
-
-
 def run_sim(
     scenario: str | Scenario,
     out: str | Path,
@@ -281,7 +275,7 @@ def run_sim(
         },
         "events": {"total": total, "rate_hz": total / res.duration_s, "by_source": counts},
     }
-    (path / "scenario.json").write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
+    (path / "scenario.json").write_text(json.dumps(meta, indent=2, default=json_default) + "\n")
     return path
 
 

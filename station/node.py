@@ -18,7 +18,7 @@ from typing import Callable
 
 from messages.events import estimates_to_poses
 from messages.keys import Keys
-from messages.outputs import write_tum
+from messages.outputs import json_default, write_tum
 from messages.transport import NodeIO, Received, drain
 from messages.wire import Estimate, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch
 
@@ -106,7 +106,7 @@ class StationNode:
             self.recorder.close()
             files["mcap"] = str(self.recorder.path)
         rep["files"] = files
-        (self.out / "report.json").write_text(json.dumps(rep, indent=2, default=_json_default) + "\n")
+        (self.out / "report.json").write_text(json.dumps(rep, indent=2, default=json_default) + "\n")
         try:
             from .report import write_report_md
 
@@ -114,15 +114,3 @@ class StationNode:
         except Exception as exc:  # the markdown table is a convenience; the JSON is the report
             log.warning("station: report.md not written (%s)", exc)
         return rep
-
-
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)
