@@ -61,6 +61,9 @@ class BackEndConfig:
     madgwick_gyro_bias_gain: float = 0.0
     lost_after_s: float = 1.0
     stale_feedback_s: float = 0.05
+    # Feedback to the LTKF only once the filter's velocity is known to this (m/s, largest axis std):
+    # a converging velocity steers the tracks worse than the gyro-only prediction does.
+    feedback_max_vel_std_mps: float = 0.05
 
     def __post_init__(self) -> None:
         if self.orientation not in ("yaw", "full"):
@@ -207,6 +210,9 @@ class BackEnd:
     def feedback(self) -> BackendFeedback | None:
         """Velocity, pose and gyro bias for the front end's LTKF; ``None`` until initialised or when lost."""
         if not self.initialised or self.t_s is None or self._is_lost(self.t_s):
+            return None
+        P = self.tdkf.P
+        if np.sqrt(np.max(np.diag(P)[3:6])) > self.config.feedback_max_vel_std_mps:
             return None
         return BackendFeedback(self.t_s, self.madgwick.R_LB, self.tdkf.position.copy(), self.tdkf.velocity.copy(),
                                self.madgwick.gyro_bias_B.copy())

@@ -793,6 +793,11 @@ class LandmarkIdentifier:
         tr = self._tracks.get(int(landmark_id))
         return None if tr is None else tr.f
 
+    def tracked_std(self, landmark_id: int) -> float:
+        """Posterior standard deviation of a landmark's tracked frequency (Hz), ``inf`` if never identified."""
+        tr = self._tracks.get(int(landmark_id))
+        return float("inf") if tr is None else math.sqrt(tr.P)
+
     def _tol(self, kk: int, std: float, n: float) -> float:
         F = self._F_list[kk]
         tol = max(self.tol_k * std / math.sqrt(max(n, 1.0)), self.tol_floor_rel * F)

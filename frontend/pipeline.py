@@ -28,15 +28,32 @@ depths and the lever arm ``r_C = R_CB t_BC`` (camera centre relative to B, in C)
 re-predicts each track from its last correction with it (``frontend/ltkf.py``: the camera
 centre's displacement is ``R_CL v_L dt + dTheta x r_C``, i.e. ``v_cam = v_B + R_LB (w_B x t_BC)``
 integrated). The windows this sample closes are corrected with the same ``Theta``, which then
-covers their ends. The centroid carry keeps the Catmull-Rom :class:`_GyroIntegral` and the
-camera velocity held from the previous sample it was measured with: on the simulated
-paper-square the more exact carry (natural spline, lever arm from ``dTheta``) makes the
-centroids worse (0.42 -> 0.47-0.49 px), a sign that the transitions' effective time
-``t_eff`` is what needs revisiting there, not the integral.
+covers their ends.
+
+Where a transition says the spot was. A transition at ``t`` measured over k periods means its
+pixel was lit at each of the k + 1 ON edges ``t - i/f``, i = 0..k: its pixel is evidence of the
+spot over those edges, not at one instant. The carry therefore uses, per transition, the mean of
+``Theta`` over its k + 1 edges (:func:`_edge_mean_theta`, natural-spline :class:`_SplineGyroIntegral`)
+and, for the velocity term, their mean time ``t - k/(2f)`` (``t_eff``). For a constant rate the two
+are the same; under motor vibration (20-60 Hz, a period comparable to the k/f <= 20 ms span) the
+mean over the edges is what the pixel set integrates. Measured on the simulated paper-square (12 s)
+against the simulator's 1 kHz pixel truth: mean centroid error 0.463 -> 0.384 px, LTKF tracks
+0.291 -> 0.218 px (Catmull-Rom rate and ``Theta(t_eff)`` before). What is left is correlated with
+the vibration (200 Hz gyro samples under-resolve 60 Hz) and, on a calm platform without
+vibration, the centroids lead the truth by ~1/f (1.3 ms at 600 Hz, 6 ms at 200 Hz): the
+intersection-of-edges model over-dates them there; a dating that holds in both regimes is open.
+
+Confirmation. A landmark's first windows after it enters the view are biased in frequency (its
+pixels brighten, their latency shrinks, the periods come out short: +2.6 to +4.3 Hz on the
+first window of the simulator's entering landmarks, 21-45 transitions). A landmark's NVBMs are
+therefore emitted once its tracked frequency's posterior std is <= ``confirm_freq_std_hz``
+(1 Hz: one or two windows; ``stats["unconfirmed"]`` counts the withheld ones). Tracks persist
+over occlusions, so a landmark coming back is not held again.
 """
 
 from __future__ import annotations
 
+import math
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Callable, ContextManager, NamedTuple
@@ -61,6 +78,9 @@ class FrontEndConfig:
     window_s: float = 0.01  # NVBM window (100 Hz)
     j_max: int = 10  # GMM components swept by BIC
     motion_compensation: bool = True
+    # A landmark's NVBMs start once its tracked frequency is known to this (Hz, posterior std):
+    # see the module docstring ("Confirmation").
+    confirm_freq_std_hz: float = 1.0
     imu_wait_s: float = 0.02  # close windows on events alone when the IMU is this late
     gyro_history_s: float = 0.15  # >= the LTKF's max_unseen_s: Theta covers every track's last correction
     ltkf: LtkfConfig = field(default_factory=LtkfConfig)
@@ -120,7 +140,7 @@ class FrontEnd:
         self._imu_seen = False
         self.last_fit = None  # the last window's GMM fit (for plots)
         self.last_window_freqs: np.ndarray | None = None  # ... and its transition frequencies
-        self.stats = {"windows": 0, "windows_with_nvbm": 0, "nvbms": 0, "transitions": 0, "events": 0,
+        self.stats = {"windows": 0, "windows_with_nvbm": 0, "nvbms": 0, "unconfirmed": 0, "transitions": 0, "events": 0,
                       "imu": 0, "gyro_only_imu": 0}
 
     # ------------------------------------------------------------------ inputs
@@ -285,6 +305,10 @@ class FrontEnd:
             return np.empty(0, NVBM_DTYPE)
         with self._profile("clustering"):
             ids = self.identifier(tr)
+        if ids and math.isfinite(self.config.confirm_freq_std_hz):
+            n_all = len(ids)
+            ids = [i for i in ids if self.identifier.tracked_std(i.landmark_id) <= self.config.confirm_freq_std_hz]
+            self.stats["unconfirmed"] += n_all - len(ids)
         self.last_fit = getattr(self.identifier, "last_fit", None)
         self.last_window_freqs = tr["f"]
         if not ids:
@@ -305,7 +329,7 @@ class FrontEnd:
                 t_hist, w_hist = sp.t, sp.w
             else:
                 t_hist, w_hist = np.asarray(self._gyro_t), np.asarray(self._gyro_w)
-            theta = _GyroIntegral(t_hist, w_hist)(np.append(t_eff, t1))
+            theta = _edge_mean_theta(_SplineGyroIntegral(t_hist, w_hist), tr, t1)
         out = []
         x_all, y_all = tr["x"], tr["y"]
         distorted = self._cam_distorted
@@ -336,6 +360,20 @@ class FrontEnd:
             self.stats["windows_with_nvbm"] += 1
             self.stats["nvbms"] += len(out)
         return np.array(out, dtype=NVBM_DTYPE)
+
+
+def _edge_mean_theta(integral, tr: np.ndarray, t_end: float) -> np.ndarray:
+    """(N + 1, 3): per transition the mean of ``Theta`` over its k + 1 ON edges ``t - i/f``, i = 0..k,
+    and, last, ``Theta(t_end)``."""
+    k = tr["periods"].astype(np.intp)
+    kmax = int(k.max()) if k.size else 0
+    i = np.arange(kmax + 1)
+    times = tr["t"][:, None] - i[None, :] / tr["f"][:, None]
+    use = i[None, :] <= k[:, None]
+    th = integral(np.append(times.ravel(), t_end))
+    edge = th[:-1].reshape(k.size, kmax + 1, 3)
+    mean = (edge * use[..., None]).sum(axis=1) / use.sum(axis=1)[:, None]
+    return np.vstack([mean, th[-1:]])
 
 
 @njit(cache=True)

@@ -68,9 +68,11 @@ def test_coasts_degraded_with_three_landmarks_and_recovers(streams):
     e = errors(rec, est)
     assert e[in_gap].max() < 0.03  # coasting on the IMU for 0.4 s stays within 3 cm
     assert e[after].max() < 0.015  # and re-converges
-    # no jump on recovery: consecutive estimates move like the UAV, not by centimetres
+    # no jump on recovery: consecutive estimates move like the UAV, not by centimetres (after the
+    # first 0.5 s: the very first fixes, from the first confirmed landmarks, still settle by ~2 cm)
+    settled = est["t"][1:] >= est["t"][0] + 0.5
     step = np.linalg.norm(np.diff(np.stack([est["px"], est["py"], est["pz"]], -1), axis=0), axis=1)
-    assert step.max() < 0.01
+    assert step[settled].max() < 0.01
     assert be.stats["reinits"] == 0
 
 
@@ -101,3 +103,22 @@ def test_config_validation():
         BackEndConfig(orientation="roll")
     with pytest.raises(ValueError, match="min_landmarks"):
         BackEndConfig(min_landmarks=3)
+
+
+def test_feedback_waits_for_a_converged_velocity(streams):
+    rec, steps = streams
+    be = BackEnd(rec.rig)
+    gate = be.config.feedback_max_vel_std_mps
+    first_ok, seen_none_initialised = None, False
+    for sample, tracks in steps:
+        be.process_imu(sample)
+        be.process_tracks(tracks)
+        fb = be.feedback()
+        vel_std = np.sqrt(np.diag(be.tdkf.P)[3:6]).max()
+        if be.initialised and fb is None and vel_std > gate:
+            seen_none_initialised = True
+        if fb is not None:
+            assert vel_std <= gate
+            first_ok = first_ok if first_ok is not None else be.t_s
+    assert seen_none_initialised  # the first fixes do not yet steer the LTKF
+    assert first_ok is not None and first_ok < float(rec.imu()["t"][0]) + 1.0  # converged within 1 s
