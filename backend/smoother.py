@@ -99,7 +99,16 @@ class SmootherConfig:
             every update), so the lag is between ``lag_s`` and ``lag_s + marginalise_every_s``.
         keyframe_min_dt_s: an NVBM closer than this to the last keyframe is skipped (0.01 s: a
             keyframe at every 10 ms NVBM window).
-        sigma_px: standard deviation of one centroid coordinate, pixels.
+        sigma_px: standard deviation of one centroid coordinate, pixels. 1.0, about three times the
+            centroids' white spread (~0.35 px per coordinate): their errors are correlated from
+            window to window (motor-vibration residue alternating at 30-50 Hz, lag-1
+            autocorrelation -0.7; on a calm platform slowly varying pixel-quantisation errors,
+            autocorrelation 0.9 over 100 ms), so 100 windows a second carry far less independent
+            information than white noise would. With 0.5 px the smoother over-trusts them and
+            its accelerometer bias swings: on the simulated paper-square (12 s) fixed-lag
+            2.4 / 5.8 mm mean / max against the TDKF's 1.1 / 4.1 mm; with 1.0 px (and
+            ``imu_noise_scale`` 5) 1.08 / 3.16 mm against 1.12 / 3.18 mm, and below the TDKF on
+            paper-hover, mars-far and a vibration-free paper-square too (README table).
         robust: m-estimator on the projection residuals: "cauchy" (default), "huber" or "none".
             Measured (tests/backend/test_smoother.py, 0.2 s of one centroid 50 px off, 5 seeds):
             no kernel is dragged ~200 mm, Huber (k = 2.5) 5-7 mm, Cauchy not measurably; the
@@ -111,8 +120,11 @@ class SmootherConfig:
             BetweenFactorConstantBias): same estimates, the combined factor is ~25 % cheaper
             (measured, see the module docstring).
         imu_noise_scale: multiplies the rig's accelerometer and gyro noise densities in the
-            preintegration: what the samples really carry beyond the datasheet (motor vibration
-            above the IMU's Nyquist rate aliases into them).
+            preintegration: what the samples really carry beyond the datasheet. 5: motor
+            vibration at 20-60 Hz is sampled 3-10 times a period at 200 Hz, and the
+            preintegration's piecewise interpolation of it errs by ~3e-4 rad per 10 ms keyframe
+            interval (0.2-0.3 px of carried rotation, frontend/pipeline.py), an order of
+            magnitude above the datasheet gyro noise over that interval.
         bias_rw_scale: multiplies the rig's bias random walks in the bias between-factor (and in
             the combined factor), to absorb unmodelled drift and keep the system well conditioned.
         integration_sigma: preintegration integration noise (continuous, m/s²/sqrt(Hz)).
@@ -139,12 +151,12 @@ class SmootherConfig:
     lag_s: float = 1.0
     marginalise_every_s: float = 0.1
     keyframe_min_dt_s: float = 0.01
-    sigma_px: float = 0.5
+    sigma_px: float = 1.0
     robust: str = "cauchy"
     robust_k: float = 2.5
     imu_factor: str = "combined"
     bias_rw_scale: float = 30.0
-    imu_noise_scale: float = 1.0
+    imu_noise_scale: float = 5.0
     integration_sigma: float = 1e-4
     prior_sigma_bias_acc: float = 0.1
     prior_sigma_bias_gyro: float = 0.01

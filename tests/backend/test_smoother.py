@@ -204,8 +204,10 @@ def test_covariance_is_consistent():
     # covariance is rightly larger than the error.)
     # The scene is turned by 2 rad about z so that R_LB is far from identity: body-frame and
     # L-frame covariances then differ.
+    # The smoother is told the truth about this synthetic flight: white 0.5 px centroids and an IMU
+    # with the datasheet noise (the defaults inflate both for real, correlated errors).
     f = make_flight(4.0, seed=4, px_sigma=0.5, landmark_sigma_m=1e-5, world_yaw=2.0)
-    ests = f.feed(FixedLagSmoother(f.rig))
+    ests = f.feed(FixedLagSmoother(f.rig, SmootherConfig(sigma_px=0.5, imu_noise_scale=1.0)))
     nees = []
     for k, e in enumerate(ests):
         if f.nv_t[k] < 1.0:
