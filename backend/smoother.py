@@ -4,7 +4,8 @@ States per keyframe ``k`` (one keyframe per NVBM window by default, 100 Hz):
 ``X(k)`` = ``T_LB`` (Pose3), ``V(k)`` = velocity of B in L (m/s), ``B(k)`` = IMU bias
 (accelerometer m/s², gyro rad/s). Landmark variables ``L(id)`` (Point3, metres in L) are held by
 ``PriorFactorPoint3`` with the rig's ``position_sigma_m`` (DESIGN: tight priors, not
-``NonlinearEquality``, which makes Cholesky fail).
+``NonlinearEquality``, which makes Cholesky fail); each ``landmark_memory_s`` segment of time has
+its own (see :class:`SmootherConfig`: what the projections teach them is bounded in time).
 
 Factors:
 
@@ -19,9 +20,10 @@ Factors:
 Two forms:
 
 * :class:`FixedLagSmoother` -- real time: GTSAM ``IncrementalFixedLagSmoother`` (iSAM2) with
-  ``lag_s``. Every new key is stamped; the landmark keys are *re-stamped at every update* so that
-  they are never marginalised (DESIGN: otherwise the next projection factor refers to a
-  marginalised key and the update fails). Keyframe keys are stamped on a 0.1 s grid so that old
+  ``lag_s``. Every new key is stamped; the current landmark keys are *re-stamped at every update*
+  so that they are never marginalised while in use (DESIGN: otherwise the next projection factor
+  refers to a marginalised key and the update fails); those of a finished landmark-memory segment
+  are no longer used and leave the window with the keyframes that observed them. Keyframe keys are stamped on a 0.1 s grid so that old
   keyframes are marginalised in blocks (``marginalise_every_s``). The first ``warmup_keyframes``
   are solved by Levenberg-Marquardt and then handed to iSAM2 (see :class:`_Warmup`). A GTSAM
   failure re-seeds a fresh smoother from the last estimate and its marginal covariances
@@ -99,20 +101,22 @@ class SmootherConfig:
             every update), so the lag is between ``lag_s`` and ``lag_s + marginalise_every_s``.
         keyframe_min_dt_s: an NVBM closer than this to the last keyframe is skipped (0.01 s: a
             keyframe at every 10 ms NVBM window).
-        sigma_px: standard deviation of one centroid coordinate, pixels. 1.0, about three times the
-            centroids' white spread (~0.35 px per coordinate): their errors are correlated from
-            window to window (motor-vibration residue alternating at 30-50 Hz, lag-1
-            autocorrelation -0.7; on a calm platform slowly varying pixel-quantisation errors,
-            autocorrelation 0.9 over 100 ms), so 100 windows a second carry far less independent
-            information than white noise would. With 0.5 px the smoother over-trusts them and
-            its accelerometer bias swings: on the simulated paper-square (12 s) fixed-lag
-            2.4 / 5.8 mm mean / max against the TDKF's 1.1 / 4.1 mm; with 1.0 px (and
-            ``imu_noise_scale`` 5) 1.08 / 3.16 mm against 1.12 / 3.18 mm, and below the TDKF on
-            paper-hover, mars-far and a vibration-free paper-square too (README table).
+        sigma_px: standard deviation of one centroid coordinate, pixels. 0.7, several times the
+            centroids' white spread (~0.1 px per coordinate against the simulator's pixel
+            truth): their errors are correlated from window to window (motor-vibration residue,
+            slowly varying pixel quantisation on a calm platform, a weak geometry while few
+            landmarks are in view), so 100 windows a second carry far less independent
+            information than white noise would, and a smoother that believes them lets its
+            biases swing. Chosen with ``imu_noise_scale`` and ``landmark_memory_s`` on the
+            simulated paper-square (seeds 0 and 2), paper-hover, mars-far and a vibration-free
+            paper-square: of 0.5 / 0.7 px x ``imu_noise_scale`` 5 / 10 x memory 0.5 / 1 s, the
+            two settings (0.5 px / 10 and 0.7 px / 10, at 1 s) whose fixed-lag mean and max
+            position error were below the TDKF's on all five; 0.7 px had the larger margins.
         robust: m-estimator on the projection residuals: "cauchy" (default), "huber" or "none".
             Measured (tests/backend/test_smoother.py, 0.2 s of one centroid 50 px off, 5 seeds):
-            no kernel is dragged ~200 mm, Huber (k = 2.5) 5-7 mm, Cauchy not measurably; the
-            inlier accuracy is the same (2.60 vs 2.62 mm RMS over 30 s).
+            no kernel is dragged 200-400 mm, Huber (k = 2.5) ~20 mm (5-7 mm at sigma_px 0.5),
+            Cauchy not measurably; the inlier accuracy is the same (2.60 vs 2.62 mm RMS over 30 s,
+            measured at sigma_px 0.5).
         robust_k: kernel width in whitened units (times ``sigma_px`` in pixels). The kernel acts
             on the norm of the 2-D whitened residual (GTSAM's block reweighting), whose inlier
             95 % quantile is 2.45.
@@ -120,10 +124,10 @@ class SmootherConfig:
             BetweenFactorConstantBias): same estimates, the combined factor is ~25 % cheaper
             (measured, see the module docstring).
         imu_noise_scale: multiplies the rig's accelerometer and gyro noise densities in the
-            preintegration: what the samples really carry beyond the datasheet. 5: motor
+            preintegration: what the samples really carry beyond the datasheet. 10: motor
             vibration at 20-60 Hz is sampled 3-10 times a period at 200 Hz, and the
             preintegration's piecewise interpolation of it errs by ~3e-4 rad per 10 ms keyframe
-            interval (0.2-0.3 px of carried rotation, frontend/pipeline.py), an order of
+            interval (0.1-0.2 px of carried rotation, frontend/pipeline.py), an order of
             magnitude above the datasheet gyro noise over that interval.
         bias_rw_scale: multiplies the rig's bias random walks in the bias between-factor (and in
             the combined factor), to absorb unmodelled drift and keep the system well conditioned.
@@ -141,6 +145,24 @@ class SmootherConfig:
         compute_covariance: compute the marginal pose covariance at every keyframe.
         cov_refresh_keyframes: velocity/bias marginals (used only to re-seed after a failure)
             are refreshed every this many keyframes.
+        landmark_memory_s: how long a set of landmark variables keeps learning (0: for ever).
+            Landmarks are variables held by their surveyed positions (``position_sigma_m``); the
+            projections also inform them, and 100 windows a second of centroids whose errors are
+            correlated over seconds (a weak 4-landmark geometry at take-off biases depth by
+            ~2 mm for 3 s, in PnP and the TDKF too) teach them a map that is confidently wrong
+            and then biases every later pose (measured: a -1 mm depth bias for the rest of a
+            paper-square run, while the TDKF, which keeps the survey, recovers). So the learning
+            is bounded: time is cut into segments of ``landmark_memory_s`` and each segment has
+            its own landmark variables, from the survey priors, in both forms. In the fixed-lag
+            form the current segment's variables are re-stamped at every update (never
+            marginalised while in use); a finished segment's leave the window with the keyframes
+            that saw them (``stats["landmark_segments"]``). Measured on simulated 12 s runs
+            (fixed-lag keyframe estimates, mean / max position error per axis, mm; memory
+            for ever -> 0.5 s; the TDKF in brackets): paper-square 0.83 / 2.09 -> 0.46 / 1.90
+            (0.70 / 2.56), its seed 2 0.74 / 2.53 -> 0.55 / 2.20 (0.62 / 2.78), paper-hover
+            0.44 / 2.76 -> 0.43 / 2.31 (0.52 / 3.63), mars-far 1.49 / 4.65 -> 1.37 / 5.01
+            (1.47 / 7.20), 4 s of take-off 1.13 / 2.06 -> 0.82 / 1.99 (0.93 / 2.04). 0.25 s was
+            as good, 1 s worse at take-off.
         max_keyframe_gap_s: longer than this without a keyframe (no NVBM arrived), the
             fixed-lag smoother re-initialises from PnP instead of bridging the gap with the IMU.
         batch_max_iterations, batch_relative_tol: Levenberg-Marquardt stopping rule (batch).
@@ -151,12 +173,12 @@ class SmootherConfig:
     lag_s: float = 1.0
     marginalise_every_s: float = 0.1
     keyframe_min_dt_s: float = 0.01
-    sigma_px: float = 1.0
+    sigma_px: float = 0.7
     robust: str = "cauchy"
     robust_k: float = 2.5
     imu_factor: str = "combined"
     bias_rw_scale: float = 30.0
-    imu_noise_scale: float = 5.0
+    imu_noise_scale: float = 10.0
     integration_sigma: float = 1e-4
     prior_sigma_bias_acc: float = 0.1
     prior_sigma_bias_gyro: float = 0.01
@@ -171,6 +193,7 @@ class SmootherConfig:
     compute_covariance: bool = True
     cov_refresh_keyframes: int = 10
     max_keyframe_gap_s: float = 5.0
+    landmark_memory_s: float = 0.5
     batch_max_iterations: int = 50
     batch_relative_tol: float = 1e-6
     batch_covariance: bool = False
@@ -186,7 +209,7 @@ class SmootherConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"SmootherConfig.{name}: expected a finite number > 0, got {v!r}")
-        for name in ("keyframe_min_dt_s", "marginalise_every_s"):
+        for name in ("keyframe_min_dt_s", "marginalise_every_s", "landmark_memory_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"SmootherConfig.{name}: expected a finite number >= 0, got {v!r}")
@@ -311,7 +334,7 @@ class _Factors:
         self.ids_sorted = ids[order]
         self.lm_pos = {int(lm.id): np.asarray(lm.position, dtype=np.float64) for lm in rig.landmarks}
         self.lm_noise = {int(lm.id): gtsam.noiseModel.Isotropic.Sigma(3, lm.position_sigma_m) for lm in rig.landmarks}
-        self.lm_keys = [L(int(i)) for i in self.ids_sorted]
+        self.lm_index = {int(i): n for n, i in enumerate(self.ids_sorted)}
         self.gravity_L = rig.imu.gravity_L
 
         imu = rig.imu
@@ -349,17 +372,27 @@ class _Factors:
             return gtsam.PreintegratedCombinedMeasurements(self.imu_params, bias)
         return gtsam.PreintegratedImuMeasurements(self.imu_params, bias)
 
-    def landmark_priors(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+    def lm_key(self, landmark_id: int, segment: int = 0) -> int:
+        """The variable of a landmark in a landmark-memory segment (see ``landmark_memory_s``)."""
+        return L(segment * self.ids_sorted.size + self.lm_index[int(landmark_id)])
+
+    def lm_keys(self, segment: int = 0) -> list[int]:
+        return [self.lm_key(int(i), segment) for i in self.ids_sorted]
+
+    def landmark_priors(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, segment: int = 0) -> None:
+        """Every landmark of the rig as a variable of ``segment``, held by its surveyed position."""
         for i in self.ids_sorted:
             i = int(i)
-            graph.add(gtsam.PriorFactorPoint3(L(i), self.lm_pos[i], self.lm_noise[i]))
-            values.insert(L(i), self.lm_pos[i])
+            key = self.lm_key(i, segment)
+            graph.add(gtsam.PriorFactorPoint3(key, self.lm_pos[i], self.lm_noise[i]))
+            values.insert(key, self.lm_pos[i])
 
-    def projections(self, graph: gtsam.NonlinearFactorGraph, k: int, ids: np.ndarray, uv: np.ndarray) -> None:
+    def projections(self, graph: gtsam.NonlinearFactorGraph, k: int, ids: np.ndarray, uv: np.ndarray,
+                    segment: int = 0) -> None:
         for i, z in zip(ids.tolist(), uv):
             graph.add(
                 gtsam.GenericProjectionFactorCal3_S2(
-                    z, self.px_noise, X(k), L(i), self.K, False, False, self.body_P_sensor
+                    z, self.px_noise, X(k), self.lm_key(i, segment), self.K, False, False, self.body_P_sensor
                 )
             )
 
@@ -448,6 +481,7 @@ class FixedLagSmoother:
         self.stats: dict = {
             "keyframes": 0,
             "reseeds": 0,
+            "landmark_segments": 0,
             "resets": 0,
             "nvbm_skipped": 0,
             "rows_rejected": 0,
@@ -575,6 +609,8 @@ class FixedLagSmoother:
         self._cov_x = self._cov_v = self._cov_b = None
         self._pim_pred = None
         self._cursor = -math.inf
+        self._seg = 0  # the landmark-memory segment whose landmark variables are current
+        self._t_seg0 = math.nan  # start of segment 0
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         return gtsam.IncrementalFixedLagSmoother(self.config.lag_s, self._isam_params)
@@ -622,7 +658,7 @@ class FixedLagSmoother:
             smoother = self._new_smoother()
             try:
                 stamps = dict(warm.stamps)
-                for key in f.lm_keys:
+                for key in f.lm_keys():
                     stamps[key] = t
                 smoother.update(warm.graph, warm.values, stamps)
                 est = self._read(smoother, j, t)
@@ -637,7 +673,7 @@ class FixedLagSmoother:
         self._after_keyframe(est, self._smoother, j, t)
         return est
 
-    def _update(self, smoother, graph, values, t: float, new_keys) -> None:
+    def _update(self, smoother, graph, values, t: float, new_keys, seg: int | None = None) -> None:
         # Keyframe keys are stamped on a coarse grid, so that iSAM2 marginalises a block of
         # keyframes every ``marginalise_every_s`` instead of one at every update (measured: the
         # marginalisation re-eliminates the path from the oldest keys to the root; batching it
@@ -645,7 +681,9 @@ class FixedLagSmoother:
         b = self.config.marginalise_every_s
         t_stamp = math.floor(t / b) * b if b > 0 else t
         stamps = {key: t_stamp for key in new_keys}
-        for key in self._f.lm_keys:  # re-stamped every update: never marginalised (DESIGN)
+        # The current landmark variables are re-stamped every update: never marginalised while in
+        # use (DESIGN); those of a finished landmark-memory segment leave with their keyframes.
+        for key in self._f.lm_keys(self._seg if seg is None else seg):
             stamps[key] = t
         smoother.update(graph, values, stamps)
         for _ in range(self.config.extra_iterations):
@@ -722,24 +760,34 @@ class FixedLagSmoother:
             (True, ids, uv),  # a fresh one seeded from the last estimate
             (True, ids[:0], uv[:0]),  # ... without this window's projections
         )
+        mem = self.config.landmark_memory_s
+        if math.isnan(self._t_seg0):
+            self._t_seg0 = t
+        seg = int((t - self._t_seg0) // mem) if mem > 0 else 0
+        new_seg = seg != self._seg  # the landmarks' memory is full: new variables from the survey
         for reseed, ids_k, uv_k in attempts:
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
             f.imu(graph, i, j, pim)
-            f.projections(graph, j, ids_k, uv_k)
+            if new_seg and not reseed:
+                f.landmark_priors(graph, values, seg)
+            f.projections(graph, j, ids_k, uv_k, seg)
             values.insert(X(j), nav.pose())
             values.insert(V(j), nav.velocity())
             values.insert(B(j), self._bias)
             smoother = self._smoother
             try:
                 if reseed:
-                    smoother = self._reseeded(i)
-                self._update(smoother, graph, values, t, (X(j), V(j), B(j)))
+                    smoother = self._reseeded(i, seg)
+                self._update(smoother, graph, values, t, (X(j), V(j), B(j)), seg)
                 est = self._read(smoother, j, t)
             except _GTSAM_ERRORS as exc:
                 self.stats["last_error"] = str(exc)
                 continue
             if reseed:
                 self.stats["reseeds"] += 1
+            if new_seg:
+                self.stats["landmark_segments"] += 1
+                self._seg = seg
             self._smoother, self._k, self._t_kf = smoother, j, t
             self._after_keyframe(est, smoother, j, t)
             return est
@@ -748,11 +796,12 @@ class FixedLagSmoother:
         self._reset_state()
         return None
 
-    def _reseeded(self, k: int) -> gtsam.IncrementalFixedLagSmoother:
-        """A fresh smoother holding keyframe ``k`` under priors from its last estimate and marginals."""
+    def _reseeded(self, k: int, seg: int) -> gtsam.IncrementalFixedLagSmoother:
+        """A fresh smoother holding keyframe ``k`` under priors from its last estimate and marginals,
+        the landmarks of segment ``seg`` under their survey priors."""
         f = self._f
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        f.landmark_priors(graph, values)
+        f.landmark_priors(graph, values, seg)
         pose = self._nav.pose()
         noise_x = _gaussian(self._cov_x, f.init_pose_noise, floor=np.r_[np.full(3, 1e-4), np.full(3, 1e-3)])
         noise_v = _gaussian(self._cov_v, f.init_vel_noise, floor=np.full(3, 1e-3))
@@ -764,7 +813,7 @@ class FixedLagSmoother:
         values.insert(V(k), self._nav.velocity())
         values.insert(B(k), self._bias)
         smoother = self._new_smoother()
-        self._update(smoother, graph, values, self._t_kf, (X(k), V(k), B(k)))
+        self._update(smoother, graph, values, self._t_kf, (X(k), V(k), B(k)), seg)
         return smoother
 
 
@@ -925,7 +974,8 @@ class BatchSmoother:
             imu_t = None
 
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        f.landmark_priors(graph, values)
+        mem = cfg.landmark_memory_s
+        segments: set[int] = set()  # landmark-memory segments with their own landmark variables
         graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(gtsam.Rot3(R0[0]), p0[0]), f.init_pose_noise))
         graph.add(gtsam.PriorFactorVector(V(0), v0[0], f.init_vel_noise))
         graph.add(gtsam.PriorFactorConstantBias(B(0), f.zero_bias, f.init_bias_noise))
@@ -933,7 +983,11 @@ class BatchSmoother:
             values.insert(X(k), gtsam.Pose3(gtsam.Rot3(R0[k]), p0[k]))
             values.insert(V(k), v0[k])
             values.insert(B(k), f.zero_bias)
-            f.projections(graph, k, ids, uv)
+            seg = int((t - kf[0][0]) // mem) if mem > 0 else 0
+            if seg not in segments:
+                segments.add(seg)
+                f.landmark_priors(graph, values, seg)
+            f.projections(graph, k, ids, uv, seg)
             if k == 0:
                 continue
             pim = f.new_pim(f.zero_bias)

@@ -30,18 +30,26 @@ centre's displacement is ``R_CL v_L dt + dTheta x r_C``, i.e. ``v_cam = v_B + R_
 integrated). The windows this sample closes are corrected with the same ``Theta``, which then
 covers their ends.
 
-Where a transition says the spot was. A transition at ``t`` measured over k periods means its
-pixel was lit at each of the k + 1 ON edges ``t - i/f``, i = 0..k: its pixel is evidence of the
-spot over those edges, not at one instant. The carry therefore uses, per transition, the mean of
-``Theta`` over its k + 1 edges (:func:`_edge_mean_theta`, natural-spline :class:`_SplineGyroIntegral`)
-and, for the velocity term, their mean time ``t - k/(2f)`` (``t_eff``). For a constant rate the two
-are the same; under motor vibration (20-60 Hz, a period comparable to the k/f <= 20 ms span) the
-mean over the edges is what the pixel set integrates. Measured on the simulated paper-square (12 s)
-against the simulator's 1 kHz pixel truth: mean centroid error 0.463 -> 0.384 px, LTKF tracks
-0.291 -> 0.218 px (Catmull-Rom rate and ``Theta(t_eff)`` before). What is left is correlated with
-the vibration (200 Hz gyro samples under-resolve 60 Hz) and, on a calm platform without
-vibration, the centroids lead the truth by ~1/f (1.3 ms at 600 Hz, 6 ms at 200 Hz): the
-intersection-of-edges model over-dates them there; a dating that holds in both regimes is open.
+Where a transition says the spot was. A transition at ``t`` exists where its pixel fired ON
+runs at ``t`` and one period earlier, ``t - 1/f`` (with the OFF run between): one valid period
+ending at ``t``. The chain's earlier periods (k <= 4) only refine ``f``; every pixel lit at both
+edges has a transition at ``t``, whatever its k. So the transitions at an edge are the pixels lit
+at both of its last two edges, the intersection of the spot at ``t`` and at ``t - 1/f``, whose
+centroid is the mean of the two positions. The carry therefore uses, per transition, the mean of
+``Theta`` at ``t`` and ``t - 1/f`` (:func:`_period_mean_theta`, natural-spline
+:class:`_SplineGyroIntegral`) and, for the velocity term, ``t_eff = t - 1/(2f)``. Measured on the
+simulated scenarios (12 s) against the simulator's 1 kHz pixel truth, mean centroid error:
+paper-square 0.463 px (``Theta(t - k/(2f))``, the intersection over all k periods, Catmull-Rom
+rate) -> 0.384 px (mean over all k + 1 edges) -> 0.128 px (this); paper-square without vibration
+0.257 -> 0.115 px (the k-period dating made its centroids lead the truth by ~1/f, 6 ms at
+200 Hz); paper-hover 0.39 -> 0.120, mars-far 0.41 -> 0.126 px. The TDKF's mean position error
+follows: 1.12 -> 0.70 mm on paper-square, 4.15 -> 0.89 mm without vibration.
+
+The LTKF's tracks, predicted between corrections at the IMU rate, carry the error of the
+rotation reconstructed from 200 Hz gyro samples of 20-60 Hz vibration (~0.1 px over 3-8 ms with
+the simulator's 0.1 deg wobble): on a calm platform or with slow wobble they are closer to the
+truth than the centroids (0.10 vs 0.115 px; 0.09 vs 0.12 px), under fast wobble slightly farther
+(0.134-0.147 vs 0.128 px on paper-square seed 0).
 
 Confirmation. A landmark's first windows after it enters the view are biased in frequency (its
 pixels brighten, their latency shrinks, the periods come out short: +2.6 to +4.3 Hz on the
@@ -318,18 +326,16 @@ class FrontEnd:
         find_blob = not self.identifier.spatial_refine
         theta = None
         if self.config.motion_compensation and self._gyro_t:
-            # Where a transition's pixel says the spot was: the pixel was lit at every ON edge of
-            # the k periods behind f, so transition pixels are the intersection of the spot's
-            # positions over [t - k/f, t], centred on the spot at t - k/(2f) (not at t: taking t
-            # delays a moving spot's centroid by k/(2f), e.g. 2.5-10 ms at 200 Hz).
-            t_eff = tr["t"] - tr["periods"] / (2.0 * tr["f"])
+            # Where a transition's pixel says the spot was: lit at t and at t - 1/f, so transition
+            # pixels are the intersection of the spot at those two edges (module docstring).
+            t_eff = tr["t"] - 0.5 / tr["f"]
             # Theta at every transition of the window and at its end, once for all landmarks
             sp = self._theta  # rebuilt at every accepted IMU sample, from the history as it is now
             if sp is not None and sp.t.size == len(self._gyro_t) and sp.t[0] == self._gyro_t[0]:
                 t_hist, w_hist = sp.t, sp.w
             else:
                 t_hist, w_hist = np.asarray(self._gyro_t), np.asarray(self._gyro_w)
-            theta = _edge_mean_theta(_SplineGyroIntegral(t_hist, w_hist), tr, t1)
+            theta = _period_mean_theta(_SplineGyroIntegral(t_hist, w_hist), tr, t1)
         out = []
         x_all, y_all = tr["x"], tr["y"]
         distorted = self._cam_distorted
@@ -362,18 +368,12 @@ class FrontEnd:
         return np.array(out, dtype=NVBM_DTYPE)
 
 
-def _edge_mean_theta(integral, tr: np.ndarray, t_end: float) -> np.ndarray:
-    """(N + 1, 3): per transition the mean of ``Theta`` over its k + 1 ON edges ``t - i/f``, i = 0..k,
-    and, last, ``Theta(t_end)``."""
-    k = tr["periods"].astype(np.intp)
-    kmax = int(k.max()) if k.size else 0
-    i = np.arange(kmax + 1)
-    times = tr["t"][:, None] - i[None, :] / tr["f"][:, None]
-    use = i[None, :] <= k[:, None]
-    th = integral(np.append(times.ravel(), t_end))
-    edge = th[:-1].reshape(k.size, kmax + 1, 3)
-    mean = (edge * use[..., None]).sum(axis=1) / use.sum(axis=1)[:, None]
-    return np.vstack([mean, th[-1:]])
+def _period_mean_theta(integral, tr: np.ndarray, t_end: float) -> np.ndarray:
+    """(N + 1, 3): per transition the mean of ``Theta`` at its two ON edges ``t`` and ``t - 1/f``
+    (the edges every transition's pixel was lit at, module docstring) and, last, ``Theta(t_end)``."""
+    n = tr.shape[0]
+    th = integral(np.concatenate([tr["t"], tr["t"] - 1.0 / tr["f"], [t_end]]))
+    return np.vstack([0.5 * (th[:n] + th[n : 2 * n]), th[-1:]])
 
 
 @njit(cache=True)

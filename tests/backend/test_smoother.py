@@ -319,7 +319,8 @@ def test_occlusion_no_reset_no_jump(flight, hidden, t_occ):
 
 def test_outlier_is_down_weighted(flight, fixed_lag_run):
     # 0.2 s with one centroid 50 px off. Measured over seeds: plain least squares is dragged
-    # ~200 mm, Huber (k = 2.5) bounds the pull to 5-7 mm, Cauchy (the default) rejects it.
+    # ~200-400 mm, Huber (k = 2.5 sigma) bounds the pull to ~20 mm at the default sigma_px 0.7
+    # (5-7 mm at 0.5 px), Cauchy (the default) rejects it.
     k_out = set(range(300, 320))
     n = 420
 
@@ -336,7 +337,7 @@ def test_outlier_is_down_weighted(flight, fixed_lag_run):
         err[robust] = errors(flight, flight.feed(sm, modify=modify, n=n), t_from=2.5)[0].max()
     assert SmootherConfig().robust == "cauchy"
     assert err["none"] > 0.05, err
-    assert err["huber"] < 0.015 and err["huber"] < 0.1 * err["none"], err
+    assert err["huber"] < 0.03 and err["huber"] < 0.1 * err["none"], err
     assert err["cauchy"] < base.max() + 0.002, (err, base.max())
 
 
@@ -493,3 +494,30 @@ def test_config_validation():
         SmootherConfig(lag_s=-1.0)
     with pytest.raises(ValueError):
         SmootherConfig(min_landmarks_init=3)
+
+
+def test_landmark_memory_segments(flight, fixed_lag_run):
+    """Each ``landmark_memory_s`` of time gets new landmark variables from the survey priors; a
+    finished segment's leave the fixed-lag window; no reset, no re-seed, no jump at a switch."""
+    sm, ests = fixed_lag_run
+    mem = sm.config.landmark_memory_s
+    assert mem > 0
+    duration = flight.nv_t[-1] - flight.nv_t[0]
+    assert sm.stats["landmark_segments"] == int(duration // mem)
+    assert sm.stats["resets"] == 0 and sm.stats["reseeds"] == 0
+    values = sm._smoother.calculateEstimate()
+    f = sm._f
+    assert all(values.exists(k) for k in f.lm_keys(sm._seg))
+    assert not any(values.exists(k) for k in f.lm_keys(0))  # marginalised with its keyframes
+    # with white centroid noise, forgetting costs little against a map that learns for ever
+    sm0 = FixedLagSmoother(flight.rig, SmootherConfig(landmark_memory_s=0.0))
+    ests0 = flight.feed(sm0)
+    assert sm0.stats["landmark_segments"] == 0
+    e0 = errors(flight, ests0, t_from=1.0)[0].mean()
+    e = errors(flight, ests, t_from=1.0)[0].mean()
+    assert e < e0 + 0.0005, (e, e0)
+    # no jump at a switch: the keyframe-to-keyframe change of the error there is no larger than
+    # the for-ever map's anywhere (measured: 0.63 mm at switches, 1.36 mm max for both)
+    switch_t = flight.nv_t[0] + mem * np.arange(2, int(duration // mem) + 1)
+    at_switch = max(_no_jump(ests, flight, ts - 0.011, ts + 0.011) for ts in switch_t)
+    assert at_switch < 0.001 and at_switch <= _no_jump(ests0, flight, 0.5, flight.nv_t[-1])

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontend.pipeline import FrontEnd, FrontEndConfig, _edge_mean_theta, _SplineGyroIntegral
+from backend.pipeline import BackEnd
+from frontend.pipeline import FrontEnd, FrontEndConfig, _period_mean_theta, _SplineGyroIntegral
 from frontend.transitions import TRANSITION_DTYPE
 from messages.recording import open_recording
 from sim.generate import run_sim
@@ -13,7 +14,8 @@ from sim.scenarios import get_scenario
 
 
 def _run(rec, config):
-    fe = FrontEnd(rec.rig, config)
+    """The front end as `nvbm run` drives it: the TDKF's estimates fed back to its LTKF and carry."""
+    fe, be = FrontEnd(rec.rig, config), BackEnd(rec.rig)
     imu = rec.imu()
     t_cam = imu["t"] + rec.rig.camera_imu.time_offset_s
     out, k = [], 0
@@ -21,7 +23,11 @@ def _run(rec, config):
         out.append(fe.process_events(batch, close_windows=False).nvbms)
         k_end = int(np.searchsorted(t_cam, batch["t"][-1], side="right"))
         for j in range(k, k_end):
-            out.append(fe.process_imu(imu[j : j + 1]).nvbms)
+            o = fe.process_imu(imu[j : j + 1])
+            out.append(o.nvbms)
+            be.process_imu(imu[j : j + 1])
+            be.process_tracks(o.tracks)
+            fe.set_estimate(be.feedback())
         k = k_end
     return fe, np.concatenate([o for o in out if o.shape[0]])
 
@@ -50,18 +56,46 @@ def test_new_landmarks_report_a_confirmed_frequency(calm):
     assert nv.shape[0] >= nv0.shape[0] - 4 * len(F)
 
 
-def test_edge_mean_theta_averages_theta_over_the_k_plus_1_on_edges():
+def test_period_mean_theta_averages_theta_over_the_last_period_s_two_on_edges():
     t_hist = np.arange(0.0, 0.1, 0.005)
     w_hist = np.stack([np.sin(2 * np.pi * 40 * t_hist), np.cos(2 * np.pi * 25 * t_hist), 0.3 + 0 * t_hist], -1)
     integral = _SplineGyroIntegral(t_hist, w_hist)
     tr = np.zeros(3, TRANSITION_DTYPE)
     tr["t"], tr["f"], tr["periods"] = [0.06, 0.07, 0.08], [200.0, 500.0, 350.0], [1, 4, 3]
-    got = _edge_mean_theta(integral, tr, 0.085)
-    for n in range(3):
-        times = tr["t"][n] - np.arange(tr["periods"][n] + 1) / tr["f"][n]
+    got = _period_mean_theta(integral, tr, 0.085)
+    for n in range(3):  # whatever k: the edges t and t - 1/f
+        times = np.array([tr["t"][n], tr["t"][n] - 1.0 / tr["f"][n]])
         np.testing.assert_allclose(got[n], integral(times).mean(axis=0), rtol=0, atol=1e-15)
     np.testing.assert_allclose(got[3], integral(np.array([0.085]))[0], rtol=0, atol=1e-15)
-    # a constant rate: the mean over the edges is Theta at their mean time t - k/(2f)
+    # a constant rate: Theta at the period's middle t - 1/(2f)
     flat = _SplineGyroIntegral(t_hist, np.tile([0.1, -0.2, 0.3], (t_hist.size, 1)))
-    t_mid = tr["t"] - tr["periods"] / (2 * tr["f"])
-    np.testing.assert_allclose(_edge_mean_theta(flat, tr, 0.085)[:3], flat(t_mid), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(_period_mean_theta(flat, tr, 0.085)[:3], flat(tr["t"] - 0.5 / tr["f"]), rtol=0,
+                               atol=1e-12)
+
+
+def test_centroids_are_dated_at_the_middle_of_the_last_period(calm):
+    """Against the simulator's 1 kHz pixel truth, the carried centroids neither lead nor lag."""
+    fe, nv = _run(calm, FrontEndConfig())
+    truth = np.load(calm.path / "truth_projections.npz")
+    col = {int(l): j for j, l in enumerate(truth["landmark_ids"])}
+    late = nv["t"] >= 0.5
+    def err(shift):
+        e = []
+        for r in nv[late]:
+            j = col[int(r["landmark_id"])]
+            tu = np.interp(r["t"] + shift, truth["t"], truth["u"][:, j])
+            tv = np.interp(r["t"] + shift, truth["t"], truth["v"][:, j])
+            e.append(np.hypot(r["u_px"] - tu, r["v_px"] - tv))
+        return float(np.mean(e))
+    e0 = err(0.0)
+    assert e0 < 0.2  # px (0.26 px with the former k-period dating)
+    assert e0 <= min(err(-2e-3), err(2e-3))  # a 2 ms lead or lag would fit the truth better
+
+
+def test_ltkf_tracks_beat_the_centroids_on_a_calm_platform(calm, tmp_path):
+    from nvbm.runner import run_offline
+
+    m = run_offline(calm, tmp_path / "out", estimators=("tdkf",)).report["frontend_metrics"]
+    assert m["track_reference"].startswith("pixel truth")
+    assert m["centroid_error_mean_px"] < 0.2
+    assert m["track_error_mean_px"] < m["centroid_error_mean_px"], m
