@@ -29,10 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from contextlib import nullcontext
-
-from messages.feedback import BackendFeedback
 from messages.events import ESTIMATE_DTYPE, STATUS_DEGRADED, STATUS_LOST, STATUS_OK
+from messages.feedback import BackendFeedback
+from messages.profiling import Profiler, no_profile
 from messages.rig import Rig
 
 from .geometry import quat_xyzw_from_R
@@ -79,10 +78,10 @@ class BackEndConfig:
 class BackEnd:
     """PnP -> Madgwick (PnP yaw) -> TDKF; see the module docstring for the contract."""
 
-    def __init__(self, rig: Rig, config: BackEndConfig | None = None, *, profiler=None):
+    def __init__(self, rig: Rig, config: BackEndConfig | None = None, *, profiler: Profiler | None = None):
         self.rig = rig
         self.config = config or BackEndConfig()
-        self._profile = profiler or (lambda _name: nullcontext())
+        self._profile = profiler or no_profile
         c = self.config
         self.pnp = PnpSolver(rig, method=c.pnp_method, sigma_px=c.sigma_px, min_points=c.min_landmarks)
         self.madgwick = Madgwick(beta=c.madgwick_beta, yaw_gain=c.yaw_gain, gyro_bias_gain=c.madgwick_gyro_bias_gain)

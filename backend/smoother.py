@@ -444,6 +444,14 @@ def _estimate(t_s, pose: gtsam.Pose3, v, bias: gtsam.imuBias.ConstantBias, cov, 
 # Fixed-lag (real-time) smoother
 
 
+def _common_parts(who: str, rig: Rig, config: SmootherConfig):
+    """What both forms are built on: the checked config, the factors and the PnP initialiser."""
+    if not isinstance(config, SmootherConfig):
+        raise ValueError(f"{who}: config must be a SmootherConfig, got {type(config).__name__}")
+    pnp = PnpSolver(rig, sigma_px=max(config.sigma_px, 0.5), min_points=config.min_landmarks_init)
+    return rig, config, _Factors(rig, config), pnp
+
+
 class FixedLagSmoother:
     """Real-time smoother: iSAM2 over a fixed lag, one keyframe per NVBM window.
 
@@ -467,12 +475,7 @@ class FixedLagSmoother:
     """
 
     def __init__(self, rig: Rig, config: SmootherConfig = SmootherConfig()):
-        if not isinstance(config, SmootherConfig):
-            raise ValueError(f"FixedLagSmoother: config must be a SmootherConfig, got {type(config).__name__}")
-        self.rig = rig
-        self.config = config
-        self._f = _Factors(rig, config)
-        self._pnp = PnpSolver(rig, sigma_px=max(config.sigma_px, 0.5), min_points=config.min_landmarks_init)
+        self.rig, self.config, self._f, self._pnp = _common_parts("FixedLagSmoother", rig, config)
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(config.relinearize_threshold)
         p.relinearizeSkip = config.relinearize_skip
@@ -898,12 +901,7 @@ class BatchSmoother:
     """
 
     def __init__(self, rig: Rig, config: SmootherConfig = SmootherConfig()):
-        if not isinstance(config, SmootherConfig):
-            raise ValueError(f"BatchSmoother: config must be a SmootherConfig, got {type(config).__name__}")
-        self.rig = rig
-        self.config = config
-        self._f = _Factors(rig, config)
-        self._pnp = PnpSolver(rig, sigma_px=max(config.sigma_px, 0.5), min_points=config.min_landmarks_init)
+        self.rig, self.config, self._f, self._pnp = _common_parts("BatchSmoother", rig, config)
         self._imu: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._nvbm: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.stats: dict = {"keyframes": 0, "rows_rejected": 0, "imu_rejected": 0, "iterations": 0,

@@ -62,9 +62,8 @@ over occlusions, so a landmark coming back is not held again.
 from __future__ import annotations
 
 import math
-from contextlib import nullcontext
 from dataclasses import dataclass, field
-from typing import Callable, ContextManager, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -72,6 +71,7 @@ from numba import njit
 from messages.camera import distort_pixels, undistort_pixels
 from messages.events import NVBM_DTYPE, TRACK_DTYPE
 from messages.feedback import BackendFeedback
+from messages.profiling import Profiler, no_profile
 from messages.rig import DEFAULT_FD_HZ, Rig
 
 from .centroids import blob_centroid
@@ -107,16 +107,8 @@ class FrontEndOutput(NamedTuple):
     tracks: np.ndarray  # TRACK_DTYPE
 
 
-Profiler = Callable[[str], ContextManager]
-
-
 _ZERO3 = np.zeros(3)  # read only by convention: never handed out to be modified
 _ZERO3.flags.writeable = False
-_NULL_CONTEXT = nullcontext()  # reusable, and reentrant
-
-
-def _no_profile(_name: str) -> ContextManager:
-    return _NULL_CONTEXT
 
 
 class FrontEnd:
@@ -125,7 +117,7 @@ class FrontEnd:
     def __init__(self, rig: Rig, config: FrontEndConfig | None = None, *, profiler: Profiler | None = None):
         self.rig = rig
         self.config = config or FrontEndConfig()
-        self._profile = profiler or _no_profile
+        self._profile = profiler or no_profile
         cam = rig.camera
         self.detector = TransitionDetector(cam.width, cam.height, tau_s=self.config.tau_s)
         self.identifier = LandmarkIdentifier(

@@ -72,7 +72,7 @@ def _num(v: float) -> str:
     return repr(float(v)) if not math.isfinite(v) or float(v) != int(v) else str(int(v))
 
 
-def _check_events(t, x, y, p, prev_t: float, loc: Locator, width: int | None, height: int | None) -> None:
+def check_events(t, x, y, p, prev_t: float, loc: Locator, width: int | None, height: int | None) -> None:
     """Raise RecordingError at the first invalid event of the columns ``t x y p`` (any numeric dtype).
 
     ``prev_t`` is the last time of the previous batch (``-inf`` for the first).
@@ -122,7 +122,7 @@ def _check_events(t, x, y, p, prev_t: float, loc: Locator, width: int | None, he
     )
 
 
-def _check_timed_rows(rows: np.ndarray, columns: tuple[str, ...], prev_t: float, loc: Locator, *, quat: bool) -> None:
+def check_timed_rows(rows: np.ndarray, columns: tuple[str, ...], prev_t: float, loc: Locator, *, quat: bool) -> None:
     """Raise RecordingError at the first bad row of an (N, K) float table whose column 0 is time.
 
     Every value must be finite, time strictly increasing (also from ``prev_t``), and when
@@ -318,7 +318,7 @@ def _read_timed_table(
             line = block.line_of(i) if i >= 0 else prev_line
             return where(path, line), f"line {line}"
 
-        _check_timed_rows(rows, columns, prev_t, loc, quat=quat)
+        check_timed_rows(rows, columns, prev_t, loc, quat=quat)
         if rows.shape[0]:
             prev_t, prev_line = float(rows[-1, 0]), block.line_of(rows.shape[0] - 1)
             parts.append(rows)
@@ -357,7 +357,7 @@ def read_groundtruth(path: str | Path) -> np.ndarray:
 # Events: streaming readers
 
 
-def _rebatch(pieces: Iterator[np.ndarray], batch_events: int) -> Iterator[np.ndarray]:
+def rebatch(pieces: Iterator[np.ndarray], batch_events: int) -> Iterator[np.ndarray]:
     """Regroup a stream of event arrays into batches of exactly ``batch_events`` (last: fewer)."""
     buf: list[np.ndarray] = []
     n = 0
@@ -386,7 +386,7 @@ def _events_txt_pieces(path: Path, width, height, batch_events: int) -> Iterator
             line = block.line_of(i) if i >= 0 else prev_line
             return where(path, line), f"line {line}"
 
-        _check_events(rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3], prev_t, loc, width, height)
+        check_events(rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3], prev_t, loc, width, height)
         ev = np.empty(rows.shape[0], dtype=EVENT_DTYPE)
         ev["t"], ev["x"], ev["y"], ev["p"] = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3]
         prev_t, prev_line = float(rows[-1, 0]), block.line_of(rows.shape[0] - 1)
@@ -469,7 +469,7 @@ def _events_npz_pieces(path: Path, width, height, batch_events: int) -> Iterator
                 def loc(i: int, off=off) -> tuple[str, str]:
                     return where(path, key=f"event {off + i}"), f"event {off + i}"
 
-                _check_events(t, x, y, p, prev_t, loc, width, height)
+                check_events(t, x, y, p, prev_t, loc, width, height)
                 ev = np.empty(count, dtype=EVENT_DTYPE)
                 ev["t"], ev["x"], ev["y"], ev["p"] = t, x, y, p
                 prev_t, off = float(t[-1]), off + count
@@ -479,7 +479,8 @@ def _events_npz_pieces(path: Path, width, height, batch_events: int) -> Iterator
                 m.file.close()
 
 
-def _is_int(v) -> bool:
+def is_int(v) -> bool:
+    """True for a Python or numpy integer (not a bool)."""
     return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
 
 
@@ -504,11 +505,11 @@ def read_events(
         missing file or bad suffix raises at the call; content errors while iterating.
     """
     path = Path(path)
-    if not _is_int(batch_events) or batch_events < 1:
+    if not is_int(batch_events) or batch_events < 1:
         raise ValueError(f"batch_events must be an integer >= 1, got {batch_events!r}")
     batch_events = int(batch_events)
     for name, v in (("width", width), ("height", height)):
-        if v is not None and (not _is_int(v) or not 0 < v <= _UINT16_LIMIT):
+        if v is not None and (not is_int(v) or not 0 < v <= _UINT16_LIMIT):
             raise ValueError(f"{name} must be a positive integer pixel count, got {v!r}")
     suffix = path.suffix.lower()
     if suffix not in (".txt", ".npz"):
@@ -516,7 +517,7 @@ def read_events(
     if not path.is_file():
         raise RecordingError(f"{path}: no such events file")
     pieces = (_events_txt_pieces if suffix == ".txt" else _events_npz_pieces)(path, width, height, batch_events)
-    return _rebatch(pieces, batch_events)
+    return rebatch(pieces, batch_events)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -627,7 +628,7 @@ class _EventsWriterBase:
         def loc(i: int) -> tuple[str, str]:
             return f"writing {where(self.path, key=f'event {n0 + i}')}", f"event {n0 + i}"
 
-        _check_events(ev["t"], ev["x"], ev["y"], ev["p"], self._last_t, loc, None, None)
+        check_events(ev["t"], ev["x"], ev["y"], ev["p"], self._last_t, loc, None, None)
         if ev.dtype != EVENT_DTYPE:
             conv = np.empty(ev.shape[0], dtype=EVENT_DTYPE)
             for name in EVENT_COLUMNS:
@@ -753,7 +754,7 @@ def _write_timed_table(path: Path, arr, dtype: np.dtype, what: str, *, quat: boo
     def loc(i: int) -> tuple[str, str]:
         return f"writing {where(path, key=f'row {i}')}", f"row {i}"
 
-    _check_timed_rows(rows, dtype.names, -math.inf, loc, quat=quat)
+    check_timed_rows(rows, dtype.names, -math.inf, loc, quat=quat)
     # t to the nanosecond; the rest as shortest round-trip repr (lossless)
     fmt = "%.9f" + " %r" * (len(dtype.names) - 1) + "\n"
     text = _format_rows(fmt, [rows[:, j].tolist() for j in range(rows.shape[1])]) if rows.shape[0] else ""

@@ -8,14 +8,13 @@ pixels inside the rig's sensor, polarity 0/1, finite non-decreasing times across
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import RecordingError, where
 from ..events import EVENT_DTYPE, IMU_DTYPE, POSE_DTYPE
-from ..recording import RIG_TOML, _check_events, _check_timed_rows, _is_int, _rebatch
+from ..recording import RIG_TOML, check_events, check_timed_rows, is_int, rebatch
 from ..rig import Rig, load_rig
 
 __all__ = ["resolve_rig", "EventChecker", "make_event_batch", "rebatch", "check_batch_events", "check_imu", "check_poses", "US_PER_S"]
@@ -49,7 +48,7 @@ def resolve_rig(path: Path, rig: Rig | str | Path | None, what: str) -> Rig:
 
 
 def check_batch_events(batch_events) -> int:
-    if not _is_int(batch_events) or batch_events < 1:
+    if not is_int(batch_events) or batch_events < 1:
         raise ValueError(f"batch_events must be an integer >= 1, got {batch_events!r}")
     return int(batch_events)
 
@@ -75,7 +74,7 @@ class EventChecker:
             ref = f"{self.stream} {n0 + i}"
             return where(self.path, key=ref), ref
 
-        _check_events(t, x, y, p, self.prev_t, loc, self.width, self.height)
+        check_events(t, x, y, p, self.prev_t, loc, self.width, self.height)
         if len(t):
             self.prev_t = float(t[-1])
         self.n += len(t)
@@ -88,10 +87,6 @@ def make_event_batch(t_s, x, y, p) -> np.ndarray:
     return ev
 
 
-def rebatch(pieces: Iterator[np.ndarray], batch_events: int) -> Iterator[np.ndarray]:
-    """Regroup a stream of event arrays into batches of exactly ``batch_events`` (last: fewer)."""
-    return _rebatch(pieces, batch_events)
-
 
 def _check_table(arr: np.ndarray, dtype: np.dtype, path: Path, key: str, quat: bool) -> np.ndarray:
     rows = np.stack([np.asarray(arr[n], dtype=np.float64) for n in dtype.names], axis=-1).reshape(-1, len(dtype.names))
@@ -99,7 +94,7 @@ def _check_table(arr: np.ndarray, dtype: np.dtype, path: Path, key: str, quat: b
     def loc(i: int) -> tuple[str, str]:
         return where(path, key=f"{key} {i}"), f"{key} {i}"
 
-    _check_timed_rows(rows, dtype.names, -math.inf, loc, quat=quat)
+    check_timed_rows(rows, dtype.names, -math.inf, loc, quat=quat)
     out = np.empty(rows.shape[0], dtype=dtype)
     if quat and rows.shape[0]:
         rows[:, -4:] /= np.linalg.norm(rows[:, -4:], axis=1, keepdims=True)
