@@ -37,7 +37,22 @@ the means (0.5 Hz) agree on 15-16 of 16 windows; the others have overlapping 640
 clusters where scikit-learn stops early at its tol and the fast fit has the same or a better
 BIC. With mains and isolated outliers the BIC optimum has degenerate one-point components and
 both fits are local optima that often differ in J; the fast one was not worse (BIC + 2) on
-9-10 of 10 windows, and every landmark had its component. ``bench/clustering.py`` prints the
+9-10 of 10 windows, and every landmark had its component.
+
+The reference is not reproducible on real windows. On 80 windows the identifier fed the mixture
+in a simulated 12 s paper-square (N 180-420, 4-7 landmarks; the 500-600 Hz clusters wide and
+heavy-tailed, as ``f = k / span`` is not Gaussian), scikit-learn agrees with itself (seed 0 vs
+seed 1) on J_opt in 60 of 80 windows, 62 of 80 with ``n_init=8``; the fast fit agrees with the
+``n_init=8`` reference in 45. An exhaustive split/merge search puts the BIC optimum at J = 9-10 on
+36 of 40 of those windows, through components on one to six stray transitions (allowed by
+``reg_covar`` 1e-6) or a core-and-tail pair on one landmark: which of these near-equal optima (BIC
+within 0.2-30) a fit reports depends on its seeding. A fast fit that optimised harder (split and
+merge moves for every J, measured: BIC at or below the reference's at every J on 97 % of
+(window, J) pairs, 1.7x slower) agreed with the reference on fewer windows (38 of 80), as it found
+the better optima k-means seeding misses; so "the same J_opt as scikit-learn" on such windows is
+a statement about seeding, not about the fit, and is not met. On clean windows (each cluster
+Gaussian) the J_opt agree (15-16 of 16); the identifications never depend on it (0 wrong,
+100 % identified on the simulator). ``bench/clustering.py`` prints the
 latencies (about 1 ms per window at N = 1000 against 0.2-0.7 s). The histogram peaks, the
 binning, the seeding and the hard initialisation, the exact BIC and the bin labels, and the
 identifier's per-window steps (labels of the short chains, pixel vote, outlier
@@ -126,10 +141,12 @@ def _n_params(J):
 # --------------------------------------------------------------------------- reference
 
 
-def fit_gmm_bic_sklearn(f_hz, j_max: int = 10, seed: int = 0) -> GmmFit:
+def fit_gmm_bic_sklearn(f_hz, j_max: int = 10, seed: int = 0, n_init: int = 1) -> GmmFit:
     """Reference: scikit-learn ``GaussianMixture(J, covariance_type="full")`` for J = 1..j_max, min BIC.
 
-    ``f_hz``: (N,) frequencies (Hz). Slow (tens to hundreds of ms); for tests and benchmarks.
+    ``f_hz``: (N,) frequencies (Hz); ``seed``: ``random_state``; ``n_init``: k-means restarts per J
+    (the best likelihood is kept). Slow (tens to hundreds of ms per restart); for tests and
+    benchmarks. On real windows its J_opt is not reproducible (see the module docstring).
     """
     from sklearn.mixture import GaussianMixture  # heavy import, only where the reference is wanted
 
@@ -141,7 +158,7 @@ def fit_gmm_bic_sklearn(f_hz, j_max: int = 10, seed: int = 0) -> GmmFit:
     bic = np.full(j_max, np.inf)
     models = {}
     for J in range(1, min(j_max, n) + 1):
-        g = GaussianMixture(n_components=J, covariance_type="full", random_state=seed).fit(X)
+        g = GaussianMixture(n_components=J, covariance_type="full", random_state=seed, n_init=n_init).fit(X)
         bic[J - 1] = g.bic(X)
         models[J] = g
     J = int(np.argmin(bic)) + 1

@@ -57,6 +57,16 @@ def test_bic_is_the_standard_one():
         assert fit.labels.shape == (n,) and set(np.unique(fit.labels)) == {0, 1, 2}
 
 
+def test_sklearn_reference_with_restarts():
+    rng = np.random.default_rng(3)
+    f = transition_like_freqs(rng, (200.0, 250.0, 600.0), (60, 40, 90), jitter_s=30e-6, periods=(3, 4))
+    fast, ref = fit_gmm_bic(f), fit_gmm_bic_sklearn(f, 6, seed=2, n_init=3)
+    assert ref.n_components == fast.n_components == 3
+    np.testing.assert_allclose(ref.means, fast.means, atol=0.5)
+    with pytest.raises(ValueError):
+        fit_gmm_bic_sklearn(f, 6, n_init=0)  # scikit-learn's own check
+
+
 def test_fast_agrees_with_sklearn_on_clean_windows():
     agree, n = 0, 0
     for fr, f in _windows(100, 16, noisy=False):
