@@ -1,13 +1,16 @@
 """The back-end node (rover): IMU, tracks and NVBMs from the UAV in; filter and smoother estimates out.
 
-The session is the hub (a router, DESIGN.md). Decoded messages land in one inbox; the filter
-(IMU, tracks -> :class:`BackEnd`, the TDKF, one estimate per IMU sample, 200 Hz) runs first, the
-smoother (IMU, NVBMs -> :class:`FixedLagSmoother`, one keyframe estimate per NVBM window) only
-when the inbox is empty. A smoother update (1-7 ms, more on a loaded machine) still holds the
-thread (GTSAM keeps the GIL), so where the filter's latency matters run the two estimators as two
-processes (``--estimators tdkf`` on the hub, ``--estimators smoother`` as a client), as ``nvbm up``
-does. A smoother that falls behind drops NVBM windows older than ``max_backlog_s`` behind the
-newest one (``smoother_dropped``) instead of lagging further.
+The session is the hub (a router, DESIGN.md). The filter (IMU, tracks -> :class:`BackEnd`, the
+TDKF, one estimate per IMU sample, 200 Hz) steps in Zenoh's callback threads as each message
+arrives (under one lock), so an estimate leaves as soon as its inputs are in; the smoother (IMU,
+NVBMs -> :class:`FixedLagSmoother`, one keyframe estimate per NVBM window) is fed from the
+inbox by the node's loop, which also publishes the prediction of a sample whose tracks never
+came (after ``hold_s``). A smoother update (1-7 ms, more on a loaded machine) holds the GIL
+(GTSAM keeps it), so where the filter's latency matters run the two estimators as two processes
+(``--estimators tdkf`` on the hub, ``--estimators smoother`` as a client), as ``nvbm up`` does.
+Every estimate's path is stamped (:attr:`BackendNode.hops`, the per-hop figures of
+``bench/latency.py``). A smoother that falls behind drops NVBM windows older than
+``max_backlog_s`` behind the newest one (``smoother_dropped``) instead of lagging further.
 
 Order: Zenoh keeps the order of one key only, so the filter pairs samples and tracks by time:
 sample j waits (``hold_s``) for its tracks before sample j+1 is predicted; an NVBM waits for the
@@ -35,7 +38,7 @@ from messages.camera import undistort_pixels
 from messages.events import ESTIMATE_DTYPE, STATUS_OK
 from messages.keys import Keys
 from messages.rig import Rig
-from messages.transport import NodeIO, Received
+from messages.transport import HopLog, NodeIO, Received
 from messages.wire import ImuBatch, NvbmBatch, TrackSet, estimate_from_row
 
 from .pipeline import BackEnd, BackEndConfig
@@ -79,48 +82,73 @@ class BackendNode:
 
             self.smoother = FixedLagSmoother(rig, smoother_config or SmootherConfig())
         self.offset = rig.camera_imu.time_offset_s
-        self.put = {name: io.publisher(name, keys.estimate(name), drop=True) for name in options.estimators}
+        prio = {"tdkf": "interactive_high", "smoother": "data_high"}  # the filter's path first on every link
+        self.put = {name: io.publisher(name, keys.estimate(name), drop=True, priority=prio[name])
+                    for name in options.estimators}
         self.seq = {name: 0 for name in options.estimators}
-        self.imu_q: deque = deque()  # (sample, t_cam, stamp_ns) not yet in the filter
-        self.tracks_by_t: dict[int, TrackSet] = {}  # by t_cam in us
+        self.imu_q: deque = deque()  # (sample, t_cam, stamp_ns, recv_ns, picked_ns) not yet in the filter
+        self.tracks_by_t: dict[int, tuple[TrackSet, int, int]] = {}  # by t_cam in us: (msg, recv_ns, picked_ns)
         self.slow_imu: deque[ImuBatch] = deque()
-        self.slow_nvbm: deque[Received] = deque()
+        self.slow_nvbm: deque[tuple[Received, int]] = deque()  # (message, picked_ns)
         self._sm_imu_t = -np.inf
-        # (t_cam, prediction, compute ms, wall ns processed, imu stamp): the sample waiting for its tracks
+        # (t_cam, prediction, compute ms, wall ns processed, imu stamp, imu recv ns, imu picked ns): the
+        # sample waiting for its tracks
         self._pending: tuple | None = None
+        # wall-clock stamps of each estimate's path (the latency figures of bench/latency.py)
+        self.hops = HopLog(("origin", "recv", "picked", "start", "publish"),
+                           {"uav_to_rover": ("origin", "recv"), "inbox": ("recv", "picked"),
+                            "wait": ("picked", "start"), "estimator": ("start", "publish"),
+                            "to_publish": ("origin", "publish")})
         self._last_imu_t: float | None = None
         self.t_data = 0.0
         self.counters: dict[str, float] = {"imu": 0, "tracks": 0, "tracks_late": 0, "tracks_missing": 0,
                                            "nvbm": 0, "smoother_dropped": 0, "gap_resets": 0, "tdkf_ms_max": 0.0, "smoother_ms_max": 0.0,
                                            "errors": 0}
-        io.subscribe("imu", keys.imu, ImuBatch)
-        io.subscribe("tracks", keys.tracks, TrackSet)
+        self._filter_lock = threading.Lock()
+        # the filter runs in Zenoh's callback threads (no hand-over to the loop: one thread wake-up less
+        # per message); the smoother's IMU samples wait in slow_imu, its NVBMs wake the loop (inbox)
+        if self.be is not None:
+            io.subscribe("imu", keys.imu, ImuBatch, callback=self._on_fast)
+            io.subscribe("tracks", keys.tracks, TrackSet, callback=self._on_fast)
+        else:
+            io.subscribe("imu", keys.imu, ImuBatch, callback=lambda r: self.slow_imu.append(r.msg))
         if self.smoother is not None:
             io.subscribe("nvbm", keys.nvbm, NvbmBatch)
 
     # ------------------------------------------------------------------ the filter (fast queue)
-    def _publish(self, name: str, row: np.ndarray, compute_ms: float, origin_ns: int, **kw) -> None:
-        self.seq[name] += 1
-        self.put[name](estimate_from_row(row, name, self.seq[name], time.time_ns(), compute_ms=compute_ms,
-                                         origin_stamp_ns=origin_ns, **kw))
+    def _on_fast(self, r: Received) -> None:
+        """An IMU sample or a track set, in Zenoh's callback thread: the filter steps right away."""
+        with self._filter_lock:
+            self.route(r)
+            self._safely(self.step_filter, time.time_ns())
 
-    def _publish_tdkf(self, row: np.ndarray, compute_ms: float, origin_ns: int) -> None:
+    def _publish(self, name: str, row: np.ndarray, compute_ms: float, origin_ns: int, hops: tuple = (), **kw) -> None:
+        """Publish one estimate; ``hops`` = (recv_ns, picked_ns, start_ns) of its input for :attr:`hops`."""
+        self.seq[name] += 1
+        stamp = time.time_ns()
+        self.put[name](estimate_from_row(row, name, self.seq[name], stamp, compute_ms=compute_ms,
+                                         origin_stamp_ns=origin_ns, **kw))
+        if hops:
+            self.hops.add(name, origin_ns, *hops, stamp)
+
+    def _publish_tdkf(self, row: np.ndarray, compute_ms: float, origin_ns: int, hops: tuple = ()) -> None:
         if row.shape[0] == 0:
             return
         fb = self.be.feedback()
-        self._publish("tdkf", row[-1:], compute_ms, origin_ns, feedback=fb is not None,
+        self._publish("tdkf", row[-1:], compute_ms, origin_ns, hops, feedback=fb is not None,
                       gyro_bias_B=None if fb is None else fb.gyro_bias_B)
         self.counters["tdkf_ms_max"] = max(self.counters["tdkf_ms_max"], compute_ms)
 
-    def on_imu(self, msg: ImuBatch) -> None:
+    def on_imu(self, msg: ImuBatch, recv_ns: int = 0, picked_ns: int = 0) -> None:
         samples = msg.samples()
         for j in range(samples.shape[0]):
             self.counters["imu"] += 1
-            self.imu_q.append((samples[j : j + 1], float(samples["t"][j]) + self.offset, msg.stamp_ns))
+            self.imu_q.append((samples[j : j + 1], float(samples["t"][j]) + self.offset, msg.stamp_ns, recv_ns,
+                               picked_ns))
 
-    def on_tracks(self, msg: TrackSet) -> None:
+    def on_tracks(self, msg: TrackSet, recv_ns: int = 0, picked_ns: int = 0) -> None:
         self.counters["tracks"] += 1
-        self.tracks_by_t[round(msg.t_s * 1e6)] = msg
+        self.tracks_by_t[round(msg.t_s * 1e6)] = (msg, recv_ns, picked_ns)
 
     def step_filter(self, now_ns: int) -> None:
         """Run the filter as far as the order allows: sample j's tracks before sample j+1.
@@ -130,14 +158,18 @@ class BackendNode:
         hold_ns = self.options.hold_s * 1e9
         while True:
             if self._pending is not None:
-                t, pred, ms, since_ns, stamp = self._pending
-                ts = self.tracks_by_t.pop(round(t * 1e6), None)
-                if ts is not None:
+                t, pred, ms, since_ns, stamp, i_recv, i_picked = self._pending
+                got = self.tracks_by_t.pop(round(t * 1e6), None)
+                if got is not None:
+                    ts, t_recv, t_picked = got
                     self._pending = None
+                    start_ns = time.time_ns()
                     t0 = time.perf_counter()
                     corr = self.be.process_tracks(ts.rows())
                     ms += (time.perf_counter() - t0) * 1e3
-                    self._publish_tdkf(corr if corr.shape[0] else pred, ms, ts.stamp_ns)
+                    # the later of the two inputs is what the estimate waited for
+                    hops = (max(i_recv, t_recv), max(i_picked, t_picked), start_ns)
+                    self._publish_tdkf(corr if corr.shape[0] else pred, ms, ts.stamp_ns, hops)
                     continue
                 if now_ns - since_ns > hold_ns:
                     self._pending = None
@@ -147,7 +179,7 @@ class BackendNode:
                 break
             if not self.imu_q:
                 break
-            s, t, stamp = self.imu_q.popleft()
+            s, t, stamp, i_recv, i_picked = self.imu_q.popleft()
             if self._last_imu_t is not None and t <= self._last_imu_t:
                 continue  # a repeated or older sample
             if self._last_imu_t is not None and t - self._last_imu_t > self.options.gap_reset_s:
@@ -157,7 +189,7 @@ class BackendNode:
             self._last_imu_t = t
             t0 = time.perf_counter()
             pred = self.be.process_imu(s)
-            self._pending = (t, pred, (time.perf_counter() - t0) * 1e3, now_ns, stamp)
+            self._pending = (t, pred, (time.perf_counter() - t0) * 1e3, now_ns, stamp, i_recv, i_picked)
             self.t_data = t
         if self._last_imu_t is not None and self.tracks_by_t:
             current = round(self._last_imu_t * 1e6)
@@ -178,17 +210,18 @@ class BackendNode:
                 sm.add_imu(t, np.array([s["ax"][j], s["ay"][j], s["az"][j]]), np.array([s["gx"][j], s["gy"][j], s["gz"][j]]))
                 self._sm_imu_t = max(self._sm_imu_t, t)
         while budget > 0 and self.slow_nvbm:
-            r = self.slow_nvbm[0]
+            r, picked_ns = self.slow_nvbm[0]
             if r.msg.t_s > self._sm_imu_t + 1e-6 and now_ns - r.recv_ns < self.options.hold_s * 1e9:
                 return
             self.slow_nvbm.popleft()
-            if self.slow_nvbm and self.slow_nvbm[-1].msg.t_s - r.msg.t_s > self.options.max_backlog_s:
+            if self.slow_nvbm and self.slow_nvbm[-1][0].msg.t_s - r.msg.t_s > self.options.max_backlog_s:
                 self.counters["smoother_dropped"] += 1  # behind: skip windows rather than lag further
                 continue
             budget -= 1
-            self._safely(self.on_nvbm, r)
+            self._safely(self.on_nvbm, r, picked_ns)
 
-    def on_nvbm(self, r: Received) -> None:
+    def on_nvbm(self, r: Received, picked_ns: int = 0) -> None:
+        start_ns = time.time_ns()
         msg: NvbmBatch = r.msg
         self.counters["nvbm"] += 1
         rows = msg.rows()
@@ -199,7 +232,8 @@ class BackendNode:
         row = smoother_row(est)
         row["n_landmarks"] = min(rows.shape[0], 255)
         cov_p = None if est.cov_pose is None else est.cov_pose[3:6, 3:6]
-        self._publish("smoother", row, est.update_ms, msg.stamp_ns, cov_p_m2=cov_p, cov_pose=est.cov_pose)
+        self._publish("smoother", row, est.update_ms, msg.stamp_ns, (r.recv_ns, picked_ns or r.recv_ns, start_ns),
+                      cov_p_m2=cov_p, cov_pose=est.cov_pose)
         self.counters["smoother_ms_max"] = max(self.counters["smoother_ms_max"], est.update_ms)
 
     # ------------------------------------------------------------------ loop
@@ -213,15 +247,16 @@ class BackendNode:
         return c
 
     def route(self, r: Received) -> None:
+        picked_ns = time.time_ns()
         if r.stream == "imu":
             if self.be is not None:
-                self.on_imu(r.msg)
+                self.on_imu(r.msg, r.recv_ns, picked_ns)
             if self.smoother is not None:
                 self.slow_imu.append(r.msg)
         elif r.stream == "tracks" and self.be is not None:
-            self.on_tracks(r.msg)
+            self.on_tracks(r.msg, r.recv_ns, picked_ns)
         elif r.stream == "nvbm" and self.smoother is not None:
-            self.slow_nvbm.append(r)
+            self.slow_nvbm.append((r, picked_ns))
 
     def _safely(self, fn, *args) -> None:
         try:
@@ -235,10 +270,12 @@ class BackendNode:
 
         inbox = self.io.inbox
         last_hb = 0.0
+        hold_poll = max(self.options.hold_s / 4, 0.001)
         while not stop.is_set():
-            busy = self._pending is not None or self.slow_nvbm
+            # the smoother's waits are short; the filter's loop part is only its hold_s timeout
+            timeout = 0.002 if self.slow_nvbm else hold_poll if self._pending is not None else 0.05
             try:
-                self.route(inbox.get(timeout=0.002 if busy else 0.05))
+                self.route(inbox.get(timeout=timeout))
             except queue.Empty:
                 pass
             while True:  # take all that waits
@@ -246,14 +283,16 @@ class BackendNode:
                     self.route(inbox.get_nowait())
                 except queue.Empty:
                     break
-            if self.be is not None:
-                self._safely(self.step_filter, time.time_ns())
+            if self.be is not None and self._pending is not None:
+                with self._filter_lock:  # a sample whose tracks never came: its prediction after hold_s
+                    self._safely(self.step_filter, time.time_ns())
             if self.smoother is not None and inbox.empty():
                 self._safely(self.step_smoother, time.time_ns())
             now = time.monotonic()
             if now - last_hb >= 1.0:
                 last_hb = now
-                c = self.all_counters()
+                with self._filter_lock:
+                    c = self.all_counters()
                 for n, k in self.seq.items():
                     c[f"published.{n}"] = k
                 if self.smoother is not None:

@@ -1,14 +1,22 @@
 """End-to-end latency of the distributed system and the wire codec's size and speed.
 
     python bench/latency.py                      # codec figures + loopback run (nvbm up, 5 s paper-square)
+    python bench/latency.py --repeat 3           # three loopback runs (the load average before each)
     python bench/latency.py --netns              # ... and the same across the uav/rover/ground namespaces (root)
     python bench/latency.py --codec-only
 
 Latency: from the window close on the UAV (the ``stamp_ns`` of the tracks / NVBM the front end
 publishes right after the IMU sample that closes the window) to the estimate's arrival at the
 station, p50/p99/max per estimator; ``to_publish`` is the part up to the estimator's publish.
-Per stream: messages, mean size, rate and bandwidth as received by the station -- i.e. what
-crosses the vehicle links (raw events never do). Prints figures; asserts nothing.
+Per hop (loopback): the nodes' own stamps (``hops_ms`` in their exit summaries) -- sensor (the
+player's publish) -> front end -> tracks/NVBM published (not part of the end-to-end figure),
+-> back end's arrival (``uav_to_rover``), -> estimator step begins (``inbox`` + ``wait``), ->
+published (``estimator``), -> station (``transit``). Per stream: messages, mean size, rate and
+bandwidth as received by the station -- i.e. what crosses the vehicle links (raw events never
+do). Every figure depends on the load: the load average (all of the machine's processes, this
+run included) is printed before and after each run, and the priorities ``nvbm up`` gave its
+processes (the filter's path ``SCHED_RR`` where permitted, see ``nvbm up --realtime``). Prints
+figures; asserts nothing.
 """
 
 from __future__ import annotations
@@ -92,11 +100,53 @@ def live_figures(report: dict, wall_s: float) -> None:
         print(f"{name}: {e['received']} / {e['expected']} estimates received")
 
 
-def run_loopback(rec: Path, rate: float, out: Path) -> dict:
+def node_hops(logs: Path) -> dict:
+    """``{node: hops_ms}`` from the exit summaries the nodes print into ``nvbm up``'s logs."""
+    out = {}
+    for name in ("frontend", "backend", "smoother"):
+        f = logs / f"{name}.log"
+        if not f.is_file():
+            continue
+        for line in reversed(f.read_text().splitlines()):
+            if line.startswith("{"):
+                try:
+                    out[name] = json.loads(line).get("hops_ms", {})
+                except json.JSONDecodeError:
+                    pass
+                break
+    return out
+
+
+def hop_figures(report: dict, hops: dict) -> None:
+    def f(h: dict | None) -> str:
+        return f"{h['p50']:.2f} / {h['p99']:.2f} / {h['max']:.1f}" if h else "–"
+
+    fe = hops.get("frontend", {}).get("imu", {})
+    est = {"tdkf": hops.get("backend", {}).get("tdkf", {}), "smoother": hops.get("smoother", {}).get("smoother", {})}
+    lat = report.get("latency_ms", {})
+    print("\n| hop (p50 / p99 / max ms) | tdkf | smoother |")
+    print("|---|---|---|")
+    print(f"| sensor -> front end (not in the latency) | {f(fe.get('sensor_to_uav'))} | same |")
+    print(f"| front end: queue + processing -> tracks/NVBM published (not in the latency) | "
+          f"{f(fe.get('sensor_to_tracks'))} | same |")
+    for hop, label in (("uav_to_rover", "UAV -> back end (arrival in the callback)"), ("inbox", "-> taken up"),
+                       ("wait", "-> estimator step begins (its inputs / queue)"), ("estimator", "-> published"),
+                       ("to_publish", "= origin -> published")):
+        print(f"| {label} | {f(est['tdkf'].get(hop))} | {f(est['smoother'].get(hop))} |")
+    tr = {n: ({"p50": lat[n]["transit_p50"], "p99": lat[n]["transit_p99"],
+               "max": lat[n].get("transit_max", float("nan"))} if "transit_p50" in lat.get(n, {}) else None)
+          for n in ("tdkf", "smoother")}
+    print(f"| published -> station | {f(tr['tdkf'])} | {f(tr['smoother'])} |")
+    print(f"| **end to end** (station) | {f(lat.get('tdkf'))} | {f(lat.get('smoother'))} |")
+
+
+def run_loopback(rec: Path, rate: float, out: Path) -> tuple[dict, dict]:
     from nvbm.distributed import cmd_up
 
     cmd_up(str(rec), out, rate=rate, estimators="tdkf,smoother", offline=False, timeout_s=120)
-    return json.loads((out / "live" / "report.json").read_text())
+    prio = [line for line in (out / "comparison.md").read_text().splitlines() if line.startswith("priorities:")]
+    print(prio[0] if prio else "priorities: ?")
+    return json.loads((out / "live" / "report.json").read_text()), node_hops(out / "logs")
 
 
 def run_netns(rec: Path, rate: float, out: Path) -> dict:
@@ -113,6 +163,7 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=1.0)
     ap.add_argument("--netns", action="store_true", help="also across network namespaces (root, iproute2)")
     ap.add_argument("--codec-only", action="store_true")
+    ap.add_argument("--repeat", type=int, default=1, help="loopback runs (default 1)")
     a = ap.parse_args()
     print("## wire codec (msgspec msgpack, array-like structs) vs json and pickle of the numpy rows\n")
     codec_figures()
@@ -123,10 +174,24 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         rec = Path(run_sim(a.scenario, tmp / "rec", seed=0, duration_s=a.duration, fmt="npz", progress=False))
-        print(f"\n## loopback: nvbm up, {a.scenario} {a.duration:g} s at {a.rate:g}x "
-              f"(load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores)\n")
-        t0 = time.perf_counter()
-        live_figures(run_loopback(rec, a.rate, tmp / "loop"), time.perf_counter() - t0)
+        runs = []
+        for k in range(a.repeat):
+            load0 = os.getloadavg()[0]
+            print(f"\n## loopback: nvbm up, {a.scenario} {a.duration:g} s at {a.rate:g}x, run {k + 1} "
+                  f"(load average {load0:.2f} on {os.cpu_count()} cores before)\n")
+            t0 = time.perf_counter()
+            report, hops = run_loopback(rec, a.rate, tmp / f"loop{k}")
+            live_figures(report, time.perf_counter() - t0)
+            hop_figures(report, hops)
+            print(f"\nload average after: {os.getloadavg()[0]:.2f}")
+            runs.append((load0, report.get("latency_ms", {})))
+        if len(runs) > 1:
+            print("\n| run | load before | tdkf p50 / p99 / max ms | smoother p50 / p99 / max ms |")
+            print("|---|---|---|---|")
+            for k, (load0, lat) in enumerate(runs):
+                cells = [f"{lat[n]['p50']:.2f} / {lat[n]['p99']:.2f} / {lat[n]['max']:.1f}" if n in lat else "–"
+                         for n in ("tdkf", "smoother")]
+                print(f"| {k + 1} | {load0:.2f} | {cells[0]} | {cells[1]} |")
         if a.netns:
             print("\n## across the uav / rover / ground namespaces (veth, TCP)\n")
             t0 = time.perf_counter()

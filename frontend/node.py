@@ -4,12 +4,17 @@ Two sessions: the *local* one (same host: the player or a driver publishes ``eve
 ``imu`` there) and the *link* one (to the rover: ``imu``, ``nvbm``, ``tracks`` out, the back end's
 ``estimate/tdkf`` in). Raw events are only ever subscribed on the local session.
 
-Per IMU sample, in this order: ``imu`` (the sample relayed), ``tracks`` (every live LTKF track at
-that sample, possibly none), then the ``nvbm`` windows it closed -- the back end answers the
-tracks first and the smoother's keyframe comes after. The back end's latest estimate is handed
-to the LTKF before each sample; the :class:`FrontEnd` itself falls back to the gyro-only
-prediction when it is older than ``LtkfConfig.stale_s`` (start-up, back-end restart, link loss),
-and the estimate is forgotten when the back end's liveliness token goes away.
+Per IMU sample, in this order: ``imu`` (the sample relayed as soon as it is taken up, before the
+front end works on it, so that the back end's prediction runs meanwhile), ``tracks`` (every live
+LTKF track at that sample, possibly none), then the ``nvbm`` windows it closed -- the back end
+answers the tracks first and the smoother's keyframe comes after. The ``stamp_ns`` of the tracks
+and NVBMs is taken when the sample is processed: the origin of the end-to-end latencies. The back
+end's latest estimate is handed to the LTKF before each sample; the :class:`FrontEnd` itself
+falls back to the gyro-only prediction when it is older than ``LtkfConfig.stale_s`` (start-up,
+back-end restart, link loss), and the estimate is forgotten when the back end's liveliness token
+goes away. Before it announces itself the node runs a throwaway front end over synthetic input
+(:meth:`FrontendNode.warm_up`), so that the first live window does not stall on loading the
+compiled kernels.
 
 Sync: offline, the estimate of sample j is in the LTKF before sample j+1. Live, the node waits
 up to ``sync_s`` (10 ms) for it before processing j+1, while the back end answers at all; so
@@ -28,10 +33,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from messages.events import make_events, make_imu
 from messages.feedback import BackendFeedback
 from messages.keys import Keys
 from messages.rig import Rig
-from messages.transport import NodeIO, Received, drain
+from messages.transport import HopLog, NodeIO, Received, drain
 from messages.wire import Estimate, EventPacket, ImuBatch, imu_batch, nvbm_batch, track_set
 
 from .pipeline import FrontEnd, FrontEndConfig
@@ -47,6 +53,35 @@ def feedback_from_estimate(est: Estimate) -> BackendFeedback | None:
     bias = None if est.gyro_bias_B is None else np.asarray(est.gyro_bias_B, dtype=np.float64)
     return BackendFeedback(est.t_s, R_LB, np.asarray(est.p_LB, dtype=np.float64),
                            np.asarray(est.v_L, dtype=np.float64), bias)
+
+
+def warm_up_data(rig: Rig, duration_s: float = 0.06, blob_px: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Synthetic input that runs every stage of the front end once: each landmark's LED as a
+    ``blob_px`` x ``blob_px`` pixel blob on a grid over the image, toggling at its frequency for
+    ``duration_s`` s (``EVENT_DTYPE``, camera clock), and IMU samples at rest at 200 Hz (``IMU_DTYPE``,
+    IMU clock). Used by :meth:`FrontendNode.warm_up`; not a model of a real scene.
+    """
+    cam = rig.camera
+    n = len(rig.landmarks)
+    cols = int(np.ceil(np.sqrt(n)))
+    k = np.arange(n)
+    cx = cam.width * (k % cols + 1) / (cols + 1)
+    cy = cam.height * (k // cols + 1) / (cols + 1)
+    half = 0.5 / np.array([lm.frequency_hz for lm in rig.landmarks])
+    n_edges = np.floor(duration_s / half).astype(np.int64)
+    lm = np.repeat(k, n_edges)  # one row per (landmark, edge)
+    edge = np.arange(lm.size) - np.repeat(np.cumsum(n_edges) - n_edges, n_edges)
+    d = np.arange(blob_px) - blob_px // 2
+    dx, dy = (a.ravel() for a in np.meshgrid(d, d))
+    t = ((edge + 1) * half[lm])[:, None] + np.linspace(0.0, 2e-5, dx.size)[None, :]  # (edges, pixels)
+    x = np.round(cx[lm])[:, None] + dx[None, :]
+    y = np.round(cy[lm])[:, None] + dy[None, :]
+    p = np.broadcast_to((edge % 2)[:, None], t.shape)
+    order = np.argsort(t.ravel(), kind="stable")
+    ev = make_events(t.ravel()[order], x.ravel()[order], y.ravel()[order], p.ravel()[order])
+    t_imu = np.arange(0.005, duration_s + 1e-9, 0.005) - rig.camera_imu.time_offset_s
+    imu = make_imu(t_imu, np.tile([0.0, 0.0, 9.81], (t_imu.size, 1)), np.zeros((t_imu.size, 3)))
+    return ev, imu
 
 
 @dataclass
@@ -68,6 +103,7 @@ class FrontendNode:
 
     def __init__(self, rig: Rig, keys: Keys, local: NodeIO, link: NodeIO, config: FrontEndConfig | None = None,
                  sync_s: float = 0.01):
+        self.config = config
         self.fe = FrontEnd(rig, config)
         self.keys = keys
         self.local, self.link = local, link
@@ -80,16 +116,36 @@ class FrontendNode:
         self._last_t = None
         self.sync_s = sync_s
         self._seq = {"imu": 0, "tracks": 0, "nvbm": 0}
+        # per IMU sample: the sensor's stamp, arrival here, taken up, tracks published (bench/latency.py)
+        self.hops = HopLog(("sensor", "recv", "picked", "tracks"),
+                           {"sensor_to_uav": ("sensor", "recv"), "queue": ("recv", "picked"),
+                            "front_end": ("picked", "tracks"), "sensor_to_tracks": ("sensor", "tracks")})
         # DROP on the vehicle link: during an outage a blocked put would stall the front end, and
         # old samples are worth nothing to a real-time estimator (a full queue waits
         # DROP_WAIT_US first, so a lossy TCP link's retransmissions do not drop data)
-        self.put_imu = link.publisher("imu", keys.imu, drop=True)
-        self.put_tracks = link.publisher("tracks", keys.tracks, drop=True)
-        self.put_nvbm = link.publisher("nvbm", keys.nvbm, drop=True)
+        self.put_imu = link.publisher("imu", keys.imu, drop=True, priority="interactive_high")
+        self.put_tracks = link.publisher("tracks", keys.tracks, drop=True, priority="interactive_high")
+        self.put_nvbm = link.publisher("nvbm", keys.nvbm, drop=True, priority="data_high")
         local.subscribe("events", keys.events, EventPacket)
         local.subscribe("imu", keys.imu, ImuBatch)
         link.subscribe("tdkf", keys.estimate("tdkf"), Estimate, callback=self._on_estimate)
         link.watch_alive(self._on_alive)
+
+    def warm_up(self) -> int:
+        """Run a throwaway :class:`FrontEnd` over :func:`warm_up_data` (~0.5 s): the compiled kernels are
+        loaded now, not on the first live window (which stalled ~0.4 s and made every node catch up).
+        Call it before announcing the node. Returns the NVBMs the warm-up produced (the node's own
+        front end is untouched)."""
+        ev, imu = warm_up_data(self.fe.rig)
+        fe = FrontEnd(self.fe.rig, self.config)
+        t_cam = imu["t"] + self.fe.rig.camera_imu.time_offset_s
+        cut = np.searchsorted(ev["t"], t_cam, side="right")
+        n, k = 0, 0
+        for j in range(imu.shape[0]):
+            fe.process_events(ev[k : cut[j]])
+            n += fe.process_imu(imu[j : j + 1]).nvbms.shape[0]
+            k = cut[j]
+        return n
 
     def _on_estimate(self, r: Received) -> None:
         fb = feedback_from_estimate(r.msg)
@@ -138,22 +194,24 @@ class FrontendNode:
             samples = r.msg.samples()
             offset = self.fe.rig.camera_imu.time_offset_s
             for j in range(samples.shape[0]):
+                s = samples[j : j + 1]
+                picked = time.time_ns()
+                self.put_imu(imu_batch(s, self._next("imu"), picked))  # first: the back end predicts meanwhile
                 if self._last_t is not None:
                     self._wait_answer(self._last_t, self.sync_s)
                 with self._fb_lock:
                     fb = self._feedback
                 self.fe.set_estimate(fb)
-                s = samples[j : j + 1]
                 self._last_t = float(s["t"][0]) + offset
                 out = self.fe.process_imu(s)
                 stamp = time.time_ns()
-                self.put_imu(imu_batch(s, self._next("imu"), stamp))
                 self.stats.imu += 1
                 if self.fe.ltkf.mode != "full":
                     self.stats.gyro_only_imu += 1
                 self.put_tracks(track_set(out.tracks, float(s["t"][0]) + offset, self._next("tracks"), stamp,
                                           window_closed=bool(out.nvbms.shape[0])))
                 self.stats.tracks += 1
+                self.hops.add("imu", r.msg.stamp_ns, r.recv_ns, picked, stamp)
                 self._publish_nvbms(out.nvbms, stamp)
         self.stats.process_ms_max = max(self.stats.process_ms_max, (time.perf_counter() - t0) * 1e3)
 

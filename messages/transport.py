@@ -7,9 +7,12 @@ link is noticed in ~1.5 s; every session is closed (``with open_session(...)``) 
 can hang at exit; never ``fork`` after opening one.
 
 :class:`NodeIO` is what a node holds: its liveliness token, a heartbeat publisher, encoding
-publishers, and subscribers that decode payloads into an inbox queue -- a payload that fails to
-decode (malformed, unknown schema or version) is counted per stream and logged (rate-limited),
-never raised into the node.
+publishers, and subscribers that decode payloads into an inbox queue or hand them to a callback
+(run in a Python thread of its own per subscriber: Zenoh's default, indirect callbacks) -- a
+payload that fails to decode (malformed, unknown schema or version) is counted per stream and
+logged (rate-limited), never raised into the node. Publishers are express (no batching) with a Zenoh priority per
+stream (:data:`PRIORITIES`); :class:`HopLog` keeps the wall-clock stamps of a message's path for
+the per-hop latency figures (``bench/latency.py``).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -35,6 +39,10 @@ DEFAULT_LEASE_MS = 2000
 #: loss on a TCP link dropped a third of the IMU samples; 50 ms keeps >= 95 % and still never
 #: stalls a node for long during an outage.
 DROP_WAIT_US = 50_000
+#: Zenoh's priorities, highest first (``Publisher`` ``priority=``). The nodes use
+#: ``interactive_high`` for the filter's path (imu, tracks, estimate/tdkf), ``data_high`` for the
+#: smoother's (nvbm, estimate/smoother), ``data_low`` for ground truth and heartbeats.
+PRIORITIES = ("real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low", "background")
 
 
 class TransportError(NvbmError):
@@ -160,7 +168,7 @@ class NodeIO:
         self._pubs: dict[str, Any] = {}
         self._status_seq = 0
         self.token = None
-        self._status_pub = session.declare_publisher(keys.status(role, name))
+        self._status_pub = session.declare_publisher(keys.status(role, name), priority=zenoh.Priority.DATA_LOW)
         self.matching: dict[str, Callable[[], bool]] = {}
 
     def announce(self) -> None:
@@ -176,14 +184,23 @@ class NodeIO:
         return s
 
     # ---------------------------------------------------------------- publish
-    def publisher(self, stream: str, key: str, *, express: bool = True, drop: bool = False) -> Callable[[Message], int]:
+    def publisher(self, stream: str, key: str, *, express: bool = True, drop: bool = False,
+                  priority: str | None = None) -> Callable[[Message], int]:
         """A function ``put(msg) -> bytes sent`` that encodes and publishes on ``key``.
 
-        ``drop``: congestion control DROP (real-time streams) instead of BLOCK.
+        ``express``: sent at once, not batched with what follows (default). ``drop``: congestion
+        control DROP (real-time streams) instead of BLOCK. ``priority``: a :data:`PRIORITIES` name
+        (Zenoh's default ``data`` if ``None``); each priority has its own transmission queue on a
+        link and the higher one is served first, also where the hub forwards.
         """
         z = self._zenoh
         cc = z.CongestionControl.DROP if drop else z.CongestionControl.BLOCK
-        pub = self.session.declare_publisher(key, express=express, congestion_control=cc)
+        kw = {}
+        if priority is not None:
+            if priority not in PRIORITIES:
+                raise TransportError(f"publisher {stream!r}: priority {priority!r}, expected one of {PRIORITIES}")
+            kw["priority"] = getattr(z.Priority, priority.upper())
+        pub = self.session.declare_publisher(key, express=express, congestion_control=cc, **kw)
         self._entities.append(pub)
         self.matching[stream] = lambda: bool(pub.matching_status.matching)
         st = self._stats(stream)
@@ -268,6 +285,52 @@ class NodeIO:
                     e.undeclare()
             except Exception:
                 pass
+
+
+class HopLog:
+    """Wall-clock stamps (``time.time_ns()``) along a message's path, summarised as per-hop latencies.
+
+    ``stamps`` names the stamps of one record in path order; ``hops`` maps a hop's name to its
+    (from, to) stamps. One record per message (the newest ``max_n`` of each stream kept); all
+    stamps of a record are taken on this host's clock, or on hosts whose clocks agree. E.g.
+    ``HopLog(("origin", "recv"), {"link": ("origin", "recv")})``, ``add("tdkf", t0_ns, t1_ns)``,
+    ``summary()["tdkf"]["link"]["p99"]``.
+    """
+
+    def __init__(self, stamps: Sequence[str], hops: dict[str, tuple[str, str]], max_n: int = 200_000):
+        self.stamps = tuple(stamps)
+        idx = {s: i for i, s in enumerate(self.stamps)}
+        bad = [h for h, (a, b) in hops.items() if a not in idx or b not in idx]
+        if bad:
+            raise ValueError(f"HopLog: hops {bad} name stamps outside {self.stamps}")
+        self.hops = {h: (idx[a], idx[b]) for h, (a, b) in hops.items()}
+        self.max_n = max_n
+        self._rows: dict[str, deque] = {}
+
+    def add(self, stream: str, *stamps_ns: int) -> None:
+        """One record: ``len(stamps)`` integer ns stamps in the order of ``stamps``."""
+        q = self._rows.get(stream)
+        if q is None:
+            q = self._rows.setdefault(stream, deque(maxlen=self.max_n))
+        q.append(stamps_ns)
+
+    def summary(self) -> dict[str, dict]:
+        """``{stream: {"n": records, hop: {"p50", "p99", "max"} in ms}}``."""
+        import numpy as np
+
+        out: dict = {}
+        for stream, q in list(self._rows.items()):
+            rows = list(q)
+            if not rows:
+                continue
+            a = np.asarray(rows, dtype=np.int64)
+            d: dict = {"n": int(a.shape[0])}
+            for hop, (i, j) in self.hops.items():
+                ms = (a[:, j] - a[:, i]) * 1e-6
+                d[hop] = {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)),
+                          "max": float(ms.max())}
+            out[stream] = d
+        return out
 
 
 def drain(inbox: "queue.Queue[Received]", timeout_s: float, max_items: int = 1000) -> Iterator[Received]:

@@ -12,6 +12,12 @@ player connects to it, and nothing on it is routed to the rover.
 
 A node stops cleanly on SIGINT/SIGTERM: its loop ends, its Zenoh entities are undeclared and its
 session closed (``with``), the station writes its outputs.
+
+Priorities: every node takes ``--nice N`` and ``--realtime PRIO`` (``SCHED_RR``, applied once the
+node is built and warmed up). ``nvbm up`` runs the filter's path -- front end, back end (TDKF),
+station -- at ``SCHED_RR`` :data:`UP_REALTIME` and the smoother :data:`UP_SMOOTHER_BELOW` lower
+where it may (root, CAP_SYS_NICE or RLIMIT_RTPRIO), else at the normal class with the smoother
+niced (:data:`UP_NICE_NO_REALTIME`); its ``comparison.md`` says which.
 """
 
 from __future__ import annotations
@@ -41,6 +47,20 @@ class UpError(NvbmError):
     """``nvbm up`` could not start or finish its processes."""
 
 
+#: ``nvbm up`` runs the filter's path (front end -> back end -> station) ``SCHED_RR`` at this
+#: priority where permitted (0: never), the smoother ``UP_SMOOTHER_BELOW`` lower (behind the
+#: filter, ahead of every ordinary process): on a shared 2-core machine the filter's p99 latency
+#: then stays at ~2 ms and the smoother's at ~10 ms instead of 5-20 ms and 30-200 ms
+#: (bench/latency.py). The player (the sensor's stand-in) keeps the normal class.
+UP_REALTIME = 10
+UP_REALTIME_NODES = ("frontend", "backend", "station")
+UP_SMOOTHER_BELOW = 5
+#: Niceness increments of ``nvbm up``'s processes when the filter's path is real-time (none) and
+#: when it cannot be (the smoother below the filter's path, at the cost of its own latency).
+UP_NICE: dict[str, int] = {}
+UP_NICE_NO_REALTIME: dict[str, int] = {"smoother": 5}
+
+
 # ----------------------------------------------------------------------------- helpers
 
 
@@ -61,6 +81,112 @@ def _stop_event() -> threading.Event:
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
     return stop
+
+
+def _thread_ids() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]  # no /proc: the calling thread only
+
+
+def renice(increment: int) -> int:
+    """Add ``increment`` to the niceness of every thread of this process (Linux keeps one per thread;
+    threads started later inherit it); returns the main thread's new niceness. Positive: lower CPU
+    priority (no privilege needed); negative needs CAP_SYS_NICE (raises :class:`UpError`)."""
+    if increment == 0:
+        return os.getpriority(os.PRIO_PROCESS, 0)
+    try:
+        for tid in _thread_ids():
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+            except ProcessLookupError:
+                pass  # a thread that just ended
+    except PermissionError:
+        raise UpError(f"--nice {increment}: not permitted (a negative increment needs root or CAP_SYS_NICE)") from None
+    return os.getpriority(os.PRIO_PROCESS, 0)
+
+
+def set_realtime(priority: int) -> bool:
+    """Put every thread of this process (and those it starts later, which inherit it) in the
+    round-robin real-time class (``SCHED_RR``) at ``priority`` (1-99): they then run as soon as they
+    wake, ahead of every ordinary process. Needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO of at least
+    ``priority``; returns False (threads unchanged) where it is not permitted or not supported."""
+    if not 1 <= priority <= 99:
+        raise UpError(f"--realtime {priority}: expected a SCHED_RR priority 1..99 (0: off)")
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    param = os.sched_param(priority)
+    done = []
+    try:
+        for tid in _thread_ids():
+            try:
+                os.sched_setscheduler(tid, os.SCHED_RR, param)
+                done.append(tid)
+            except ProcessLookupError:
+                pass
+    except (PermissionError, OSError):
+        for tid in done:  # all or nothing
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
+        return False
+    return True
+
+
+def realtime_permitted(priority: int) -> bool:
+    """Whether this process may use ``SCHED_RR`` at ``priority`` (tried on a short-lived thread)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    ok: list[bool] = []
+
+    def probe() -> None:  # pid 0 = the calling thread only: the probe thread, which then ends
+        try:
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
+            ok.append(True)
+        except (PermissionError, OSError):
+            ok.append(False)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return bool(ok and ok[0])
+
+
+_REALTIME_PENDING = [0]  # the --realtime priority :func:`_settle` applies (0: none)
+
+
+def _prioritised(fn):
+    """Wrap a subcommand's ``func(args)``: first :func:`renice` by ``args.nice``; ``args.realtime``
+    is applied by :func:`_settle` once the node is built (its start-up -- imports, warm-up -- at the
+    normal priority: a second of real-time compute on one core would trip the kernel's real-time
+    throttling, a 50 ms stall of every real-time thread there)."""
+
+    def run(a: argparse.Namespace) -> int:
+        if getattr(a, "nice", 0):
+            renice(a.nice)
+        _REALTIME_PENDING[0] = getattr(a, "realtime", 0) or 0
+        if _REALTIME_PENDING[0] and not 1 <= _REALTIME_PENDING[0] <= 99:
+            raise UpError(f"--realtime {_REALTIME_PENDING[0]}: expected a SCHED_RR priority 1..99 (0: off)")
+        return fn(a)
+
+    return run
+
+
+def _settle() -> None:
+    """Call once the node is built, before announcing it: collect, then freeze what exists
+    (modules, the node's set-up) out of the cyclic garbage collector -- its first full pass over a
+    freshly imported process took ~15 ms, one 15 ms latency spike a second into every run -- and
+    apply ``--realtime`` (a warning, not an error, where it is not permitted)."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    prio, _REALTIME_PENDING[0] = _REALTIME_PENDING[0], 0
+    if prio and not set_realtime(prio):
+        log.warning("--realtime %d: not permitted here (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO); "
+                    "running at the normal priority", prio)
 
 
 def _keys(prefix: str, uav: str, rover: str):
@@ -122,6 +248,7 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
     with open_session(_local_config(local, listen=False)) as ls:
         lio = NodeIO(ls, keys, "play", uav)
         lio.watch_alive(lambda r, n, a: seen.__setitem__((r, n), a))
+        _settle()
         lio.announce()
         if link_cfg is None:
             res = play(rec, lio, None, keys, opts, stop, seen, started)
@@ -160,6 +287,11 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
         lio = NodeIO(ls, keys, "frontend", uav)
         node = FrontendNode(r, keys, lio, kio, FrontEndConfig(ltkf=LtkfConfig(stale_s=stale_s)),
                             sync_s=sync_s)
+        try:
+            node.warm_up()  # before announcing: the player waits for the token, not for the first window
+        except Exception:  # an odd rig must not stop the node; the first live window then pays instead
+            log.exception("frontend: warm-up failed")
+        _settle()
         kio.announce()
         lio.announce()
         try:
@@ -169,7 +301,7 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
             lio.close()
             kio.close()
     print(json.dumps({"frontend": node.counters() | {"rx_errors": lio.rx_errors() + kio.rx_errors()},
-                      "status": node.fe.status}, default=str), flush=True)
+                      "status": node.fe.status, "hops_ms": node.hops.summary()}, default=str), flush=True)
     return 0
 
 
@@ -187,13 +319,14 @@ def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str 
     with open_session(make_config(zenoh, _options(mode, listen, connect, no_shm))) as s:
         io = NodeIO(s, keys, "backend", name or rover)
         node = BackendNode(r, keys, io, opts)
+        _settle()
         io.announce()
         try:
             node.run(stop)
         finally:
             io.close()
-    print(json.dumps({"backend": node.all_counters() | {"published": node.seq, "rx_errors": io.rx_errors()}}),
-          flush=True)
+    print(json.dumps({"backend": node.all_counters() | {"published": node.seq, "rx_errors": io.rx_errors()},
+                      "hops_ms": node.hops.summary()}), flush=True)
     return 0
 
 
@@ -217,6 +350,7 @@ def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None
     with open_session(make_config(zenoh, _options(mode, listen, connect, no_shm))) as s:
         io = NodeIO(s, keys, "station", name)
         node = StationNode(keys, io, out, record=record, view=show)
+        _settle()
         io.announce()
         try:
             node.run(stop)
@@ -229,6 +363,22 @@ def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None
 
 
 # ----------------------------------------------------------------------------- nvbm up
+
+
+def parse_nice(spec: str | None) -> dict[str, int] | None:
+    """``"smoother=5,play=2"`` -> ``{"smoother": 5, "play": 2}`` (``None`` stays ``None``: the defaults)."""
+    if spec is None:
+        return None
+    out = {}
+    for item in (x.strip() for x in spec.split(",") if x.strip()):
+        name, sep, val = item.partition("=")
+        try:
+            out[name.strip()] = int(val)
+        except ValueError:
+            raise UpError(f"--nice {spec!r}: expected NODE=INTEGER items separated by commas") from None
+        if not sep:
+            raise UpError(f"--nice {spec!r}: expected NODE=INTEGER items separated by commas")
+    return out
 
 
 def free_port() -> int:
@@ -299,8 +449,15 @@ def resolve_recording(spec: str, out: Path, *, seed: int = 0, duration_s: float 
 
 def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, duration_s: float | None = None,
            estimators: str = "tdkf,smoother", offline: bool = True, live: bool = False,
-           timeout_s: float | None = None) -> int:
-    """``nvbm up``: play, front end, back end and station as separate processes on localhost."""
+           timeout_s: float | None = None, nice: dict[str, int] | None = None,
+           realtime: int = UP_REALTIME) -> int:
+    """``nvbm up``: play, front end, back end and station as separate processes on localhost.
+
+    ``realtime``: ``SCHED_RR`` priority of :data:`UP_REALTIME_NODES` where this process may use it
+    (0: off); the smoother's is :data:`UP_SMOOTHER_BELOW` lower (at least 1). ``nice``: niceness
+    increment per process (``play``, ``frontend``, ``backend``, ``smoother``, ``station``); default
+    :data:`UP_NICE`, or :data:`UP_NICE_NO_REALTIME` when the filter's path is not real-time.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rec_dir = resolve_recording(recording, out, seed=seed, duration_s=duration_s)
@@ -329,6 +486,16 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     ]
     if "tdkf" not in est:
         raise UpError("nvbm up: --estimators must include tdkf (it feeds the front end's LTKF)")
+    rt = realtime if realtime and realtime_permitted(realtime) else 0
+    if realtime and not rt:
+        log.warning("up: SCHED_RR not permitted here; the filter's path runs at the normal priority")
+    nice = dict((UP_NICE if rt else UP_NICE_NO_REALTIME) if nice is None else nice)
+    bad = sorted(set(nice) - {n for n, _a in specs} - {"smoother"})
+    if bad:
+        raise UpError(f"nvbm up: --nice names {bad}: expected play, frontend, backend, smoother or station")
+    rt_of = {n: rt for n in UP_REALTIME_NODES} | {"smoother": max(1, rt - UP_SMOOTHER_BELOW)} if rt else {}
+    specs = [(n, [*a, *(["--nice", str(nice[n])] if nice.get(n) else []),
+                  *(["--realtime", str(rt_of[n])] if n in rt_of else [])]) for n, a in specs]
     procs: list[tuple[str, subprocess.Popen]] = []
     files = []
     env = _child_env()
@@ -370,7 +537,12 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
 
         res = run_offline(rec, out / "offline", estimators=tuple(e for e in ESTIMATORS))
         off = res.report
-    text = comparison_text(report, off, rate=rate)
+    prio = "no real-time class"
+    if rt:
+        prio = f"front end, back end, station SCHED_RR {rt}" + (f", smoother {rt_of['smoother']}" if "smoother" in est
+                                                                else "")
+    prio += "; niceness " + (", ".join(f"{k} {v:+d}" for k, v in nice.items() if v) or "default")
+    text = comparison_text(report, off, rate=rate) + f"\npriorities: {prio}"
     (out / "comparison.md").write_text(text + "\n")
     print(text)
     if bad:
@@ -422,6 +594,12 @@ def _link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prefix", default="nvbm", help="key prefix (default nvbm)")
     p.add_argument("--uav", default="uav", help="UAV name in the keys")
     p.add_argument("--rover", default="rover", help="rover name in the keys")
+    p.add_argument("--nice", type=int, default=0,
+                   help="niceness increment of this node's process (e.g. 5: below the filter's path; "
+                        "negative needs root)")
+    p.add_argument("--realtime", type=int, default=0, metavar="PRIO",
+                   help="run this node's threads SCHED_RR at PRIO 1-99 (the filter's path under load; needs root, "
+                        "CAP_SYS_NICE or RLIMIT_RTPRIO; a warning where not permitted); 0: off (default)")
 
 
 def _link_kw(a: argparse.Namespace) -> dict:
@@ -441,9 +619,9 @@ def add_commands(sub) -> None:
     p.add_argument("--events-topic", default=None, help="ROS bags: the dvs_msgs/EventArray topic (default: by type)")
     p.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic (default: by type)")
     _link_args(p)
-    p.set_defaults(func=lambda a: cmd_play(a.recording, rate=a.rate, local=a.local, rig=a.rig, wait_for=a.wait_for,
-                                           wait_s=a.wait_s, events_topic=a.events_topic, imu_topic=a.imu_topic,
-                                           **_link_kw(a)))
+    p.set_defaults(func=_prioritised(lambda a: cmd_play(a.recording, rate=a.rate, local=a.local, rig=a.rig,
+                                                  wait_for=a.wait_for, wait_s=a.wait_s, events_topic=a.events_topic,
+                                                  imu_topic=a.imu_topic, **_link_kw(a))))
 
     p = sub.add_parser("frontend", help="UAV front end: events -> NVBMs and LTKF tracks, to the rover")
     p.add_argument("--rig", type=Path, required=True)
@@ -453,15 +631,16 @@ def add_commands(sub) -> None:
     p.add_argument("--sync-s", type=float, default=0.01,
                    help="wait this long for the back end's answer to the previous IMU sample (default 0.01 s)")
     _link_args(p)
-    p.set_defaults(func=lambda a: cmd_frontend(rig=a.rig, local=a.local, stale_s=a.stale_s, sync_s=a.sync_s,
-                                               **_link_kw(a)))
+    p.set_defaults(func=_prioritised(lambda a: cmd_frontend(rig=a.rig, local=a.local, stale_s=a.stale_s,
+                                                            sync_s=a.sync_s, **_link_kw(a))))
 
     p = sub.add_parser("backend", help="rover back end: PnP/Madgwick/TDKF and the fixed-lag smoother")
     p.add_argument("--rig", type=Path, required=True)
     p.add_argument("--estimators", default="tdkf,smoother", help="comma list (default tdkf,smoother)")
     p.add_argument("--name", default=None, help="node name in its liveliness token (default: the rover's)")
     _link_args(p)
-    p.set_defaults(func=lambda a: cmd_backend(rig=a.rig, estimators=a.estimators, name=a.name, **_link_kw(a)))
+    p.set_defaults(func=_prioritised(lambda a: cmd_backend(rig=a.rig, estimators=a.estimators, name=a.name,
+                                                           **_link_kw(a))))
 
     p = sub.add_parser("station", help="ground station: live view, MCAP recording, TUM files and report")
     p.add_argument("--out", type=Path, required=True)
@@ -469,7 +648,8 @@ def add_commands(sub) -> None:
     p.add_argument("--no-record", action="store_true", help="no MCAP recording")
     p.add_argument("--rig", type=Path, default=None, help="accepted for symmetry; the station needs no rig")
     _link_args(p)
-    p.set_defaults(func=lambda a: cmd_station(a.out, view=a.view, record=not a.no_record, **_link_kw(a)))
+    p.set_defaults(func=_prioritised(lambda a: cmd_station(a.out, view=a.view, record=not a.no_record,
+                                                           **_link_kw(a))))
 
     p = sub.add_parser("up", help="play + frontend + backend + station as processes on localhost; compare")
     p.add_argument("recording", help="recording folder or scenario name")
@@ -480,8 +660,14 @@ def add_commands(sub) -> None:
     p.add_argument("--estimators", default="tdkf,smoother")
     p.add_argument("--no-offline", action="store_true", help="skip the offline run used for the comparison")
     p.add_argument("--live", action="store_true", help="show the station's live view")
+    p.add_argument("--realtime", type=int, default=UP_REALTIME, metavar="PRIO",
+                   help=f"SCHED_RR priority of the front end, back end and station where permitted, the "
+                        f"smoother's {UP_SMOOTHER_BELOW} lower (default {UP_REALTIME}; 0: off)")
+    p.add_argument("--nice", default=None, metavar="NODE=N,...",
+                   help="niceness increments, e.g. smoother=5 (default: none, or smoother=5 without --realtime)")
     p.set_defaults(func=lambda a: cmd_up(a.recording, a.out, rate=a.rate, seed=a.seed, duration_s=a.duration,
-                                         estimators=a.estimators, offline=not a.no_offline, live=a.live))
+                                         estimators=a.estimators, offline=not a.no_offline, live=a.live,
+                                         realtime=a.realtime, nice=parse_nice(a.nice)))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -108,7 +108,7 @@ def play(rec: Recording, local_io, link_io, keys: Keys, options: PlayOptions, st
     t_end = time.monotonic() + options.wait_s
     while not (local_io.matching["events"]() and local_io.matching["imu"]()) and time.monotonic() < t_end:
         stop.wait(0.02)  # the token can come before the subscribers are known here
-    put_truth = link_io.publisher("truth", keys.truth, drop=True) if link_io is not None else None
+    put_truth = link_io.publisher("truth", keys.truth, drop=True, priority="data_low") if link_io is not None else None
     imu = rec.imu()
     offset = rec.rig.camera_imu.time_offset_s
     t_cam = imu["t"] + offset

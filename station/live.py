@@ -185,6 +185,11 @@ class StationState:
                                            "to_publish_p99": float(np.percentile(src.to_publish_ms, 99)),
                                            "compute_p50": float(np.percentile(src.compute_ms, 50)),
                                            "compute_p99": float(np.percentile(src.compute_ms, 99))}
+                # the last hop: the estimator's publish -> here (rover -> ground link and this node)
+                transit = lat - np.asarray(src.to_publish_ms)
+                rep["latency_ms"][name].update(transit_p50=float(np.percentile(transit, 50)),
+                                               transit_p99=float(np.percentile(transit, 99)),
+                                               transit_max=float(transit.max()))
             rep["outages"][name] = self.gaps(name)
             if gt.shape[0] >= 2 and rows.shape[0]:
                 from .metrics import pose_metrics

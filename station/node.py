@@ -1,10 +1,11 @@
 """The ground-station node: subscribes to every stream that reaches it, records, compares, reports.
 
 Subscribes to ``imu``, ``nvbm``, ``tracks``, both estimators, the ground truth, heartbeats and
-liveliness (never ``events``: they do not leave the UAV). Everything is recorded into
-``recording.mcap``; the terminal view (:mod:`station.live`) is redrawn once a second; at the end
-:meth:`StationNode.finish` writes ``tdkf.tum``, ``smoother.tum`` (the received estimates),
-``report.json`` and ``report.md``.
+liveliness (never ``events``: they do not leave the UAV). Each message is handled in Zenoh's
+callback thread as it arrives (stamped first: the arrival time of the latency figures; no
+hand-over to the loop); everything is recorded into ``recording.mcap``; the loop redraws the
+terminal view (:mod:`station.live`) once a second; at the end :meth:`StationNode.finish` writes
+``tdkf.tum``, ``smoother.tum`` (the received estimates), ``report.json`` and ``report.md``.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from typing import Callable
 from messages.events import estimates_to_poses
 from messages.keys import Keys
 from messages.outputs import json_default, write_tum
-from messages.transport import NodeIO, Received, drain
+from messages.transport import NodeIO, Received
 from messages.wire import Estimate, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch
 
 from .live import StationState, render
@@ -38,13 +39,14 @@ class StationNode:
         self.recorder = McapRecorder(self.out / "recording.mcap") if record else None
         self.view = view
         self._lock = threading.Lock()
+        self._finished = False
         self._topics: dict[str, str] = {}
         for stream, key, cls in (("imu", keys.imu, ImuBatch), ("nvbm", keys.nvbm, NvbmBatch),
                                  ("tracks", keys.tracks, TrackSet), ("tdkf", keys.estimate("tdkf"), Estimate),
                                  ("smoother", keys.estimate("smoother"), Estimate), ("truth", keys.truth, TruthBatch),
                                  ("status", keys.all_status, Status)):
             self._topics[stream] = key
-            io.subscribe(stream, key, cls)
+            io.subscribe(stream, key, cls, callback=self._on_message)
         io.watch_alive(self._on_alive)
 
     def _on_alive(self, role: str, name: str, alive: bool) -> None:
@@ -55,9 +57,17 @@ class StationNode:
                 self.recorder.link_event(role, name, alive, now)
         log.info("station: %s/%s %s", role, name, "alive" if alive else "GONE")
 
+    def _on_message(self, r: Received) -> None:
+        try:
+            self.handle(r)
+        except Exception:
+            log.exception("station: failed on a %s message", r.stream)
+
     def handle(self, r: Received) -> None:
         st = self.state
         with self._lock:
+            if self._finished:
+                return
             st.on_stream(r.stream, r.size, r.recv_ns)
             if isinstance(r.msg, Estimate):
                 st.on_estimate(r.msg, r.recv_ns)
@@ -72,25 +82,19 @@ class StationNode:
                 self.recorder.write(topic, r.msg, r.recv_ns)
 
     def run(self, stop: threading.Event) -> None:
-        last_view = 0.0
-        while not stop.is_set():
-            for r in drain(self.io.inbox, 0.05):
-                try:
-                    self.handle(r)
-                except Exception:
-                    log.exception("station: failed on a %s message", r.stream)
-            now = time.monotonic()
-            if now - last_view >= 1.0:
-                last_view = now
+        """Redraw the view once a second until ``stop`` (the messages are handled in the callbacks)."""
+        while not stop.wait(1.0):
+            with self._lock:
                 for stream, s in self.io.stats.items():
                     self.state.on_rx_error(stream, s.rx_errors)
-                if self.view is not None:
-                    self.view(render(self.state.snapshot()))
-        for r in drain(self.io.inbox, 0.0, max_items=1_000_000):
-            self.handle(r)
+                snap = self.state.snapshot() if self.view is not None else None
+            if snap is not None:
+                self.view(render(snap))
 
     def finish(self) -> dict:
-        """Write the TUM files, the MCAP and the report; returns the report."""
+        """Write the TUM files, the MCAP and the report; returns the report (what arrives later is ignored)."""
+        with self._lock:
+            self._finished = True
         for stream, s in self.io.stats.items():
             self.state.on_rx_error(stream, s.rx_errors)
         gt = self.state.truth.view

@@ -16,7 +16,7 @@ import json
 import types
 import typing
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import msgspec
 
@@ -89,12 +89,15 @@ class McapRecorder:
         self._seq: dict[int, int] = {}
         self.messages = 0
 
-    def _channel(self, topic: str, title: str, schema: dict) -> int:
+    def _channel(self, topic: str, title: str, schema: dict | Callable[[], dict]) -> int:
+        """The channel id of ``topic``, registered on first use with ``schema`` -- a dict, or a function
+        returning it that is only called then (building a schema per message cost 0.35 ms)."""
         ch = self._channels.get(topic)
         if ch is None:
             sid = self._schemas.get(title)
             if sid is None:
-                sid = self._w.register_schema(name=title, encoding="jsonschema", data=json.dumps(schema).encode())
+                d = schema() if callable(schema) else schema
+                sid = self._w.register_schema(name=title, encoding="jsonschema", data=json.dumps(d).encode())
                 self._schemas[title] = sid
             ch = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             self._channels[topic] = ch
@@ -110,19 +113,19 @@ class McapRecorder:
     def write(self, topic: str, msg: Message, recv_ns: int) -> None:
         """Record one message received on ``topic`` (plus its Foxglove pose view when it has one)."""
         cls = type(msg)
-        ch = self._channel(topic, cls.SCHEMA, json_schema(cls))
+        ch = self._channel(topic, cls.SCHEMA, lambda: json_schema(cls))
         stamp = getattr(msg, "stamp_ns", recv_ns)
         self._add(ch, recv_ns, stamp, to_builtins(msg))
         source = getattr(msg, "source", None)
         if source is not None and hasattr(msg, "p_LB"):
-            pc = self._channel(f"/{source}/pose", "foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA)
+            pc = self._channel(f"/{source}/pose", "foxglove.PoseInFrame", lambda: POSE_IN_FRAME_SCHEMA)
             self._add(pc, recv_ns, stamp, pose_in_frame(msg.t_s, msg.p_LB, msg.q_xyzw))
         elif cls.SCHEMA == "nvbm.TruthBatch" and msg.t:
-            pc = self._channel("/truth/pose", "foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA)
+            pc = self._channel("/truth/pose", "foxglove.PoseInFrame", lambda: POSE_IN_FRAME_SCHEMA)
             self._add(pc, recv_ns, stamp, pose_in_frame(msg.t[-1], msg.p[-1], msg.q_xyzw[-1]))
 
     def link_event(self, role: str, name: str, alive: bool, recv_ns: int) -> None:
-        ch = self._channel("/nvbm/links", LINK_SCHEMA["title"], LINK_SCHEMA)
+        ch = self._channel("/nvbm/links", LINK_SCHEMA["title"], lambda: LINK_SCHEMA)
         self._add(ch, recv_ns, recv_ns, {"role": role, "name": name, "alive": bool(alive)})
 
     def close(self) -> None:

@@ -15,8 +15,10 @@
 #   nvbm-netns.sh link-down | link-up     cut / restore the uav-rover link (on both ends)
 #   nvbm-netns.sh loss PCT | loss-clear   drop PCT % of packets on the uav-rover link (nft numgen)
 #   nvbm-netns.sh demo RECORDING OUT [RATE]
-#                                         up, run backend (rover), station (ground), frontend and
-#                                         play (uav), wait for the player, stop all, down
+#                                         up, run backend + smoother (rover), station (ground), frontend
+#                                         and play (uav), wait for the player, stop all, down
+#                                         (SCHED_RR priorities: NVBM_REALTIME, default 10, and
+#                                         NVBM_SMOOTHER_REALTIME, default 5; 0: normal class)
 set -euo pipefail
 
 P="${NVBM_NS_PREFIX:-nvbm-}"
@@ -86,25 +88,32 @@ loss_clear() {
 demo() {
   local rec="$1" out="$2" rate="${3:-1}"
   local rig="$rec/rig.toml" node=("$PY" -m nvbm.distributed) pids=()
+  local RT="${NVBM_REALTIME:-10}" RT_SMOOTHER="${NVBM_SMOOTHER_REALTIME:-5}"
   mkdir -p "$out/logs"
   up
   # `ip netns exec` execs the node, so $! is the node itself; SIGTERM (background jobs of a
   # script ignore SIGINT) makes each close its session and exit
   trap 'kill -TERM "${pids[@]}" 2>/dev/null || true; sleep 3; kill -KILL "${pids[@]}" 2>/dev/null || true; down' EXIT
-  ip netns exec "$(ns rover)" "${node[@]}" backend --zenoh "$REPO/deploy/rover.json5" --rig "$rig" \
-    >"$out/logs/backend.log" 2>&1 &
+  ip netns exec "$(ns rover)" "${node[@]}" backend --zenoh "$REPO/deploy/rover.json5" --rig "$rig" --estimators tdkf \
+    --realtime "$RT" >"$out/logs/backend.log" 2>&1 &
   pids+=($!)
   sleep 3
+  # the smoother in its own process (a GTSAM update holds the GIL), a client of the rover's hub,
+  # real-time below the filter's path (as `nvbm up` runs it)
+  ip netns exec "$(ns rover)" "${node[@]}" backend --zenoh "$REPO/deploy/rover.json5" --mode client --listen "" \
+    --connect "tcp/127.0.0.1:$PORT" --rig "$rig" --estimators smoother --name rover-smoother \
+    --realtime "$RT_SMOOTHER" >"$out/logs/smoother.log" 2>&1 &
+  pids+=($!)
   ip netns exec "$(ns ground)" "${node[@]}" station --zenoh "$REPO/deploy/ground.json5" \
-    --connect "tcp/$ROVER_GROUND_IP:$PORT" --out "$out/station" --view none >"$out/logs/station.log" 2>&1 &
+    --connect "tcp/$ROVER_GROUND_IP:$PORT" --out "$out/station" --view none --realtime "$RT" >"$out/logs/station.log" 2>&1 &
   pids+=($!)
   ip netns exec "$(ns uav)" "${node[@]}" frontend --zenoh "$REPO/deploy/uav.json5" --connect "tcp/$ROVER_UAV_IP:$PORT" \
-    --rig "$rig" >"$out/logs/frontend.log" 2>&1 &
+    --rig "$rig" --realtime "$RT" >"$out/logs/frontend.log" 2>&1 &
   pids+=($!)
   ip netns exec "$(ns uav)" "${node[@]}" play "$rec" --rate "$rate" --zenoh "$REPO/deploy/uav.json5" \
     --connect "tcp/$ROVER_UAV_IP:$PORT" --wait-for frontend,backend,station >"$out/logs/play.log" 2>&1
   sleep 1
-  for i in 2 0 1; do  # frontend, backend, then the station (it writes its report on the way out)
+  for i in 3 0 1 2; do  # frontend, backend, smoother, then the station (it writes its report on the way out)
     kill -TERM "${pids[$i]}" 2>/dev/null || true
     wait "${pids[$i]}" || true
   done
@@ -125,5 +134,5 @@ case "$cmd" in
   loss-clear) loss_clear ;;
   addresses) echo "uav=$UAV_IP rover_uav=$ROVER_UAV_IP rover_ground=$ROVER_GROUND_IP ground=$GROUND_IP port=$PORT" ;;
   demo) demo "$@" ;;
-  *) sed -n '2,22p' "$0"; exit 2 ;;
+  *) sed -n '2,21p' "$0"; exit 2 ;;
 esac

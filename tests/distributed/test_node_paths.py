@@ -1,0 +1,225 @@
+"""The nodes' latency paths without Zenoh: the filter steps in the subscriber callback, hop stamps, renice."""
+
+from __future__ import annotations
+
+import json
+import queue
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from messages.keys import Keys
+from messages.transport import HopLog, Received
+from messages.wire import decode, encode, imu_batch, track_set
+
+
+class FakeIO:
+    """The parts of :class:`messages.transport.NodeIO` a node uses: publishers collect, callbacks are kept."""
+
+    def __init__(self):
+        self.inbox: queue.Queue = queue.Queue()
+        self.callbacks: dict[str, object] = {}
+        self.sent: dict[str, list] = {}
+        self.priorities: dict[str, str | None] = {}
+
+    def publisher(self, stream, key, *, express=True, drop=False, priority=None):
+        self.sent[stream] = []
+        self.priorities[stream] = priority
+        return lambda msg: self.sent[stream].append(decode(encode(msg))) or 0
+
+    def subscribe(self, stream, key, expect=None, callback=None):
+        self.callbacks[stream] = callback
+
+    def heartbeat(self, *a, **k):
+        pass
+
+
+@pytest.fixture(scope="module")
+def steps(square3):
+    """(imu sample, tracks at its camera time) of the first 0.8 s of square3, from the offline front end
+    fed back by an offline back end (as `nvbm run` has them)."""
+    from backend.pipeline import BackEnd
+    from frontend.pipeline import FrontEnd
+    from messages.recording import open_recording
+
+    rec = open_recording(square3)
+    fe, be = FrontEnd(rec.rig), BackEnd(rec.rig)
+    imu = rec.imu()
+    off = rec.rig.camera_imu.time_offset_s
+    t_cam = imu["t"] + off
+    out, k = [], 0
+    for batch in rec.events(batch_events=100_000):
+        fe.process_events(batch, close_windows=False)
+        k_end = int(np.searchsorted(t_cam, batch["t"][-1], side="right"))
+        for j in range(k, k_end):
+            o = fe.process_imu(imu[j : j + 1])
+            be.process_imu(imu[j : j + 1])
+            be.process_tracks(o.tracks)
+            fe.set_estimate(be.feedback())
+            out.append((imu[j : j + 1], o.tracks, float(t_cam[j])))
+        k = k_end
+        if t_cam[k - 1] - t_cam[0] > 0.8:
+            break
+    return rec, out
+
+
+def _received(stream, msg, recv_ns):
+    return Received(stream, msg, recv_ns, 0)
+
+
+def test_filter_publishes_in_the_callback_as_soon_as_both_inputs_are_in(steps):
+    """Each estimate leaves in the callback that brings the second of (sample, tracks) -- in either order,
+    with nothing else to wait for -- and the estimates equal the offline BackEnd's on the same inputs."""
+    from backend.node import BackendNode, BackendNodeOptions
+    from backend.pipeline import BackEnd
+
+    rec, st = steps
+    io = FakeIO()
+    node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("tdkf",)))
+    assert set(io.callbacks) == {"imu", "tracks"} and all(io.callbacks.values())  # no inbox on the filter's path
+    assert io.priorities["tdkf"] == "interactive_high"
+    ref, ref_rows = BackEnd(rec.rig), []
+    for j, (s, tr, t) in enumerate(st):
+        stamp = 1_000_000_000 + j * 5_000_000
+        m_imu, m_tr = imu_batch(s, j + 1, stamp), track_set(tr, t, j + 1, stamp)
+        first, second = (("tracks", m_tr), ("imu", m_imu)) if j % 3 == 2 else (("imu", m_imu), ("tracks", m_tr))
+        n0 = len(io.sent["tdkf"])
+        io.callbacks[first[0]](_received(first[0], first[1], stamp + 100_000))
+        assert len(io.sent["tdkf"]) == n0, f"sample {j}: published before both inputs were in"
+        io.callbacks[second[0]](_received(second[0], second[1], stamp + 200_000))
+        pred = ref.process_imu(s)
+        corr = ref.process_tracks(tr)
+        row = corr if corr.shape[0] else pred
+        if row.shape[0]:
+            ref_rows.append(row[-1])
+            assert len(io.sent["tdkf"]) == n0 + 1, f"sample {j}: no estimate once both inputs were in"
+            assert io.sent["tdkf"][-1].t_s == pytest.approx(t, abs=1e-9)
+            assert io.sent["tdkf"][-1].origin_stamp_ns == stamp  # the tracks' stamp: the window close
+    assert len(ref_rows) > 100
+    got = np.array([m.p_LB for m in io.sent["tdkf"]])
+    want = np.array([[r["px"], r["py"], r["pz"]] for r in ref_rows])
+    np.testing.assert_allclose(got, want, atol=1e-12)  # the live wiring is the offline runner's
+    h = node.hops.summary()["tdkf"]
+    assert h["n"] == len(ref_rows)
+    assert h["uav_to_rover"]["p50"] == pytest.approx(0.2, abs=1e-9)  # the second input's arrival: +0.2 ms
+    assert all(h[k]["p50"] >= 0 for k in ("inbox", "wait", "estimator"))
+    assert node.counters["tracks_missing"] == 0
+
+
+def test_a_sample_without_tracks_publishes_its_prediction_after_hold(steps):
+    from backend.node import BackendNode, BackendNodeOptions
+
+    rec, st = steps
+    io = FakeIO()
+    node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("tdkf",), hold_s=0.02))
+    for j, (s, tr, t) in enumerate(st[:150]):
+        stamp = j * 5_000_000
+        io.callbacks["imu"](_received("imu", imu_batch(s, j + 1, stamp), time.time_ns()))
+        if j < 149:
+            io.callbacks["tracks"](_received("tracks", track_set(tr, t, j + 1, stamp), time.time_ns()))
+    n = len(io.sent["tdkf"])
+    node.step_filter(time.time_ns())  # within hold_s: still waiting for the tracks
+    assert len(io.sent["tdkf"]) == n and node.counters["tracks_missing"] == 0
+    node.step_filter(time.time_ns() + 30_000_000)  # past hold_s (the node's loop does this)
+    assert len(io.sent["tdkf"]) == n + 1 and node.counters["tracks_missing"] == 1
+    assert io.sent["tdkf"][-1].t_s == pytest.approx(st[149][2], abs=1e-9)
+
+
+def test_hoplog_percentiles_and_names():
+    h = HopLog(("a", "b", "c"), {"ab": ("a", "b"), "ac": ("a", "c")}, max_n=100)
+    for k in range(200):  # only the newest 100 are kept: k = 100..199
+        h.add("x", 0, k * 1_000_000, 2 * k * 1_000_000)
+    s = h.summary()["x"]
+    assert s["n"] == 100
+    assert s["ab"]["p50"] == pytest.approx(149.5) and s["ab"]["max"] == pytest.approx(199.0)
+    assert s["ac"]["p99"] == pytest.approx(2 * np.percentile(np.arange(100, 200), 99))
+    assert h.summary().get("y") is None
+    with pytest.raises(ValueError, match="outside"):
+        HopLog(("a",), {"ab": ("a", "b")})
+
+
+def test_renice_lowers_every_thread_of_the_process():
+    """`--nice` (nvbm up's smoother): threads that exist already are lowered too, new ones inherit."""
+    code = """
+import json, os, threading, time
+ev = threading.Event()
+t = threading.Thread(target=ev.wait, daemon=True); t.start()
+time.sleep(0.05)
+from nvbm.distributed import renice
+base = os.getpriority(os.PRIO_PROCESS, 0)
+new = renice(3)
+late = []
+t2 = threading.Thread(target=lambda: late.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id())))
+t2.start(); t2.join()
+print(json.dumps({"base": base, "main": new, "old_thread": os.getpriority(os.PRIO_PROCESS, t.native_id),
+                  "new_thread": late[0]}))
+ev.set()
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    want = min(d["base"] + 3, 19)
+    assert d["main"] == want and d["old_thread"] == want and d["new_thread"] == want
+
+
+def test_front_end_warm_up_reaches_every_stage(square3):
+    """The synthetic warm-up input yields NVBMs of every landmark (so the first live window finds the
+    compiled kernels loaded) and leaves the node's own front end untouched."""
+    from frontend.node import FrontendNode, warm_up_data
+    from frontend.pipeline import FrontEnd
+    from messages.recording import open_recording
+
+    rig = open_recording(square3).rig
+    ev, imu = warm_up_data(rig)
+    assert np.all(np.diff(ev["t"]) >= 0) and ev["x"].max() < rig.camera.width and ev["y"].max() < rig.camera.height
+    fe = FrontEnd(rig)
+    cut = np.searchsorted(ev["t"], imu["t"] + rig.camera_imu.time_offset_s, side="right")
+    ids, k = set(), 0
+    for j in range(imu.shape[0]):
+        fe.process_events(ev[k : cut[j]])
+        ids |= set(fe.process_imu(imu[j : j + 1]).nvbms["landmark_id"].tolist())
+        k = cut[j]
+    assert ids == {lm.id for lm in rig.landmarks}
+    node = FrontendNode.__new__(FrontendNode)  # only what warm_up uses
+    node.config, node.fe = None, FrontEnd(rig)
+    assert node.warm_up() > 0
+    assert node.fe.status["events"] == 0 and node.fe.status["imu"] == 0
+
+
+def test_set_realtime_puts_every_thread_in_sched_rr():
+    from nvbm.distributed import realtime_permitted
+
+    if not realtime_permitted(5):
+        pytest.skip("SCHED_RR not permitted here (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO)")
+    code = """
+import json, os, threading, time
+ev = threading.Event()
+t = threading.Thread(target=ev.wait, daemon=True); t.start()
+time.sleep(0.05)
+from nvbm.distributed import set_realtime
+ok = set_realtime(5)
+late = []
+t2 = threading.Thread(target=lambda: late.append(os.sched_getscheduler(threading.get_native_id())))
+t2.start(); t2.join()
+print(json.dumps({"ok": ok, "main": os.sched_getscheduler(0), "old_thread": os.sched_getscheduler(t.native_id),
+                  "new_thread": late[0], "prio": os.sched_getparam(0).sched_priority, "rr": os.SCHED_RR}))
+ev.set()
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    assert d["ok"] and d["main"] == d["rr"] and d["old_thread"] == d["rr"] and d["new_thread"] == d["rr"]
+    assert d["prio"] == 5
+
+
+def test_up_nice_spec():
+    from nvbm.distributed import UpError, parse_nice
+
+    assert parse_nice(None) is None
+    assert parse_nice("smoother=5, play=-2") == {"smoother": 5, "play": -2}
+    for bad in ("smoother", "smoother=x", "=3x"):
+        with pytest.raises(UpError, match="NODE=INTEGER"):
+            parse_nice(bad)
