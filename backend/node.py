@@ -235,6 +235,7 @@ class BackendNode:
         self._publish("smoother", row, est.update_ms, msg.stamp_ns, (r.recv_ns, picked_ns or r.recv_ns, start_ns),
                       cov_p_m2=cov_p, cov_pose=est.cov_pose)
         self.counters["smoother_ms_max"] = max(self.counters["smoother_ms_max"], est.update_ms)
+        self.smoother.maintain()  # the deferred marginalisation, now that the estimate is out
 
     # ------------------------------------------------------------------ loop
     def all_counters(self) -> dict[str, float]:

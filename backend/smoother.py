@@ -163,6 +163,11 @@ class SmootherConfig:
             0.44 / 2.76 -> 0.43 / 2.31 (0.52 / 3.63), mars-far 1.49 / 4.65 -> 1.37 / 5.01
             (1.47 / 7.20), 4 s of take-off 1.13 / 2.06 -> 0.82 / 1.99 (0.93 / 2.04). 0.25 s was
             as good, 1 s worse at take-off.
+        defer_marginalisation: a keyframe's update leaves the marginalisation of old keyframes to
+            :meth:`FixedLagSmoother.maintain` (run after the estimate is used, or at the next
+            NVBM): its estimate is then out before the 5-20 ms block that falls every
+            ``marginalise_every_s``. Same estimates (tests); the live smoother's latency p99
+            no longer carries the block.
         max_keyframe_gap_s: longer than this without a keyframe (no NVBM arrived), the
             fixed-lag smoother re-initialises from PnP instead of bridging the gap with the IMU.
         batch_max_iterations, batch_relative_tol: Levenberg-Marquardt stopping rule (batch).
@@ -194,6 +199,7 @@ class SmootherConfig:
     cov_refresh_keyframes: int = 10
     max_keyframe_gap_s: float = 5.0
     landmark_memory_s: float = 0.5
+    defer_marginalisation: bool = True
     batch_max_iterations: int = 50
     batch_relative_tol: float = 1e-6
     batch_covariance: bool = False
@@ -213,7 +219,7 @@ class SmootherConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"SmootherConfig.{name}: expected a finite number >= 0, got {v!r}")
-        for name in ("compute_covariance", "batch_covariance"):
+        for name in ("compute_covariance", "batch_covariance", "defer_marginalisation"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"SmootherConfig.{name}: expected True or False, got {getattr(self, name)!r}")
         if self.robust not in ROBUST_KERNELS:
@@ -493,6 +499,7 @@ class FixedLagSmoother:
             "last_error": "",
             "update_ms": deque(maxlen=10_000),
             "update_ms_max": 0.0,
+            "maintain_ms_max": 0.0,
         }
         # IMU samples from just before the last keyframe on (bounded: trimmed at each keyframe).
         self._imu_t: list[float] = []
@@ -570,6 +577,7 @@ class FixedLagSmoother:
         Returns:
             The keyframe estimate, or ``None`` (not initialised yet, or window skipped).
         """
+        self.maintain()  # what the previous keyframe left, if the caller did not run it
         t0 = time.perf_counter()
         t, ids, uv = _check_nvbm(t_s, landmark_ids, uv_undist)
         ok = np.all(np.isfinite(uv), axis=1) & self._f.known(ids) if ids.size else np.zeros(0, bool)
@@ -613,6 +621,9 @@ class FixedLagSmoother:
         self._pim_pred = None
         self._cursor = -math.inf
         self._seg = 0  # the landmark-memory segment whose landmark variables are current
+        self._clock = -math.inf  # the newest stamp the current iSAM2 smoother has seen
+        self._clock_due = None  # (t, segment) the clock owes: marginalisation deferred to maintain()
+        self._reseed_next = False
         self._t_seg0 = math.nan  # start of segment 0
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
@@ -664,6 +675,7 @@ class FixedLagSmoother:
                 for key in f.lm_keys():
                     stamps[key] = t
                 smoother.update(warm.graph, warm.values, stamps)
+                self._clock = t
                 est = self._read(smoother, j, t)
                 self._smoother, self._warm = smoother, None
             except _GTSAM_ERRORS as exc:  # keep warming up (LM) and try again at the next keyframe
@@ -683,14 +695,49 @@ class FixedLagSmoother:
         # cut the mean update cost from ~3.2 to ~1.4 ms at an unchanged p99).
         b = self.config.marginalise_every_s
         t_stamp = math.floor(t / b) * b if b > 0 else t
+        seg = self._seg if seg is None else seg
+        # Deferred marginalisation: the keyframe's own update does not advance the smoother's
+        # clock (its keys are stamped no later than the clock), so nothing leaves the window
+        # there and its estimate is out at once; :meth:`maintain` then advances the clock and
+        # iSAM2 marginalises (the 5-20 ms block every ``marginalise_every_s``) while the caller
+        # waits for the next window anyway.
+        defer = self.config.defer_marginalisation and smoother is self._smoother and t > self._clock > -math.inf
+        if defer:
+            t_clock = self._clock
+            if t_stamp > t_clock:  # a new grid block would start: join the clock's block
+                t_stamp = math.floor(t_clock / b) * b if b > 0 else t_clock
+        else:
+            t_clock = t
         stamps = {key: t_stamp for key in new_keys}
         # The current landmark variables are re-stamped every update: never marginalised while in
         # use (DESIGN); those of a finished landmark-memory segment leave with their keyframes.
-        for key in self._f.lm_keys(self._seg if seg is None else seg):
-            stamps[key] = t
+        for key in self._f.lm_keys(seg):
+            stamps[key] = t_clock
         smoother.update(graph, values, stamps)
+        self._clock = t_clock
+        self._clock_due = (t, seg) if defer else None
         for _ in range(self.config.extra_iterations):
             smoother.update()
+
+    def maintain(self) -> float:
+        """Advance the smoother's clock to its newest keyframe: the marginalisation the keyframe's
+        update deferred (see ``SmootherConfig.defer_marginalisation``). Call it after using an
+        estimate, while waiting for the next NVBM; :meth:`add_nvbm` calls it first otherwise.
+        Returns the time it took (ms). A GTSAM failure here re-seeds at the next keyframe."""
+        due, self._clock_due = self._clock_due, None
+        if due is None or self._smoother is None:
+            return 0.0
+        t0 = time.perf_counter()
+        t, seg = due
+        try:
+            self._smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {key: t for key in self._f.lm_keys(seg)})
+            self._clock = t
+        except _GTSAM_ERRORS as exc:
+            self.stats["last_error"] = str(exc)
+            self._reseed_next = True
+        ms = (time.perf_counter() - t0) * 1e3
+        self.stats["maintain_ms_max"] = max(self.stats["maintain_ms_max"], ms)
+        return ms
 
     def _read(self, smoother, k: int, t: float) -> SmootherEstimate:
         pose = smoother.calculateEstimatePose3(X(k))
@@ -768,6 +815,9 @@ class FixedLagSmoother:
             self._t_seg0 = t
         seg = int((t - self._t_seg0) // mem) if mem > 0 else 0
         new_seg = seg != self._seg  # the landmarks' memory is full: new variables from the survey
+        if self._reseed_next:  # the deferred marginalisation failed
+            self._reseed_next = False
+            attempts = attempts[1:]
         for reseed, ids_k, uv_k in attempts:
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
             f.imu(graph, i, j, pim)
@@ -817,6 +867,7 @@ class FixedLagSmoother:
         values.insert(B(k), self._bias)
         smoother = self._new_smoother()
         self._update(smoother, graph, values, self._t_kf, (X(k), V(k), B(k)), seg)
+        self._clock = self._t_kf
         return smoother
 
 

@@ -108,11 +108,12 @@ def bench_fixed_lag(minutes: float, cfg: SmootherConfig, seed: int) -> None:
     sm = FixedLagSmoother(rig, cfg)
     print(f"fixed-lag: {minutes:g} min, {nv_t.size} keyframes at 100 Hz, lag {cfg.lag_s} s, "
           f"imu_factor={cfg.imu_factor}, robust={cfg.robust}, covariance={cfg.compute_covariance}")
-    print(f"{'minute':>6} {'kf mean':>8} {'p50':>6} {'p99':>6} {'max':>6} {'imu mean':>9} {'RSS MB':>7} "
-          f"{'pos RMS mm':>10} {'pos max mm':>10}")
+    print("kf: the keyframe update, up to its estimate; maint: the deferred marginalisation after it")
+    print(f"{'minute':>6} {'kf mean':>8} {'p50':>6} {'p99':>6} {'max':>6} {'maint p99':>9} {'max':>6} {'imu mean':>9} "
+          f"{'RSS MB':>7} {'pos RMS mm':>10} {'pos max mm':>10}")
     i, M = 0, imu_t.size
-    kf_ms, imu_ms, err = [], [], []
-    all_ms = []
+    kf_ms, imu_ms, err, maint_ms = [], [], [], []
+    all_ms, all_maint = [], []
     minute = 1
     t_wall = time.perf_counter()
     for k, t in enumerate(nv_t):
@@ -124,22 +125,30 @@ def bench_fixed_lag(minutes: float, cfg: SmootherConfig, seed: int) -> None:
         e = sm.add_nvbm(t, ids, uv[k])
         if e is not None:
             kf_ms.append(e.update_ms)
+            maint_ms.append(sm.maintain())  # the deferred marginalisation, as the back-end node runs it
             if t >= 1.0:
                 err.append(np.linalg.norm(e.p_LB - p_true[k]))
         if t >= 60.0 * minute or k == nv_t.size - 1:
             a = np.array(kf_ms)
+            mt = np.array(maint_ms)
             all_ms.append(a)
+            all_maint.append(mt)
             er = np.array(err) if err else np.array([np.nan])
             print(f"{minute:>6} {a.mean():8.2f} {np.median(a):6.2f} {np.percentile(a, 99):6.2f} {a.max():6.2f} "
-                  f"{np.mean(imu_ms) * 1e3:7.0f}us {rss_mb():7.1f} "
+                  f"{np.percentile(mt, 99):9.2f} {mt.max():6.2f} {np.mean(imu_ms) * 1e3:7.0f}us {rss_mb():7.1f} "
                   f"{1e3 * math.sqrt(np.nanmean(er**2)):10.2f} {1e3 * np.nanmax(er):10.2f}")
-            kf_ms, imu_ms, err = [], [], []
+            kf_ms, imu_ms, err, maint_ms = [], [], [], []
             minute += 1
     a = np.concatenate(all_ms)
+    mt = np.concatenate(all_maint)
+    both = a + mt
     wall = time.perf_counter() - t_wall
     print(f"all: keyframe update mean {a.mean():.2f} ms, p50 {np.median(a):.2f}, p99 {np.percentile(a, 99):.2f}, "
           f"max {a.max():.2f} ms; {wall:.0f} s wall for {nv_t.size / 100:.0f} s of data "
           f"({wall / (nv_t.size / 100):.2f}x real time)")
+    print(f"     deferred marginalisation p99 {np.percentile(mt, 99):.2f}, max {mt.max():.2f} ms; keyframe update + it: "
+          f"mean {both.mean():.2f}, p99 {np.percentile(both, 99):.2f}, max {both.max():.2f} ms (all within the 10 ms "
+          f"between windows: {100.0 * np.mean(both < 10.0):.2f} %)")
     s = sm.stats
     print(f"stats: keyframes {s['keyframes']}, reseeds {s['reseeds']}, resets {s['resets']}, "
           f"skipped {s['nvbm_skipped']}; "

@@ -521,3 +521,24 @@ def test_landmark_memory_segments(flight, fixed_lag_run):
     switch_t = flight.nv_t[0] + mem * np.arange(2, int(duration // mem) + 1)
     at_switch = max(_no_jump(ests, flight, ts - 0.011, ts + 0.011) for ts in switch_t)
     assert at_switch < 0.001 and at_switch <= _no_jump(ests0, flight, 0.5, flight.nv_t[-1])
+
+
+def test_deferred_marginalisation_gives_the_same_estimates(flight, fixed_lag_run):
+    """The keyframe update leaves marginalisation to maintain() (run by add_nvbm if the caller does
+    not): the estimates are those of the undeferred smoother, to numerical noise."""
+    sm, ests = fixed_lag_run
+    assert sm.config.defer_marginalisation
+    ref = flight.feed(FixedLagSmoother(flight.rig, SmootherConfig(defer_marginalisation=False)))
+    d = max(np.abs(a.p_LB - b.p_LB).max() for a, b in zip(ests, ref))
+    assert d < 1e-5, d  # m
+    # called explicitly between windows, as the back-end node does: the same again
+    sm2 = FixedLagSmoother(flight.rig)
+    out, i = [], 0
+    for k, t in enumerate(flight.nv_t):
+        while i < flight.imu_t.size and flight.imu_t[i] <= t:
+            sm2.add_imu(flight.imu_t[i], flight.acc[i], flight.gyro[i])
+            i += 1
+        out.append(sm2.add_nvbm(t, *flight.nvbm(k)))
+        sm2.maintain()
+    assert sm2.stats["maintain_ms_max"] > 0 and sm2.stats["resets"] == 0
+    assert max(np.abs(a.p_LB - b.p_LB).max() for a, b in zip(out, ests)) < 1e-9
