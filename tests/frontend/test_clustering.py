@@ -227,3 +227,44 @@ def test_identifier_empty_window_and_checks():
         LandmarkIdentifier([200.0, 200.0], [1, 2])
     with pytest.raises(ValueError):
         LandmarkIdentifier([90.0], [1], fd_hz=100.0)
+
+
+def _spot_transitions(rng, f_hz, sigma_hz, center, n, radius=4):
+    tr = np.zeros(n, TRANSITION_DTYPE)
+    ang, r = rng.uniform(0, 2 * np.pi, n), radius * np.sqrt(rng.uniform(0, 1, n))
+    tr["x"] = np.clip(np.rint(center[0] + r * np.cos(ang)), 0, 639)
+    tr["y"] = np.clip(np.rint(center[1] + r * np.sin(ang)), 0, 479)
+    tr["f"] = rng.normal(f_hz, sigma_hz, n)
+    tr["f_half"] = tr["f"]
+    tr["periods"] = 4
+    tr["t"] = np.sort(rng.uniform(0.0, 0.01, n))
+    return tr
+
+
+def test_close_high_frequencies_merged_by_the_mixture_are_split_in_the_image():
+    """760 and 800 Hz LEDs with 18 Hz transition spreads: the mixture sees one cluster (2.2 sigma
+    apart, unimodal); the two spots are apart in the image, so the merged component is cut into
+    its blobs and each matched on its own: both identified, neither mislabelled."""
+    F = (450.0, 600.0, 760.0, 800.0)
+    rng = np.random.default_rng(7)
+    found = {True: 0, False: 0}
+    for trial in range(6):
+        tr = np.concatenate([
+            _spot_transitions(rng, 450.0, 5.0, (100, 100), 150),
+            _spot_transitions(rng, 600.0, 8.0, (300, 120), 150),
+            _spot_transitions(rng, 760.0, 18.0, (200, 300), 200),
+            _spot_transitions(rng, 800.0, 18.0, (450, 330), 200),
+        ])
+        tr = tr[np.argsort(tr["t"], kind="stable")]
+        for split in (True, False):
+            ident = LandmarkIdentifier(F, (1, 2, 3, 4), split_merged=split)
+            out = {i.landmark_id: i for i in ident(tr)}
+            assert set(out) <= {1, 2, 3, 4}
+            for lid, (cx, cy) in ((3, (200, 300)), (4, (450, 330))):
+                if lid in out:  # never the other spot's pixels
+                    xs, ys = tr["x"][out[lid].index].astype(float), tr["y"][out[lid].index].astype(float)
+                    assert abs(xs.mean() - cx) < 2 and abs(ys.mean() - cy) < 2
+                    assert abs(out[lid].window_freq_hz - F[lid - 1]) < 5.0
+            found[split] += (3 in out) + (4 in out)
+    assert found[True] == 12, found  # both, in every window
+    assert found[False] < found[True], found  # the mixture alone merges them
