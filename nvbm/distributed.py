@@ -685,5 +685,21 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+NODE_COMMANDS = ("play", "frontend", "backend", "station")
+
+
+def exit_node(rc: int) -> None:
+    """End a node's process without interpreter finalisation, once its outputs are written and its
+    sessions closed: Zenoh's native runtime can block finalisation on a lossy link (measured: about
+    1 run in 10 under 20 % packet loss, the front end still alive 15 s after printing its summary)."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    _rc = main()
+    if len(sys.argv) > 1 and any(a in NODE_COMMANDS for a in sys.argv[1:3]):
+        exit_node(_rc)
+    sys.exit(_rc)

@@ -56,9 +56,9 @@ def _start(cluster, prefix: str, rec: Path) -> None:
                   "--wait-for", "frontend,backend,station", netns=f"{prefix}uav")
 
 
-def _stop(cluster) -> dict:
+def _stop(cluster, drain_s: float = 1.0) -> dict:
     assert cluster.wait("play", 120) == 0, cluster.log("play")[-2000:]
-    time.sleep(1.0)
+    time.sleep(drain_s)  # what is still in flight reaches the station
     for name in ("frontend", "backend", "station"):
         assert cluster.stop(name) == 0, cluster.log(name)[-3000:]
     return json.loads((cluster.out / "station" / "report.json").read_text())
@@ -87,11 +87,18 @@ def test_five_second_link_outage(cluster, netns, square_long):
 
 
 @pytest.mark.skipif(shutil.which("nft") is None, reason="needs nftables (`nft`) for the packet-loss rule")
-def test_twenty_percent_packet_loss(cluster, netns, square3):
+def test_twenty_percent_packet_loss(cluster, netns, square_long):
+    # 10 s, not 3: under this loss the link's TCP stalls for up to a second or two at a time (and at
+    # connection set-up), and the front end's DROP publishers let those seconds go; in a 3 s run a
+    # stall could take everything (measured: 2 runs in 8 with nothing or 19 samples at the rover)
+    square3 = square_long
     prefix, sh = netns
     sh("loss", "20")
     _start(cluster, prefix, square3)
-    rep = _stop(cluster)
+    # under 20 % loss each way TCP retransmissions hold messages back ~1-2 s (measured p50 0.95 s,
+    # p99 1.75 s UAV -> rover): let them drain before the nodes stop
+    rep = _stop(cluster, drain_s=5.0)
+    assert "tdkf" in rep["estimates"], (rep, cluster.log("backend")[-1500:], cluster.log("frontend")[-1500:])
     est = rep["estimates"]["tdkf"]
     assert est["ratio"] >= 0.95, est  # of what the back end published, reached the ground station
     # no process died (checked in _stop); the filter kept tracking through the loss. Measured here:
