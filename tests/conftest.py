@@ -1,4 +1,4 @@
-"""Shared test factories: rigs, paths to the shared real samples."""
+"""Shared test factories: rigs, paths to the shared real samples, the offline closed loop."""
 
 from __future__ import annotations
 
@@ -56,3 +56,33 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.fail(f"the shared samples are missing: expected {SHARED_DATA} (CI keeps ../shared beside the repo)")
     return SHARED_DATA
+
+
+def run_closed_loop(rec, fe, be, *, batch_events: int = 200_000, until_s: float | None = None):
+    """Drive a ``FrontEnd`` and a ``BackEnd`` through a recording as ``nvbm run`` does: each event
+    batch, then the IMU samples it covers, each one through the front end, the filter (its tracks)
+    and the filter's feedback to the LTKF. Yields ``(sample, t_cam, output)``: ``sample`` is ``None``
+    (``t_cam`` NaN) for an event batch's own output. ``until_s``: stop after the batch that takes the
+    IMU past this long from its first sample."""
+    imu = rec.imu()
+    t_cam = imu["t"] + rec.rig.camera_imu.time_offset_s
+    k = 0
+    for batch in rec.events(batch_events=batch_events):
+        yield None, float("nan"), fe.process_events(batch, close_windows=False)
+        k_end = int(np.searchsorted(t_cam, batch["t"][-1], side="right"))
+        for j in range(k, k_end):
+            sample = imu[j : j + 1]
+            o = fe.process_imu(sample)
+            be.process_imu(sample)
+            be.process_tracks(o.tracks)
+            fe.set_estimate(be.feedback())  # the LTKF gets v and Z as in the normal run
+            yield sample, float(t_cam[j]), o
+        k = k_end
+        if until_s is not None and k and t_cam[k - 1] - t_cam[0] > until_s:
+            return
+
+
+@pytest.fixture(scope="session")
+def closed_loop():
+    """:func:`run_closed_loop` (a fixture, so that tests in any folder can use it)."""
+    return run_closed_loop

@@ -14,26 +14,12 @@ from station.metrics import PoseInterpolator
 
 
 @pytest.fixture(scope="module")
-def streams(tmp_path_factory):
+def streams(tmp_path_factory, closed_loop):
     """The front end's tracks per IMU sample over 3 s of paper-hover (with truth)."""
     rec = open_recording(run_sim("paper-hover", tmp_path_factory.mktemp("h") / "rec", seed=2, duration_s=3.0,
                                  fmt="npz", progress=False))
-    fe = FrontEnd(rec.rig)
-    be = BackEnd(rec.rig)
-    imu = rec.imu()
-    t_cam = imu["t"] + rec.rig.camera_imu.time_offset_s
-    steps, k = [], 0
-    for batch in rec.events(batch_events=200_000):
-        fe.process_events(batch, close_windows=False)
-        k_end = int(np.searchsorted(t_cam, batch["t"][-1], side="right"))
-        for j in range(k, k_end):
-            o = fe.process_imu(imu[j : j + 1])
-            be.process_imu(imu[j : j + 1])
-            be.process_tracks(o.tracks)
-            fe.set_estimate(be.feedback())  # the LTKF gets v and Z as in the normal run
-            steps.append((imu[j : j + 1], o.tracks))
-        k = k_end
-    return rec, steps
+    loop = closed_loop(rec, FrontEnd(rec.rig), BackEnd(rec.rig))
+    return rec, [(sample, o.tracks) for sample, _t, o in loop if sample is not None]
 
 
 def replay(rec, steps, drop=lambda t: False, keep=3):

@@ -38,7 +38,7 @@ class FakeIO:
 
 
 @pytest.fixture(scope="module")
-def steps(square3):
+def steps(square3, closed_loop):
     """(imu sample, tracks at its camera time) of the first 0.8 s of square3, from the offline front end
     fed back by an offline back end (as `nvbm run` has them)."""
     from backend.pipeline import BackEnd
@@ -46,24 +46,8 @@ def steps(square3):
     from messages.recording import open_recording
 
     rec = open_recording(square3)
-    fe, be = FrontEnd(rec.rig), BackEnd(rec.rig)
-    imu = rec.imu()
-    off = rec.rig.camera_imu.time_offset_s
-    t_cam = imu["t"] + off
-    out, k = [], 0
-    for batch in rec.events(batch_events=100_000):
-        fe.process_events(batch, close_windows=False)
-        k_end = int(np.searchsorted(t_cam, batch["t"][-1], side="right"))
-        for j in range(k, k_end):
-            o = fe.process_imu(imu[j : j + 1])
-            be.process_imu(imu[j : j + 1])
-            be.process_tracks(o.tracks)
-            fe.set_estimate(be.feedback())
-            out.append((imu[j : j + 1], o.tracks, float(t_cam[j])))
-        k = k_end
-        if t_cam[k - 1] - t_cam[0] > 0.8:
-            break
-    return rec, out
+    loop = closed_loop(rec, FrontEnd(rec.rig), BackEnd(rec.rig), batch_events=100_000, until_s=0.8)
+    return rec, [(sample, o.tracks, t) for sample, t, o in loop if sample is not None]
 
 
 def _received(stream, msg, recv_ns):

@@ -13,22 +13,10 @@ from sim.generate import run_sim
 from sim.scenarios import get_scenario
 
 
-def _run(rec, config):
+def _run(closed_loop, rec, config):
     """The front end as `nvbm run` drives it: the TDKF's estimates fed back to its LTKF and carry."""
-    fe, be = FrontEnd(rec.rig, config), BackEnd(rec.rig)
-    imu = rec.imu()
-    t_cam = imu["t"] + rec.rig.camera_imu.time_offset_s
-    out, k = [], 0
-    for batch in rec.events(batch_events=200_000):
-        out.append(fe.process_events(batch, close_windows=False).nvbms)
-        k_end = int(np.searchsorted(t_cam, batch["t"][-1], side="right"))
-        for j in range(k, k_end):
-            o = fe.process_imu(imu[j : j + 1])
-            out.append(o.nvbms)
-            be.process_imu(imu[j : j + 1])
-            be.process_tracks(o.tracks)
-            fe.set_estimate(be.feedback())
-        k = k_end
+    fe = FrontEnd(rec.rig, config)
+    out = [o.nvbms for _s, _t, o in closed_loop(rec, fe, BackEnd(rec.rig))]
     return fe, np.concatenate([o for o in out if o.shape[0]])
 
 
@@ -40,15 +28,15 @@ def calm(tmp_path_factory):
                                   progress=False))
 
 
-def test_new_landmarks_report_a_confirmed_frequency(calm):
+def test_new_landmarks_report_a_confirmed_frequency(calm, closed_loop):
     rig = calm.rig
     F = dict(zip(rig.landmark_ids, rig.frequencies_hz))
-    fe, nv = _run(calm, FrontEndConfig())
+    fe, nv = _run(closed_loop, calm, FrontEndConfig())
     err = np.abs(nv["freq_hz"] - np.array([F[int(i)] for i in nv["landmark_id"]]))
     assert err.max() <= 2.0  # Hz, every window including each landmark's first (paper: 3.21 Hz)
     assert fe.stats["unconfirmed"] > 0
     # without confirmation the first windows of an entering landmark carry its entry bias
-    fe0, nv0 = _run(calm, FrontEndConfig(confirm_freq_std_hz=float("inf")))
+    fe0, nv0 = _run(closed_loop, calm, FrontEndConfig(confirm_freq_std_hz=float("inf")))
     err0 = np.abs(nv0["freq_hz"] - np.array([F[int(i)] for i in nv0["landmark_id"]]))
     assert fe0.stats["unconfirmed"] == 0 and nv0.shape[0] > nv.shape[0]
     assert err0.max() > err.max()
@@ -73,9 +61,9 @@ def test_period_mean_theta_averages_theta_over_the_last_period_s_two_on_edges():
                                atol=1e-12)
 
 
-def test_centroids_are_dated_at_the_middle_of_the_last_period(calm):
+def test_centroids_are_dated_at_the_middle_of_the_last_period(calm, closed_loop):
     """Against the simulator's 1 kHz pixel truth, the carried centroids neither lead nor lag."""
-    fe, nv = _run(calm, FrontEndConfig())
+    fe, nv = _run(closed_loop, calm, FrontEndConfig())
     truth = np.load(calm.path / "truth_projections.npz")
     col = {int(l): j for j, l in enumerate(truth["landmark_ids"])}
     late = nv["t"] >= 0.5
