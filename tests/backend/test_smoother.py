@@ -96,10 +96,11 @@ class Flight:
         ok = np.all(np.isfinite(self.nv_uv[k]), axis=1)
         return self.rig.landmark_ids[ok], self.nv_uv[k][ok]
 
-    def feed(self, sm, hide=None, modify=None, n=None):
+    def feed(self, sm, hide=None, modify=None, n=None, after=None):
         """Interleave IMU and NVBMs (the first ``n``) in time order into ``sm``; returns the keyframe estimates.
 
-        hide(t) -> bool mask (7,) of landmarks to drop; modify(k, ids, uv) -> (ids, uv).
+        hide(t) -> bool mask (7,) of landmarks to drop; modify(k, ids, uv) -> (ids, uv); after() is
+        called after each NVBM.
         """
         out = []
         i = 0
@@ -116,6 +117,8 @@ class Flight:
                 ids, uv = modify(k, ids, uv)
             est = sm.add_nvbm(t, ids, uv)
             out.append(est)
+            if after is not None:
+                after()
         return out
 
 
@@ -533,12 +536,6 @@ def test_deferred_marginalisation_gives_the_same_estimates(flight, fixed_lag_run
     assert d < 1e-5, d  # m
     # called explicitly between windows, as the back-end node does: the same again
     sm2 = FixedLagSmoother(flight.rig)
-    out, i = [], 0
-    for k, t in enumerate(flight.nv_t):
-        while i < flight.imu_t.size and flight.imu_t[i] <= t:
-            sm2.add_imu(flight.imu_t[i], flight.acc[i], flight.gyro[i])
-            i += 1
-        out.append(sm2.add_nvbm(t, *flight.nvbm(k)))
-        sm2.maintain()
+    out = flight.feed(sm2, after=sm2.maintain)
     assert sm2.stats["maintain_ms_max"] > 0 and sm2.stats["resets"] == 0
     assert max(np.abs(a.p_LB - b.p_LB).max() for a, b in zip(out, ests)) < 1e-9
