@@ -932,14 +932,15 @@ class LandmarkIdentifier:
                 rest = np.setdiff1d(rest, blob, assume_unique=True)
                 if blob.size < self.min_transitions:
                     break
-                long_ = blob[kp[blob] >= self.cluster_min_periods]
-                use = long_ if long_.size >= self.min_transitions else blob
-                f_b = 1.0 / float(np.median(1.0 / f[use]))
-                std_b = float(np.std(f[use]))
+                # the blob's estimate and spread as a matched cluster's members get them (_members)
+                one = np.full(labels.size, -1)
+                one[blob] = 0
+                _sel, f_b, std_b = _members(one, 0, x, y, kp, f, False, float(self.cluster_min_periods),
+                                            self.min_transitions)
                 kk = int(np.argmin(np.abs(F_all - f_b)))
                 if kk in groups or kk not in free:
                     continue
-                if std_b <= self.max_std_rel * self._F_list[kk] and abs(f_b - self._F_list[kk]) <= self._tol(kk, std_b, use.size):
+                if std_b <= self.max_std_rel * self._F_list[kk] and abs(f_b - self._F_list[kk]) <= self._tol(kk, std_b, blob.size):
                     groups[kk] = [j]
                     g_of[blob] = kk
 
