@@ -670,21 +670,6 @@ def add_commands(sub) -> None:
                                          realtime=a.realtime, nice=parse_nice(a.nice)))
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m nvbm.distributed")
-    parser.add_argument("-v", "--verbose", action="count", default=0)
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_commands(sub)
-    args = parser.parse_args(argv)
-    level = (logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)]
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        return args.func(args)
-    except NvbmError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-
-
 NODE_COMMANDS = ("play", "frontend", "backend", "station")
 
 
@@ -698,8 +683,23 @@ def exit_node(rc: int) -> None:
     os._exit(rc)
 
 
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m nvbm.distributed")
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_commands(sub)
+    args = parser.parse_args(argv)
+    level = (logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)]
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        rc = args.func(args)
+    except NvbmError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.command in NODE_COMMANDS and argv is None:  # a node process of its own (not a caller's)
+        exit_node(rc)
+    return rc
+
+
 if __name__ == "__main__":
-    _rc = main()
-    if len(sys.argv) > 1 and any(a in NODE_COMMANDS for a in sys.argv[1:3]):
-        exit_node(_rc)
-    sys.exit(_rc)
+    sys.exit(main())
