@@ -167,7 +167,11 @@ class SmootherConfig:
             :meth:`FixedLagSmoother.maintain` (run after the estimate is used, or at the next
             NVBM): its estimate is then out before the 5-20 ms block that falls every
             ``marginalise_every_s``. Same estimates (tests); the live smoother's latency p99
-            no longer carries the block.
+            no longer carries the block. It then re-eliminates the newest keyframe and the
+            current landmarks last (``FixedLagSmoother._recent_last``), so that the next
+            keyframe's update stays as cheap as the others: keyframe update p99 3.0 -> 1.6 ms,
+            max 16 -> 9 ms over 10 minutes (bench/smoother.py), the deferred part p99 5.3 ->
+            7.8 ms (the keyframe update plus it within the 10 ms between windows 99.83 %).
         max_keyframe_gap_s: longer than this without a keyframe (no NVBM arrived), the
             fixed-lag smoother re-initialises from PnP instead of bridging the gap with the IMU.
         batch_max_iterations, batch_relative_tol: Levenberg-Marquardt stopping rule (batch).
@@ -730,7 +734,10 @@ class FixedLagSmoother:
         t0 = time.perf_counter()
         t, seg = due
         try:
-            self._smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {key: t for key in self._f.lm_keys(seg)})
+            lm = self._f.lm_keys(seg)
+            self._smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {key: t for key in lm})
+            if self._smoother.getISAM2Result().getVariablesReeliminated():  # it marginalised (or relinearised)
+                self._recent_last(self._smoother, lm + [X(self._k), V(self._k), B(self._k)])
             self._clock = t
         except _GTSAM_ERRORS as exc:
             self.stats["last_error"] = str(exc)
@@ -738,6 +745,27 @@ class FixedLagSmoother:
         ms = (time.perf_counter() - t0) * 1e3
         self.stats["maintain_ms_max"] = max(self.stats["maintain_ms_max"], ms)
         return ms
+
+    @staticmethod
+    def _recent_last(smoother, keys: list[int]) -> None:
+        """Re-eliminate ``keys`` (and the tree above them) with them last in the order.
+
+        GTSAM's marginalising update re-eliminates the window under the one constraint "old keys
+        first", which lets CCOLAMD put the newest keyframe and the current landmarks anywhere in
+        the Bayes tree; the next keyframe's factors touch exactly those keys, and its update then
+        re-eliminated most of the tree. Measured (bench/smoother.py stream, 1 s lag, 0.1 s
+        blocks): the keyframe after each marginalisation re-eliminated 85 variables and re-linearised
+        317 factors against 26 / 30 otherwise (1.3-2.6 ms against 0.8 ms), one keyframe in ten, so
+        it set the update's p99. This moves that work into :meth:`maintain`, after publishing.
+        ``getISAM2()`` is the smoother's own iSAM2 (a reference); an update without factors
+        leaves the fixed-lag bookkeeping (timestamps, factor slots) as it was.
+        """
+        groups = gtsam.KeyGroupMap()
+        reelim = gtsam.KeyList()
+        for key in keys:
+            groups.insert2(key, 1)  # the keys not listed are group 0: eliminated first
+            reelim.push_back(key)
+        smoother.getISAM2().update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], groups, None, reelim)
 
     def _read(self, smoother, k: int, t: float) -> SmootherEstimate:
         pose = smoother.calculateEstimatePose3(X(k))

@@ -539,3 +539,23 @@ def test_deferred_marginalisation_gives_the_same_estimates(flight, fixed_lag_run
     out = flight.feed(sm2, after=sm2.maintain)
     assert sm2.stats["maintain_ms_max"] > 0 and sm2.stats["resets"] == 0
     assert max(np.abs(a.p_LB - b.p_LB).max() for a, b in zip(out, ests)) < 1e-9
+
+
+def test_marginalisation_leaves_the_next_keyframe_cheap(flight):
+    """After maintain() marginalises a block, the newest keyframe and the current landmarks are
+    re-eliminated last (FixedLagSmoother._recent_last), so the next keyframe's update re-eliminates
+    only the top of the tree, as every other keyframe's does. Counted in variables re-eliminated
+    (iSAM2's own figure, not a timing): without it about one keyframe in ten re-eliminated most
+    of the window (48 of 529 here above 2.5x the median, against 1)."""
+    sm = FixedLagSmoother(flight.rig)
+    n = []
+
+    def after():
+        if sm._smoother is not None and sm._warm is None and sm._clock_due is not None:
+            n.append(sm._smoother.getISAM2Result().getVariablesReeliminated())  # the keyframe's update
+        sm.maintain()
+
+    flight.feed(sm, after=after)
+    n = np.array(n[50:])
+    assert n.size > 400 and sm.stats["reseeds"] == 0 and sm.stats["resets"] == 0
+    assert (n > 2.5 * np.median(n)).sum() <= 0.01 * n.size, (np.median(n), np.sort(n)[-20:])
