@@ -46,10 +46,12 @@ rate) -> 0.384 px (mean over all k + 1 edges) -> 0.128 px (this); paper-square w
 follows: 1.12 -> 0.70 mm on paper-square, 4.15 -> 0.89 mm without vibration.
 
 The LTKF's tracks, predicted between corrections at the IMU rate, carry the error of the
-rotation reconstructed from 200 Hz gyro samples of 20-60 Hz vibration (~0.1 px over 3-8 ms with
-the simulator's 0.1 deg wobble): on a calm platform or with slow wobble they are closer to the
-truth than the centroids (0.10 vs 0.115 px; 0.09 vs 0.12 px), under fast wobble slightly farther
-(0.134-0.147 vs 0.128 px on paper-square seed 0).
+rotation reconstructed from 200 Hz gyro samples of 20-60 Hz vibration. The rate's spline runs
+through two samples predicted by a linear (AR) predictor of the recent rate
+(:class:`_SplineGyroIntegral`, ``FrontEndConfig.gyro_lookahead``), so that the newest interval,
+where a track is output after each correction, is interpolated rather than left to the spline's
+free end: mean track error on paper-square 0.143 -> 0.096 px against centroids of 0.128 px (calm
+platform 0.101 vs 0.115 px, unchanged).
 
 Confirmation. A landmark's first windows after it enters the view are biased in frequency (its
 pixels brighten, their latency shrinks, the periods come out short: +2.6 to +4.3 Hz on the
@@ -91,6 +93,12 @@ class FrontEndConfig:
     confirm_freq_std_hz: float = 1.0
     imu_wait_s: float = 0.02  # close windows on events alone when the IMU is this late
     gyro_history_s: float = 0.15  # >= the LTKF's max_unseen_s: Theta covers every track's last correction
+    # The LTKF's rotation between corrections: the rate's spline runs through this many samples
+    # predicted by an AR(gyro_ar_order) predictor fitted to the last gyro_ar_fit samples (0: none);
+    # see _SplineGyroIntegral.
+    gyro_lookahead: int = 2
+    gyro_ar_order: int = 4
+    gyro_ar_fit: int = 12
     ltkf: LtkfConfig = field(default_factory=LtkfConfig)
 
     def __post_init__(self) -> None:
@@ -100,6 +108,13 @@ class FrontEndConfig:
             raise ValueError(f"FrontEndConfig.tau_s must be in (0, 1] s, got {self.tau_s}")
         if not (1 <= self.j_max <= 20):
             raise ValueError(f"FrontEndConfig.j_max must be in 1..20, got {self.j_max}")
+        for name, lo, hi in (("gyro_lookahead", 0, 8), ("gyro_ar_order", 1, 8), ("gyro_ar_fit", 2, 200)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ValueError(f"FrontEndConfig.{name} must be an integer in {lo}..{hi}, got {v!r}")
+        if self.gyro_ar_fit <= self.gyro_ar_order:
+            raise ValueError(f"FrontEndConfig.gyro_ar_fit ({self.gyro_ar_fit}) must exceed gyro_ar_order "
+                             f"({self.gyro_ar_order}): a least-squares fit needs more rows than unknowns")
 
 
 class FrontEndOutput(NamedTuple):
@@ -193,7 +208,7 @@ class FrontEnd:
             while self._gyro_t[0] < t_cam - self.config.gyro_history_s:
                 del self._gyro_t[0], self._gyro_w[0]
             with self._profile("ltkf_predict"):
-                self._theta = _SplineGyroIntegral(np.asarray(self._gyro_t), np.asarray(self._gyro_w))
+                self._theta = self._gyro_integral(np.asarray(self._gyro_t), np.asarray(self._gyro_w))
                 self._carry_u = self._cam_velocity()  # the previous sample's, as the carry was measured with
                 self._set_control(t_cam, w_C)
             nvbms.append(self._close_windows(t_cam))  # corrections at the window ends, with this Theta
@@ -298,6 +313,10 @@ class FrontEnd:
         self._pending = [tail] if tail.shape[0] else []
         return head
 
+    def _gyro_integral(self, t_hist: np.ndarray, w_hist: np.ndarray) -> "_SplineGyroIntegral":
+        c = self.config
+        return _SplineGyroIntegral(t_hist, w_hist, c.gyro_lookahead, c.gyro_ar_order, c.gyro_ar_fit)
+
     def _process_window(self, t0: float, t1: float) -> np.ndarray:
         self.stats["windows"] += 1
         tr = self._take(t1)
@@ -327,7 +346,7 @@ class FrontEnd:
                 t_hist, w_hist = sp.t, sp.w
             else:
                 t_hist, w_hist = np.asarray(self._gyro_t), np.asarray(self._gyro_w)
-            theta = _period_mean_theta(_SplineGyroIntegral(t_hist, w_hist), tr, t1)
+            theta = _period_mean_theta(_SplineGyroIntegral(t_hist, w_hist), tr, t1)  # (no prediction: measured)
         out = []
         x_all, y_all = tr["x"], tr["y"]
         distorted = self._cam_distorted
@@ -411,21 +430,102 @@ class _SplineGyroIntegral:
     causal interpolant errs most. Measured on the simulated paper-square (seed 5, noise-free
     samples, rotation since a window end, in px at fx = 772.5): 3.2 ms later 0.33 px (linear),
     0.25 px (Catmull-Rom with a one-sided end slope, or not-a-knot spline), 0.21 px (natural
-    spline); 8.2 ms later 0.54 / 0.21 / 0.19 px. Outside the samples the rate is held (zero order).
+    spline); 8.2 ms later 0.54 / 0.21 / 0.19 px. Outside the knots the rate is held (zero order).
+
+    Predicted continuation (``lookahead`` > 0, what the LTKF's tracks are carried with): the newest
+    interval's shape is set by the spline's free end. With ``lookahead`` further knots, the rates
+    at the next sample times predicted by a linear predictor fitted to the last ``ar_fit`` samples
+    (per axis, AR(``ar_order``) with a constant, least squares: :func:`_ar_predict`), the newest
+    interval is interpolated instead, and past the newest sample the rate follows the prediction.
+    The predictor is the textbook one for a rate made of a few sinusoids on a drift (an AR(2)
+    carries a sinusoid exactly, a trend adds order), and it is not used when it does not predict
+    the history itself (one-step residual RMS not below half that of holding the last sample:
+    a calm or noise-dominated rate), when the sampling is irregular, or with too few samples --
+    the plain natural spline then, as before. Measured (12 s simulated runs, mean LTKF track error
+    against the 1 kHz pixel truth, without -> with the prediction, centroids in brackets):
+    paper-square 0.143 -> 0.096 px (0.128), paper-hover 0.111 -> 0.065 (0.114), mars-far
+    0.140 -> 0.094 (0.126), no vibration 0.101 -> 0.101 (0.115). Order 2 and 4 did the same; 3
+    predicted knots 0.001-0.03 px better than 2, 1 knot 0.006 px worse. The centroids' carry
+    (:func:`_period_mean_theta`) is made without it: there it changed nothing or cost 0.002 px.
+    Limit: vibration near the gyro's Nyquist frequency (the simulator's wobble drawn at 60-95 Hz
+    instead of 20-60 Hz) is carried no better than a cubic between 200 Hz samples can: tracks
+    1.21 -> 0.74 px against centroids of 0.37 px.
 
     ``t_hist`` (n,) increasing sample times (s), ``w_hist`` (n, 3) rates (rad/s). Built once per
     IMU sample: construction and evaluation are compiled (:func:`_spline_build`,
     :func:`_spline_eval`).
     """
 
-    def __init__(self, t_hist: np.ndarray, w_hist: np.ndarray):
+    def __init__(self, t_hist: np.ndarray, w_hist: np.ndarray, lookahead: int = 0, ar_order: int = 4,
+                 ar_fit: int = 12):
         self.t = np.ascontiguousarray(t_hist, dtype=np.float64)
         self.w = np.ascontiguousarray(w_hist, dtype=np.float64)
-        self.M, self.cum = _spline_build(self.t, self.w)
+        self._t, self._w = self.t, self.w  # the knots: the samples, then any predicted ones
+        self.predicted = 0
+        if lookahead > 0:
+            w_next = _ar_predict(self.t, self.w, ar_order, ar_fit, lookahead)
+            if w_next.shape[0]:
+                h = (self.t[-1] - self.t[-1 - ar_fit]) / ar_fit
+                self._t = np.concatenate((self.t, self.t[-1] + h * np.arange(1, w_next.shape[0] + 1)))
+                self._w = np.ascontiguousarray(np.vstack((self.w, w_next)))
+                self.predicted = w_next.shape[0]
+        self.M, self.cum = _spline_build(self._t, self._w)
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         """(M, 3) ``Theta`` at (M,) times ``t`` (s)."""
-        return _spline_eval(self.t, self.w, self.M, self.cum, np.ascontiguousarray(t, dtype=np.float64))
+        return _spline_eval(self._t, self._w, self.M, self.cum, np.ascontiguousarray(t, dtype=np.float64))
+
+
+@njit(cache=True)
+def _ar_predict(t: np.ndarray, w: np.ndarray, order: int, n_fit: int, n_ahead: int):  # pragma: no cover (compiled)
+    """(k, 3) the rates at the next ``n_ahead`` sample times predicted by a per-axis linear
+    predictor (AR(``order``) with a constant) fitted by least squares to the last ``n_fit`` steps,
+    or (0, 3) when it is not to be trusted (fewer samples, irregular sampling, or a one-step
+    residual not below half that of holding the last sample, summed over the axes)."""
+    n = t.size
+    need = n_fit + order
+    empty = np.zeros((0, 3))
+    if n_ahead <= 0 or n < need + 1:
+        return empty
+    h = (t[n - 1] - t[n - 1 - n_fit]) / n_fit
+    for i in range(n - need, n):
+        d = t[i] - t[i - 1]
+        if d < 0.75 * h or d > 1.25 * h:
+            return empty
+    out = np.empty((n_ahead, 3))
+    r_ar = 0.0
+    r_hold = 0.0
+    p = order + 1
+    for c in range(3):
+        A = np.empty((n_fit, p))
+        y = np.empty(n_fit)
+        for r in range(n_fit):
+            k = n - n_fit + r  # the sample predicted by the row
+            for i in range(order):
+                A[r, i] = w[k - 1 - i, c]
+            A[r, order] = 1.0
+            y[r] = w[k, c]
+            r_hold += (w[k, c] - w[k - 1, c]) ** 2
+        G = A.T @ A
+        tr = 0.0
+        for i in range(p):
+            tr += G[i, i]
+        for i in range(p):
+            G[i, i] += 1e-9 * tr / p + 1e-300  # conditioning only
+        coef = np.linalg.solve(G, A.T @ y)
+        res = y - A @ coef
+        r_ar += np.sum(res * res)
+        hist = np.empty(order + n_ahead)
+        hist[:order] = w[n - order:, c]
+        for j in range(n_ahead):
+            v = coef[order]
+            for i in range(order):
+                v += coef[i] * hist[order + j - 1 - i]
+            hist[order + j] = v
+            out[j, c] = v
+    if not r_ar < 0.25 * r_hold:  # residual RMS below half the hold's
+        return empty
+    return out
 
 
 @njit(cache=True)

@@ -32,12 +32,12 @@ def test_frontend_targets_on_paper_square(square):
     assert m["identification_rate"] >= 0.95
     assert m["freq_error_max_hz"] <= 3.21  # the paper's figure
     assert m["centroid_error_mean_px"] <= 0.5
-    # The LTKF tracks, scored against the simulator's 1 kHz pixel truth. Under this scenario's fast
-    # motor wobble the 200 Hz gyro cannot carry them between corrections as well as the centroids
-    # are measured (0.22 vs 0.17 px here; frontend/pipeline.py): they are closer on a calm
-    # platform (tests/frontend/test_frontend_pipeline.py), not here.
+    # The LTKF tracks, scored against the simulator's 1 kHz pixel truth, under this scenario's fast
+    # motor wobble: carried between corrections by the gyro rate and its predicted continuation
+    # (frontend/pipeline.py, _SplineGyroIntegral), they are closer to the truth than the centroids
+    # (0.11 vs 0.17 px here; 0.22 px without the prediction).
     assert m["track_reference"].startswith("pixel truth")
-    assert m["track_error_mean_px"] < 0.3
+    assert m["track_error_mean_px"] < m["centroid_error_mean_px"]
     assert m["track_outliers"] == 0
 
 

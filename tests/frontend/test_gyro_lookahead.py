@@ -1,0 +1,78 @@
+"""The gyro rate's predicted continuation (frontend/pipeline.py: _ar_predict, _SplineGyroIntegral
+with ``lookahead``): what the LTKF's tracks are carried with between corrections."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from frontend.pipeline import FrontEndConfig, _ar_predict, _SplineGyroIntegral
+
+H = 0.005  # 200 Hz
+
+
+def _wobble(t, f=(37.0, 52.0, 23.0), amp=0.6, drift=(0.2, -0.1, 0.05)):
+    """(N, 3) rate: one sinusoid per axis (amplitude ``amp`` rad/s) on a slow drift; and its integral."""
+    f = np.asarray(f)
+    ph = np.array([0.3, 1.1, 2.0])
+    w = amp * np.sin(2 * np.pi * f * t[:, None] + ph) + np.asarray(drift) * t[:, None]
+    th = -amp / (2 * np.pi * f) * np.cos(2 * np.pi * f * t[:, None] + ph) + 0.5 * np.asarray(drift) * t[:, None] ** 2
+    return w, th
+
+
+def test_ar_predicts_a_sampled_wobble():
+    rng = np.random.default_rng(0)
+    t = 0.0123 + H * np.arange(30)
+    w, _ = _wobble(t)
+    w_noisy = w + rng.normal(0.0, 1.7e-3, w.shape)  # the simulated gyro's white noise per sample
+    t_next = t[-1] + H * np.arange(1, 3)
+    w_next, _ = _wobble(t_next)
+    pred = _ar_predict(t, w_noisy, 4, 12, 2)
+    assert pred.shape == (2, 3)
+    assert np.abs(pred - w_next).max() < 0.03  # rad/s, against a 0.6 rad/s wobble (holding errs ~0.5)
+
+
+def test_ar_prediction_is_withheld_when_not_trusted():
+    rng = np.random.default_rng(1)
+    t = H * np.arange(30)
+    assert _ar_predict(t, rng.normal(0.0, 0.1, (30, 3)), 4, 12, 2).shape == (0, 3)  # white noise
+    t_gap = t.copy()
+    t_gap[-3:] += 0.004  # a late sample: irregular sampling
+    w, _ = _wobble(t_gap)
+    assert _ar_predict(t_gap, w, 4, 12, 2).shape == (0, 3)
+    assert _ar_predict(t[:10], _wobble(t[:10])[0], 4, 12, 2).shape == (0, 3)  # too few samples
+    assert _ar_predict(t, _wobble(t)[0], 4, 12, 0).shape == (0, 3)
+
+
+def test_lookahead_carries_the_newest_interval_better():
+    """The rotation from a point inside the newest sample interval to the newest sample (where a
+    track is output after a correction) is what the natural spline's free end gets wrong."""
+    cfg = FrontEndConfig()
+    errs = {0: [], cfg.gyro_lookahead: []}
+    for k in range(40):
+        t = 0.001 * k + H * np.arange(30)
+        w, th = _wobble(t)
+        t_a = t[-1] - 0.0018  # a window end 1.8 ms before the newest sample
+        _, th_a = _wobble(np.array([t_a]))
+        truth = th[-1] - th_a[0]
+        for la in errs:
+            sp = _SplineGyroIntegral(t, w, la, cfg.gyro_ar_order, cfg.gyro_ar_fit)
+            assert sp.predicted == la  # trusted on a clean wobble
+            th_sp = sp(np.array([t_a, t[-1]]))
+            errs[la].append(np.abs(th_sp[1] - th_sp[0] - truth).max())
+    e0, e1 = np.mean(errs[0]), np.mean(errs[cfg.gyro_lookahead])
+    assert e1 < 0.3 * e0, (e0, e1)
+    # and the samples themselves are still interpolated: Theta between two old samples unchanged
+    sp0 = _SplineGyroIntegral(t, w)
+    sp1 = _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit)
+    q = np.array([t[3], t[4]])
+    np.testing.assert_allclose(np.diff(sp1(q), axis=0), np.diff(sp0(q), axis=0), atol=1e-8)
+
+
+def test_config_rejects_a_predictor_it_cannot_fit():
+    import pytest
+
+    for bad in (dict(gyro_lookahead=-1), dict(gyro_ar_order=0), dict(gyro_ar_fit=4, gyro_ar_order=4),
+                dict(gyro_lookahead=True), dict(gyro_ar_fit=2.5)):
+        with pytest.raises(ValueError, match="FrontEndConfig.gyro_"):
+            FrontEndConfig(**bad)
+    assert FrontEndConfig(gyro_lookahead=0).gyro_lookahead == 0  # off: the plain natural spline
