@@ -118,7 +118,8 @@ def quat_xyzw_from_R(R: np.ndarray) -> np.ndarray:
     """(3, 3) or (N, 3, 3) rotation -> unit quaternion(s) ``xyzw`` with ``w >= 0``.
 
     The same numbers, bit for bit, as ``Rotation.from_matrix(R).as_quat()`` with ``w < 0`` negated
-    (``w == 0`` kept as it comes), computed directly (Shepperd's method) for one matrix and for
+    (``w == 0`` kept as it comes; tests/backend/test_geometry_fast.py checks it against the installed
+    scipy), computed directly (Shepperd's method) for one matrix and for
     stacks of up to :data:`_DIRECT_MAX_N`: ~2.5 us a matrix where scipy's call costs ~100 us. Larger
     stacks go to scipy (its compiled loop is faster there than numpy's element-wise version, measured),
     and so does a matrix that is not orthonormal to ~1e-12 (scipy then orthogonalises it by SVD) or

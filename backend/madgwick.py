@@ -99,7 +99,9 @@ class Madgwick:
         self.yaw_bias_gain = float(yaw_bias_gain)
         self.yaw_bias_window_rad = float(yaw_bias_window_rad)
         self._yaw_set = False  # the first yaw update after a (re)start sets the heading
-        self._q = (1.0, 0.0, 0.0, 0.0)  # w, x, y, z of R_LB
+        self._q = (1.0, 0.0, 0.0, 0.0)  # w, x, y, z of R_LB (a new tuple at every change)
+        self._R_of: tuple | None = None  # the _q that _R was built from (R_LB's cache)
+        self._R: np.ndarray | None = None
         self._b = (0.0, 0.0, 0.0)
         self._aligned = False
         if q0_xyzw is not None:
@@ -116,15 +118,19 @@ class Madgwick:
 
     @property
     def R_LB(self) -> np.ndarray:
-        """(3, 3) rotation B to L."""
-        w, x, y, z = self._q
-        return np.array(
-            [
-                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-            ]
-        )
+        """(3, 3) rotation B to L (a new array each call)."""
+        q = self._q
+        if q is not self._R_of:  # built once per orientation (the back end reads it ~4 times a sample)
+            w, x, y, z = q
+            self._R = np.array(
+                [
+                    [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                    [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                    [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+                ]
+            )
+            self._R_of = q
+        return self._R.copy()
 
     @property
     def yaw_rad(self) -> float:

@@ -25,11 +25,12 @@ scenarios (README).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from messages.events import ESTIMATE_DTYPE, STATUS_DEGRADED, STATUS_LOST, STATUS_OK
+from messages.events import ESTIMATE_DTYPE, IMU_DTYPE, STATUS_DEGRADED, STATUS_LOST, STATUS_OK
 from messages.feedback import BackendFeedback
 from messages.profiling import Profiler, no_profile
 from messages.rig import Rig
@@ -104,12 +105,16 @@ class BackEnd:
         rows = []
         offset = self.rig.camera_imu.time_offset_s
         g = self.rig.imu.gravity
-        for s in np.atleast_1d(imu):
-            t = float(s["t"]) + offset
-            gyro = np.array([s["gx"], s["gy"], s["gz"]], dtype=np.float64)
-            accel = np.array([s["ax"], s["ay"], s["az"]], dtype=np.float64)
+        imu = np.atleast_1d(imu)
+        # the samples as Python floats, (t, ax, ay, az, gx, gy, gz) (one tolist, not 7 field reads a sample)
+        samples = imu.tolist() if imu.dtype == IMU_DTYPE else zip(*(imu[k].tolist() for k in IMU_DTYPE.names))
+        isfinite = math.isfinite
+        for t, ax, ay, az, gx, gy, gz in samples:
+            t = float(t) + offset
+            gyro = np.array((gx, gy, gz), dtype=np.float64)
+            accel = np.array((ax, ay, az), dtype=np.float64)
             self.stats["imu"] += 1
-            if not (np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
+            if not (isfinite(gx) and isfinite(gy) and isfinite(gz) and isfinite(ax) and isfinite(ay) and isfinite(az)):
                 continue  # a bad sample is skipped, never propagated
             self._gyro_B = gyro
             if self.t_s is None:
@@ -131,6 +136,8 @@ class BackEnd:
                 rows.append(self._row())
         if not rows:
             return np.empty(0, ESTIMATE_DTYPE)
+        if len(rows) == 1:  # one sample a call (the nodes): a copy, as concatenate gives (~20 us less)
+            return rows[0].copy()
         return np.concatenate(rows)
 
     def process_tracks(self, tracks: np.ndarray) -> np.ndarray:

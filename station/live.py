@@ -10,6 +10,7 @@ NVBMs), liveliness changes and gaps. :func:`render` formats a snapshot as a text
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,7 +47,7 @@ class _Rows:
 class _Stream:
     rx: int = 0
     bytes: int = 0
-    recent: list = field(default_factory=list)  # (recv_ns, size) in the rate window
+    recent: deque = field(default_factory=deque)  # (recv_ns, size) in the rate window, oldest first
 
 
 @dataclass
@@ -72,13 +73,19 @@ class StationState:
 
     # ------------------------------------------------------------------ inputs
     def on_stream(self, stream: str, size: int, recv_ns: int) -> None:
-        s = self.streams.setdefault(stream, _Stream())
+        s = self.streams.get(stream)
+        if s is None:
+            s = self.streams[stream] = _Stream()
         s.rx += 1
         s.bytes += size
-        s.recent.append((recv_ns, size))
-        if len(s.recent) > 64 and s.recent[0][0] < recv_ns - RATE_WINDOW_S * 1e9:
-            cut = int(np.searchsorted([r[0] for r in s.recent], recv_ns - RATE_WINDOW_S * 1e9))
-            del s.recent[:cut]
+        recent = s.recent
+        recent.append((recv_ns, size))
+        if len(recent) > 64:
+            # drop what left the rate window from the front (the oldest first): O(1) a message, where
+            # a search over the whole window (a list and an array of ~400 stamps) cost ~25 us
+            cutoff = recv_ns - RATE_WINDOW_S * 1e9
+            while recent[0][0] < cutoff:
+                recent.popleft()
 
     def on_estimate(self, msg: Estimate, recv_ns: int) -> None:
         src = self.sources.setdefault(msg.source, _Source())

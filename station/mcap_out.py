@@ -42,7 +42,7 @@ class RunMcapWriter(McapRecorder):
         title = SCHEMA_TITLES.get(rows.dtype)
         if title is None:
             raise ValueError(f"write_rows: dtype {rows.dtype} is not one of NVBM/TRACK/ESTIMATE_DTYPE")
-        ch = self._channel(topic, title, dtype_json_schema(rows.dtype, title))
+        ch = self._channel(topic, title, lambda: dtype_json_schema(rows.dtype, title))  # built on first use only
         names = rows.dtype.names
         t_ns = np.rint(rows["t"] * 1e9).astype(np.int64).tolist()
         for stamp, rec in zip(t_ns, rows.tolist()):
