@@ -45,13 +45,16 @@ rate) -> 0.384 px (mean over all k + 1 edges) -> 0.128 px (this); paper-square w
 200 Hz); paper-hover 0.39 -> 0.120, mars-far 0.41 -> 0.126 px. The TDKF's mean position error
 follows: 1.12 -> 0.70 mm on paper-square, 4.15 -> 0.89 mm without vibration.
 
-The LTKF's tracks, predicted between corrections at the IMU rate, carry the error of the
-rotation reconstructed from 200 Hz gyro samples of 20-60 Hz vibration. The rate's spline runs
-through two samples predicted by a linear (AR) predictor of the recent rate
-(:class:`_SplineGyroIntegral`, ``FrontEndConfig.gyro_lookahead``), so that the newest interval,
-where a track is output after each correction, is interpolated rather than left to the spline's
-free end: mean track error on paper-square 0.143 -> 0.096 px against centroids of 0.128 px (calm
-platform 0.101 vs 0.115 px, unchanged).
+The LTKF's tracks, predicted between corrections at the IMU rate, and the centroids' carry use
+the rotation reconstructed from 200 Hz gyro samples of 20-60 Hz vibration. The rate's spline runs
+through two samples predicted by a linear (AR) predictor of the recent rate, so that the newest
+interval, where a track is output after each correction, is interpolated rather than left to the
+spline's free end; and over the newest intervals, where the rate's local spectral model (the
+predictor's oscillating poles, least squares) reproduces the samples, ``Theta`` is that model's
+integral (:class:`_SplineGyroIntegral`, ``FrontEndConfig.gyro_lookahead``, ``gyro_model_span``).
+Mean track error on paper-square 0.143 -> 0.096 px against centroids of 0.125 px (calm platform
+0.101 vs 0.115 px, unchanged); with the wobble at 60-95 Hz, near the gyro's Nyquist frequency,
+tracks 1.21 -> 0.093 px and centroids 0.369 -> 0.138 px.
 
 Confirmation. A landmark's first windows after it enters the view are biased in frequency (its
 pixels brighten, their latency shrinks, the periods come out short: +2.6 to +4.3 Hz on the
@@ -99,6 +102,11 @@ class FrontEndConfig:
     gyro_lookahead: int = 2
     gyro_ar_order: int = 4
     gyro_ar_fit: int = 12
+    # ... and over the newest gyro_model_span intervals, where the rate's local spectral model (the
+    # predictor's oscillating poles, fitted to the same samples) reproduces them to gyro_model_tol
+    # of their spread, Theta is that model's integral (0: never).
+    gyro_model_span: int = 3
+    gyro_model_tol: float = 0.1
     ltkf: LtkfConfig = field(default_factory=LtkfConfig)
 
     def __post_init__(self) -> None:
@@ -315,7 +323,8 @@ class FrontEnd:
 
     def _gyro_integral(self, t_hist: np.ndarray, w_hist: np.ndarray) -> "_SplineGyroIntegral":
         c = self.config
-        return _SplineGyroIntegral(t_hist, w_hist, c.gyro_lookahead, c.gyro_ar_order, c.gyro_ar_fit)
+        return _SplineGyroIntegral(t_hist, w_hist, c.gyro_lookahead, c.gyro_ar_order, c.gyro_ar_fit,
+                                   c.gyro_model_span, c.gyro_model_tol)
 
     def _process_window(self, t0: float, t1: float) -> np.ndarray:
         self.stats["windows"] += 1
@@ -342,11 +351,10 @@ class FrontEnd:
             t_eff = tr["t"] - 0.5 / tr["f"]
             # Theta at every transition of the window and at its end, once for all landmarks
             sp = self._theta  # rebuilt at every accepted IMU sample, from the history as it is now
-            if sp is not None and sp.t.size == len(self._gyro_t) and sp.t[0] == self._gyro_t[0]:
-                t_hist, w_hist = sp.t, sp.w
-            else:
-                t_hist, w_hist = np.asarray(self._gyro_t), np.asarray(self._gyro_w)
-            theta = _period_mean_theta(_SplineGyroIntegral(t_hist, w_hist), tr, t1)  # (no prediction: measured)
+            if not (sp is not None and sp.t.size == len(self._gyro_t) and sp.t[0] == self._gyro_t[0]
+                    and sp.t[-1] == self._gyro_t[-1]):
+                sp = self._gyro_integral(np.asarray(self._gyro_t), np.asarray(self._gyro_w))
+            theta = _period_mean_theta(sp, tr, t1)
         out = []
         x_all, y_all = tr["x"], tr["y"]
         distorted = self._cam_distorted
@@ -446,34 +454,256 @@ class _SplineGyroIntegral:
     paper-square 0.143 -> 0.096 px (0.128), paper-hover 0.111 -> 0.065 (0.114), mars-far
     0.140 -> 0.094 (0.126), no vibration 0.101 -> 0.101 (0.115). Order 2 and 4 did the same; 3
     predicted knots 0.001-0.03 px better than 2, 1 knot 0.006 px worse. The centroids' carry
-    (:func:`_period_mean_theta`) is made without it: there it changed nothing or cost 0.002 px.
-    Limit: vibration near the gyro's Nyquist frequency (the simulator's wobble drawn at 60-95 Hz
-    instead of 20-60 Hz) is carried no better than a cubic between 200 Hz samples can: tracks
-    1.21 -> 0.74 px against centroids of 0.37 px.
+    (:func:`_period_mean_theta`) made alone with it changed nothing or cost 0.002 px.
+
+    Local spectral model (``model_span`` > 0): a cubic between samples cannot follow a wobble near
+    the gyro's Nyquist frequency (the simulator's wobble drawn at 60-95 Hz instead of 20-60 Hz:
+    tracks 1.21 px, 0.74 with the prediction, against centroids of 0.37 px; a rotation known
+    exactly gives 0.23 px). So, per axis, the rate over its last ``ar_fit + 1`` samples is also
+    fitted as ``a + b tau + sum_j (c_j cos om_j tau + d_j sin om_j tau)`` by least squares, the
+    frequencies ``om_j`` being those of the oscillating poles of an AR(``ar_order``) predictor
+    fitted to the same samples (:func:`_mode_fit`; the poles by :func:`_monic_roots`): a few
+    sinusoids on a drift, sampled above twice their frequency, are band limited and the model
+    represents them between the samples too. Where it reproduces the samples (residual RMS below
+    ``model_tol`` = 10 % of their spread; and regular sampling), ``Theta`` over the newest
+    ``model_span`` intervals and beyond the newest sample is its integral, joined to the spline's
+    at the start of that span (:func:`_mode_eval`); elsewhere, and on an axis it does not fit (a
+    calm or noise-dominated rate: 39 of 10,722 axis fits accepted on the vibration-free run), the
+    spline. Measured (12 s runs; centroid / track mean error, px, prediction alone -> with the
+    model): paper-square 0.128 / 0.096 -> 0.125 / 0.096, wobble at 60-95 Hz 0.369 / 0.740 -> 0.138 /
+    0.093, paper-hover 0.114 / 0.065 -> 0.111 / 0.066, mars-far 0.126 / 0.094 -> 0.122 / 0.093, no
+    vibration 0.115 / 0.101 unchanged. Spans of 3 and 6 intervals did the same, 1 interval
+    (tracks 0.68 px at 60-95 Hz) not. Cost: the front end ~9 % slower than with the plain spline.
 
     ``t_hist`` (n,) increasing sample times (s), ``w_hist`` (n, 3) rates (rad/s). Built once per
-    IMU sample: construction and evaluation are compiled (:func:`_spline_build`,
-    :func:`_spline_eval`).
+    IMU sample: construction and evaluation are compiled (:func:`_gyro_build`,
+    :func:`_spline_eval`, :func:`_mode_eval`). ``predicted``: the number of predicted knots;
+    ``modelled`` (3,): the axes the spectral model carries.
     """
 
     def __init__(self, t_hist: np.ndarray, w_hist: np.ndarray, lookahead: int = 0, ar_order: int = 4,
-                 ar_fit: int = 12):
+                 ar_fit: int = 12, model_span: int = 0, model_tol: float = 0.1):
         self.t = np.ascontiguousarray(t_hist, dtype=np.float64)
         self.w = np.ascontiguousarray(w_hist, dtype=np.float64)
-        self._t, self._w = self.t, self.w  # the knots: the samples, then any predicted ones
-        self.predicted = 0
-        if lookahead > 0:
-            w_next = _ar_predict(self.t, self.w, ar_order, ar_fit, lookahead)
-            if w_next.shape[0]:
-                h = (self.t[-1] - self.t[-1 - ar_fit]) / ar_fit
-                self._t = np.concatenate((self.t, self.t[-1] + h * np.arange(1, w_next.shape[0] + 1)))
-                self._w = np.ascontiguousarray(np.vstack((self.w, w_next)))
-                self.predicted = w_next.shape[0]
-        self.M, self.cum = _spline_build(self._t, self._w)
+        # the knots (the samples, then any predicted ones), the spline, and the rate's local spectral
+        # model over the newest ``model_span`` intervals, per axis: one compiled call
+        (self._t, self._w, self.M, self.cum, self.predicted, self.modelled, om, coef, t_join,
+         base) = _gyro_build(self.t, self.w, lookahead, ar_order, ar_fit, model_span, float(model_tol))
+        self._mode = (self.modelled, om, coef, float(self.t[-1]), t_join, base) if self.modelled.any() else None
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         """(M, 3) ``Theta`` at (M,) times ``t`` (s)."""
-        return _spline_eval(self._t, self._w, self.M, self.cum, np.ascontiguousarray(t, dtype=np.float64))
+        t = np.ascontiguousarray(t, dtype=np.float64)
+        out = _spline_eval(self._t, self._w, self.M, self.cum, t)
+        if self._mode is not None:
+            ok, om, coef, t_n, t_join, base = self._mode
+            _mode_eval(ok, om, coef, t_n, t_join, base, t, out)
+        return out
+
+
+@njit(cache=True)
+def _gyro_build(t, w, lookahead: int, order: int, n_fit: int, span: int, tol: float):  # pragma: no cover
+    """:class:`_SplineGyroIntegral`'s construction, compiled (see there)."""
+    n = t.size
+    te, we = t, w
+    predicted = 0
+    m = order // 2
+    ok = np.zeros(3, dtype=np.bool_)
+    om = np.zeros((3, m))
+    coef = np.zeros((3, 2 + 2 * m))
+    if span > 0 and n > span:
+        ok, om, coef = _mode_fit(t, w, order, n_fit, tol)
+    if lookahead > 0 and not ok.all():  # (where every axis is modelled, the prediction changes nothing)
+        w_next = _ar_predict(t, w, order, n_fit, lookahead)
+        k = w_next.shape[0]
+        if k:
+            h = (t[n - 1] - t[n - 1 - n_fit]) / n_fit
+            te = np.empty(n + k)
+            we = np.empty((n + k, 3))
+            te[:n] = t
+            we[:n] = w
+            for j in range(k):
+                te[n + j] = t[n - 1] + h * (j + 1)
+                we[n + j] = w_next[j]
+            predicted = k
+    M, cum = _spline_build(te, we)
+    t_join = t[n - 1]
+    base = np.zeros(3)
+    if ok.any():
+        t_join = t[n - 1 - span]
+        base = _spline_eval(te, we, M, cum, np.array([t_join]))[0]
+    return te, we, M, cum, predicted, ok, om, coef, t_join, base
+
+
+@njit(cache=True)
+def _mode_fit(t: np.ndarray, w: np.ndarray, order: int, n_fit: int, tol: float):  # pragma: no cover (compiled)
+    """Per axis, the rate over its last ``n_fit + 1`` samples as ``a + b tau + sum_j (c_j cos om_j tau
+    + d_j sin om_j tau)``, ``tau = t - t[-1]``, by least squares, with the frequencies ``om_j`` those
+    of the oscillating poles (complex, ``0.7 < |z| < 1.3``) of an AR(``order``) predictor fitted to
+    the same samples. Returns ``ok`` (3,) (the model reproduces the samples: residual RMS below
+    ``tol`` times their spread; and the sampling is regular), ``om`` (3, order // 2) rad/s (0 where
+    unused), ``coef`` (3, 2 + 2 (order // 2))."""
+    n = t.size
+    m = order // 2
+    ok = np.zeros(3, dtype=np.bool_)
+    om = np.zeros((3, m))
+    coef = np.zeros((3, 2 + 2 * m))
+    if n < n_fit + order + 2:
+        return ok, om, coef
+    h = (t[n - 1] - t[n - 1 - n_fit]) / n_fit
+    for i in range(n - n_fit - order - 1, n):
+        if i > 0:
+            d = t[i] - t[i - 1]
+            if d < 0.75 * h or d > 1.25 * h:
+                return ok, om, coef
+    ns = n_fit + 1  # the samples modelled
+    tau = t[n - ns:] - t[n - 1]
+    for c in range(3):
+        x = w[:, c]
+        # AR(order), no constant: x[k] = sum_i a_i x[k-1-i], rows k = n - n_fit .. n - 1
+        A = np.empty((n_fit, order))
+        y = np.empty(n_fit)
+        for r in range(n_fit):
+            k = n - n_fit + r
+            for i in range(order):
+                A[r, i] = x[k - 1 - i]
+            y[r] = x[k]
+        G = A.T @ A
+        tr = 0.0
+        for i in range(order):
+            tr += G[i, i]
+        for i in range(order):
+            G[i, i] += 1e-9 * tr / order + 1e-300
+        a = np.linalg.solve(G, A.T @ y)
+        roots = _monic_roots(-a)
+        k_om = 0
+        for z in roots:
+            if z.imag > 1e-6 and 0.7 < abs(z) < 1.3 and k_om < m:
+                om[c, k_om] = math.atan2(z.imag, z.real) / h
+                k_om += 1
+        p = 2 + 2 * k_om
+        if p > ns - 3:
+            continue
+        Bm = np.empty((ns, p))
+        for r in range(ns):
+            Bm[r, 0] = 1.0
+            Bm[r, 1] = tau[r]
+            for j in range(k_om):
+                Bm[r, 2 + 2 * j] = math.cos(om[c, j] * tau[r])
+                Bm[r, 3 + 2 * j] = math.sin(om[c, j] * tau[r])
+        xs = np.ascontiguousarray(x[n - ns:])
+        BmT = np.ascontiguousarray(Bm.T)
+        Gb = BmT @ Bm
+        tr = 0.0
+        for i in range(p):
+            tr += Gb[i, i]
+        for i in range(p):
+            Gb[i, i] += 1e-10 * tr / p + 1e-300  # conditioning only (a slow pole's cosine is nearly the constant)
+        sol = np.linalg.solve(Gb, BmT @ xs)
+        res = xs - Bm @ sol
+        spread = np.std(xs)
+        if np.sqrt(np.mean(res * res)) < tol * max(spread, 1e-12):
+            ok[c] = True
+            for j in range(p):
+                coef[c, j] = sol[j]
+    return ok, om, coef
+
+
+@njit(cache=True)
+def _monic_roots(c: np.ndarray) -> np.ndarray:  # pragma: no cover (compiled)
+    """The (complex) roots of ``z^p + c[0] z^(p-1) + ... + c[p-1]`` by the Durand-Kerner
+    (Weierstrass) iteration: for the few roots of a low-order predictor it is ~10x cheaper than
+    ``np.roots``' companion eigenvalues, to the same 1e-12 (tests). Iterations stop when no root
+    moves by more than 1e-13 relative to the roots' scale (at most 500)."""
+    p = c.size
+    r = np.empty(p, dtype=np.complex128)
+    scale = 1.0
+    for i in range(p):
+        scale = max(scale, abs(c[i]) ** (1.0 / (i + 1)))
+    seed = complex(0.4, 0.9)
+    z = complex(scale, 0.0)
+    for i in range(p):
+        z = z * seed  # not a root of unity: distinct starting points
+        r[i] = z
+    for _ in range(500):
+        moved = 0.0
+        for i in range(p):
+            num = complex(1.0, 0.0)
+            zi = r[i]
+            v = complex(1.0, 0.0)
+            for k in range(p):  # Horner: the monic polynomial at zi
+                v = v * zi + c[k]
+            for j in range(p):
+                if j != i:
+                    num = num * (zi - r[j])
+            if num == 0:
+                num = complex(1e-300, 0.0)
+            d = v / num
+            r[i] = zi - d
+            moved = max(moved, abs(d))
+        if moved <= 1e-13 * scale:
+            break
+    return r
+
+
+@njit(cache=True)
+def _mode_integral(om, coef, c: int, tau: float) -> float:  # pragma: no cover (compiled)
+    v = coef[c, 0] * tau + 0.5 * coef[c, 1] * tau * tau
+    for j in range(om.shape[1]):
+        o = om[c, j]
+        if o != 0.0:
+            v += (coef[c, 2 + 2 * j] * math.sin(o * tau) - coef[c, 3 + 2 * j] * math.cos(o * tau)) / o
+    return v
+
+
+@njit(cache=True)
+def _mode_eval(ok, om, coef, t_n: float, t_join: float, base, t, out) -> None:  # pragma: no cover (compiled)
+    """In place: ``out[k, c]`` for ``t[k] >= t_join`` on the modelled axes becomes
+    ``Theta(t_join)`` (the spline's, ``base``) plus the model's integral from ``t_join``."""
+    n_in = 0
+    t_hi = t_join
+    for k in range(t.size):
+        if t[k] >= t_join:
+            n_in += 1
+            t_hi = max(t_hi, t[k])
+    if n_in == 0:
+        return
+    # Many queries (a window's transitions): the integral on a 0.1 ms grid, cubic Hermite between
+    # its nodes (values and rates exact): relative error ~(om dt)^4 / 384, 1e-8 at 95 Hz.
+    dt_grid = 1e-4
+    n_grid = int((t_hi - t_join) / dt_grid) + 2
+    use_grid = n_in > 2 * n_grid
+    for c in range(3):
+        if not ok[c]:
+            continue
+        i0 = _mode_integral(om, coef, c, t_join - t_n)
+        if not use_grid:
+            for k in range(t.size):
+                if t[k] >= t_join:
+                    out[k, c] = base[c] + _mode_integral(om, coef, c, t[k] - t_n) - i0
+            continue
+        gv = np.empty(n_grid)
+        gr = np.empty(n_grid)
+        for g in range(n_grid):
+            tau = t_join + g * dt_grid - t_n
+            gv[g] = _mode_integral(om, coef, c, tau)
+            r = coef[c, 0] + coef[c, 1] * tau
+            for j in range(om.shape[1]):
+                o = om[c, j]
+                if o != 0.0:
+                    r += coef[c, 2 + 2 * j] * math.cos(o * tau) + coef[c, 3 + 2 * j] * math.sin(o * tau)
+            gr[g] = r
+        for k in range(t.size):
+            if t[k] < t_join:
+                continue
+            x = (t[k] - t_join) / dt_grid
+            g = min(int(x), n_grid - 2)
+            s = x - g
+            s2 = s * s
+            s3 = s2 * s
+            v = ((2 * s3 - 3 * s2 + 1) * gv[g] + (s3 - 2 * s2 + s) * dt_grid * gr[g]
+                 + (-2 * s3 + 3 * s2) * gv[g + 1] + (s3 - s2) * dt_grid * gr[g + 1])
+            out[k, c] = base[c] + v - i0
 
 
 @njit(cache=True)

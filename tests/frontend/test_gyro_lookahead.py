@@ -76,3 +76,55 @@ def test_config_rejects_a_predictor_it_cannot_fit():
         with pytest.raises(ValueError, match="FrontEndConfig.gyro_"):
             FrontEndConfig(**bad)
     assert FrontEndConfig(gyro_lookahead=0).gyro_lookahead == 0  # off: the plain natural spline
+
+
+def test_spectral_model_carries_a_wobble_near_the_gyro_nyquist_frequency():
+    """Over the newest intervals Theta is the integral of the rate's local spectral model
+    (_mode_fit): a 70-90 Hz wobble sampled at 200 Hz, which no cubic between samples follows, is
+    carried to a few percent."""
+    cfg = FrontEndConfig()
+    f = (71.0, 83.0, 90.0)
+    e_model, e_spline = [], []
+    for k in range(30):
+        t = 0.0007 * k + H * np.arange(30)
+        w, th = _wobble(t, f=f)
+        t_a = t[-1] - 0.0082  # a correction 8.2 ms before the newest sample (inside the model's span)
+        _, th_a = _wobble(np.array([t_a]), f=f)
+        truth = th[-1] - th_a[0]
+        sp = _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit,
+                                 cfg.gyro_model_span, cfg.gyro_model_tol)
+        assert sp.modelled.all()
+        q = sp(np.array([t_a, t[-1]]))
+        e_model.append(np.abs(q[1] - q[0] - truth).max())
+        q0 = _SplineGyroIntegral(t, w)(np.array([t_a, t[-1]]))
+        e_spline.append(np.abs(q0[1] - q0[0] - truth).max())
+    rot = 0.6 / (2 * np.pi * 71.0)  # rad: the wobble's own amplitude in angle
+    assert np.mean(e_model) < 0.02 * rot, (np.mean(e_model), rot)
+    assert np.mean(e_model) < 0.1 * np.mean(e_spline)
+
+
+def test_spectral_model_is_not_used_where_it_does_not_fit():
+    rng = np.random.default_rng(2)
+    t = H * np.arange(30)
+    cfg = FrontEndConfig()
+    noise = rng.normal(0.0, 0.1, (30, 3))
+    sp = _SplineGyroIntegral(t, noise, 0, cfg.gyro_ar_order, cfg.gyro_ar_fit, cfg.gyro_model_span, cfg.gyro_model_tol)
+    assert not sp.modelled.any()
+    q = np.linspace(t[0], t[-1] + 0.004, 17)
+    np.testing.assert_array_equal(sp(q), _SplineGyroIntegral(t, noise)(q))  # the plain spline, exactly
+
+
+def test_many_queries_give_the_same_theta_as_few():
+    """A window's hundreds of transition times are evaluated on a fine grid (cubic Hermite between
+    exact nodes): the same Theta, to 1e-9 of the wobble's amplitude, as point by point."""
+    cfg = FrontEndConfig()
+    f = (43.0, 88.0, 61.0)
+    t = H * np.arange(30)
+    w, _ = _wobble(t, f=f)
+    sp = _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit,
+                             cfg.gyro_model_span, cfg.gyro_model_tol)
+    assert sp.modelled.all()
+    q = np.random.default_rng(3).uniform(t[-8], t[-1] + 0.003, 600)
+    many = sp(q)
+    few = np.vstack([sp(q[i:i + 1]) for i in range(0, 600, 37)])
+    np.testing.assert_allclose(many[::37], few, rtol=0, atol=1e-9 * 0.6 / (2 * np.pi * 43.0))
