@@ -128,3 +128,18 @@ def test_many_queries_give_the_same_theta_as_few():
     many = sp(q)
     few = np.vstack([sp(q[i:i + 1]) for i in range(0, 600, 37)])
     np.testing.assert_allclose(many[::37], few, rtol=0, atol=1e-9 * 0.6 / (2 * np.pi * 43.0))
+
+
+def test_monic_roots_match_numpy():
+    from frontend.pipeline import _monic_roots
+
+    rng = np.random.default_rng(4)
+    for _ in range(500):
+        c = rng.normal(0.0, 1.0, 4)
+        r = _monic_roots(c)
+        ref = np.roots(np.r_[1.0, c])
+        assert max(np.min(np.abs(ref[i] - r)) for i in range(4)) < 1e-10
+    # the AR(2) of a sampled sinusoid: z = exp(+-i om h)
+    om_h = 2 * np.pi * 50.0 * H
+    r = _monic_roots(np.array([-2 * np.cos(om_h), 1.0]))
+    np.testing.assert_allclose(np.sort(np.angle(r)), [-om_h, om_h], atol=1e-7)
