@@ -143,3 +143,16 @@ def test_monic_roots_match_numpy():
     om_h = 2 * np.pi * 50.0 * H
     r = _monic_roots(np.array([-2 * np.cos(om_h), 1.0]))
     np.testing.assert_allclose(np.sort(np.angle(r)), [-om_h, om_h], atol=1e-7)
+
+
+def test_still_and_constant_rates_integrate_exactly():
+    cfg = FrontEndConfig()
+    t = 0.2 + H * np.arange(30)
+    q = np.linspace(t[0], t[-1] + 0.004, 40)
+    for rate in (np.zeros(3), np.array([0.3, -0.1, 0.02])):
+        w = np.tile(rate, (30, 1))
+        sp = _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit,
+                                 cfg.gyro_model_span, cfg.gyro_model_tol)
+        th = sp(q)
+        assert np.all(np.isfinite(th))
+        np.testing.assert_allclose(th - th[0], (q - q[0])[:, None] * rate, atol=1e-12)
