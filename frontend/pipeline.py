@@ -466,7 +466,8 @@ class _SplineGyroIntegral:
     sinusoids on a drift, sampled above twice their frequency, are band limited and the model
     represents them between the samples too. Where it reproduces the samples (residual RMS below
     ``model_tol`` = 10 % of their spread; and regular sampling), ``Theta`` over the newest
-    ``model_span`` intervals and beyond the newest sample is its integral, joined to the spline's
+    ``model_span`` intervals and one interval beyond the newest sample (its rate held after that,
+    over an IMU gap) is its integral, joined to the spline's
     at the start of that span (:func:`_mode_eval`); elsewhere, and on an axis it does not fit (a
     calm or noise-dominated rate: 39 of 10,722 axis fits accepted on the vibration-free run), the
     spline. Measured (12 s runs; centroid / track mean error, px, prediction alone -> with the
@@ -489,15 +490,18 @@ class _SplineGyroIntegral:
         # model over the newest ``model_span`` intervals, per axis: one compiled call
         (self._t, self._w, self.M, self.cum, self.predicted, self.modelled, om, coef, t_join,
          base) = _gyro_build(self.t, self.w, lookahead, ar_order, ar_fit, model_span, float(model_tol))
-        self._mode = (self.modelled, om, coef, float(self.t[-1]), t_join, base) if self.modelled.any() else None
+        self._mode = None
+        if self.modelled.any():
+            h = (self.t[-1] - self.t[-1 - ar_fit]) / ar_fit
+            self._mode = (self.modelled, om, coef, float(self.t[-1]), t_join, float(self.t[-1] + h), base)
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         """(M, 3) ``Theta`` at (M,) times ``t`` (s)."""
         t = np.ascontiguousarray(t, dtype=np.float64)
         out = _spline_eval(self._t, self._w, self.M, self.cum, t)
         if self._mode is not None:
-            ok, om, coef, t_n, t_join, base = self._mode
-            _mode_eval(ok, om, coef, t_n, t_join, base, t, out)
+            ok, om, coef, t_n, t_join, t_end, base = self._mode
+            _mode_eval(ok, om, coef, t_n, t_join, t_end, base, t, out)
         return out
 
 
@@ -657,15 +661,27 @@ def _mode_integral(om, coef, c: int, tau: float) -> float:  # pragma: no cover (
 
 
 @njit(cache=True)
-def _mode_eval(ok, om, coef, t_n: float, t_join: float, base, t, out) -> None:  # pragma: no cover (compiled)
+def _mode_rate(om, coef, c: int, tau: float) -> float:  # pragma: no cover (compiled)
+    r = coef[c, 0] + coef[c, 1] * tau
+    for j in range(om.shape[1]):
+        o = om[c, j]
+        if o != 0.0:
+            r += coef[c, 2 + 2 * j] * math.cos(o * tau) + coef[c, 3 + 2 * j] * math.sin(o * tau)
+    return r
+
+
+@njit(cache=True)
+def _mode_eval(ok, om, coef, t_n: float, t_join: float, t_end: float, base, t, out) -> None:  # pragma: no cover
     """In place: ``out[k, c]`` for ``t[k] >= t_join`` on the modelled axes becomes
-    ``Theta(t_join)`` (the spline's, ``base``) plus the model's integral from ``t_join``."""
+    ``Theta(t_join)`` (the spline's, ``base``) plus the model's integral from ``t_join``; past
+    ``t_end`` (one sample interval after the newest sample) the model's rate there is held, as the
+    spline holds its end rate: a fitted drift is not extrapolated over an IMU gap."""
     n_in = 0
     t_hi = t_join
     for k in range(t.size):
         if t[k] >= t_join:
             n_in += 1
-            t_hi = max(t_hi, t[k])
+            t_hi = max(t_hi, min(t[k], t_end))
     if n_in == 0:
         return
     # Many queries (a window's transitions): the integral on a 0.1 ms grid, cubic Hermite between
@@ -677,33 +693,32 @@ def _mode_eval(ok, om, coef, t_n: float, t_join: float, base, t, out) -> None:  
         if not ok[c]:
             continue
         i0 = _mode_integral(om, coef, c, t_join - t_n)
-        if not use_grid:
-            for k in range(t.size):
-                if t[k] >= t_join:
-                    out[k, c] = base[c] + _mode_integral(om, coef, c, t[k] - t_n) - i0
-            continue
-        gv = np.empty(n_grid)
-        gr = np.empty(n_grid)
-        for g in range(n_grid):
-            tau = t_join + g * dt_grid - t_n
-            gv[g] = _mode_integral(om, coef, c, tau)
-            r = coef[c, 0] + coef[c, 1] * tau
-            for j in range(om.shape[1]):
-                o = om[c, j]
-                if o != 0.0:
-                    r += coef[c, 2 + 2 * j] * math.cos(o * tau) + coef[c, 3 + 2 * j] * math.sin(o * tau)
-            gr[g] = r
+        i_end = _mode_integral(om, coef, c, t_end - t_n) - i0
+        r_end = _mode_rate(om, coef, c, t_end - t_n)
+        if use_grid:
+            gv = np.empty(n_grid)
+            gr = np.empty(n_grid)
+            for g in range(n_grid):
+                tau = t_join + g * dt_grid - t_n
+                gv[g] = _mode_integral(om, coef, c, tau)
+                gr[g] = _mode_rate(om, coef, c, tau)
         for k in range(t.size):
-            if t[k] < t_join:
+            tk = t[k]
+            if tk < t_join:
                 continue
-            x = (t[k] - t_join) / dt_grid
-            g = min(int(x), n_grid - 2)
-            s = x - g
-            s2 = s * s
-            s3 = s2 * s
-            v = ((2 * s3 - 3 * s2 + 1) * gv[g] + (s3 - 2 * s2 + s) * dt_grid * gr[g]
-                 + (-2 * s3 + 3 * s2) * gv[g + 1] + (s3 - s2) * dt_grid * gr[g + 1])
-            out[k, c] = base[c] + v - i0
+            if tk > t_end:
+                out[k, c] = base[c] + i_end + (tk - t_end) * r_end
+            elif not use_grid:
+                out[k, c] = base[c] + _mode_integral(om, coef, c, tk - t_n) - i0
+            else:
+                x = (tk - t_join) / dt_grid
+                g = min(int(x), n_grid - 2)
+                u = x - g
+                u2 = u * u
+                u3 = u2 * u
+                v = ((2 * u3 - 3 * u2 + 1) * gv[g] + (u3 - 2 * u2 + u) * dt_grid * gr[g]
+                     + (-2 * u3 + 3 * u2) * gv[g + 1] + (u3 - u2) * dt_grid * gr[g + 1])
+                out[k, c] = base[c] + v - i0
 
 
 @njit(cache=True)

@@ -156,3 +156,18 @@ def test_still_and_constant_rates_integrate_exactly():
         th = sp(q)
         assert np.all(np.isfinite(th))
         np.testing.assert_allclose(th - th[0], (q - q[0])[:, None] * rate, atol=1e-12)
+
+
+def test_past_the_newest_sample_the_rate_is_held():
+    """Over an IMU gap the model is not extrapolated: one sample interval after the newest sample its
+    rate is held, as the spline holds its end rate."""
+    cfg = FrontEndConfig()
+    t = H * np.arange(30)
+    w, _ = _wobble(t, drift=(4.0, -3.0, 2.0))
+    sp = _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit,
+                             cfg.gyro_model_span, cfg.gyro_model_tol)
+    assert sp.modelled.all()
+    q = t[-1] + np.array([0.04, 0.05, 0.06])
+    th = sp(q)
+    np.testing.assert_allclose(th[2] - th[1], th[1] - th[0], atol=1e-12)
+    assert np.all(np.abs(th[1] - th[0]) / 0.01 < 1.0)  # rad/s: a rate of the wobble's size, not a runaway drift
