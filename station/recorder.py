@@ -20,20 +20,11 @@ from typing import Any, Callable
 
 import msgspec
 
-from messages.wire import EventPacket, Message, to_builtins
+from messages.wire import Message, to_builtins
 
 #: ``json.dumps(obj)`` as its defaults write it (same bytes), minus the call's keyword handling and
 #: the circular-reference check (the objects are fresh builtins trees, never circular).
 _json_encode = json.JSONEncoder(check_circular=False).encode
-_asdict = msgspec.structs.asdict
-_as_builtins = msgspec.to_builtins
-
-
-def _message_builtins(msg: Message) -> dict[str, Any]:
-    """:func:`messages.wire.to_builtins` (the same dict) without its per-field ``getattr`` loop."""
-    if isinstance(msg, EventPacket):
-        return to_builtins(msg)
-    return _as_builtins(_asdict(msg))
 
 _PRIMS = {int: {"type": "integer"}, float: {"type": "number"}, str: {"type": "string"},
           bool: {"type": "boolean"}, bytes: {"type": "string", "contentEncoding": "base64"}}
@@ -126,11 +117,9 @@ class McapRecorder:
     def write(self, topic: str, msg: Message, recv_ns: int) -> None:
         """Record one message received on ``topic`` (plus its Foxglove pose view when it has one)."""
         cls = type(msg)
-        ch = self._channels.get(topic)
-        if ch is None:
-            ch = self._channel(topic, cls.SCHEMA, lambda: json_schema(cls))
+        ch = self._channel(topic, cls.SCHEMA, lambda: json_schema(cls))
         stamp = getattr(msg, "stamp_ns", recv_ns)
-        self._add(ch, recv_ns, stamp, _message_builtins(msg))
+        self._add(ch, recv_ns, stamp, to_builtins(msg))
         source = getattr(msg, "source", None)
         if source is not None and hasattr(msg, "p_LB"):
             pc = self._channel(f"/{source}/pose", "foxglove.PoseInFrame", lambda: POSE_IN_FRAME_SCHEMA)

@@ -13,7 +13,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from messages.events import ESTIMATE_DTYPE, EVENT_DTYPE, TRACK_DTYPE
-from messages.wire import (Estimate, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch, event_packet, to_builtins,
+from messages.wire import (Estimate, EventPacket, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch, event_packet, to_builtins,
                            track_set)
 from station import mcap_out
 from station.live import RATE_WINDOW_S, StationState
@@ -119,3 +119,14 @@ def test_on_stream_keeps_the_rate_window_of_the_old_search_and_cut():
     assert {k: (s.rx, s.bytes) for k, s in st.streams.items()} == {k: (rx[k], nbytes[k]) for k in rx}
     snap = st.snapshot(now_ns=max(t.values()))
     assert snap["streams"]["imu"]["rate_hz"] == sum(1 for x in ref["imu"] if x[0] >= max(t.values()) - 2e9) / 2.0
+
+
+def test_to_builtins_is_the_fields_by_name():
+    """messages.wire.to_builtins takes the fields with msgspec.structs.asdict: the same dict as
+    reading each field by name."""
+    import msgspec
+
+    for m in _messages(np.random.default_rng(5)):
+        if isinstance(m, EventPacket):
+            continue
+        assert to_builtins(m) == msgspec.to_builtins({f: getattr(m, f) for f in m.__struct_fields__})
