@@ -488,21 +488,42 @@ class _SplineGyroIntegral:
         self.w = np.ascontiguousarray(w_hist, dtype=np.float64)
         # the knots (the samples, then any predicted ones), the spline, and the rate's local spectral
         # model over the newest ``model_span`` intervals, per axis: one compiled call
-        (self._t, self._w, self.M, self.cum, self.predicted, self.modelled, om, coef, t_join,
+        (self._t, self._w, self.M, self.cum, self.predicted, self.modelled, om, coef, t_join, t_end,
          base) = _gyro_build(self.t, self.w, lookahead, ar_order, ar_fit, model_span, float(model_tol))
-        self._mode = None
-        if self.modelled.any():
-            h = (self.t[-1] - self.t[-1 - ar_fit]) / ar_fit
-            self._mode = (self.modelled, om, coef, float(self.t[-1]), t_join, float(self.t[-1] + h), base)
+        self._mode = (om, coef, float(self.t[-1]), t_join, t_end, base) if self.modelled.any() else None
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         """(M, 3) ``Theta`` at (M,) times ``t`` (s)."""
         t = np.ascontiguousarray(t, dtype=np.float64)
         out = _spline_eval(self._t, self._w, self.M, self.cum, t)
         if self._mode is not None:
-            ok, om, coef, t_n, t_join, t_end, base = self._mode
-            _mode_eval(ok, om, coef, t_n, t_join, t_end, base, t, out)
+            _mode_eval(self.modelled, *self._mode, t, out)
         return out
+
+
+@njit(cache=True)
+def _regular(t: np.ndarray, first: int, h: float) -> bool:  # pragma: no cover (compiled)
+    """Every step ``t[i] - t[i - 1]``, ``i >= max(first, 1)``, within 25 % of ``h``."""
+    for i in range(max(first, 1), t.size):
+        d = t[i] - t[i - 1]
+        if d < 0.75 * h or d > 1.25 * h:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _ridge_solve(A: np.ndarray, y: np.ndarray, rel: float) -> np.ndarray:  # pragma: no cover (compiled)
+    """Least squares ``A x ~ y`` by the normal equations, the diagonal raised by ``rel`` times its
+    mean (conditioning only: the small systems here are well posed but may be near-collinear)."""
+    At = np.ascontiguousarray(A.T)
+    G = At @ A
+    p = G.shape[0]
+    tr = 0.0
+    for i in range(p):
+        tr += G[i, i]
+    for i in range(p):
+        G[i, i] += rel * tr / p + 1e-300
+    return np.linalg.solve(G, At @ y)
 
 
 @njit(cache=True)
@@ -531,12 +552,13 @@ def _gyro_build(t, w, lookahead: int, order: int, n_fit: int, span: int, tol: fl
                 we[n + j] = w_next[j]
             predicted = k
     M, cum = _spline_build(te, we)
-    t_join = t[n - 1]
+    t_join = t_end = t[n - 1]
     base = np.zeros(3)
     if ok.any():
         t_join = t[n - 1 - span]
+        t_end = t[n - 1] + (t[n - 1] - t[n - 1 - n_fit]) / n_fit  # one sample interval on
         base = _spline_eval(te, we, M, cum, np.array([t_join]))[0]
-    return te, we, M, cum, predicted, ok, om, coef, t_join, base
+    return te, we, M, cum, predicted, ok, om, coef, t_join, t_end, base
 
 
 @njit(cache=True)
@@ -555,11 +577,8 @@ def _mode_fit(t: np.ndarray, w: np.ndarray, order: int, n_fit: int, tol: float):
     if n < n_fit + order + 2:
         return ok, om, coef
     h = (t[n - 1] - t[n - 1 - n_fit]) / n_fit
-    for i in range(n - n_fit - order - 1, n):
-        if i > 0:
-            d = t[i] - t[i - 1]
-            if d < 0.75 * h or d > 1.25 * h:
-                return ok, om, coef
+    if not _regular(t, n - n_fit - order - 1, h):
+        return ok, om, coef
     ns = n_fit + 1  # the samples modelled
     tau = t[n - ns:] - t[n - 1]
     for c in range(3):
@@ -572,13 +591,7 @@ def _mode_fit(t: np.ndarray, w: np.ndarray, order: int, n_fit: int, tol: float):
             for i in range(order):
                 A[r, i] = x[k - 1 - i]
             y[r] = x[k]
-        G = A.T @ A
-        tr = 0.0
-        for i in range(order):
-            tr += G[i, i]
-        for i in range(order):
-            G[i, i] += 1e-9 * tr / order + 1e-300
-        a = np.linalg.solve(G, A.T @ y)
+        a = _ridge_solve(A, y, 1e-9)
         roots = _monic_roots(-a)
         k_om = 0
         for z in roots:
@@ -596,14 +609,7 @@ def _mode_fit(t: np.ndarray, w: np.ndarray, order: int, n_fit: int, tol: float):
                 Bm[r, 2 + 2 * j] = math.cos(om[c, j] * tau[r])
                 Bm[r, 3 + 2 * j] = math.sin(om[c, j] * tau[r])
         xs = np.ascontiguousarray(x[n - ns:])
-        BmT = np.ascontiguousarray(Bm.T)
-        Gb = BmT @ Bm
-        tr = 0.0
-        for i in range(p):
-            tr += Gb[i, i]
-        for i in range(p):
-            Gb[i, i] += 1e-10 * tr / p + 1e-300  # conditioning only (a slow pole's cosine is nearly the constant)
-        sol = np.linalg.solve(Gb, BmT @ xs)
+        sol = _ridge_solve(Bm, xs, 1e-10)  # (a slow pole's cosine is nearly the constant)
         res = xs - Bm @ sol
         spread = np.std(xs)
         if np.sqrt(np.mean(res * res)) < tol * max(spread, 1e-12):
@@ -733,10 +739,8 @@ def _ar_predict(t: np.ndarray, w: np.ndarray, order: int, n_fit: int, n_ahead: i
     if n_ahead <= 0 or n < need + 1:
         return empty
     h = (t[n - 1] - t[n - 1 - n_fit]) / n_fit
-    for i in range(n - need, n):
-        d = t[i] - t[i - 1]
-        if d < 0.75 * h or d > 1.25 * h:
-            return empty
+    if not _regular(t, n - need, h):
+        return empty
     out = np.empty((n_ahead, 3))
     r_ar = 0.0
     r_hold = 0.0
@@ -751,13 +755,7 @@ def _ar_predict(t: np.ndarray, w: np.ndarray, order: int, n_fit: int, n_ahead: i
             A[r, order] = 1.0
             y[r] = w[k, c]
             r_hold += (w[k, c] - w[k - 1, c]) ** 2
-        G = A.T @ A
-        tr = 0.0
-        for i in range(p):
-            tr += G[i, i]
-        for i in range(p):
-            G[i, i] += 1e-9 * tr / p + 1e-300  # conditioning only
-        coef = np.linalg.solve(G, A.T @ y)
+        coef = _ridge_solve(A, y, 1e-9)
         res = y - A @ coef
         r_ar += np.sum(res * res)
         hist = np.empty(order + n_ahead)

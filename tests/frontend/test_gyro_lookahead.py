@@ -10,6 +10,12 @@ from frontend.pipeline import FrontEndConfig, _ar_predict, _SplineGyroIntegral
 H = 0.005  # 200 Hz
 
 
+def _configured(t, w, cfg=FrontEndConfig()):
+    """Theta as the front end builds it (prediction and spectral model as configured)."""
+    return _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit,
+                               cfg.gyro_model_span, cfg.gyro_model_tol)
+
+
 def _wobble(t, f=(37.0, 52.0, 23.0), amp=0.6, drift=(0.2, -0.1, 0.05)):
     """(N, 3) rate: one sinusoid per axis (amplitude ``amp`` rad/s) on a slow drift; and its integral."""
     f = np.asarray(f)
@@ -82,7 +88,6 @@ def test_spectral_model_carries_a_wobble_near_the_gyro_nyquist_frequency():
     """Over the newest intervals Theta is the integral of the rate's local spectral model
     (_mode_fit): a 70-90 Hz wobble sampled at 200 Hz, which no cubic between samples follows, is
     carried to a few percent."""
-    cfg = FrontEndConfig()
     f = (71.0, 83.0, 90.0)
     e_model, e_spline = [], []
     for k in range(30):
@@ -91,8 +96,7 @@ def test_spectral_model_carries_a_wobble_near_the_gyro_nyquist_frequency():
         t_a = t[-1] - 0.0082  # a correction 8.2 ms before the newest sample (inside the model's span)
         _, th_a = _wobble(np.array([t_a]), f=f)
         truth = th[-1] - th_a[0]
-        sp = _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit,
-                                 cfg.gyro_model_span, cfg.gyro_model_tol)
+        sp = _configured(t, w)
         assert sp.modelled.all()
         q = sp(np.array([t_a, t[-1]]))
         e_model.append(np.abs(q[1] - q[0] - truth).max())
@@ -117,12 +121,10 @@ def test_spectral_model_is_not_used_where_it_does_not_fit():
 def test_many_queries_give_the_same_theta_as_few():
     """A window's hundreds of transition times are evaluated on a fine grid (cubic Hermite between
     exact nodes): the same Theta, to 1e-9 of the wobble's amplitude, as point by point."""
-    cfg = FrontEndConfig()
     f = (43.0, 88.0, 61.0)
     t = H * np.arange(30)
     w, _ = _wobble(t, f=f)
-    sp = _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit,
-                             cfg.gyro_model_span, cfg.gyro_model_tol)
+    sp = _configured(t, w)
     assert sp.modelled.all()
     q = np.random.default_rng(3).uniform(t[-8], t[-1] + 0.003, 600)
     many = sp(q)
@@ -146,13 +148,11 @@ def test_monic_roots_match_numpy():
 
 
 def test_still_and_constant_rates_integrate_exactly():
-    cfg = FrontEndConfig()
     t = 0.2 + H * np.arange(30)
     q = np.linspace(t[0], t[-1] + 0.004, 40)
     for rate in (np.zeros(3), np.array([0.3, -0.1, 0.02])):
         w = np.tile(rate, (30, 1))
-        sp = _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit,
-                                 cfg.gyro_model_span, cfg.gyro_model_tol)
+        sp = _configured(t, w)
         th = sp(q)
         assert np.all(np.isfinite(th))
         np.testing.assert_allclose(th - th[0], (q - q[0])[:, None] * rate, atol=1e-12)
@@ -161,11 +161,9 @@ def test_still_and_constant_rates_integrate_exactly():
 def test_past_the_newest_sample_the_rate_is_held():
     """Over an IMU gap the model is not extrapolated: one sample interval after the newest sample its
     rate is held, as the spline holds its end rate."""
-    cfg = FrontEndConfig()
     t = H * np.arange(30)
     w, _ = _wobble(t, drift=(4.0, -3.0, 2.0))
-    sp = _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit,
-                             cfg.gyro_model_span, cfg.gyro_model_tol)
+    sp = _configured(t, w)
     assert sp.modelled.all()
     q = t[-1] + np.array([0.04, 0.05, 0.06])
     th = sp(q)
