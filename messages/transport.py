@@ -17,6 +17,7 @@ the per-hop latency figures (``bench/latency.py``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
@@ -114,14 +115,27 @@ def make_config(path: str | Path | None = None, options: SessionOptions = Sessio
     return cfg
 
 
+@contextlib.contextmanager
 def open_session(config):
-    """Open a session (use as ``with open_session(cfg) as session:`` so that it is always closed)."""
+    """Open a session: ``with open_session(cfg) as session:``, so that it is always closed.
+
+    A close that fails -- Zenoh's "close operation timed out", seen about once in ten runs on a
+    link losing 20 % of its packets, after the node's outputs were written -- is logged, not
+    raised: the session is being dropped either way, and a node that did its work must not exit
+    with an error for it (an error raised inside the block still propagates)."""
     import zenoh
 
     try:
-        return zenoh.open(config)
+        session = zenoh.open(config)
     except Exception as exc:
         raise TransportError(f"cannot open a zenoh session ({exc})") from None
+    try:
+        yield session
+    finally:
+        try:
+            session.close()
+        except zenoh.ZError as exc:
+            log.warning("zenoh session close failed (%s); the session is dropped", exc)
 
 
 @dataclass
