@@ -14,6 +14,7 @@ $(BIN)/python:
 # Stamps re-run the install whenever pyproject.toml changes.
 $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e .
+	$(BIN)/nvbm compile
 	touch $@
 
 $(VENV)/.installed-test: pyproject.toml $(VENV)/.installed

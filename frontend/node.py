@@ -84,6 +84,32 @@ def warm_up_data(rig: Rig, duration_s: float = 0.06, blob_px: int = 5) -> tuple[
     return ev, imu
 
 
+def warm_up(rig: Rig, config: FrontEndConfig | None = None) -> int:
+    """Run a throwaway :class:`FrontEnd` over :func:`warm_up_data` and its gyro model on a vibrating
+    rate: every compiled (numba) kernel of the front end is loaded -- or, on a first run or after
+    the sources changed, compiled into numba's cache (about a minute on 2 cores; ``nvbm compile``
+    does it at install) -- now rather than on the first live window (a first window stalled ~0.4 s
+    on loading, the first vibration ~2 s). Returns the NVBMs the warm-up produced."""
+    ev, imu = warm_up_data(rig)
+    fe = FrontEnd(rig, config)
+    t_cam = imu["t"] + rig.camera_imu.time_offset_s
+    cut = np.searchsorted(ev["t"], t_cam, side="right")
+    n, k = 0, 0
+    for j in range(imu.shape[0]):
+        fe.process_events(ev[k : cut[j]])
+        n += fe.process_imu(imu[j : j + 1]).nvbms.shape[0]
+        k = cut[j]
+    # the gyro's spectral model (frontend.pipeline._SplineGyroIntegral) fits only a vibrating
+    # rate, which the still warm-up IMU is not: build and evaluate it once on one (one and many
+    # query times)
+    t_w = np.arange(24) * 0.005
+    w_w = 0.3 * np.sin(2 * np.pi * np.array([37.0, 41.0, 53.0]) * t_w[:, None] + np.array([0.0, 1.0, 2.0]))
+    theta = fe._gyro_integral(t_w, w_w)
+    theta(t_w[-1:] + 0.002)
+    theta(np.linspace(t_w[-4], t_w[-1] + 0.01, 40))
+    return n
+
+
 @dataclass
 class FrontendStats:
     events: int = 0
@@ -132,20 +158,9 @@ class FrontendNode:
         link.watch_alive(self._on_alive)
 
     def warm_up(self) -> int:
-        """Run a throwaway :class:`FrontEnd` over :func:`warm_up_data` (~0.5 s): the compiled kernels are
-        loaded now, not on the first live window (which stalled ~0.4 s and made every node catch up).
-        Call it before announcing the node. Returns the NVBMs the warm-up produced (the node's own
-        front end is untouched)."""
-        ev, imu = warm_up_data(self.fe.rig)
-        fe = FrontEnd(self.fe.rig, self.config)
-        t_cam = imu["t"] + self.fe.rig.camera_imu.time_offset_s
-        cut = np.searchsorted(ev["t"], t_cam, side="right")
-        n, k = 0, 0
-        for j in range(imu.shape[0]):
-            fe.process_events(ev[k : cut[j]])
-            n += fe.process_imu(imu[j : j + 1]).nvbms.shape[0]
-            k = cut[j]
-        return n
+        """:func:`warm_up` on this node's rig and configuration (its own front end is untouched).
+        Call it before announcing the node."""
+        return warm_up(self.fe.rig, self.config)
 
     def _on_estimate(self, r: Received) -> None:
         fb = feedback_from_estimate(r.msg)

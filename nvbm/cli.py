@@ -148,6 +148,33 @@ def _summary(res) -> str:
     return "\n".join(lines)
 
 
+def cmd_compile(rig: Path | None = None) -> int:
+    """``nvbm compile``: compile the front end's numba kernels into numba's cache (beside the sources,
+    ``__pycache__``), by its warm-up (:func:`frontend.node.warm_up`) on ``rig`` (default: the
+    paper-square scenario's; the kernels do not depend on the rig). About a minute on 2 cores the
+    first time and after the sources change, a second or two otherwise. ``make install`` runs it,
+    so that the first ``nvbm up`` or ``nvbm frontend`` does not spend that minute before announcing
+    itself; every command compiles what it needs anyway."""
+    import time
+
+    from frontend.node import warm_up
+
+    if rig is None:
+        from sim.scenarios import get_scenario
+
+        r = get_scenario("paper-square").rig
+    else:
+        from messages.rig import load_rig
+
+        r = load_rig(rig)
+    t0 = time.perf_counter()
+    print("nvbm compile: loading or compiling the front end's kernels (about a minute the first time) ...",
+          flush=True)
+    warm_up(r)
+    print(f"nvbm compile: done in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 # ----------------------------------------------------------------------------- argparse
 
 
@@ -191,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_commands(sub)
 
+    k = sub.add_parser("compile", help="compile the front end's kernels into numba's cache (make install runs it)")
+    k.add_argument("--rig", type=Path, default=None, help="rig.toml (default: the paper-square scenario's)")
+
     d = sub.add_parser("demo", help="simulate paper-square, run it, print the results")
     d.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     d.add_argument("--seed", type=int, default=0)
@@ -215,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "convert":
             return cmd_convert(args.input, args.output, fmt=args.format, rig=args.rig, events_topic=args.events_topic,
                                imu_topic=args.imu_topic, overwrite=args.overwrite, progress=progress)
+        if args.command == "compile":
+            return cmd_compile(args.rig)
         if args.command == "demo":
             return cmd_demo(args.out, seed=args.seed, duration_s=args.duration, progress=progress)
         if getattr(args, "func", None) is not None:

@@ -53,6 +53,9 @@ class UpError(NvbmError):
 #: then stays at ~2 ms and the smoother's at ~10 ms instead of 5-20 ms and 30-200 ms
 #: (bench/latency.py). The player (the sensor's stand-in) keeps the normal class.
 UP_REALTIME = 10
+# how long the player waits for the nodes' tokens: a front end's first start (cold numba cache, after
+# an install without `nvbm compile` or a change of its sources) compiles its kernels, ~1 min on 2 cores
+UP_WAIT_S = 300.0
 UP_REALTIME_NODES = ("frontend", "backend", "station")
 UP_SMOOTHER_BELOW = 5
 #: Niceness increments of ``nvbm up``'s processes when the filter's path is real-time (none) and
@@ -225,7 +228,7 @@ def _load_rig(rig: Path | None, recording: Path | None = None):
 def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, zenoh: Path | None = None,
              mode: str | None = None, connect: str | None = None, listen: str | None = None, no_shm: bool = False,
              rig: Path | None = None, prefix: str = "nvbm", uav: str = "uav", rover: str = "rover",
-             wait_for: str = "frontend", wait_s: float = 30.0, events_topic: str | None = None,
+             wait_for: str = "frontend", wait_s: float = 180.0, events_topic: str | None = None,
              imu_topic: str | None = None) -> int:
     """``nvbm play``: replay a recording of any readable format (events + IMU on the local bus, truth on the link)."""
     from messages.formats import open_any
@@ -447,6 +450,24 @@ def resolve_recording(spec: str, out: Path, *, seed: int = 0, duration_s: float 
                         overwrite=True))
 
 
+def _compile_front_end(rig) -> None:
+    """Load -- on a first run compile, ~1 min -- the front end's kernels here, saying so when it takes
+    a while, so that the front end node finds them in numba's cache and announces itself at once."""
+    from frontend.node import warm_up
+
+    note = threading.Timer(3.0, lambda: print("nvbm up: compiling the front end's kernels (a first run, about a "
+                                              "minute; `nvbm compile` does it beforehand) ...",
+                                              file=sys.stderr, flush=True))
+    note.daemon = True
+    note.start()
+    try:
+        warm_up(rig)
+    except Exception:  # an odd rig: the front end's own warm-up (which logs it) or first window pays
+        log.warning("up: the front end's warm-up failed here", exc_info=True)
+    finally:
+        note.cancel()
+
+
 def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, duration_s: float | None = None,
            estimators: str = "tdkf,smoother", offline: bool = True, live: bool = False,
            timeout_s: float | None = None, nice: dict[str, int] | None = None,
@@ -466,6 +487,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     rec = open_recording(rec_dir)
     t0, t1 = rec.duration_s()
     rig = str(rec_dir / "rig.toml")
+    _compile_front_end(rec.rig)
     hub = f"tcp/127.0.0.1:{free_port()}"
     local = f"tcp/127.0.0.1:{free_port()}"
     logs = out / "logs"
@@ -482,7 +504,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
                      "--view", "tty" if live else "none", *common]),
         ("frontend", ["--rig", rig, "--mode", "client", "--connect", hub, "--local", local, *common]),
         ("play", [str(rec_dir), "--rate", str(rate), "--local", local, "--mode", "client", "--connect", hub,
-                  "--wait-for", "frontend,backend,station", *common]),
+                  "--wait-for", "frontend,backend,station", "--wait-s", str(UP_WAIT_S), *common]),
     ]
     if "tdkf" not in est:
         raise UpError("nvbm up: --estimators must include tdkf (it feeds the front end's LTKF)")
@@ -499,7 +521,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     procs: list[tuple[str, subprocess.Popen]] = []
     files = []
     env = _child_env()
-    budget = timeout_s if timeout_s is not None else (t1 - t0) / rate + 60.0
+    budget = timeout_s if timeout_s is not None else (t1 - t0) / rate + 60.0 + UP_WAIT_S
     try:
         for name, args in specs:
             f = open(logs / f"{name}.log", "w")
@@ -615,7 +637,9 @@ def add_commands(sub) -> None:
     p.add_argument("--rig", type=Path, default=None, help="rig.toml (default: the recording's)")
     p.add_argument("--local", default=DEFAULT_LOCAL, help=f"the front end's local bus endpoint ({DEFAULT_LOCAL})")
     p.add_argument("--wait-for", default="frontend", help="roles to wait for before starting (comma list)")
-    p.add_argument("--wait-s", type=float, default=30.0)
+    p.add_argument("--wait-s", type=float, default=180.0,
+                   help="seconds to wait for them, then start anyway (default 180: a front end's first start "
+                        "compiles its kernels, about a minute; `nvbm compile` does it beforehand)")
     p.add_argument("--events-topic", default=None, help="ROS bags: the dvs_msgs/EventArray topic (default: by type)")
     p.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic (default: by type)")
     _link_args(p)

@@ -36,7 +36,7 @@ class PlayOptions:
     truth_every: int = 10  # ground-truth samples per message
     batch_events: int = 100_000
     wait_for: tuple[str, ...] = ("frontend",)  # roles to wait for before starting
-    wait_s: float = 30.0
+    wait_s: float = 180.0  # a front end's first start compiles its kernels (about a minute)
 
     def __post_init__(self) -> None:
         if not self.rate > 0:
@@ -82,15 +82,23 @@ class _EventCursor:
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
-def wait_for_roles(seen: dict, roles: tuple[str, ...], timeout_s: float, stop: threading.Event) -> bool:
-    """Wait until every role in ``roles`` has a live token in ``seen`` ({(role, name): alive})."""
-    t_end = time.monotonic() + timeout_s
+def wait_for_roles(seen: dict, roles: tuple[str, ...], timeout_s: float, stop: threading.Event,
+                   say_every_s: float = 10.0) -> bool:
+    """Wait until every role in ``roles`` has a live token in ``seen`` ({(role, name): alive}); says
+    which it still waits for every ``say_every_s``. False on the timeout or ``stop``."""
+    t0 = time.monotonic()
+    t_say = t0 + say_every_s
     while not stop.is_set():
         alive = {r for (r, _n), a in list(seen.items()) if a}
         if all(r in alive for r in roles):
             return True
-        if time.monotonic() > t_end:
+        now = time.monotonic()
+        if now > t0 + timeout_s:
             return False
+        if now > t_say:  # a front end's first start compiles its kernels: about a minute (nvbm compile)
+            t_say = now + say_every_s
+            log.warning("play: waiting for %s (%.0f of %.0f s; a front end's first start compiles its kernels)",
+                        ",".join(r for r in roles if r not in alive), now - t0, timeout_s)
         time.sleep(0.02)
     return False
 

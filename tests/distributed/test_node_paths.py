@@ -7,6 +7,7 @@ import queue
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -173,6 +174,38 @@ def test_front_end_warm_up_reaches_every_stage(square3):
     assert node.fe.status["events"] == 0 and node.fe.status["imu"] == 0
 
 
+def test_front_end_warm_up_compiles_every_kernel(square3):
+    """After :func:`frontend.node.warm_up`, in a fresh process (nothing compiled by other tests), the
+    front end over 1.5 s of the vibrating paper-square -- where the gyro's spectral model is used --
+    compiles nothing more: no live window waits on numba (a first vibration stalled ~2 s)."""
+    code = (
+        "import sys, numba, numpy as np\n"
+        "from frontend import centroids, clustering, ltkf, pipeline, transitions\n"
+        "from frontend.node import warm_up\n"
+        "from frontend.pipeline import FrontEnd\n"
+        "from messages.recording import open_recording\n"
+        "rec = open_recording(sys.argv[1])\n"
+        "assert warm_up(rec.rig) > 0\n"
+        "ks = {f'{m.__name__}.{n}': f for m in (centroids, clustering, ltkf, pipeline, transitions)\n"
+        "      for n, f in vars(m).items() if isinstance(f, numba.core.registry.CPUDispatcher)}\n"
+        "before = {k: len(f.signatures) for k, f in ks.items()}\n"
+        "fe, ev = FrontEnd(rec.rig), np.concatenate(list(rec.events()))\n"
+        "imu = rec.imu()[:300]\n"
+        "cut = np.searchsorted(ev['t'], imu['t'] + rec.rig.camera_imu.time_offset_s, side='right')\n"
+        "modelled, k = 0, 0\n"
+        "for j in range(imu.shape[0]):\n"
+        "    fe.process_events(ev[k : cut[j]]); fe.process_imu(imu[j : j + 1]); k = cut[j]\n"
+        "    modelled += fe._theta is not None and fe._theta._mode is not None\n"
+        "print(len(ks), modelled, sorted(k for k, f in ks.items() if len(f.signatures) != before[k]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(square3)], cwd=Path(__file__).resolve().parents[2],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    n, modelled, compiled = out.stdout.strip().split(" ", 2)
+    assert int(n) >= 20 and int(modelled) > 0, out.stdout  # the model was reached
+    assert compiled == "[]", out.stdout
+
+
 def test_set_realtime_puts_every_thread_in_sched_rr():
     from nvbm.distributed import realtime_permitted
 
@@ -207,3 +240,21 @@ def test_up_nice_spec():
     for bad in ("smoother", "smoother=x", "=3x"):
         with pytest.raises(UpError, match="NODE=INTEGER"):
             parse_nice(bad)
+
+
+def test_player_waits_for_the_roles_saying_which(caplog):
+    """The player's wait says which role it still waits for (a front end's first start compiles for a
+    minute), returns True once every role is alive, and False at its timeout."""
+    import logging
+    import threading
+
+    from nvbm.play import wait_for_roles
+
+    seen = {("backend", "rover"): True}
+    stop = threading.Event()
+    with caplog.at_level(logging.WARNING, logger="nvbm.play"):
+        assert not wait_for_roles(seen, ("frontend", "backend"), 0.3, stop, say_every_s=0.05)
+    said = [r.getMessage() for r in caplog.records]
+    assert said and all("waiting for frontend " in m for m in said), said
+    threading.Timer(0.1, lambda: seen.update({("frontend", "uav"): True})).start()
+    assert wait_for_roles(seen, ("frontend", "backend"), 30.0, stop)  # True: the token came, not the timeout
