@@ -59,6 +59,7 @@ benchmark and the live comparison; it never changes the estimate.
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from collections import deque
@@ -165,13 +166,13 @@ class SmootherConfig:
             as good, 1 s worse at take-off.
         defer_marginalisation: a keyframe's update leaves the marginalisation of old keyframes to
             :meth:`FixedLagSmoother.maintain` (run after the estimate is used, or at the next
-            NVBM): its estimate is then out before the 5-20 ms block that falls every
-            ``marginalise_every_s``. Same estimates (tests); the live smoother's latency p99
-            no longer carries the block. It then re-eliminates the newest keyframe and the
-            current landmarks last (``FixedLagSmoother._recent_last``), so that the next
-            keyframe's update stays as cheap as the others: keyframe update p99 3.0 -> 1.6 ms,
-            max 16 -> 9 ms over 10 minutes (bench/smoother.py), the deferred part p99 5.3 ->
-            7.8 ms (the keyframe update plus it within the 10 ms between windows 99.83 %).
+            NVBM): for the update the lag is one block longer, so its estimate is out before the
+            block leaves. Same estimates (tests). maintain() also keeps the Bayes tree in time
+            order (``FixedLagSmoother._order_recent``), so that the block that leaves is a set of
+            leaves and costs next to nothing. Measured (bench/smoother.py, 3 minutes, this
+            session's host): the deferred part p99 13 -> 1.7-2.2 ms per minute, max 15 -> 2-4 ms
+            after the first minute; keyframe update p50 1.5 ms, p99 2.1-2.9 ms (2.7-3.2 before);
+            the keyframe update plus it within the 10 ms between windows 99.97 %.
         max_keyframe_gap_s: longer than this without a keyframe (no NVBM arrived), the
             fixed-lag smoother re-initialises from PnP instead of bridging the gap with the IMU.
         batch_max_iterations, batch_relative_tol: Levenberg-Marquardt stopping rule (batch).
@@ -389,6 +390,11 @@ class _Factors:
     def lm_keys(self, segment: int = 0) -> list[int]:
         return [self.lm_key(int(i), segment) for i in self.ids_sorted]
 
+    @staticmethod
+    def is_landmark(key: int) -> bool:
+        """Whether ``key`` is a landmark variable (GTSAM symbol keys carry their letter in the top byte)."""
+        return key >> 56 == ord("l")
+
     def landmark_priors(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, segment: int = 0) -> None:
         """Every landmark of the rig as a variable of ``segment``, held by its surveyed position."""
         for i in self.ids_sorted:
@@ -504,7 +510,10 @@ class FixedLagSmoother:
             "update_ms": deque(maxlen=10_000),
             "update_ms_max": 0.0,
             "maintain_ms_max": 0.0,
+            "reorders": 0,
         }
+        # (keyframe time, variables re-eliminated) of each marginalisation (the tests read it)
+        self._marginal_reelim: deque[tuple[float, int]] = deque(maxlen=1000)
         # IMU samples from just before the last keyframe on (bounded: trimmed at each keyframe).
         self._imu_t: list[float] = []
         self._imu_a: list[np.ndarray] = []
@@ -627,6 +636,8 @@ class FixedLagSmoother:
         self._seg = 0  # the landmark-memory segment whose landmark variables are current
         self._clock = -math.inf  # the newest stamp the current iSAM2 smoother has seen
         self._clock_due = None  # (t, segment) the clock owes: marginalisation deferred to maintain()
+        self._ordered_seg = 0  # the segment whose landmarks _order_recent last re-eliminated
+        self._order_all_due = False  # the next maintain() re-eliminates the whole window in time order
         self._reseed_next = False
         self._t_seg0 = math.nan  # start of segment 0
 
@@ -675,11 +686,12 @@ class FixedLagSmoother:
             # Hand the warm-up graph, at its LM solution, to the fixed-lag smoother.
             smoother = self._new_smoother()
             try:
-                stamps = dict(warm.stamps)
+                stamps = {key: self._stamp(st) for key, st in warm.stamps.items()}
                 for key in f.lm_keys():
-                    stamps[key] = t
+                    stamps[key] = self._stamp(t)
                 smoother.update(warm.graph, warm.values, stamps)
-                self._clock = t
+                self._clock = self._stamp(t)
+                self._order_all_due = True
                 est = self._read(smoother, j, t)
                 self._smoother, self._warm = smoother, None
             except _GTSAM_ERRORS as exc:  # keep warming up (LM) and try again at the next keyframe
@@ -692,53 +704,74 @@ class FixedLagSmoother:
         self._after_keyframe(est, self._smoother, j, t)
         return est
 
-    def _update(self, smoother, graph, values, t: float, new_keys, seg: int | None = None) -> None:
-        # Keyframe keys are stamped on a coarse grid, so that iSAM2 marginalises a block of
-        # keyframes every ``marginalise_every_s`` instead of one at every update (measured: the
-        # marginalisation re-eliminates the path from the oldest keys to the root; batching it
-        # cut the mean update cost from ~3.2 to ~1.4 ms at an unchanged p99).
+    def _stamp(self, t: float) -> float:
+        """The window stamp of a key made at ``t``: the start of its ``marginalise_every_s`` block."""
         b = self.config.marginalise_every_s
-        t_stamp = math.floor(t / b) * b if b > 0 else t
+        return math.floor(t / b + 1e-6) * b if b > 0 else t  # (1e-6: 0.3 / 0.1 is 2.9999999999999996)
+
+    def _update(self, smoother, graph, values, t: float, new_keys, seg: int | None = None) -> None:
+        # Keys are stamped with the start of their ``marginalise_every_s`` block, so that iSAM2
+        # marginalises a block of keyframes at a time instead of one at every update (measured: one
+        # per update cost ~3.2 ms mean against ~1.4). The current landmark variables are re-stamped
+        # with the newest keyframe's block at every update: never marginalised while in use (DESIGN),
+        # and a finished landmark-memory segment's leave in the block of the last keyframe that saw
+        # them, in the same marginalisation (see :meth:`_order_recent` for why that matters).
         seg = self._seg if seg is None else seg
-        # Deferred marginalisation: the keyframe's own update does not advance the smoother's
-        # clock (its keys are stamped no later than the clock), so nothing leaves the window
-        # there and its estimate is out at once; :meth:`maintain` then advances the clock and
-        # iSAM2 marginalises (the 5-20 ms block every ``marginalise_every_s``) while the caller
-        # waits for the next window anyway.
+        t_stamp = self._stamp(t)
+        stamps = {key: t_stamp for key in new_keys}
+        for key in self._f.lm_keys(seg):
+            stamps[key] = t_stamp
+        # Deferred marginalisation: for the keyframe's own update the lag is one block longer, so
+        # nothing leaves the window there and its estimate is out at once; :meth:`maintain` then
+        # marginalises the block at the true lag while the caller waits for the next window.
         defer = self.config.defer_marginalisation and smoother is self._smoother and t > self._clock > -math.inf
         if defer:
-            t_clock = self._clock
-            if t_stamp > t_clock:  # a new grid block would start: join the clock's block
-                t_stamp = math.floor(t_clock / b) * b if b > 0 else t_clock
+            smoother.setSmootherLag(self.config.lag_s + max(self.config.marginalise_every_s, self.config.keyframe_min_dt_s))
+        try:
+            smoother.update(graph, values, stamps)
+        finally:
+            if defer:
+                smoother.setSmootherLag(self.config.lag_s)
+        if defer:
+            self._clock_due = (t, seg)
         else:
-            t_clock = t
-        stamps = {key: t_stamp for key in new_keys}
-        # The current landmark variables are re-stamped every update: never marginalised while in
-        # use (DESIGN); those of a finished landmark-memory segment leave with their keyframes.
-        for key in self._f.lm_keys(seg):
-            stamps[key] = t_clock
-        smoother.update(graph, values, stamps)
-        self._clock = t_clock
-        self._clock_due = (t, seg) if defer else None
+            self._clock, self._clock_due = t_stamp, None
         for _ in range(self.config.extra_iterations):
             smoother.update()
 
     def maintain(self) -> float:
-        """Advance the smoother's clock to its newest keyframe: the marginalisation the keyframe's
-        update deferred (see ``SmootherConfig.defer_marginalisation``). Call it after using an
-        estimate, while waiting for the next NVBM; :meth:`add_nvbm` calls it first otherwise.
-        Returns the time it took (ms). A GTSAM failure here re-seeds at the next keyframe."""
+        """What the newest keyframe's update deferred (see ``SmootherConfig.defer_marginalisation``):
+        when it began a new block, the block past the lag is marginalised; then what that and the
+        keyframe's update re-eliminated is re-eliminated in time order (:meth:`_order_recent`). Call
+        it after using an estimate, while waiting for the next NVBM; :meth:`add_nvbm` calls it
+        first otherwise. Returns the time it took (ms). A GTSAM failure here re-seeds at the next
+        keyframe."""
         due, self._clock_due = self._clock_due, None
         if due is None or self._smoother is None:
             return 0.0
         t0 = time.perf_counter()
         t, seg = due
+        sm = self._smoother
         try:
-            lm = self._f.lm_keys(seg)
-            self._smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {key: t for key in lm})
-            if self._smoother.getISAM2Result().getVariablesReeliminated():  # it marginalised (or relinearised)
-                self._recent_last(self._smoother, lm + [X(self._k), V(self._k), B(self._k)])
-            self._clock = t
+            marked = set(sm.getISAM2Result().getMarkedKeys())  # what the keyframe's update re-eliminated
+            t_stamp = self._stamp(t)
+            if self._order_all_due:  # a whole graph was just handed to iSAM2 (warm-up), in CCOLAMD's order
+                self._order_all_due = False
+                self._order_all(sm, seg)
+            if t_stamp > self._clock:  # a new block began: the oldest block leaves the window
+                n_before = len(sm.timestamps())
+                sm.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
+                r = sm.getISAM2Result()
+                n_window = len(sm.timestamps())
+                if n_window < n_before:  # it marginalised
+                    self._marginal_reelim.append((t, r.getVariablesReeliminated()))
+                if n_window < n_before and r.getVariablesReeliminated() > 0.5 * n_window:  # the time order was lost
+                    self._order_all(sm, seg)
+                    self.stats["reorders"] += 1
+                elif r.getVariablesReeliminated():  # what it re-ordered its own way
+                    marked |= set(r.getMarkedKeys())
+                self._clock = t_stamp
+            self._order_recent(sm, seg, marked)
         except _GTSAM_ERRORS as exc:
             self.stats["last_error"] = str(exc)
             self._reseed_next = True
@@ -746,24 +779,66 @@ class FixedLagSmoother:
         self.stats["maintain_ms_max"] = max(self.stats["maintain_ms_max"], ms)
         return ms
 
-    @staticmethod
-    def _recent_last(smoother, keys: list[int]) -> None:
-        """Re-eliminate ``keys`` (and the tree above them) with them last in the order.
+    def _order_recent(self, smoother, seg: int, marked: set) -> None:
+        """Re-eliminate ``marked`` (and the tree above them), the newest two keyframes and the current
+        landmarks in time order: by stamp (block), a block's keyframes before the landmarks last seen
+        in it, the current landmarks last (iSAM2 ordering constraint groups). In a tree kept so
+        that is the top of it, ~26 variables. At the first keyframe of a landmark-memory segment the
+        previous segment's landmarks are re-eliminated too.
 
-        GTSAM's marginalising update re-eliminates the window under the one constraint "old keys
-        first", which lets CCOLAMD put the newest keyframe and the current landmarks anywhere in
-        the Bayes tree; the next keyframe's factors touch exactly those keys, and its update then
-        re-eliminated most of the tree. Measured (bench/smoother.py stream, 1 s lag, 0.1 s
-        blocks): the keyframe after each marginalisation re-eliminated 85 variables and re-linearised
-        317 factors against 26 / 30 otherwise (1.3-2.6 ms against 0.8 ms), one keyframe in ten, so
-        it set the update's p99. This moves that work into :meth:`maintain`, after publishing.
-        ``getISAM2()`` is the smoother's own iSAM2 (a reference); an update without factors
-        leaves the fixed-lag bookkeeping (timestamps, factor slots) as it was.
+        Why: iSAM2 marginalises a block cheaply only when the block's variables are leaves of the
+        Bayes tree -- nothing that stays in the window is eliminated before them, nor in a clique
+        with them. A keyframe's own update orders the re-eliminated top by CCOLAMD with only "the
+        keys of the new factors last", which may put a keyframe before an older block's, or (at a
+        segment switch, the previous segment's landmarks no longer being in new factors) those
+        landmarks before the keyframes that saw them; and a marginalisation re-orders what it
+        re-eliminates with only "marginalised keys first". The marginalisation of such a block
+        ~1 s later then re-eliminated the whole window (~350 variables, 13-20 ms) in an order that
+        left the next such block as bad: one block in ten. Measured (bench/smoother.py stream, 1 s
+        lag, 0.1 s blocks, after the first 3 s): the deferred part p99 13.0 -> 1.8 ms, max 14.7 ->
+        3.6 ms; keyframe update p99 2.8 -> 2.2 ms, p50 1.6 -> 1.7 ms.
+
+        The group numbers are ranks among the marked keys' (stamp, landmark) values -- iSAM2 passes
+        them to CCOLAMD as they are, which needs each below the number of variables re-eliminated --
+        and any other key re-eliminated with them gets the rank of the nearest value below its own.
         """
+        stamps = smoother.timestamps()
+        k = self._k
+        current = set(self._f.lm_keys(seg))
+        marked = set(marked) | current | {X(k), V(k), B(k), X(k - 1), V(k - 1), B(k - 1)}
+        if self._ordered_seg != seg:  # the previous segment's landmarks, last re-eliminated at its end
+            marked |= set(self._f.lm_keys(self._ordered_seg))
+            self._ordered_seg = seg
+        order = {X(k - 1): 1, V(k - 1): 1, B(k - 1): 1, X(k): 2, V(k): 2, B(k): 2}
+        landmarks = self._f.is_landmark
+
+        def level(key: int, st: float) -> tuple[float, int]:  # within a block: keyframes in order, landmarks
+            return st, 3 if landmarks(key) else order.get(key, 0)
+
+        marked = [key for key in marked if key in stamps]
+        levels = sorted({level(key, stamps[key]) for key in marked if key not in current})
+        top = len(levels) + 1
         groups = gtsam.KeyGroupMap()
+        for key, st in stamps.items():  # 0: older than every marked key; 1..: the marked keys' levels
+            groups.insert2(key, top if key in current else bisect.bisect_right(levels, level(key, st)))
         reelim = gtsam.KeyList()
-        for key in keys:
-            groups.insert2(key, 1)  # the keys not listed are group 0: eliminated first
+        for key in marked:
+            reelim.push_back(key)
+        smoother.getISAM2().update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], groups, None, reelim)
+
+    def _order_all(self, smoother, seg: int) -> None:
+        """Re-eliminate the whole window in time order (as :meth:`_order_recent`, all keys marked):
+        after the warm-up's graph is handed to iSAM2, and as the fallback when a marginalisation
+        found the order lost (``stats["reorders"]``; 0 in 10 minutes of bench/smoother.py).
+        ``getISAM2()`` is the smoother's own iSAM2 (a reference); an update without factors leaves
+        the fixed-lag bookkeeping as it was."""
+        stamps = smoother.timestamps()
+        current = set(self._f.lm_keys(seg))
+        landmarks = self._f.is_landmark
+        rank = {v: i for i, v in enumerate(sorted({(st, landmarks(key)) for key, st in stamps.items()}))}
+        groups, reelim = gtsam.KeyGroupMap(), gtsam.KeyList()
+        for key, st in stamps.items():  # every key re-eliminated: GTSAM's batch path, which compacts the groups
+            groups.insert2(key, len(rank) if key in current else rank[(st, landmarks(key))])
             reelim.push_back(key)
         smoother.getISAM2().update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], groups, None, reelim)
 
@@ -894,8 +969,7 @@ class FixedLagSmoother:
         values.insert(V(k), self._nav.velocity())
         values.insert(B(k), self._bias)
         smoother = self._new_smoother()
-        self._update(smoother, graph, values, self._t_kf, (X(k), V(k), B(k)), seg)
-        self._clock = self._t_kf
+        self._update(smoother, graph, values, self._t_kf, (X(k), V(k), B(k)), seg)  # (sets the clock)
         return smoother
 
 

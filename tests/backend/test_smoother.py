@@ -542,11 +542,12 @@ def test_deferred_marginalisation_gives_the_same_estimates(flight, fixed_lag_run
 
 
 def test_marginalisation_leaves_the_next_keyframe_cheap(flight):
-    """After maintain() marginalises a block, the newest keyframe and the current landmarks are
-    re-eliminated last (FixedLagSmoother._recent_last), so the next keyframe's update re-eliminates
-    only the top of the tree, as every other keyframe's does. Counted in variables re-eliminated
-    (iSAM2's own figure, not a timing): without it about one keyframe in ten re-eliminated most
-    of the window (48 of 529 here above 2.5x the median, against 1)."""
+    """Every keyframe's update re-eliminates only the top of the Bayes tree, and so does every
+    marginalisation of a block: maintain() keeps the tree in time order
+    (FixedLagSmoother._order_recent), so the block leaving the window is a set of leaves. Counted
+    in variables re-eliminated (iSAM2's own figures, not timings). Before: one block in ten
+    re-eliminated the whole window (~350 variables) and the keyframe after a marginalisation most
+    of it."""
     sm = FixedLagSmoother(flight.rig)
     n = []
 
@@ -559,3 +560,8 @@ def test_marginalisation_leaves_the_next_keyframe_cheap(flight):
     n = np.array(n[50:])
     assert n.size > 400 and sm.stats["reseeds"] == 0 and sm.stats["resets"] == 0
     assert (n > 2.5 * np.median(n)).sum() <= 0.01 * n.size, (np.median(n), np.sort(n)[-20:])
+    m = np.array(sm._marginal_reelim)  # (t, variables re-eliminated) per marginalisation
+    window = len(sm._smoother.timestamps())
+    steady = m[m[:, 0] > flight.nv_t[0] + 2.5]  # after the start-up's relinearisations settle
+    assert steady.shape[0] >= 25 and window > 250, (steady.shape, window)  # 0.1 s blocks; ~10 in the window
+    assert steady[:, 1].max() <= 0.2 * window, (steady[steady[:, 1] > 0.2 * window], window)
