@@ -11,7 +11,8 @@ station, p50/p99/max per estimator; ``to_publish`` is the part up to the estimat
 Per hop (loopback): the nodes' own stamps (``hops_ms`` in their exit summaries) -- sensor (the
 player's publish) -> front end -> tracks/NVBM published (not part of the end-to-end figure),
 -> back end's arrival (``uav_to_rover``), -> estimator step begins (``inbox`` + ``wait``), ->
-published (``estimator``), -> station (``transit``). Per stream: messages, mean size, rate and
+published (``estimator``), -> station (``transit``); and the end-to-end figures over the first 2 s of estimates
+(start-up) and after, from the station's MCAP. Per stream: messages, mean size, rate and
 bandwidth as received by the station -- i.e. what crosses the vehicle links (raw events never
 do). Every figure depends on the load: the load average (all of the machine's processes, this
 run included) is printed before and after each run, and the priorities ``nvbm up`` gave its
@@ -140,6 +141,29 @@ def hop_figures(report: dict, hops: dict) -> None:
     print(f"| **end to end** (station) | {f(lat.get('tdkf'))} | {f(lat.get('smoother'))} |")
 
 
+def phase_figures(mcap: Path, settle_s: float = 2.0) -> None:
+    """End-to-end latency per estimator over the first ``settle_s`` of estimates (start-up: the
+    smoother's warm-up and its first relinearisations) and after, from the station's MCAP (each
+    estimate's receive time there minus its ``origin_stamp_ns``)."""
+    from mcap.reader import make_reader
+
+    rows: dict[str, list] = {}
+    with open(mcap, "rb") as fh:
+        for _schema, channel, message in make_reader(fh).iter_messages():
+            name = channel.topic.rsplit("/", 1)[-1]
+            if "/estimate/" in channel.topic:
+                d = json.loads(message.data)
+                rows.setdefault(name, []).append((d["t_s"], (message.log_time - d["origin_stamp_ns"]) / 1e6))
+    print(f"\n| estimator | first {settle_s:g} s: n, p50 / p99 / max ms | after: n, p50 / p99 / max ms |")
+    print("|---|---|---|")
+    for name, r in sorted(rows.items()):
+        a = np.array(r)
+        early = a[:, 0] < a[0, 0] + settle_s
+        cells = [f"{m.sum()}, {np.median(a[m, 1]):.2f} / {np.percentile(a[m, 1], 99):.2f} / {a[m, 1].max():.1f}"
+                 if m.any() else "–" for m in (early, ~early)]
+        print(f"| {name} | {cells[0]} | {cells[1]} |")
+
+
 def run_loopback(rec: Path, rate: float, out: Path) -> tuple[dict, dict]:
     from nvbm.distributed import cmd_up
 
@@ -183,6 +207,7 @@ def main() -> int:
             report, hops = run_loopback(rec, a.rate, tmp / f"loop{k}")
             live_figures(report, time.perf_counter() - t0)
             hop_figures(report, hops)
+            phase_figures(tmp / f"loop{k}" / "live" / "recording.mcap")
             print(f"\nload average after: {os.getloadavg()[0]:.2f}")
             runs.append((load0, report.get("latency_ms", {})))
         if len(runs) > 1:
