@@ -51,6 +51,10 @@ covariance, load average ~1 on 2 cores):
   marginalising in 0.1 s blocks 1.1 / 1.5 ms, at the same accuracy and a p99 no worse.
 * ``IncrementalFixedLagSmoother.marginalCovariance`` builds ``Marginals`` on the whole window
   (~1.6 ms); the iSAM2 Bayes-tree marginal (``getISAM2().marginalCovariance``) is used instead.
+* (Figures above: an earlier session's host.) The marginalisation of a block is deferred to
+  :meth:`FixedLagSmoother.maintain` and, the Bayes tree being kept in time order, costs next to
+  nothing: on this session's host keyframe update p50 1.4 ms, p99 2.1-2.2 ms, the deferred part
+  p99 1.1-1.2 ms (see ``SmootherConfig.defer_marginalisation``).
 
 Times are the camera clock (the caller adds ``rig.camera_imu.time_offset_s`` to IMU times).
 ``update_ms`` is the measured wall time of the call (``time.perf_counter``), reported for the
@@ -170,9 +174,9 @@ class SmootherConfig:
             block leaves. Same estimates (tests). maintain() also keeps the Bayes tree in time
             order (``FixedLagSmoother._order_recent``), so that the block that leaves is a set of
             leaves and costs next to nothing. Measured (bench/smoother.py, 3 minutes, this
-            session's host): the deferred part p99 13 -> 1.7-2.2 ms per minute, max 15 -> 2-4 ms
-            after the first minute; keyframe update p50 1.5 ms, p99 2.1-2.9 ms (2.7-3.2 before);
-            the keyframe update plus it within the 10 ms between windows 99.97 %.
+            session's host, after the first minute): the deferred part p99 13 -> 1.1-1.2 ms, max
+            14.5-28 -> 1.3-1.5 ms; keyframe update p50 1.4 ms, p99 2.1-2.2 ms (2.7-3.2 before);
+            the keyframe update plus it within the 10 ms between windows 99.98 %.
         max_keyframe_gap_s: longer than this without a keyframe (no NVBM arrived), the
             fixed-lag smoother re-initialises from PnP instead of bridging the gap with the IMU.
         batch_max_iterations, batch_relative_tol: Levenberg-Marquardt stopping rule (batch).
@@ -391,9 +395,11 @@ class _Factors:
         return [self.lm_key(int(i), segment) for i in self.ids_sorted]
 
     @staticmethod
-    def is_landmark(key: int) -> bool:
-        """Whether ``key`` is a landmark variable (GTSAM symbol keys carry their letter in the top byte)."""
-        return key >> 56 == ord("l")
+    def time_level(key: int, stamp: float) -> tuple[float, float]:
+        """Where ``key`` (stamped ``stamp``) goes in a time-ordered elimination: by stamp, then a
+        keyframe's variables by keyframe index, landmarks after the keyframes of their stamp.
+        (GTSAM symbol keys carry their letter in the top byte and their index below it.)"""
+        return stamp, (math.inf if key >> 56 == ord("l") else float(key & 0xFFFFFFFFFFFFFF))
 
     def landmark_priors(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, segment: int = 0) -> None:
         """Every landmark of the rig as a variable of ``segment``, held by its surveyed position."""
@@ -753,7 +759,7 @@ class FixedLagSmoother:
         t, seg = due
         sm = self._smoother
         try:
-            marked = set(sm.getISAM2Result().getMarkedKeys())  # what the keyframe's update re-eliminated
+            marked: set = set()
             t_stamp = self._stamp(t)
             if self._order_all_due:  # a whole graph was just handed to iSAM2 (warm-up), in CCOLAMD's order
                 self._order_all_due = False
@@ -780,11 +786,12 @@ class FixedLagSmoother:
         return ms
 
     def _order_recent(self, smoother, seg: int, marked: set) -> None:
-        """Re-eliminate ``marked`` (and the tree above them), the newest two keyframes and the current
-        landmarks in time order: by stamp (block), a block's keyframes before the landmarks last seen
-        in it, the current landmarks last (iSAM2 ordering constraint groups). In a tree kept so
-        that is the top of it, ~26 variables. At the first keyframe of a landmark-memory segment the
-        previous segment's landmarks are re-eliminated too.
+        """Re-eliminate the newest two keyframes, the current landmarks and ``marked`` (what a
+        marginalisation re-ordered its own way), with the tree above them, in time order: by stamp
+        (block), within a block the keyframes in order and then the landmarks last seen in it, the
+        current landmarks last (iSAM2 ordering constraint groups). In a tree kept so, that is its
+        top: ~26 variables. At the first keyframe of a landmark-memory segment the previous
+        segment's landmarks are re-eliminated too.
 
         Why: iSAM2 marginalises a block cheaply only when the block's variables are leaves of the
         Bayes tree -- nothing that stays in the window is eliminated before them, nor in a clique
@@ -794,13 +801,18 @@ class FixedLagSmoother:
         landmarks before the keyframes that saw them; and a marginalisation re-orders what it
         re-eliminates with only "marginalised keys first". The marginalisation of such a block
         ~1 s later then re-eliminated the whole window (~350 variables, 13-20 ms) in an order that
-        left the next such block as bad: one block in ten. Measured (bench/smoother.py stream, 1 s
-        lag, 0.1 s blocks, after the first 3 s): the deferred part p99 13.0 -> 1.8 ms, max 14.7 ->
-        3.6 ms; keyframe update p99 2.8 -> 2.2 ms, p50 1.6 -> 1.7 ms.
+        left the next such block as bad: one block in ten. Measured on this session's host
+        (bench/smoother.py, 1 s lag, 0.1 s blocks; minutes 2-3 of 3, before -> after): the deferred
+        part p99 13 -> 1.1-1.2 ms, max 14.5-28 -> 1.3-1.5 ms; the keyframe update p50 1.5-1.6 ->
+        1.4 ms, p99 2.7-3.2 -> 2.1-2.2 ms. What is left: at start-up, while the warm-up's
+        relinearisations settle, a keyframe's update can re-order a deep part of the tree; the
+        marginalisation then finds the order lost and the whole window is re-ordered (:meth:`_order_all`,
+        ~15-20 ms, ``stats["reorders"]``: 1-2 in the first 2 s, then none).
 
         The group numbers are ranks among the marked keys' (stamp, landmark) values -- iSAM2 passes
         them to CCOLAMD as they are, which needs each below the number of variables re-eliminated --
-        and any other key re-eliminated with them gets the rank of the nearest value below its own.
+        and any other key re-eliminated with them gets the rank of the nearest value below its own
+        (0, the default, below them all).
         """
         stamps = smoother.timestamps()
         k = self._k
@@ -809,18 +821,19 @@ class FixedLagSmoother:
         if self._ordered_seg != seg:  # the previous segment's landmarks, last re-eliminated at its end
             marked |= set(self._f.lm_keys(self._ordered_seg))
             self._ordered_seg = seg
-        order = {X(k - 1): 1, V(k - 1): 1, B(k - 1): 1, X(k): 2, V(k): 2, B(k): 2}
-        landmarks = self._f.is_landmark
-
-        def level(key: int, st: float) -> tuple[float, int]:  # within a block: keyframes in order, landmarks
-            return st, 3 if landmarks(key) else order.get(key, 0)
-
+        level = self._f.time_level
         marked = [key for key in marked if key in stamps]
         levels = sorted({level(key, stamps[key]) for key in marked if key not in current})
         top = len(levels) + 1
         groups = gtsam.KeyGroupMap()
-        for key, st in stamps.items():  # 0: older than every marked key; 1..: the marked keys' levels
-            groups.insert2(key, top if key in current else bisect.bisect_right(levels, level(key, st)))
+        s_min = levels[0][0] if levels else math.inf
+        for key, st in stamps.items():  # 0 (by default): older than every marked key; 1..: the marked keys' levels
+            if key in current:
+                groups.insert2(key, top)
+            elif st >= s_min:
+                g = bisect.bisect_right(levels, level(key, st))
+                if g:
+                    groups.insert2(key, g)
         reelim = gtsam.KeyList()
         for key in marked:
             reelim.push_back(key)
@@ -834,11 +847,11 @@ class FixedLagSmoother:
         the fixed-lag bookkeeping as it was."""
         stamps = smoother.timestamps()
         current = set(self._f.lm_keys(seg))
-        landmarks = self._f.is_landmark
-        rank = {v: i for i, v in enumerate(sorted({(st, landmarks(key)) for key, st in stamps.items()}))}
+        level = self._f.time_level
+        rank = {v: i for i, v in enumerate(sorted({level(key, st) for key, st in stamps.items()}))}
         groups, reelim = gtsam.KeyGroupMap(), gtsam.KeyList()
         for key, st in stamps.items():  # every key re-eliminated: GTSAM's batch path, which compacts the groups
-            groups.insert2(key, len(rank) if key in current else rank[(st, landmarks(key))])
+            groups.insert2(key, len(rank) if key in current else rank[level(key, st)])
             reelim.push_back(key)
         smoother.getISAM2().update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], groups, None, reelim)
 
