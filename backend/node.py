@@ -46,6 +46,7 @@ from .pipeline import BackEnd, BackEndConfig
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("tdkf", "smoother")
+_WAKE = Received("wake", None, 0, 0)  # wakes the node's loop (an awaited input came in by a callback)
 
 
 @dataclass(frozen=True)
@@ -111,9 +112,17 @@ class BackendNode:
             io.subscribe("imu", keys.imu, ImuBatch, callback=self._on_fast)
             io.subscribe("tracks", keys.tracks, TrackSet, callback=self._on_fast)
         else:
-            io.subscribe("imu", keys.imu, ImuBatch, callback=lambda r: self.slow_imu.append(r.msg))
+            io.subscribe("imu", keys.imu, ImuBatch, callback=self._on_smoother_imu)
         if self.smoother is not None:
             io.subscribe("nvbm", keys.nvbm, NvbmBatch)
+
+    def _on_smoother_imu(self, r: Received) -> None:
+        """An IMU sample for the smoother alone (Zenoh's callback thread): queued; if an NVBM waits
+        for it (its window's closing sample), the loop is woken at once instead of at its next 2 ms
+        poll (the ``wait`` hop: p50 0.4 ms before)."""
+        self.slow_imu.append(r.msg)
+        if self.slow_nvbm:
+            self.io.inbox.put(_WAKE)
 
     # ------------------------------------------------------------------ the filter (fast queue)
     def _on_fast(self, r: Received) -> None:
@@ -248,6 +257,8 @@ class BackendNode:
         return c
 
     def route(self, r: Received) -> None:
+        if r is _WAKE:
+            return
         picked_ns = time.time_ns()
         if r.stream == "imu":
             if self.be is not None:

@@ -258,3 +258,29 @@ def test_player_waits_for_the_roles_saying_which(caplog):
     assert said and all("waiting for frontend " in m for m in said), said
     threading.Timer(0.1, lambda: seen.update({("frontend", "uav"): True})).start()
     assert wait_for_roles(seen, ("frontend", "backend"), 30.0, stop)  # True: the token came, not the timeout
+
+
+def test_smoother_loop_is_woken_by_the_imu_sample_its_nvbm_waits_for(steps):
+    """A smoother-only node: an IMU sample that comes (by callback) while an NVBM waits for its window's
+    closing sample wakes the loop through the inbox at once (the loop polls only every 2 ms); one that
+    comes with no NVBM waiting does not, and the wake-up itself is ignored by route()."""
+    from backend.node import _WAKE, BackendNode, BackendNodeOptions
+    from messages.events import NVBM_DTYPE
+    from messages.wire import nvbm_batch
+
+    rec, st = steps
+    io = FakeIO()
+    node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("smoother",)))
+    assert set(io.callbacks) == {"imu", "nvbm"} and io.callbacks["nvbm"] is None  # NVBMs come by the inbox
+    s0, _tr, _t = st[0]
+    io.callbacks["imu"](_received("imu", imu_batch(s0, 1, 0), time.time_ns()))
+    assert io.inbox.empty() and len(node.slow_imu) == 1  # nothing waited: no wake-up
+    nv = np.zeros(1, NVBM_DTYPE)
+    nv["t"], nv["landmark_id"], nv["u_px"], nv["v_px"] = float(s0["t"][0]) + 1.0, 1, 320.0, 240.0
+    node.route(_received("nvbm", nvbm_batch(nv, 1, 0), time.time_ns()))
+    assert len(node.slow_nvbm) == 1
+    s1, _tr, _t = st[1]
+    io.callbacks["imu"](_received("imu", imu_batch(s1, 2, 0), time.time_ns()))
+    assert io.inbox.get_nowait() is _WAKE and io.inbox.empty()
+    node.route(_WAKE)  # ignored
+    assert len(node.slow_nvbm) == 1 and len(node.slow_imu) == 2
