@@ -250,6 +250,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "demo":
             return cmd_demo(args.out, seed=args.seed, duration_s=args.duration, progress=progress)
         if getattr(args, "func", None) is not None:
+            from . import distributed
+
+            distributed._OWN_PROCESS = args.command in distributed.NODE_COMMANDS and argv is None
             rc = int(args.func(args))
             from .distributed import NODE_COMMANDS, exit_node
 

@@ -300,11 +300,13 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
         try:
             node.run(stop)
         finally:
+            print(json.dumps({"frontend": node.counters() | {"rx_errors": lio.rx_errors() + kio.rx_errors()},
+                              "status": node.fe.status, "hops_ms": node.hops.summary()}, default=str), flush=True)
+            guard = _exit_if_closing_hangs()
             kio.heartbeat("stopping", 0.0, node.counters())
             lio.close()
             kio.close()
-    print(json.dumps({"frontend": node.counters() | {"rx_errors": lio.rx_errors() + kio.rx_errors()},
-                      "status": node.fe.status, "hops_ms": node.hops.summary()}, default=str), flush=True)
+    guard.cancel()
     return 0
 
 
@@ -327,9 +329,11 @@ def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str 
         try:
             node.run(stop)
         finally:
+            print(json.dumps({"backend": node.all_counters() | {"published": node.seq, "rx_errors": io.rx_errors()},
+                              "hops_ms": node.hops.summary()}), flush=True)
+            guard = _exit_if_closing_hangs()
             io.close()
-    print(json.dumps({"backend": node.all_counters() | {"published": node.seq, "rx_errors": io.rx_errors()},
-                      "hops_ms": node.hops.summary()}), flush=True)
+    guard.cancel()
     return 0
 
 
@@ -697,6 +701,29 @@ def add_commands(sub) -> None:
 NODE_COMMANDS = ("play", "frontend", "backend", "station")
 
 
+#: How long a node's Zenoh sessions may take to close after its summary is out (then the process ends).
+CLOSE_TIMEOUT_S = 5.0
+_OWN_PROCESS = False  # set by main() (here or in nvbm.cli) when this process is the node itself
+
+
+def _exit_if_closing_hangs(timeout_s: float = CLOSE_TIMEOUT_S) -> threading.Timer:
+    """Armed once a node's outputs are written, before its sessions close: if closing takes longer than
+    ``timeout_s`` (Zenoh waiting on a link that drops packets: measured, a front end still closing 15 s
+    after SIGINT under 20 % loss), the process ends with status 0 -- nothing is left to lose. Only in
+    the node's own process (:func:`main` sets ``_OWN_PROCESS``), never a caller's. Cancel it when the
+    close returns."""
+    def give_up() -> None:
+        log.warning("closing the Zenoh sessions took over %.0f s (a lossy or dead link?)%s", timeout_s,
+                    "; exiting" if _OWN_PROCESS else "")
+        if _OWN_PROCESS:  # never a caller's process (tests, nvbm up's own code)
+            exit_node(0)
+
+    timer = threading.Timer(timeout_s, give_up)
+    timer.daemon = True
+    timer.start()
+    return timer
+
+
 def exit_node(rc: int) -> None:
     """End a node's process without interpreter finalisation, once its outputs are written and its
     sessions closed: Zenoh's native runtime can block finalisation on a lossy link (measured: about
@@ -713,6 +740,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     add_commands(sub)
     args = parser.parse_args(argv)
+    global _OWN_PROCESS
+    _OWN_PROCESS = args.command in NODE_COMMANDS and argv is None
     level = (logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)]
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:

@@ -284,3 +284,23 @@ def test_smoother_loop_is_woken_by_the_imu_sample_its_nvbm_waits_for(steps):
     assert io.inbox.get_nowait() is _WAKE and io.inbox.empty()
     node.route(_WAKE)  # ignored
     assert len(node.slow_nvbm) == 1 and len(node.slow_imu) == 2
+
+
+def test_a_hanging_close_ends_only_a_node_process():
+    """The close guard: in a node's own process a close that hangs past the timeout ends the process
+    with status 0 after the summary is out; in a caller's process (here) it only logs."""
+    code = (
+        "import sys, time, nvbm.distributed as d\n"
+        "d._OWN_PROCESS = sys.argv[1] == 'own'\n"
+        "print('{\"summary\": 1}', flush=True)\n"
+        "d._exit_if_closing_hangs(0.2)\n"
+        "time.sleep(3)  # a close that hangs\n"
+        "print('returned', flush=True)\n"
+    )
+    repo = Path(__file__).resolve().parents[2]
+    own = subprocess.run([sys.executable, "-c", code, "own"], cwd=repo, capture_output=True, text=True, timeout=60)
+    assert own.returncode == 0 and own.stdout.splitlines() == ['{"summary": 1}'], (own.stdout, own.stderr)
+    assert "took over" in own.stderr and "exiting" in own.stderr
+    caller = subprocess.run([sys.executable, "-c", code, "caller"], cwd=repo, capture_output=True, text=True,
+                            timeout=60)
+    assert caller.returncode == 0 and caller.stdout.splitlines()[-1] == "returned", caller.stdout
