@@ -216,7 +216,8 @@ class BackendNode:
             s = msg.samples()
             for j in range(s.shape[0]):
                 t = float(s["t"][j]) + self.offset
-                sm.add_imu(t, np.array([s["ax"][j], s["ay"][j], s["az"][j]]), np.array([s["gx"][j], s["gy"][j], s["gz"][j]]))
+                sm.add_imu(t, np.array([s["ax"][j], s["ay"][j], s["az"][j]]), np.array([s["gx"][j], s["gy"][j], s["gz"][j]]),
+                           predict=False)  # only keyframe estimates are published
                 self._sm_imu_t = max(self._sm_imu_t, t)
         while budget > 0 and self.slow_nvbm:
             r, picked_ns = self.slow_nvbm[0]

@@ -536,13 +536,15 @@ class FixedLagSmoother:
         """The latest estimate: the last keyframe, or the IMU prediction made after it."""
         return self._last
 
-    def add_imu(self, t_s: float, accel_B: np.ndarray, gyro_B: np.ndarray) -> SmootherEstimate | None:
+    def add_imu(self, t_s: float, accel_B: np.ndarray, gyro_B: np.ndarray,
+                predict: bool = True) -> SmootherEstimate | None:
         """Add one IMU sample (specific force m/s² and angular rate rad/s in B, camera clock).
 
         Returns:
             The IMU-rate prediction at ``t_s`` (the last keyframe's state and bias propagated
             through the open preintegration; at the newest sample time for a late sample), or
-            ``None`` before initialisation and for a rejected sample. After
+            ``None`` before initialisation, for a rejected sample and when not ``predict`` (a
+            caller that uses only the keyframe estimates saves the prediction, ~60 us). After
             ``max_keyframe_gap_s`` without a keyframe the smoother drops back to waiting for a
             PnP initialisation (``stats["resets"]``).
         """
@@ -580,6 +582,8 @@ class FixedLagSmoother:
                 wm = self._imu_w[-2] + r * (w - self._imu_w[-2])
             self._pim_pred.integrateMeasurement(am, wm, t - c)
             self._cursor = t
+        if not predict:
+            return None
         nav = self._pim_pred.predict(self._nav, self._bias)
         est = _estimate(
             self._cursor, nav.pose(), nav.velocity(), self._bias, None, (time.perf_counter() - t0) * 1e3, False

@@ -565,3 +565,23 @@ def test_marginalisation_leaves_the_next_keyframe_cheap(flight):
     steady = m[m[:, 0] > flight.nv_t[0] + 2.5]  # after the start-up's relinearisations settle
     assert steady.shape[0] >= 25 and window > 250, (steady.shape, window)  # 0.1 s blocks; ~10 in the window
     assert steady[:, 1].max() <= 0.2 * window, (steady[steady[:, 1] > 0.2 * window], window)
+
+
+def test_imu_without_prediction_gives_the_same_keyframes(flight):
+    """add_imu(..., predict=False) (the live node: only keyframes are published) returns nothing and
+    leaves every keyframe estimate as it is with the IMU-rate prediction made."""
+    a, b = FixedLagSmoother(flight.rig), FixedLagSmoother(flight.rig)
+    out_a, out_b, i = [], [], 0
+    for k, t in enumerate(flight.nv_t[:150]):
+        while i < flight.imu_t.size and flight.imu_t[i] <= t:
+            pa = a.add_imu(flight.imu_t[i], flight.acc[i], flight.gyro[i])
+            assert b.add_imu(flight.imu_t[i], flight.acc[i], flight.gyro[i], predict=False) is None
+            i += 1
+        ids, uv = flight.nvbm(k)
+        out_a.append(a.add_nvbm(t, ids, uv))
+        out_b.append(b.add_nvbm(t, ids, uv))
+    assert pa is not None and sum(e is not None for e in out_a) > 100
+    for ea, eb in zip(out_a, out_b):
+        assert (ea is None) == (eb is None)
+        if ea is not None:
+            assert np.array_equal(ea.p_LB, eb.p_LB) and np.array_equal(ea.R_LB, eb.R_LB)
