@@ -225,6 +225,22 @@ def _load_rig(rig: Path | None, recording: Path | None = None):
 # ----------------------------------------------------------------------------- commands
 
 
+#: Suffix of a role whose liveliness token the player saw on its link session (through the rover's router).
+VIA_LINK = " across the link"
+
+
+def link_waits(opts):
+    """With a link, the player waits for the front end's token to come *across the link* too (seen
+    through the rover, not only on the UAV's own bus): until then the front end's link session is
+    still connecting -- on a lossy link a TCP/Zenoh handshake can take seconds -- and its
+    publishers would drop what the replay makes."""
+    import dataclasses
+
+    if "frontend" not in opts.wait_for:
+        return opts
+    return dataclasses.replace(opts, wait_for=(*opts.wait_for, f"frontend{VIA_LINK}"))
+
+
 def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, zenoh: Path | None = None,
              mode: str | None = None, connect: str | None = None, listen: str | None = None, no_shm: bool = False,
              rig: Path | None = None, prefix: str = "nvbm", uav: str = "uav", rover: str = "rover",
@@ -259,9 +275,9 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
         else:
             with open_session(link_cfg) as ks:
                 kio = NodeIO(ks, keys, "play", uav)
-                kio.watch_alive(lambda r, n, a: seen.__setitem__((r, n), a))
+                kio.watch_alive(lambda r, n, a: seen.update({(r, n): a, (f"{r}{VIA_LINK}", n): a}))
                 kio.announce()
-                res = play(rec, lio, kio, keys, opts, stop, seen, started)
+                res = play(rec, lio, kio, keys, link_waits(opts), stop, seen, started)
                 time.sleep(0.2)  # let the last messages leave before the session closes
                 kio.close()
             lio.close()

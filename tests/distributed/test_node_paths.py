@@ -304,3 +304,20 @@ def test_a_hanging_close_ends_only_a_node_process():
     caller = subprocess.run([sys.executable, "-c", code, "caller"], cwd=repo, capture_output=True, text=True,
                             timeout=60)
     assert caller.returncode == 0 and caller.stdout.splitlines()[-1] == "returned", caller.stdout
+
+
+def test_player_with_a_link_waits_for_the_front_end_across_it():
+    """With a link the player also waits for the front end's token seen across the link (its link session
+    connected), not only on the UAV's own bus; a player waiting for no front end is left as it is."""
+    import threading
+
+    from nvbm.distributed import VIA_LINK, link_waits
+    from nvbm.play import PlayOptions, wait_for_roles
+
+    opts = link_waits(PlayOptions(wait_for=("frontend", "backend")))
+    assert opts.wait_for == ("frontend", "backend", f"frontend{VIA_LINK}")
+    assert link_waits(PlayOptions(wait_for=("backend",))).wait_for == ("backend",)
+    seen = {("frontend", "uav"): True, ("backend", "rover"): True}  # the front end seen on the local bus only
+    assert not wait_for_roles(seen, opts.wait_for, 0.2, threading.Event())
+    seen[(f"frontend{VIA_LINK}", "uav")] = True
+    assert wait_for_roles(seen, opts.wait_for, 30.0, threading.Event())
