@@ -765,23 +765,24 @@ class FixedLagSmoother:
         try:
             marked: set = set()
             t_stamp = self._stamp(t)
+            stamps = sm.timestamps()
             if self._order_all_due:  # a whole graph was just handed to iSAM2 (warm-up), in CCOLAMD's order
                 self._order_all_due = False
-                self._order_all(sm, seg)
+                self._order_all(sm, seg, stamps)
             if t_stamp > self._clock:  # a new block began: the oldest block leaves the window
-                n_before = len(sm.timestamps())
+                n_before = len(stamps)
                 sm.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
                 r = sm.getISAM2Result()
-                n_window = len(sm.timestamps())
-                if n_window < n_before:  # it marginalised
+                stamps = sm.timestamps()
+                if len(stamps) < n_before:  # it marginalised
                     self._marginal_reelim.append((t, r.getVariablesReeliminated()))
-                if n_window < n_before and r.getVariablesReeliminated() > 0.5 * n_window:  # the time order was lost
-                    self._order_all(sm, seg)
+                if len(stamps) < n_before and r.getVariablesReeliminated() > 0.5 * len(stamps):  # the order was lost
+                    self._order_all(sm, seg, stamps)
                     self.stats["reorders"] += 1
                 elif r.getVariablesReeliminated():  # what it re-ordered its own way
                     marked |= set(r.getMarkedKeys())
                 self._clock = t_stamp
-            self._order_recent(sm, seg, marked)
+            self._order_recent(sm, seg, marked, stamps)
         except _GTSAM_ERRORS as exc:
             self.stats["last_error"] = str(exc)
             self._reseed_next = True
@@ -789,7 +790,7 @@ class FixedLagSmoother:
         self.stats["maintain_ms_max"] = max(self.stats["maintain_ms_max"], ms)
         return ms
 
-    def _order_recent(self, smoother, seg: int, marked: set) -> None:
+    def _order_recent(self, smoother, seg: int, marked: set, stamps: dict) -> None:
         """Re-eliminate the newest two keyframes, the current landmarks and ``marked`` (what a
         marginalisation re-ordered its own way), with the tree above them, in time order: by stamp
         (block), within a block the keyframes in order and then the landmarks last seen in it, the
@@ -813,12 +814,11 @@ class FixedLagSmoother:
         marginalisation then finds the order lost and the whole window is re-ordered (:meth:`_order_all`,
         ~15-20 ms, ``stats["reorders"]``: 1-2 in the first 2 s, then none).
 
-        The group numbers are ranks among the marked keys' (stamp, landmark) values -- iSAM2 passes
-        them to CCOLAMD as they are, which needs each below the number of variables re-eliminated --
-        and any other key re-eliminated with them gets the rank of the nearest value below its own
-        (0, the default, below them all).
+        The group numbers are ranks among the marked keys' levels (:meth:`_Factors.time_level`) --
+        iSAM2 passes them to CCOLAMD as they are, which needs each below the number of variables
+        re-eliminated -- and any other key re-eliminated with them gets the rank of the nearest level
+        below its own (0, the default, below them all). ``stamps``: the smoother's key timestamps.
         """
-        stamps = smoother.timestamps()
         k = self._k
         current = set(self._f.lm_keys(seg))
         marked = set(marked) | current | {X(k), V(k), B(k), X(k - 1), V(k - 1), B(k - 1)}
@@ -838,24 +838,28 @@ class FixedLagSmoother:
                 g = bisect.bisect_right(levels, level(key, st))
                 if g:
                     groups.insert2(key, g)
-        reelim = gtsam.KeyList()
-        for key in marked:
-            reelim.push_back(key)
-        smoother.getISAM2().update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], groups, None, reelim)
+        self._reeliminate(smoother, groups, marked)
 
-    def _order_all(self, smoother, seg: int) -> None:
+    def _order_all(self, smoother, seg: int, stamps: dict) -> None:
         """Re-eliminate the whole window in time order (as :meth:`_order_recent`, all keys marked):
         after the warm-up's graph is handed to iSAM2, and as the fallback when a marginalisation
-        found the order lost (``stats["reorders"]``; 0 in 10 minutes of bench/smoother.py).
-        ``getISAM2()`` is the smoother's own iSAM2 (a reference); an update without factors leaves
-        the fixed-lag bookkeeping as it was."""
-        stamps = smoother.timestamps()
+        found the order lost (``stats["reorders"]``: 1-2 in the first ~2 s of bench/smoother.py,
+        while the warm-up's relinearisations settle, then none)."""
         current = set(self._f.lm_keys(seg))
         level = self._f.time_level
         rank = {v: i for i, v in enumerate(sorted({level(key, st) for key, st in stamps.items()}))}
-        groups, reelim = gtsam.KeyGroupMap(), gtsam.KeyList()
+        groups = gtsam.KeyGroupMap()
         for key, st in stamps.items():  # every key re-eliminated: GTSAM's batch path, which compacts the groups
             groups.insert2(key, len(rank) if key in current else rank[level(key, st)])
+        self._reeliminate(smoother, groups, stamps)
+
+    @staticmethod
+    def _reeliminate(smoother, groups: gtsam.KeyGroupMap, keys) -> None:
+        """Re-eliminate ``keys`` (and the tree above them) under the ordering constraint ``groups``.
+        ``getISAM2()`` is the smoother's own iSAM2 (a reference); an update without factors leaves
+        the fixed-lag bookkeeping (timestamps, factor slots) as it was."""
+        reelim = gtsam.KeyList()
+        for key in keys:
             reelim.push_back(key)
         smoother.getISAM2().update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], groups, None, reelim)
 
