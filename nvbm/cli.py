@@ -250,15 +250,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "demo":
             return cmd_demo(args.out, seed=args.seed, duration_s=args.duration, progress=progress)
         if getattr(args, "func", None) is not None:
-            from . import distributed
+            from .distributed import run_command
 
-            distributed._OWN_PROCESS = args.command in distributed.NODE_COMMANDS and argv is None
-            rc = int(args.func(args))
-            from .distributed import NODE_COMMANDS, exit_node
-
-            if args.command in NODE_COMMANDS and argv is None:  # a node process of its own (not a caller's)
-                exit_node(rc)
-            return rc
+            return run_command(args, argv)
         parser.print_help()
         return 0 if args.command is None else 2
     except NvbmError as exc:

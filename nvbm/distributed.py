@@ -719,14 +719,14 @@ NODE_COMMANDS = ("play", "frontend", "backend", "station")
 
 #: How long a node's Zenoh sessions may take to close after its summary is out (then the process ends).
 CLOSE_TIMEOUT_S = 5.0
-_OWN_PROCESS = False  # set by main() (here or in nvbm.cli) when this process is the node itself
+_OWN_PROCESS = False  # set by run_command() when this process is the node itself
 
 
 def _exit_if_closing_hangs(timeout_s: float = CLOSE_TIMEOUT_S) -> threading.Timer:
     """Armed once a node's outputs are written, before its sessions close: if closing takes longer than
     ``timeout_s`` (Zenoh waiting on a link that drops packets: measured, a front end still closing 15 s
     after SIGINT under 20 % loss), the process ends with status 0 -- nothing is left to lose. Only in
-    the node's own process (:func:`main` sets ``_OWN_PROCESS``), never a caller's. Cancel it when the
+    the node's own process (:func:`run_command` sets ``_OWN_PROCESS``), never a caller's. Cancel it when the
     close returns."""
     def give_up() -> None:
         log.warning("closing the Zenoh sessions took over %.0f s (a lossy or dead link?)%s", timeout_s,
@@ -738,6 +738,18 @@ def _exit_if_closing_hangs(timeout_s: float = CLOSE_TIMEOUT_S) -> threading.Time
     timer.daemon = True
     timer.start()
     return timer
+
+
+def run_command(args: argparse.Namespace, argv: list[str] | None) -> int:
+    """Run a parsed command (``args.func``). A node command run as a process of its own (``argv`` None:
+    from the command line, not a caller's ``main([...])``) marks the process as the node's
+    (``_OWN_PROCESS``, for :func:`_exit_if_closing_hangs`) and ends it with :func:`exit_node`."""
+    global _OWN_PROCESS
+    _OWN_PROCESS = args.command in NODE_COMMANDS and argv is None
+    rc = int(args.func(args))
+    if _OWN_PROCESS:
+        exit_node(rc)
+    return rc
 
 
 def exit_node(rc: int) -> None:
@@ -756,18 +768,13 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     add_commands(sub)
     args = parser.parse_args(argv)
-    global _OWN_PROCESS
-    _OWN_PROCESS = args.command in NODE_COMMANDS and argv is None
     level = (logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)]
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        rc = args.func(args)
+        return run_command(args, argv)
     except NvbmError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.command in NODE_COMMANDS and argv is None:  # a node process of its own (not a caller's)
-        exit_node(rc)
-    return rc
 
 
 if __name__ == "__main__":
