@@ -31,7 +31,6 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from messages.events import make_events, make_imu
 from messages.feedback import BackendFeedback
@@ -49,7 +48,7 @@ def feedback_from_estimate(est: Estimate) -> BackendFeedback | None:
     """The LTKF's :class:`BackendFeedback` from a back-end estimate (``None`` if it is not usable)."""
     if not est.feedback:
         return None
-    R_LB = Rotation.from_quat(np.asarray(est.q_xyzw, dtype=np.float64)).as_matrix()
+    R_LB = est.R_LB()
     bias = None if est.gyro_bias_B is None else np.asarray(est.gyro_bias_B, dtype=np.float64)
     return BackendFeedback(est.t_s, R_LB, np.asarray(est.p_LB, dtype=np.float64),
                            np.asarray(est.v_L, dtype=np.float64), bias)

@@ -82,6 +82,24 @@ def test_event_packets_are_13_bytes_per_event():
     assert len(wire.encode(wire.event_packet(ev, 1, 1))) < 1000 * 13 + 64
 
 
+def test_estimate_rotation_matches_scipy_and_rejects_bad_quaternions():
+    """``Estimate.R_LB`` (the front end's feedback path) is scipy's matrix of the normalised
+    quaternion, to 1e-14, for unnormalised quaternions of both signs; zero and NaN raise."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(11)
+    for q in rng.normal(size=(200, 4)) * rng.uniform(0.1, 10.0, (200, 1)):
+        est = wire.Estimate(1, 1, "tdkf", 0.0, (0.0, 0.0, 0.0), tuple(q.tolist()), (0.0, 0.0, 0.0), [0.0] * 9, 2, 4,
+                            0.1, 1)
+        R = est.R_LB()
+        np.testing.assert_allclose(R, Rotation.from_quat(q).as_matrix(), atol=1e-14)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-14)
+    for bad in ((0.0, 0.0, 0.0, 0.0), (float("nan"), 0.0, 0.0, 1.0), (float("inf"), 0.0, 0.0, 1.0)):
+        est = wire.Estimate(1, 1, "tdkf", 0.0, (0.0, 0.0, 0.0), bad, (0.0, 0.0, 0.0), [0.0] * 9, 2, 4, 0.1, 1)
+        with pytest.raises(ValueError, match="q_xyzw"):
+            est.R_LB()
+
+
 def test_keys_follow_the_design():
     k = Keys("nvbm", "uav1", "rover1")
     assert k.events == "nvbm/uav1/events" and k.imu == "nvbm/uav1/imu" and k.nvbm == "nvbm/uav1/nvbm"
