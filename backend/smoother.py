@@ -311,6 +311,40 @@ def _check_nvbm(t_s, landmark_ids, uv_undist) -> tuple[float, np.ndarray, np.nda
     return float(t_s), ids.astype(np.int64), uv.astype(np.float64)
 
 
+def _named_insert() -> bool:
+    """Whether this GTSAM's ``Values.insert`` takes its overloads' argument names (``pose3=``, ``constant_bias=``)."""
+    try:
+        v = gtsam.Values()
+        v.insert(j=0, pose3=gtsam.Pose3())
+        v.insert(j=1, constant_bias=gtsam.imuBias.ConstantBias())
+        return True
+    except TypeError:
+        return False
+
+
+_NAMED_INSERT = _named_insert()
+
+
+def _insert_state(values: gtsam.Values, k: int, pose: gtsam.Pose3, v, bias: gtsam.imuBias.ConstantBias) -> None:
+    """Insert keyframe ``k``'s ``X``, ``V``, ``B``. The pose and bias by overload name: pybind tries
+    ``Values.insert``'s ~46 overloads in order, and by position a ``ConstantBias`` (the 44th) took
+    74 us, a ``Pose3`` 12 us, by name 24 and 7 us (a vector, the 2nd, is as cheap either way)."""
+    if _NAMED_INSERT:
+        values.insert(j=X(k), pose3=pose)
+        values.insert(V(k), v)
+        values.insert(j=B(k), constant_bias=bias)
+    else:
+        values.insert(X(k), pose)
+        values.insert(V(k), v)
+        values.insert(B(k), bias)
+
+
+def _finite(*arrays: np.ndarray) -> bool:
+    """Every element of the arrays finite: one sum each (a NaN or inf anywhere makes it non-finite;
+    only sums past ~1e308 of finite values would be refused) instead of an array of flags each."""
+    return all(math.isfinite(float(np.add.reduce(a, axis=None))) for a in arrays)
+
+
 def _imu_segments(ts: np.ndarray, acc: np.ndarray, gyro: np.ndarray, t0: float, t1: float):
     """Piecewise-constant IMU values to integrate over ``[t0, t1]``.
 
@@ -326,6 +360,29 @@ def _imu_segments(ts: np.ndarray, acc: np.ndarray, gyro: np.ndarray, t0: float, 
     a = np.column_stack([np.interp(mids, ts, acc[:, i]) for i in range(3)])
     w = np.column_stack([np.interp(mids, ts, gyro[:, i]) for i in range(3)])
     return np.diff(edges), a, w
+
+
+def _imu_segments_few(ts: list, acc: list, gyro: list, t0: float, t1: float) -> list:
+    """:func:`_imu_segments` for samples held in lists (the fixed-lag smoother's buffer: a few
+    samples per keyframe), as ``[(dt, acc, gyro), ...]``: the same values bit for bit (numpy's
+    interpolation formula, ``(f1 - f0) / (x1 - x0) * (x - x0) + f0``; tested) without its dozen
+    array calls per keyframe (~0.1 ms)."""
+    n = len(ts)
+    edges = [t0, *ts[bisect.bisect_right(ts, t0):bisect.bisect_left(ts, t1)], t1]
+    out = []
+    for e0, e1 in zip(edges, edges[1:]):
+        m = 0.5 * (e0 + e1)
+        j = bisect.bisect_right(ts, m) - 1  # ts[j] <= m < ts[j + 1]
+        if j < 0:
+            a, w = acc[0], gyro[0]
+        elif j >= n - 1:
+            a, w = acc[-1], gyro[-1]
+        else:
+            h, d = ts[j + 1] - ts[j], m - ts[j]
+            a = (acc[j + 1] - acc[j]) / h * d + acc[j]
+            w = (gyro[j + 1] - gyro[j]) / h * d + gyro[j]
+        out.append((e1 - e0, a, w))
+    return out
 
 
 class _Factors:
@@ -428,8 +485,13 @@ class _Factors:
         graph.add(gtsam.BetweenFactorConstantBias(B(i), B(j), self.zero_bias, gtsam.noiseModel.Diagonal.Sigmas(sig)))
 
     def integrate(self, pim, ts, acc, gyro, t0: float, t1: float) -> None:
-        dts, a, w = _imu_segments(ts, acc, gyro, t0, t1)
-        for dt, ai, wi in zip(dts.tolist(), a, w):
+        """Integrate ``[t0, t1]`` (:func:`_imu_segments`); lists of samples take :func:`_imu_segments_few`."""
+        if isinstance(ts, list):
+            segs = _imu_segments_few(ts, acc, gyro, t0, t1)
+        else:
+            dts, a, w = _imu_segments(ts, acc, gyro, t0, t1)
+            segs = zip(dts.tolist(), a, w)
+        for dt, ai, wi in segs:
             if dt > 0.0:
                 pim.integrateMeasurement(ai, wi, dt)
 
@@ -604,7 +666,7 @@ class FixedLagSmoother:
         t0 = time.perf_counter()
         t, ids, uv = _check_nvbm(t_s, landmark_ids, uv_undist)
         ok = np.all(np.isfinite(uv), axis=1) & self._f.known(ids) if ids.size else np.zeros(0, bool)
-        if ids.size and np.unique(ids).size != ids.size:  # a repeated id: keep its first row
+        if ids.size and len(set(ids.tolist())) != ids.size:  # a repeated id: keep its first row
             first = np.zeros(ids.size, bool)
             first[np.unique(ids, return_index=True)[1]] = True
             ok &= first
@@ -867,12 +929,12 @@ class FixedLagSmoother:
         pose = smoother.calculateEstimatePose3(X(k))
         v = smoother.calculateEstimateVector(V(k))
         bias = smoother.calculateEstimateConstantBias(B(k))
-        if not (np.all(np.isfinite(pose.matrix())) and np.all(np.isfinite(v)) and np.all(np.isfinite(bias.vector()))):
+        if not _finite(pose.matrix(), v, bias.vector()):
             raise RuntimeError("smoother estimate is not finite")
         cov = None
         if self.config.compute_covariance:
             cov = smoother.getISAM2().marginalCovariance(X(k))  # (the smoother's own builds Marginals)
-            if not np.all(np.isfinite(cov)):
+            if not _finite(cov):
                 raise RuntimeError("pose marginal covariance is not finite")
         return _estimate(t, pose, v, bias, cov, 0.0, True)
 
@@ -904,10 +966,7 @@ class FixedLagSmoother:
         self._pim_pred = self._f.new_pim(self._bias)
         self._cursor = t
         if self._imu_t and self._imu_t[-1] > t:
-            self._f.integrate(
-                self._pim_pred, np.asarray(self._imu_t), np.asarray(self._imu_a), np.asarray(self._imu_w),
-                t, self._imu_t[-1],
-            )
+            self._f.integrate(self._pim_pred, self._imu_t, self._imu_a, self._imu_w, t, self._imu_t[-1])
             self._cursor = self._imu_t[-1]
 
     def _factor_pim(self, t: float):
@@ -915,10 +974,10 @@ class FixedLagSmoother:
         f = self._f
         pim = f.new_pim(self._bias)
         if self._imu_t:
-            ts, acc, gyro = np.asarray(self._imu_t), np.asarray(self._imu_a), np.asarray(self._imu_w)
+            ts, acc, gyro = self._imu_t, self._imu_a, self._imu_w
         else:  # no IMU sample at all since start-up: bridge with a body at rest
             a, w = f.hover_sample(self._nav.attitude().matrix())
-            ts, acc, gyro = np.array([self._t_kf]), a[None], w[None]
+            ts, acc, gyro = [self._t_kf], [a], [w]
         f.integrate(pim, ts, acc, gyro, self._t_kf, t)
         return pim
 
@@ -948,9 +1007,7 @@ class FixedLagSmoother:
             if new_seg and not reseed:
                 f.landmark_priors(graph, values, seg)
             f.projections(graph, j, ids_k, uv_k, seg)
-            values.insert(X(j), nav.pose())
-            values.insert(V(j), nav.velocity())
-            values.insert(B(j), self._bias)
+            _insert_state(values, j, nav.pose(), nav.velocity(), self._bias)
             smoother = self._smoother
             try:
                 if reseed:
@@ -986,9 +1043,7 @@ class FixedLagSmoother:
         graph.add(gtsam.PriorFactorPose3(X(k), pose, noise_x))
         graph.add(gtsam.PriorFactorVector(V(k), self._nav.velocity(), noise_v))
         graph.add(gtsam.PriorFactorConstantBias(B(k), self._bias, noise_b))
-        values.insert(X(k), pose)
-        values.insert(V(k), self._nav.velocity())
-        values.insert(B(k), self._bias)
+        _insert_state(values, k, pose, self._nav.velocity(), self._bias)
         smoother = self._new_smoother()
         self._update(smoother, graph, values, self._t_kf, (X(k), V(k), B(k)), seg)  # (sets the clock)
         return smoother
@@ -1017,16 +1072,14 @@ class _Warmup:
     def add_state(self, k: int, t: float, pose, v, bias) -> None:
         if not self.stamps:
             self.t0 = t
-        self.values.insert(X(k), pose)
-        self.values.insert(V(k), np.asarray(v, dtype=np.float64))
-        self.values.insert(B(k), bias)
+        _insert_state(self.values, k, pose, np.asarray(v, dtype=np.float64), bias)
         for key in (X(k), V(k), B(k)):
             self.stamps[key] = t
 
     def solve(self, k: int, t: float, covariance: bool) -> SmootherEstimate:
         self.values = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, self.params).optimize()
         pose, v, bias = self.values.atPose3(X(k)), self.values.atVector(V(k)), self.values.atConstantBias(B(k))
-        if not (np.all(np.isfinite(pose.matrix())) and np.all(np.isfinite(v)) and np.all(np.isfinite(bias.vector()))):
+        if not _finite(pose.matrix(), v, bias.vector()):
             raise RuntimeError("warm-up estimate is not finite")
         cov = None
         if covariance:
@@ -1094,7 +1147,7 @@ class BatchSmoother:
         """Accumulate one NVBM window (ids (N,), undistorted centroids (N, 2) px at ``t_s``)."""
         t, ids, uv = _check_nvbm(t_s, landmark_ids, uv_undist)
         ok = np.all(np.isfinite(uv), axis=1) & self._f.known(ids) if ids.size else np.zeros(0, bool)
-        if ids.size and np.unique(ids).size != ids.size:
+        if ids.size and len(set(ids.tolist())) != ids.size:
             first = np.zeros(ids.size, bool)
             first[np.unique(ids, return_index=True)[1]] = True
             ok &= first
@@ -1152,9 +1205,7 @@ class BatchSmoother:
         graph.add(gtsam.PriorFactorVector(V(0), v0[0], f.init_vel_noise))
         graph.add(gtsam.PriorFactorConstantBias(B(0), f.zero_bias, f.init_bias_noise))
         for k, (t, ids, uv) in enumerate(kf):
-            values.insert(X(k), gtsam.Pose3(gtsam.Rot3(R0[k]), p0[k]))
-            values.insert(V(k), v0[k])
-            values.insert(B(k), f.zero_bias)
+            _insert_state(values, k, gtsam.Pose3(gtsam.Rot3(R0[k]), p0[k]), v0[k], f.zero_bias)
             seg = int((t - kf[0][0]) // mem) if mem > 0 else 0
             if seg not in segments:
                 segments.add(seg)
