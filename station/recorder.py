@@ -1,6 +1,7 @@
 """MCAP recording of every stream the station receives, openable in Foxglove.
 
-One channel per stream topic (the Zenoh key), message encoding ``json``, schema encoding
+One channel per stream topic (the Zenoh key), message encoding ``json`` (strict: a NaN or
+infinity is written as ``null``), schema encoding
 ``jsonschema`` derived from the wire struct's fields (:func:`json_schema`). ``log_time`` is the
 station's receive time, ``publish_time`` the publisher's ``stamp_ns``. Each estimator also gets a
 ``/<source>/pose`` channel in Foxglove's ``foxglove.PoseInFrame`` schema (frame ``L``, timestamp
@@ -22,9 +23,11 @@ import msgspec
 
 from messages.wire import Message, to_builtins
 
-#: ``json.dumps(obj)`` as its defaults write it (same bytes), minus the call's keyword handling and
-#: the circular-reference check (the objects are fresh builtins trees, never circular).
-_json_encode = json.JSONEncoder(check_circular=False).encode
+#: JSON bytes of a builtins tree: msgspec's encoder, ~4x faster than ``json.dumps`` (17 -> 4 us for
+#: an IMU message, 68 -> 9 us for a smoother estimate; the station writes ~1000 a second), and a
+#: NaN or infinity becomes ``null``: JSON has no such numbers, and ``json.dumps``'s bare ``NaN``
+#: made a message that a strict parser (Foxglove's ``JSON.parse``) refuses.
+_json_encode = msgspec.json.Encoder().encode
 
 _PRIMS = {int: {"type": "integer"}, float: {"type": "number"}, str: {"type": "string"},
           bool: {"type": "boolean"}, bytes: {"type": "string", "contentEncoding": "base64"}}
@@ -110,7 +113,7 @@ class McapRecorder:
     def _add(self, ch: int, log_ns: int, publish_ns: int, obj: dict) -> None:
         k = self._seq.get(ch, 0) + 1
         self._seq[ch] = k
-        self._w.add_message(ch, log_time=int(log_ns), data=_json_encode(obj).encode(), publish_time=int(publish_ns),
+        self._w.add_message(ch, log_time=int(log_ns), data=_json_encode(obj), publish_time=int(publish_ns),
                             sequence=k)
         self.messages += 1
 

@@ -1,7 +1,7 @@
 """The station's cheaper per-message path records and counts exactly what it did before.
 
-The recorder's messages are ``json.dumps(messages.wire.to_builtins(msg))`` byte for byte (the
-reference written out here), each schema is built once per title, and ``StationState.on_stream``
+The recorder's messages are strict JSON of ``messages.wire.to_builtins(msg)`` (the reference
+written out here: the same values, NaN and infinities as ``null``), each schema is built once per title, and ``StationState.on_stream``
 keeps the rate window the old search-and-cut did. All data seeded; comparisons exact.
 """
 
@@ -44,7 +44,23 @@ def _messages(rng: np.random.Generator) -> list:
     return out
 
 
-def test_recorder_writes_json_dumps_of_to_builtins(tmp_path):
+def _strict(data: bytes):
+    def refuse(name):
+        raise AssertionError(f"non-JSON constant {name} in {data[:80]!r}")
+
+    return json.loads(data, parse_constant=refuse)
+
+
+def _nulls(x):
+    """``x`` as JSON carries it: tuples as lists, every non-finite float as ``None``."""
+    if isinstance(x, dict):
+        return {k: _nulls(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_nulls(v) for v in x]
+    return None if isinstance(x, float) and not np.isfinite(x) else x
+
+
+def test_recorder_writes_strict_json_of_to_builtins(tmp_path):
     rng = np.random.default_rng(4)
     msgs = _messages(rng)
     path = tmp_path / "rec.mcap"
@@ -53,16 +69,16 @@ def test_recorder_writes_json_dumps_of_to_builtins(tmp_path):
         for k, m in enumerate(msgs * 3):
             topic = f"topic/{type(m).__name__}"
             rec.write(topic, m, recv_ns=1000 + k)
-            want.setdefault(topic, []).append(json.dumps(to_builtins(m)).encode())
+            want.setdefault(topic, []).append(_nulls(to_builtins(m)))
         rec.link_event("uav", "frontend", True, 5000)
     got: dict[str, list[bytes]] = {}
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         for _schema, channel, message in reader.iter_messages(log_time_order=False):
-            got.setdefault(channel.topic, []).append(message.data)
+            got.setdefault(channel.topic, []).append(_strict(message.data))
     links = got.pop("/nvbm/links")
-    assert links == [json.dumps({"role": "uav", "name": "frontend", "alive": True}).encode()]
+    assert links == [{"role": "uav", "name": "frontend", "alive": True}]
     poses = {t: got.pop(t) for t in ("/tdkf/pose", "/smoother/pose", "/truth/pose")}
     assert got == want
     assert all(len(v) == 3 for v in poses.values())
