@@ -12,7 +12,9 @@ Per hop (loopback): the nodes' own stamps (``hops_ms`` in their exit summaries) 
 player's publish) -> front end -> tracks/NVBM published (not part of the end-to-end figure),
 -> back end's arrival (``uav_to_rover``), -> estimator step begins (``inbox`` + ``wait``), ->
 published (``estimator``), -> station (``transit``); and the end-to-end figures over the first 2 s of estimates
-(start-up) and after, from the station's MCAP. Per stream: messages, mean size, rate and
+(start-up) and after, from the station's MCAP. Per node: its CPU share and how often its threads
+were preempted (involuntary context switches) over the replay's steady part, beside a reference
+measured in the same run -- Zenoh alone carrying 1000 messages a second through a router. Per stream: messages, mean size, rate and
 bandwidth as received by the station -- i.e. what crosses the vehicle links (raw events never
 do). Every figure depends on the load: the load average (all of the machine's processes, this
 run included) is printed before and after each run, and the priorities ``nvbm up`` gave its
@@ -164,13 +166,177 @@ def phase_figures(mcap: Path, settle_s: float = 2.0) -> None:
         print(f"| {name} | {cells[0]} | {cells[1]} |")
 
 
-def run_loopback(rec: Path, rate: float, out: Path) -> tuple[dict, dict]:
+_ROLES = (("play", " play "), ("frontend", " frontend "), ("backend (tdkf + router)", "--estimators tdkf"),
+          ("smoother", "--estimators smoother"), ("station", " station "))
+
+
+def _node_pids() -> dict[str, int]:
+    """``{role: pid}`` of the running ``nvbm.distributed`` node processes (from /proc)."""
+    out = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            cmd = open(f"/proc/{d}/cmdline", "rb").read().replace(b"\0", b" ").decode(errors="replace") + " "
+        except OSError:
+            continue
+        if "nvbm.distributed" in cmd:
+            for role, marker in _ROLES:
+                if marker in cmd:
+                    out[role] = int(d)
+    return out
+
+
+def _proc_counts(pid: int) -> tuple[int, int]:
+    """(CPU clock ticks, involuntary context switches summed over the threads) of ``pid``."""
+    ticks = int(sum(int(x) for x in open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[11:13]))
+    invol = 0
+    for t in os.listdir(f"/proc/{pid}/task"):
+        try:
+            for line in open(f"/proc/{pid}/task/{t}/status"):
+                if line.startswith("nonvoluntary_ctxt_switches"):
+                    invol += int(line.split()[1])
+        except OSError:
+            pass
+    return ticks, invol
+
+
+class NodeLoad:
+    """Samples every node's CPU time and involuntary context switches (a thread preempted while
+    runnable: by a higher-priority thread, or at the end of its slice) every ``every_s`` while
+    ``nvbm up`` runs; :meth:`figures` gives each node's CPU share (% of one core) and preemptions
+    per second over the replay's steady part -- from ``skip_s`` after the player appears to the
+    last sample with every node alive."""
+
+    def __init__(self, every_s: float = 0.5, skip_s: float = 3.0):
+        import threading
+
+        self.every_s, self.skip_s = every_s, skip_s
+        self.samples: list[tuple[float, dict]] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> "NodeLoad":
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._t.join()
+
+    def _run(self) -> None:
+        t_play = None
+        while not self._stop.wait(self.every_s):
+            pids = _node_pids()
+            now = time.monotonic()
+            if "play" in pids and t_play is None:
+                t_play = now
+            if t_play is None or now - t_play < self.skip_s or len(pids) < len(_ROLES):
+                continue
+            try:
+                self.samples.append((now, {r: _proc_counts(p) for r, p in pids.items()}))
+            except OSError:  # a node ended: the steady part is over
+                return
+
+    def figures(self) -> dict[str, tuple[float, float]]:
+        if len(self.samples) < 2:
+            return {}
+        (t0, a), (t1, b) = self.samples[0], self.samples[-1]
+        tick = os.sysconf("SC_CLK_TCK")
+        return {r: (100.0 * (b[r][0] - a[r][0]) / tick / (t1 - t0), (b[r][1] - a[r][1]) / (t1 - t0))
+                for r in a if r in b}
+
+
+def load_figures(load: NodeLoad, zenoh_ref: dict | None) -> None:
+    fig = load.figures()
+    if not fig:
+        print("\n(node CPU: too few samples)")
+        return
+    n = len(load.samples)
+    print(f"\n| node (steady part, {load.samples[-1][0] - load.samples[0][0]:.1f} s, {n} samples) | CPU % of one core "
+          f"| preempted /s |")
+    print("|---|---|---|")
+    for role, (cpu, inv) in fig.items():
+        print(f"| {role} | {cpu:.0f} | {inv:.0f} |")
+    total = sum(c for c, _ in fig.values())
+    print(f"| all nodes | {total:.0f} of {100 * (os.cpu_count() or 1)} | |")
+    if zenoh_ref:
+        print(f"(reference, this run: Zenoh alone at {zenoh_ref['rate']:.0f} msg/s through a router costs "
+              f"{zenoh_ref['pub']:.0f} % publishing, {zenoh_ref['router']:.0f} % routing, {zenoh_ref['sub']:.0f} % "
+              f"receiving in Python: {zenoh_ref['us_per_msg']:.0f} us of CPU per routed message end to end)")
+
+
+_ZENOH_PROBE = r"""
+import json, sys, time, zenoh
+role, port, rate, dur = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
+c = zenoh.Config()
+c.insert_json5("scouting/multicast/enabled", "false")
+if role == "router":
+    c.insert_json5("mode", '"router"'); c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+else:
+    c.insert_json5("mode", '"client"'); c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+s = zenoh.open(c)
+if role == "pub":
+    pub = s.declare_publisher("nvbm/bench/probe", express=True)
+    time.sleep(1.5)
+    data, t0, k = b"x" * 250, time.perf_counter(), 0
+    while time.perf_counter() - t0 < dur:
+        k += 1
+        pub.put(data)
+        d = t0 + k / rate - time.perf_counter()
+        if d > 0:
+            time.sleep(d)
+elif role == "sub":
+    n = [0]
+    sub = s.declare_subscriber("nvbm/bench/probe", lambda smp: (smp.payload.to_bytes(), n.__setitem__(0, n[0] + 1)))
+    time.sleep(dur + 2.0)
+    print(n[0], flush=True)
+else:
+    time.sleep(dur + 3.0)
+import os
+os._exit(0)
+"""
+
+
+def zenoh_reference(rate: float = 1000.0, dur_s: float = 6.0) -> dict | None:
+    """CPU of Zenoh itself: a publisher -> router -> Python subscriber of 250 B messages at ``rate``
+    (three processes, as a node, the back end's router and the station are), measured over the
+    middle of ``dur_s``. The fixed cost every message of the live system pays."""
+    from nvbm.distributed import free_port
+
+    port = str(free_port())
+    py = [sys.executable, "-c", _ZENOH_PROBE]
+    procs = {"router": subprocess.Popen([*py, "router", port, str(rate), str(dur_s)])}
+    time.sleep(0.5)
+    procs["sub"] = subprocess.Popen([*py, "sub", port, str(rate), str(dur_s)], stdout=subprocess.PIPE, text=True)
+    procs["pub"] = subprocess.Popen([*py, "pub", port, str(rate), str(dur_s)])
+    try:
+        time.sleep(1.5 + 0.25 * dur_s)
+        a, t0 = {k: _proc_counts(p.pid)[0] for k, p in procs.items()}, time.monotonic()
+        time.sleep(0.5 * dur_s)
+        b, t1 = {k: _proc_counts(p.pid)[0] for k, p in procs.items()}, time.monotonic()
+        got = int((procs["sub"].communicate(timeout=dur_s + 10)[0] or "0").split()[-1])
+    except (OSError, ValueError, IndexError, subprocess.TimeoutExpired):
+        return None
+    finally:
+        for p in procs.values():
+            p.kill()
+            p.wait()
+    if got < 0.5 * rate * dur_s:
+        return None
+    tick = os.sysconf("SC_CLK_TCK")
+    cpu = {k: 100.0 * (b[k] - a[k]) / tick / (t1 - t0) for k in a}
+    return {**cpu, "rate": rate, "us_per_msg": sum(cpu.values()) / 100.0 / rate * 1e6}
+
+
+def run_loopback(rec: Path, rate: float, out: Path) -> tuple[dict, dict, NodeLoad]:
     from nvbm.distributed import cmd_up
 
-    cmd_up(str(rec), out, rate=rate, estimators="tdkf,smoother", offline=False, timeout_s=120)
+    with NodeLoad() as load:
+        cmd_up(str(rec), out, rate=rate, estimators="tdkf,smoother", offline=False, timeout_s=120)
     prio = [line for line in (out / "comparison.md").read_text().splitlines() if line.startswith("priorities:")]
     print(prio[0] if prio else "priorities: ?")
-    return json.loads((out / "live" / "report.json").read_text()), node_hops(out / "logs")
+    return json.loads((out / "live" / "report.json").read_text()), node_hops(out / "logs"), load
 
 
 def run_netns(rec: Path, rate: float, out: Path) -> dict:
@@ -199,15 +365,17 @@ def main() -> int:
         tmp = Path(tmp)
         rec = Path(run_sim(a.scenario, tmp / "rec", seed=0, duration_s=a.duration, fmt="npz", progress=False))
         runs = []
+        zref = zenoh_reference()
         for k in range(a.repeat):
             load0 = os.getloadavg()[0]
             print(f"\n## loopback: nvbm up, {a.scenario} {a.duration:g} s at {a.rate:g}x, run {k + 1} "
                   f"(load average {load0:.2f} on {os.cpu_count()} cores before)\n")
             t0 = time.perf_counter()
-            report, hops = run_loopback(rec, a.rate, tmp / f"loop{k}")
+            report, hops, load = run_loopback(rec, a.rate, tmp / f"loop{k}")
             live_figures(report, time.perf_counter() - t0)
             hop_figures(report, hops)
             phase_figures(tmp / f"loop{k}" / "live" / "recording.mcap")
+            load_figures(load, zref)
             print(f"\nload average after: {os.getloadavg()[0]:.2f}")
             runs.append((load0, report.get("latency_ms", {})))
         if len(runs) > 1:
