@@ -19,7 +19,12 @@ compiled kernels.
 Sync: offline, the estimate of sample j is in the LTKF before sample j+1. Live, the node waits
 up to ``sync_s`` (10 ms) for it before processing j+1, while the back end answers at all; so
 live and offline give the same numbers when the loop keeps up, and a slow or dead back end costs
-at most ``sync_s`` per sample (``sync_timeouts`` counts them).
+at most ``sync_s`` per sample (``sync_timeouts`` counts them). A sample that already waited
+``sync_max_lag_s`` (50 ms) in the queue is processed without waiting (``sync_behind`` counts them):
+behind real time, each wait for an answer would add to the lag. Without that, a back end killed
+and restarted mid-run left the front end ~2 s behind for the rest of a run on a slow host (the
+lock-step of sample, answer, sample, ... could not catch up), and its samples were still queued
+when the run ended.
 """
 
 from __future__ import annotations
@@ -119,6 +124,7 @@ class FrontendStats:
     gyro_only_imu: int = 0
     process_ms_max: float = 0.0
     sync_timeouts: int = 0  # samples processed without the back end's answer to the previous one
+    sync_behind: int = 0  # samples processed without waiting for that answer: the loop was behind
     unordered: int = 0  # messages processed without their predecessor (lost or later than hold)
     errors: int = 0
 
@@ -127,7 +133,7 @@ class FrontendNode:
     """The node's state: one :class:`FrontEnd` fed from ``local`` and published on ``link``."""
 
     def __init__(self, rig: Rig, keys: Keys, local: NodeIO, link: NodeIO, config: FrontEndConfig | None = None,
-                 sync_s: float = 0.01):
+                 sync_s: float = 0.01, sync_max_lag_s: float = 0.05):
         self.config = config
         self.fe = FrontEnd(rig, config)
         self.keys = keys
@@ -140,6 +146,7 @@ class FrontendNode:
         self._answered_wall = -float("inf")
         self._last_t = None
         self.sync_s = sync_s
+        self.sync_max_lag_ns = int(sync_max_lag_s * 1e9)
         self._seq = {"imu": 0, "tracks": 0, "nvbm": 0}
         # per IMU sample: the sensor's stamp, arrival here, taken up, tracks published (bench/latency.py)
         self.hops = HopLog(("sensor", "recv", "picked", "tracks"),
@@ -212,7 +219,10 @@ class FrontendNode:
                 picked = time.time_ns()
                 self.put_imu(imu_batch(s, self._next("imu"), picked))  # first: the back end predicts meanwhile
                 if self._last_t is not None:
-                    self._wait_answer(self._last_t, self.sync_s)
+                    if picked - r.recv_ns <= self.sync_max_lag_ns:
+                        self._wait_answer(self._last_t, self.sync_s)
+                    else:  # behind real time: no wait for the answer (see the module docstring)
+                        self.stats.sync_behind += 1
                 with self._fb_lock:
                     fb = self._feedback
                 self.fe.set_estimate(fb)
@@ -240,7 +250,7 @@ class FrontendNode:
     def counters(self) -> dict[str, float]:
         s = self.stats
         return {"events": s.events, "imu": s.imu, "nvbm_windows": s.nvbm_windows, "tracks": s.tracks,
-                "feedback_rx": s.feedback_rx, "gyro_only_imu": s.gyro_only_imu, "process_ms_max": s.process_ms_max, "unordered": s.unordered, "sync_timeouts": s.sync_timeouts, "errors": s.errors,
+                "feedback_rx": s.feedback_rx, "gyro_only_imu": s.gyro_only_imu, "process_ms_max": s.process_ms_max, "unordered": s.unordered, "sync_timeouts": s.sync_timeouts, "sync_behind": s.sync_behind, "errors": s.errors,
                 "ltkf_full": float(self.fe.ltkf.mode == "full")}
 
     def run(self, stop: threading.Event, hold_s: float = 0.05) -> None:

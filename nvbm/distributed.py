@@ -58,6 +58,22 @@ UP_REALTIME = 10
 UP_WAIT_S = 300.0
 UP_REALTIME_NODES = ("frontend", "backend", "station")
 UP_SMOOTHER_BELOW = 5
+
+
+def up_priorities(rt: int, smoother_rt: int | None = None) -> dict[str, int]:
+    """``{node: SCHED_RR priority}`` of ``nvbm up``'s real-time nodes (``{}`` when ``rt`` is 0): the
+    filter's path at ``rt``, the smoother at ``smoother_rt`` (``None``: :data:`UP_SMOOTHER_BELOW`
+    below ``rt``, at least 1; 0: the normal class). Measured on a 2-vCPU host (README): the smoother
+    above the filter's path gets p99 ~7 ms and pushes the TDKF's from ~3 to 5-7 ms."""
+    if smoother_rt is not None and not 0 <= smoother_rt <= 99:
+        raise UpError(f"--smoother-realtime {smoother_rt}: expected a SCHED_RR priority 1..99 (0: off)")
+    if not rt:
+        return {}
+    out = {n: rt for n in UP_REALTIME_NODES}
+    sm = max(1, rt - UP_SMOOTHER_BELOW) if smoother_rt is None else smoother_rt
+    if sm:
+        out["smoother"] = sm
+    return out
 #: Niceness increments of ``nvbm up``'s processes when the filter's path is real-time (none) and
 #: when it cannot be (the smoother below the filter's path, at the cost of its own latency).
 UP_NICE: dict[str, int] = {}
@@ -491,14 +507,16 @@ def _compile_front_end(rig) -> None:
 def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, duration_s: float | None = None,
            estimators: str = "tdkf,smoother", offline: bool = True, live: bool = False,
            timeout_s: float | None = None, nice: dict[str, int] | None = None,
-           realtime: int = UP_REALTIME) -> int:
+           realtime: int = UP_REALTIME, smoother_realtime: int | None = None) -> int:
     """``nvbm up``: play, front end, back end and station as separate processes on localhost.
 
     ``realtime``: ``SCHED_RR`` priority of :data:`UP_REALTIME_NODES` where this process may use it
-    (0: off); the smoother's is :data:`UP_SMOOTHER_BELOW` lower (at least 1). ``nice``: niceness
+    (0: off); the smoother's ``smoother_realtime``, by default :data:`UP_SMOOTHER_BELOW` lower (at
+    least 1; see :func:`up_priorities`). ``nice``: niceness
     increment per process (``play``, ``frontend``, ``backend``, ``smoother``, ``station``); default
     :data:`UP_NICE`, or :data:`UP_NICE_NO_REALTIME` when the filter's path is not real-time.
     """
+    up_priorities(realtime or UP_REALTIME, smoother_realtime)  # (a bad --smoother-realtime fails before anything starts)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rec_dir = resolve_recording(recording, out, seed=seed, duration_s=duration_s)
@@ -535,7 +553,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     bad = sorted(set(nice) - {n for n, _a in specs} - {"smoother"})
     if bad:
         raise UpError(f"nvbm up: --nice names {bad}: expected play, frontend, backend, smoother or station")
-    rt_of = {n: rt for n in UP_REALTIME_NODES} | {"smoother": max(1, rt - UP_SMOOTHER_BELOW)} if rt else {}
+    rt_of = up_priorities(rt, smoother_realtime)
     specs = [(n, [*a, *(["--nice", str(nice[n])] if nice.get(n) else []),
                   *(["--realtime", str(rt_of[n])] if n in rt_of else [])]) for n, a in specs]
     procs: list[tuple[str, subprocess.Popen]] = []
@@ -581,8 +599,8 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
         off = res.report
     prio = "no real-time class"
     if rt:
-        prio = f"front end, back end, station SCHED_RR {rt}" + (f", smoother {rt_of['smoother']}" if "smoother" in est
-                                                                else "")
+        prio = f"front end, back end, station SCHED_RR {rt}" + (
+            f", smoother {rt_of.get('smoother', 'normal class')}" if "smoother" in est else "")
     prio += "; niceness " + (", ".join(f"{k} {v:+d}" for k, v in nice.items() if v) or "default")
     text = comparison_text(report, off, rate=rate) + f"\npriorities: {prio}"
     (out / "comparison.md").write_text(text + "\n")
@@ -707,11 +725,15 @@ def add_commands(sub) -> None:
     p.add_argument("--realtime", type=int, default=UP_REALTIME, metavar="PRIO",
                    help=f"SCHED_RR priority of the front end, back end and station where permitted, the "
                         f"smoother's {UP_SMOOTHER_BELOW} lower (default {UP_REALTIME}; 0: off)")
+    p.add_argument("--smoother-realtime", type=int, default=None, metavar="PRIO",
+                   help=f"the smoother's SCHED_RR priority with --realtime (default {UP_SMOOTHER_BELOW} below it; "
+                        f"0: the normal class); above --realtime it comes first, at the filter's expense")
     p.add_argument("--nice", default=None, metavar="NODE=N,...",
                    help="niceness increments, e.g. smoother=5 (default: none, or smoother=5 without --realtime)")
     p.set_defaults(func=lambda a: cmd_up(a.recording, a.out, rate=a.rate, seed=a.seed, duration_s=a.duration,
                                          estimators=a.estimators, offline=not a.no_offline, live=a.live,
-                                         realtime=a.realtime, nice=parse_nice(a.nice)))
+                                         realtime=a.realtime, smoother_realtime=a.smoother_realtime,
+                                         nice=parse_nice(a.nice)))
 
 
 NODE_COMMANDS = ("play", "frontend", "backend", "station")

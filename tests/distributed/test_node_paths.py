@@ -37,6 +37,9 @@ class FakeIO:
     def heartbeat(self, *a, **k):
         pass
 
+    def watch_alive(self, callback):
+        self.callbacks["alive"] = callback
+
 
 @pytest.fixture(scope="module")
 def steps(square3, closed_loop):
@@ -321,3 +324,52 @@ def test_player_with_a_link_waits_for_the_front_end_across_it():
     assert not wait_for_roles(seen, opts.wait_for, 0.2, threading.Event())
     seen[(f"frontend{VIA_LINK}", "uav")] = True
     assert wait_for_roles(seen, opts.wait_for, 30.0, threading.Event())
+
+
+def test_up_priorities_put_the_smoother_where_asked():
+    from nvbm.distributed import UP_SMOOTHER_BELOW, UpError, up_priorities
+
+    path = {"frontend": 10, "backend": 10, "station": 10}
+    assert up_priorities(10) == {**path, "smoother": 10 - UP_SMOOTHER_BELOW}
+    assert up_priorities(3) == {"frontend": 3, "backend": 3, "station": 3, "smoother": 1}
+    assert up_priorities(10, 20) == {**path, "smoother": 20}  # the smoother first
+    assert up_priorities(10, 0) == path  # the smoother in the normal class
+    assert up_priorities(0, 20) == {}  # no real-time class at all
+    for bad in (-1, 100):
+        with pytest.raises(UpError, match="--smoother-realtime"):
+            up_priorities(10, bad)
+
+
+def test_up_refuses_a_bad_smoother_priority_before_starting_anything(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "nvbm.cli", "up", "paper-square", "--out", str(tmp_path / "up"),
+                        "--smoother-realtime", "150"], capture_output=True, text=True, timeout=60,
+                       cwd=Path(__file__).resolve().parents[2])
+    assert r.returncode == 2
+    assert "--smoother-realtime 150" in r.stderr and "1..99" in r.stderr
+    assert not (tmp_path / "up" / "recording").exists()  # nothing simulated, no node started
+
+
+def test_front_end_does_not_wait_for_answers_while_behind(square3):
+    """While the back end answers, a sample waits (up to ``sync_s``) for the answer to the previous one;
+    a sample that already waited ``sync_max_lag_s`` in the queue does not (``sync_behind``): behind real
+    time, each wait would add to the lag (a back-end restart once left the front end 2 s behind)."""
+    from frontend.node import FrontendNode
+    from messages.events import make_imu
+    from messages.recording import open_recording
+
+    rig = open_recording(square3).rig
+    node = FrontendNode(rig, Keys(), FakeIO(), FakeIO(), sync_s=0.002, sync_max_lag_s=0.05)
+    g = np.array([[0.0, 0.0, 9.81]])
+
+    def sample(k: int, age_s: float):
+        msg = imu_batch(make_imu([0.005 * k], g, np.zeros((1, 3))), k, time.time_ns())
+        node.handle(_received("imu", msg, time.time_ns() - int(age_s * 1e9)))
+
+    sample(1, 0.0)
+    node._answered_wall = time.monotonic()  # the back end answers (but not yet sample 1)
+    sample(2, 0.2)  # 200 ms in the queue: no wait
+    assert (node.stats.sync_behind, node.stats.sync_timeouts) == (1, 0)
+    node._answered_wall = time.monotonic()
+    sample(3, 0.0)  # on time: waits for the answer to sample 2, which does not come
+    assert (node.stats.sync_behind, node.stats.sync_timeouts) == (1, 1)
+    assert node.stats.imu == 3
