@@ -439,6 +439,18 @@ class _Factors:
         pos = np.minimum(np.searchsorted(self.ids_sorted, ids), self.ids_sorted.size - 1)
         return self.ids_sorted[pos] == ids
 
+    def usable(self, ids: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """(N,) bool: the NVBM rows both forms use -- a finite centroid of a rig landmark, the first
+        row of a repeated id."""
+        if not ids.size:
+            return np.zeros(0, bool)
+        ok = np.all(np.isfinite(uv), axis=1) & self.known(ids)
+        if len(set(ids.tolist())) != ids.size:  # a repeated id: keep its first row
+            first = np.zeros(ids.size, bool)
+            first[np.unique(ids, return_index=True)[1]] = True
+            ok &= first
+        return ok
+
     def new_pim(self, bias: gtsam.imuBias.ConstantBias):
         if self.combined:
             return gtsam.PreintegratedCombinedMeasurements(self.imu_params, bias)
@@ -665,11 +677,7 @@ class FixedLagSmoother:
         self.maintain()  # what the previous keyframe left, if the caller did not run it
         t0 = time.perf_counter()
         t, ids, uv = _check_nvbm(t_s, landmark_ids, uv_undist)
-        ok = np.all(np.isfinite(uv), axis=1) & self._f.known(ids) if ids.size else np.zeros(0, bool)
-        if ids.size and len(set(ids.tolist())) != ids.size:  # a repeated id: keep its first row
-            first = np.zeros(ids.size, bool)
-            first[np.unique(ids, return_index=True)[1]] = True
-            ok &= first
+        ok = self._f.usable(ids, uv)
         if not ok.all():
             self.stats["rows_rejected"] += int((~ok).sum())
             ids, uv = ids[ok], uv[ok]
@@ -1146,11 +1154,7 @@ class BatchSmoother:
     def add_nvbm(self, t_s: float, landmark_ids: np.ndarray, uv_undist: np.ndarray) -> None:
         """Accumulate one NVBM window (ids (N,), undistorted centroids (N, 2) px at ``t_s``)."""
         t, ids, uv = _check_nvbm(t_s, landmark_ids, uv_undist)
-        ok = np.all(np.isfinite(uv), axis=1) & self._f.known(ids) if ids.size else np.zeros(0, bool)
-        if ids.size and len(set(ids.tolist())) != ids.size:
-            first = np.zeros(ids.size, bool)
-            first[np.unique(ids, return_index=True)[1]] = True
-            ok &= first
+        ok = self._f.usable(ids, uv)
         self.stats["rows_rejected"] += int((~ok).sum())
         if math.isfinite(t):
             self._nvbm.append((t, ids[ok], uv[ok]))
