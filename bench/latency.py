@@ -11,12 +11,12 @@ station, p50/p99/max per estimator; ``to_publish`` is the part up to the estimat
 Per hop (loopback): the nodes' own stamps (``hops_ms`` in their exit summaries) -- sensor (the
 player's publish) -> front end -> tracks/NVBM published (not part of the end-to-end figure),
 -> back end's arrival (``uav_to_rover``), -> estimator step begins (``inbox`` + ``wait``), ->
-published (``estimator``), -> station (``transit``); and the end-to-end figures over the first 2 s of estimates
-(start-up) and after, from the station's MCAP. Per node: its CPU share and how often its threads
-were preempted (involuntary context switches) over the replay's steady part, beside a reference
-measured in the same run -- Zenoh alone carrying 1000 messages a second through a router. Per stream: messages, mean size, rate and
-bandwidth as received by the station -- i.e. what crosses the vehicle links (raw events never
-do). Every figure depends on the load: the load average (all of the machine's processes, this
+published (``estimator``), -> station (``transit``); and the end-to-end figures over the first
+2 s of estimates (start-up) and after, from the station's MCAP. Per node: its CPU share and how
+often its threads were preempted (involuntary context switches) over the replay's steady part,
+beside a reference measured in the same run -- Zenoh alone carrying 1000 messages a second
+through a router. Per stream: messages, mean size, rate and bandwidth as received by the
+station -- i.e. what crosses the vehicle links (raw events never do). Every figure depends on the load: the load average (all of the machine's processes, this
 run included) is printed before and after each run, and the priorities ``nvbm up`` gave its
 processes (the filter's path ``SCHED_RR`` where permitted, see ``nvbm up --realtime``). Prints
 figures; asserts nothing.

@@ -59,6 +59,11 @@ UP_WAIT_S = 300.0
 UP_REALTIME_NODES = ("frontend", "backend", "station")
 UP_SMOOTHER_BELOW = 5
 
+#: Niceness increments of ``nvbm up``'s processes when the filter's path is real-time (none) and
+#: when it cannot be (the smoother below the filter's path, at the cost of its own latency).
+UP_NICE: dict[str, int] = {}
+UP_NICE_NO_REALTIME: dict[str, int] = {"smoother": 5}
+
 
 def up_priorities(rt: int, smoother_rt: int | None = None) -> dict[str, int]:
     """``{node: SCHED_RR priority}`` of ``nvbm up``'s real-time nodes (``{}`` when ``rt`` is 0): the
@@ -74,10 +79,6 @@ def up_priorities(rt: int, smoother_rt: int | None = None) -> dict[str, int]:
     if sm:
         out["smoother"] = sm
     return out
-#: Niceness increments of ``nvbm up``'s processes when the filter's path is real-time (none) and
-#: when it cannot be (the smoother below the filter's path, at the cost of its own latency).
-UP_NICE: dict[str, int] = {}
-UP_NICE_NO_REALTIME: dict[str, int] = {"smoother": 5}
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -516,7 +517,10 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     increment per process (``play``, ``frontend``, ``backend``, ``smoother``, ``station``); default
     :data:`UP_NICE`, or :data:`UP_NICE_NO_REALTIME` when the filter's path is not real-time.
     """
-    up_priorities(realtime or UP_REALTIME, smoother_realtime)  # (a bad --smoother-realtime fails before anything starts)
+    rt = realtime if realtime and realtime_permitted(realtime) else 0
+    if realtime and not rt:
+        log.warning("up: SCHED_RR not permitted here; the filter's path runs at the normal priority")
+    rt_of = up_priorities(rt, smoother_realtime)  # (a bad --smoother-realtime fails here, before anything starts)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rec_dir = resolve_recording(recording, out, seed=seed, duration_s=duration_s)
@@ -546,14 +550,10 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     ]
     if "tdkf" not in est:
         raise UpError("nvbm up: --estimators must include tdkf (it feeds the front end's LTKF)")
-    rt = realtime if realtime and realtime_permitted(realtime) else 0
-    if realtime and not rt:
-        log.warning("up: SCHED_RR not permitted here; the filter's path runs at the normal priority")
     nice = dict((UP_NICE if rt else UP_NICE_NO_REALTIME) if nice is None else nice)
     bad = sorted(set(nice) - {n for n, _a in specs} - {"smoother"})
     if bad:
         raise UpError(f"nvbm up: --nice names {bad}: expected play, frontend, backend, smoother or station")
-    rt_of = up_priorities(rt, smoother_realtime)
     specs = [(n, [*a, *(["--nice", str(nice[n])] if nice.get(n) else []),
                   *(["--realtime", str(rt_of[n])] if n in rt_of else [])]) for n, a in specs]
     procs: list[tuple[str, subprocess.Popen]] = []
