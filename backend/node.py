@@ -34,12 +34,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from messages.camera import undistort_pixels
-from messages.events import ESTIMATE_DTYPE, STATUS_OK
-from messages.keys import Keys
-from messages.rig import Rig
-from messages.transport import HopLog, NodeIO, Received
-from messages.wire import ImuBatch, NvbmBatch, TrackSet, estimate_from_row
+from nvbm.messages.camera import undistort_pixels
+from nvbm.messages.events import ESTIMATE_DTYPE, STATUS_OK
+from nvbm.messages.keys import Keys
+from nvbm.messages.rig import Rig
+from nvbm.messages.transport import HopLog, NodeIO, Received
+from nvbm.messages.wire import ImuBatch, NvbmBatch, TrackSet, estimate_from_row
 
 from .pipeline import BackEnd, BackEndConfig
 

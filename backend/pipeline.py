@@ -30,10 +30,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from messages.events import ESTIMATE_DTYPE, IMU_DTYPE, STATUS_DEGRADED, STATUS_LOST, STATUS_OK
-from messages.feedback import BackendFeedback
-from messages.profiling import Profiler, no_profile
-from messages.rig import Rig
+from nvbm.messages.events import ESTIMATE_DTYPE, IMU_DTYPE, STATUS_DEGRADED, STATUS_LOST, STATUS_OK
+from nvbm.messages.feedback import BackendFeedback
+from nvbm.messages.profiling import Profiler, no_profile
+from nvbm.messages.rig import Rig
 
 from .geometry import quat_xyzw_from_R
 from .madgwick import Madgwick

@@ -62,7 +62,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from messages.rig import Rig
+from nvbm.messages.rig import Rig
 
 from .geometry import cov_rpy_from_cov_rot, quat_xyzw_from_R, rotation_angle, yaw_from_R
 

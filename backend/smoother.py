@@ -74,8 +74,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, L, V, X
 
-from messages.errors import NvbmError
-from messages.rig import Rig
+from nvbm.messages.errors import NvbmError
+from nvbm.messages.rig import Rig
 
 from .geometry import quat_xyzw_from_R
 from .pnp import PnpSolver

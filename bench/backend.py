@@ -22,11 +22,11 @@ import numpy as np
 # the repo root before bench/ (the script's folder, where this file would shadow the package)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from backend.geometry import look_at_R_LB, rotation_angle
-from backend.madgwick import Madgwick
-from backend.pnp import PnpSolver
-from backend.tdkf import Tdkf
-from messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
+from nvbm.backend.geometry import look_at_R_LB, rotation_angle
+from nvbm.backend.madgwick import Madgwick
+from nvbm.backend.pnp import PnpSolver
+from nvbm.backend.tdkf import Tdkf
+from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
 
 PAPER_MS = {"PnP": 0.97, "Madgwick": 1.13, "TDKF": 0.24}  # Table II, Matlab on an i7-10750H
 

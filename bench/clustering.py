@@ -19,9 +19,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "frontend"))  # the synthetic event generator of the tests
 sys.path.insert(0, str(REPO))  # before bench/ (the script's folder): bench/frontend.py is no package
 
-from frontend.centroids import blob_centroid  # noqa: E402
-from frontend.clustering import LandmarkIdentifier, fit_gmm_bic, fit_gmm_bic_sklearn  # noqa: E402
-from frontend.transitions import TransitionDetector  # noqa: E402
+from nvbm.frontend.centroids import blob_centroid  # noqa: E402
+from nvbm.frontend.clustering import LandmarkIdentifier, fit_gmm_bic, fit_gmm_bic_sklearn  # noqa: E402
+from nvbm.frontend.transitions import TransitionDetector  # noqa: E402
 from frontend_synth import Led, SensorModel, scene_events, transition_like_freqs  # noqa: E402
 
 PAPER = (200.0, 250.0, 300.0, 350.0, 400.0, 500.0, 600.0)

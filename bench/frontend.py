@@ -21,12 +21,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from frontend.clustering import LandmarkIdentifier, fit_gmm_bic, fit_gmm_bic_sklearn  # noqa: E402
-from frontend.pipeline import FrontEnd  # noqa: E402
-from frontend.transitions import TransitionDetector  # noqa: E402
-from messages.recording import open_recording  # noqa: E402
+from nvbm.frontend.clustering import LandmarkIdentifier, fit_gmm_bic, fit_gmm_bic_sklearn  # noqa: E402
+from nvbm.frontend.pipeline import FrontEnd  # noqa: E402
+from nvbm.frontend.transitions import TransitionDetector  # noqa: E402
+from nvbm.messages.recording import open_recording  # noqa: E402
 from nvbm.runner import run_offline  # noqa: E402
-from sim.generate import run_sim  # noqa: E402
+from nvbm.sim.generate import run_sim  # noqa: E402
 
 
 def main() -> int:

@@ -49,8 +49,8 @@ def _time_us(fn, n: int) -> float:
 
 
 def codec_figures() -> None:
-    from messages import wire
-    from messages.events import ESTIMATE_DTYPE, EVENT_DTYPE, NVBM_DTYPE, TRACK_DTYPE, make_imu
+    from nvbm.messages import wire
+    from nvbm.messages.events import ESTIMATE_DTYPE, EVENT_DTYPE, NVBM_DTYPE, TRACK_DTYPE, make_imu
 
     rng = np.random.default_rng(0)
     imu = make_imu([0.1], rng.normal(size=(1, 3)), rng.normal(size=(1, 3)))
@@ -359,7 +359,7 @@ def main() -> int:
     codec_figures()
     if a.codec_only:
         return 0
-    from sim.generate import run_sim
+    from nvbm.sim.generate import run_sim
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

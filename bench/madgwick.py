@@ -53,9 +53,9 @@ from scipy.spatial.transform import Rotation, Slerp
 # the repo root before bench/ (the script's folder, where bench/backend.py would shadow the package)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from backend.madgwick import Madgwick  # noqa: E402
-from backend.pipeline import BackEndConfig  # noqa: E402
-from sim.generate import simulate  # noqa: E402
+from nvbm.backend.madgwick import Madgwick  # noqa: E402
+from nvbm.backend.pipeline import BackEndConfig  # noqa: E402
+from nvbm.sim.generate import simulate  # noqa: E402
 
 try:
     import imufusion

@@ -27,8 +27,8 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from backend.smoother import BatchSmoother, FixedLagSmoother, SmootherConfig  # noqa: E402
-from messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig  # noqa: E402
+from nvbm.backend.smoother import BatchSmoother, FixedLagSmoother, SmootherConfig  # noqa: E402
+from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig  # noqa: E402
 
 LEDS = np.array(
     [[0.0, 0.0, 0.5], [0.0, 1.0, 1.0], [1.0, -1.0, 1.5], [-1.0, 0.5, 2.0],

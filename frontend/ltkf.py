@@ -55,8 +55,8 @@ from typing import Callable
 import numpy as np
 from numba import njit
 
-from messages.camera import distort_pixels, in_image
-from messages.rig import Camera
+from nvbm.messages.camera import distort_pixels, in_image
+from nvbm.messages.rig import Camera
 
 
 @dataclass(frozen=True)

@@ -37,12 +37,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from messages.events import make_events, make_imu
-from messages.feedback import BackendFeedback
-from messages.keys import Keys
-from messages.rig import Rig
-from messages.transport import HopLog, NodeIO, Received, drain
-from messages.wire import Estimate, EventPacket, ImuBatch, imu_batch, nvbm_batch, track_set
+from nvbm.messages.events import make_events, make_imu
+from nvbm.messages.feedback import BackendFeedback
+from nvbm.messages.keys import Keys
+from nvbm.messages.rig import Rig
+from nvbm.messages.transport import HopLog, NodeIO, Received, drain
+from nvbm.messages.wire import Estimate, EventPacket, ImuBatch, imu_batch, nvbm_batch, track_set
 
 from .pipeline import FrontEnd, FrontEndConfig
 

@@ -73,11 +73,11 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from messages.camera import distort_pixels, undistort_pixels
-from messages.events import NVBM_DTYPE, TRACK_DTYPE
-from messages.feedback import BackendFeedback
-from messages.profiling import Profiler, no_profile
-from messages.rig import DEFAULT_FD_HZ, Rig
+from nvbm.messages.camera import distort_pixels, undistort_pixels
+from nvbm.messages.events import NVBM_DTYPE, TRACK_DTYPE
+from nvbm.messages.feedback import BackendFeedback
+from nvbm.messages.profiling import Profiler, no_profile
+from nvbm.messages.rig import DEFAULT_FD_HZ, Rig
 
 from .centroids import blob_centroid
 from .clustering import LandmarkIdentifier

@@ -12,7 +12,7 @@ import logging
 import sys
 from pathlib import Path
 
-from messages.errors import NvbmError
+from nvbm.messages.errors import NvbmError
 
 log = logging.getLogger("nvbm")
 
@@ -39,7 +39,7 @@ def _progress_bar(desc: str, enabled: bool = True):
 def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s: float | None = None,
             fmt: str = "txt", list_only: bool = False, overwrite: bool = False, progress: bool = True) -> int:
     """``nvbm sim``: write a simulated recording (or list the scenarios)."""
-    from sim import list_scenarios, run_sim
+    from nvbm.sim import list_scenarios, run_sim
 
     if list_only or scenario is None:
         for name, desc in list_scenarios():
@@ -65,7 +65,7 @@ def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: 
             plots: bool = True, events_topic: str | None = None, imu_topic: str | None = None,
             progress: bool = True) -> int:
     """``nvbm run``: the offline pipeline over a recording (any readable format)."""
-    from messages.formats import open_any
+    from nvbm.messages.formats import open_any
 
     from .runner import parse_estimators, run_offline
 
@@ -82,8 +82,8 @@ def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: 
 
 def cmd_demo(out: Path, *, seed: int = 0, duration_s: float | None = None, progress: bool = True) -> int:
     """``nvbm demo``: simulate the paper's square trajectory, run the pipeline on it, show the results."""
-    from messages.recording import open_recording
-    from sim import run_sim
+    from nvbm.messages.recording import open_recording
+    from nvbm.sim import run_sim
 
     from .runner import ESTIMATORS, run_offline
 
@@ -127,7 +127,7 @@ def _summary(res) -> str:
         f"({res.realtime_factor:.1f}x real time)",
         f"NVBMs: {res.n_nvbm:,} rows, tracks: {res.n_track_rows:,} rows",
     ]
-    from station.report import table_i_rows
+    from nvbm.station.report import table_i_rows
 
     if any(r.get(f"{n}_metrics", {}).get("n") for n in ("tdkf", "smoother", "batch")):
         lines += ["", "Relative localization vs the paper's Table I (after 1 s of convergence):", ""] + table_i_rows(r)
@@ -157,14 +157,14 @@ def cmd_compile(rig: Path | None = None) -> int:
     itself; every command compiles what it needs anyway."""
     import time
 
-    from frontend.node import warm_up
+    from nvbm.frontend.node import warm_up
 
     if rig is None:
-        from sim.scenarios import get_scenario
+        from nvbm.sim.scenarios import get_scenario
 
         r = get_scenario("paper-square").rig
     else:
-        from messages.rig import load_rig
+        from nvbm.messages.rig import load_rig
 
         r = load_rig(rig)
     t0 = time.perf_counter()

@@ -9,9 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Literal
 
-from messages.errors import RecordingError
-from messages.formats import open_any
-from messages.recording import RIG_TOML, write_recording
+from nvbm.messages.errors import RecordingError
+from nvbm.messages.formats import open_any
+from nvbm.messages.recording import RIG_TOML, write_recording
 
 __all__ = ["convert", "FORMATS_OUT"]
 
@@ -69,7 +69,7 @@ def convert(
     if fmt in ("ecd", "npz"):
         return write_recording(out, rec.rig, batches(), imu if imu.shape[0] else None, gt,
                                fmt="txt" if fmt == "ecd" else "npz", overwrite=overwrite)
-    from messages.formats.hdf5 import write_hdf5
+    from nvbm.messages.formats.hdf5 import write_hdf5
 
     if out.exists() and not overwrite:
         raise RecordingError(f"{out}: already exists; expected a new file (or overwrite)")

@@ -34,13 +34,13 @@ import threading
 import time
 from pathlib import Path
 
-from messages.errors import NvbmError
+from nvbm.messages.errors import NvbmError
 
 log = logging.getLogger("nvbm.distributed")
 
 DEFAULT_LOCAL = "tcp/127.0.0.1:7448"
-REPO = Path(__file__).resolve().parents[1]
-DEPLOY = REPO / "deploy"
+#: the packaged Zenoh configs (``deploy/`` installed as ``nvbm.deploy``: no source checkout needed)
+DEPLOY = Path(__import__("nvbm.deploy", fromlist=["_"]).__file__).resolve().parent
 
 
 class UpError(NvbmError):
@@ -210,27 +210,27 @@ def _settle() -> None:
 
 
 def _keys(prefix: str, uav: str, rover: str):
-    from messages.keys import Keys
+    from nvbm.messages.keys import Keys
 
     return Keys(prefix, uav, rover)
 
 
 def _options(mode: str | None, listen: str | None, connect: str | None, no_shm: bool):
-    from messages.transport import SessionOptions, endpoints
+    from nvbm.messages.transport import SessionOptions, endpoints
 
     return SessionOptions(mode=mode, listen=endpoints(listen), connect=endpoints(connect),
                           shared_memory=False if no_shm else None)
 
 
 def _local_config(endpoint: str, *, listen: bool):
-    from messages.transport import SessionOptions, make_config
+    from nvbm.messages.transport import SessionOptions, make_config
 
     ep = (endpoint,)
     return make_config(None, SessionOptions(mode="peer", listen=ep if listen else (), connect=() if listen else ep))
 
 
 def _load_rig(rig: Path | None, recording: Path | None = None):
-    from messages.rig import load_rig
+    from nvbm.messages.rig import load_rig
 
     if rig is None and recording is not None:
         rig = Path(recording) / "rig.toml"
@@ -264,8 +264,8 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
              wait_for: str = "frontend", wait_s: float = 180.0, events_topic: str | None = None,
              imu_topic: str | None = None) -> int:
     """``nvbm play``: replay a recording of any readable format (events + IMU on the local bus, truth on the link)."""
-    from messages.formats import open_any
-    from messages.transport import NodeIO, make_config, open_session
+    from nvbm.messages.formats import open_any
+    from nvbm.messages.transport import NodeIO, make_config, open_session
 
     from .play import PlayOptions, play
 
@@ -309,10 +309,10 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
                  connect: str | None = None, listen: str | None = None, no_shm: bool = False, prefix: str = "nvbm",
                  uav: str = "uav", rover: str = "rover") -> int:
     """``nvbm frontend``: the UAV's front end (local bus in, NVBMs / tracks / IMU to the rover)."""
-    from frontend.ltkf import LtkfConfig
-    from frontend.node import FrontendNode
-    from frontend.pipeline import FrontEndConfig
-    from messages.transport import NodeIO, make_config, open_session
+    from nvbm.frontend.ltkf import LtkfConfig
+    from nvbm.frontend.node import FrontendNode
+    from nvbm.frontend.pipeline import FrontEndConfig
+    from nvbm.messages.transport import NodeIO, make_config, open_session
 
     r = _load_rig(rig)
     keys = _keys(prefix, uav, rover)
@@ -347,8 +347,8 @@ def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str 
                 name: str | None = None, mode: str | None = None, connect: str | None = None, listen: str | None = None, no_shm: bool = False,
                 prefix: str = "nvbm", uav: str = "uav", rover: str = "rover") -> int:
     """``nvbm backend``: the rover's estimators (TDKF and/or fixed-lag smoother); the Zenoh hub."""
-    from backend.node import BackendNode, BackendNodeOptions
-    from messages.transport import NodeIO, make_config, open_session
+    from nvbm.backend.node import BackendNode, BackendNodeOptions
+    from nvbm.messages.transport import NodeIO, make_config, open_session
 
     r = _load_rig(rig)
     keys = _keys(prefix, uav, rover)
@@ -374,8 +374,8 @@ def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None
                 listen: str | None = None, no_shm: bool = False, prefix: str = "nvbm", uav: str = "uav",
                 rover: str = "rover", view: str = "auto", record: bool = True, name: str = "ground") -> int:
     """``nvbm station``: the ground station (live view, MCAP recording, TUM files and report at the end)."""
-    from messages.transport import NodeIO, make_config, open_session
-    from station.node import StationNode
+    from nvbm.messages.transport import NodeIO, make_config, open_session
+    from nvbm.station.node import StationNode
 
     keys = _keys(prefix, uav, rover)
     stop = _stop_event()
@@ -444,7 +444,6 @@ def wait_port(endpoint: str, timeout_s: float, p: subprocess.Popen | None = None
 
 def _child_env() -> dict:
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
 
@@ -478,7 +477,7 @@ def resolve_recording(spec: str, out: Path, *, seed: int = 0, duration_s: float 
     p = Path(spec)
     if p.is_dir():
         return p
-    from sim import list_scenarios, run_sim
+    from nvbm.sim import list_scenarios, run_sim
 
     names = [n for n, _d in list_scenarios()]
     if spec not in names:
@@ -490,7 +489,7 @@ def resolve_recording(spec: str, out: Path, *, seed: int = 0, duration_s: float 
 def _compile_front_end(rig) -> None:
     """Load -- on a first run compile, ~1 min -- the front end's kernels here, saying so when it takes
     a while, so that the front end node finds them in numba's cache and announces itself at once."""
-    from frontend.node import warm_up
+    from nvbm.frontend.node import warm_up
 
     note = threading.Timer(3.0, lambda: print("nvbm up: compiling the front end's kernels (a first run, about a "
                                               "minute; `nvbm compile` does it beforehand) ...",
@@ -521,10 +520,10 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     if realtime and not rt:
         log.warning("up: SCHED_RR not permitted here; the filter's path runs at the normal priority")
     rt_of = up_priorities(rt, smoother_realtime)  # (a bad --smoother-realtime fails here, before anything starts)
-    out = Path(out)
+    out = Path(out).resolve()  # absolute before it crosses a process boundary
     out.mkdir(parents=True, exist_ok=True)
-    rec_dir = resolve_recording(recording, out, seed=seed, duration_s=duration_s)
-    from messages.recording import open_recording
+    rec_dir = resolve_recording(recording, out, seed=seed, duration_s=duration_s).resolve()
+    from nvbm.messages.recording import open_recording
 
     rec = open_recording(rec_dir)
     t0, t1 = rec.duration_s()
@@ -567,7 +566,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
             stdout = None if (live and name == "station") else f
             role = "backend" if name == "smoother" else name
             procs.append((name, subprocess.Popen(node_command(role, *args), stdout=stdout, stderr=f, env=env,
-                                                 cwd=str(REPO), stdin=subprocess.DEVNULL)))
+                                                 stdin=subprocess.DEVNULL)))
             if name == "backend":  # the hub first: the others connect to it
                 wait_port(hub, 30.0, p=procs[-1][1])
         play_p = procs[-1][1]

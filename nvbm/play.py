@@ -21,10 +21,10 @@ from typing import Iterator
 
 import numpy as np
 
-from messages.events import EVENT_DTYPE
-from messages.keys import Keys
-from messages.recording import Recording
-from messages.wire import event_packet, imu_batch, truth_batch
+from nvbm.messages.events import EVENT_DTYPE
+from nvbm.messages.keys import Keys
+from nvbm.messages.recording import Recording
+from nvbm.messages.wire import event_packet, imu_batch, truth_batch
 
 log = logging.getLogger(__name__)
 

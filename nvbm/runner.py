@@ -26,13 +26,13 @@ from typing import Callable
 
 import numpy as np
 
-from frontend.pipeline import FrontEnd, FrontEndConfig, FrontEndOutput
-from messages.camera import undistort_pixels
-from messages.errors import NvbmError
-from messages.events import ESTIMATE_DTYPE, STATUS_NAMES, estimates_to_poses
-from messages.feedback import BackendFeedback
-from messages.outputs import json_default, nvbm_writer, read_nvbm_csv, read_tracks_csv, tracks_writer, write_tum
-from messages.recording import Recording
+from nvbm.frontend.pipeline import FrontEnd, FrontEndConfig, FrontEndOutput
+from nvbm.messages.camera import undistort_pixels
+from nvbm.messages.errors import NvbmError
+from nvbm.messages.events import ESTIMATE_DTYPE, STATUS_NAMES, estimates_to_poses
+from nvbm.messages.feedback import BackendFeedback
+from nvbm.messages.outputs import json_default, nvbm_writer, read_nvbm_csv, read_tracks_csv, tracks_writer, write_tum
+from nvbm.messages.recording import Recording
 
 from .profiling import BlockTimer
 
@@ -81,7 +81,7 @@ class RunResult:
 
 def _smoother_rows(estimates) -> np.ndarray:
     """``SmootherEstimate`` list -> ``ESTIMATE_DTYPE`` rows."""
-    from backend.geometry import quat_xyzw_from_R
+    from nvbm.backend.geometry import quat_xyzw_from_R
 
     out = np.empty(len(estimates), ESTIMATE_DTYPE)
     for k, e in enumerate(estimates):
@@ -99,11 +99,11 @@ class _Estimators:
         self.timer = timer
         self.tdkf = self.smoother = self.batch = None
         if "tdkf" in names:
-            from backend.pipeline import BackEnd
+            from nvbm.backend.pipeline import BackEnd
 
             self.tdkf = BackEnd(rig, backend_config, profiler=timer.block)
         if "smoother" in names or "batch" in names:
-            from backend.smoother import BatchSmoother, FixedLagSmoother, SmootherConfig
+            from nvbm.backend.smoother import BatchSmoother, FixedLagSmoother, SmootherConfig
 
             cfg = smoother_config or SmootherConfig()
             if "smoother" in names:
@@ -217,7 +217,7 @@ def run_offline(
     n_events = 0
     hist = _HistogramProbe(t_first + 0.5 * total)
     wall0 = time.perf_counter()
-    from station.mcap_out import RunMcapWriter
+    from nvbm.station.mcap_out import RunMcapWriter
 
     files["mcap"] = out_dir / "run.mcap"
     with nvbm_writer(files["nvbm"]) as nw, tracks_writer(files["tracks"]) as tw, RunMcapWriter(files["mcap"]) as mc:
@@ -310,7 +310,7 @@ def run_offline(
         report["smoother"] = {k: v for k, v in st.items() if isinstance(v, (int, float, str))}
     gt = rec.groundtruth()
     if gt is not None and gt.shape[0] >= 2:
-        from station.metrics import PixelTruth, frontend_metrics, pose_metrics
+        from nvbm.station.metrics import PixelTruth, frontend_metrics, pose_metrics
 
         pixel_truth = None
         truth_file = Path(rec.path) / "truth_projections.npz"  # the simulator's, when present
@@ -329,12 +329,12 @@ def run_offline(
         report["histogram_window"] = {"t_s": hist.t, "freqs_hz": hist.freqs, "fit": hist.fit}
     files["report"] = out_dir / "report.json"
     files["report"].write_text(json.dumps(report, indent=2, default=json_default) + "\n")
-    from station.report import write_report_md
+    from nvbm.station.report import write_report_md
 
     files["report_md"] = out_dir / "report.md"
     write_report_md(report, files["report_md"])
     if plots:
-        from station.plots import make_plots
+        from nvbm.station.plots import make_plots
 
         files.update(make_plots(out_dir, rec, report, results))
     return RunResult(out_dir, files, n_events, n_nvbm, n_tracks, total, wall, report)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from messages.errors import NvbmError
+from nvbm.messages.errors import NvbmError
 
 
 class SimError(NvbmError):

@@ -41,9 +41,9 @@ from typing import Iterator
 import numpy as np
 from scipy.special import ndtr
 
-from messages.camera import distort_normalized, undistort_normalized
-from messages.events import EVENT_DTYPE
-from messages.rig import Rig
+from nvbm.messages.camera import distort_normalized, undistort_normalized
+from nvbm.messages.events import EVENT_DTYPE
+from nvbm.messages.rig import Rig
 
 from .physics import Physics
 from .trajectory import Trajectory

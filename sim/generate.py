@@ -30,7 +30,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from messages.outputs import json_default
+from nvbm.messages.outputs import json_default
 
 from .errors import SimError
 from .eventcam import (
@@ -204,7 +204,7 @@ def run_sim(
     """
     if fmt not in ("txt", "npz"):
         raise SimError(f"fmt: expected 'txt' or 'npz', got {fmt!r}")
-    from messages.recording import write_recording  # the contract layer's writer
+    from nvbm.messages.recording import write_recording  # the contract layer's writer
 
     out = Path(out)
     bar = None

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from messages.events import make_imu
-from messages.rig import Rig
+from nvbm.messages.events import make_imu
+from nvbm.messages.rig import Rig
 
 from .physics import Physics
 from .trajectory import Trajectory

@@ -35,7 +35,7 @@ from typing import Callable
 
 import numpy as np
 
-from messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
+from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
 
 from .errors import SimError
 from .physics import Physics

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from messages.events import make_poses
+from nvbm.messages.events import make_poses
 
 from .errors import SimError
 from .physics import Physics

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from messages.events import ESTIMATE_DTYPE, POSE_DTYPE, STATUS_NAMES, estimates_to_poses
-from messages.wire import Estimate, Status, TruthBatch
+from nvbm.messages.events import ESTIMATE_DTYPE, POSE_DTYPE, STATUS_NAMES, estimates_to_poses
+from nvbm.messages.wire import Estimate, Status, TruthBatch
 
 RATE_WINDOW_S = 2.0
 GAP_S = 0.5  # an estimate stream silent this long is an outage

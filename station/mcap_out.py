@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from messages.events import ESTIMATE_DTYPE, NVBM_DTYPE, TRACK_DTYPE
+from nvbm.messages.events import ESTIMATE_DTYPE, NVBM_DTYPE, TRACK_DTYPE
 
 from .recorder import POSE_IN_FRAME_SCHEMA, McapRecorder, pose_in_frame
 

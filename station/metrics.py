@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from messages.camera import in_image, project_camera_points
-from messages.events import pose_positions, pose_quats_xyzw
-from messages.rig import Rig
+from nvbm.messages.camera import in_image, project_camera_points
+from nvbm.messages.events import pose_positions, pose_quats_xyzw
+from nvbm.messages.rig import Rig
 
 
 @dataclass

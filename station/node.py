@@ -17,11 +17,11 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from messages.events import estimates_to_poses
-from messages.keys import Keys
-from messages.outputs import json_default, write_tum
-from messages.transport import NodeIO, Received
-from messages.wire import Estimate, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch
+from nvbm.messages.events import estimates_to_poses
+from nvbm.messages.keys import Keys
+from nvbm.messages.outputs import json_default, write_tum
+from nvbm.messages.transport import NodeIO, Received
+from nvbm.messages.wire import Estimate, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch
 
 from .live import StationState, render
 from .recorder import McapRecorder

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from messages.camera import undistort_pixels
-from messages.events import estimates_to_poses, pose_positions, pose_quats_xyzw
-from messages.outputs import read_nvbm_csv, read_tracks_csv
+from nvbm.messages.camera import undistort_pixels
+from nvbm.messages.events import estimates_to_poses, pose_positions, pose_quats_xyzw
+from nvbm.messages.outputs import read_nvbm_csv, read_tracks_csv
 
 from .metrics import PoseInterpolator, true_projections
 

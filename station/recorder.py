@@ -21,7 +21,7 @@ from typing import Any, Callable
 
 import msgspec
 
-from messages.wire import Message, to_builtins
+from nvbm.messages.wire import Message, to_builtins
 
 #: JSON bytes of a builtins tree: msgspec's encoder, ~4x faster than ``json.dumps`` (17 -> 4 us for
 #: an IMU message, 68 -> 9 us for a smoother estimate; the station writes ~1000 a second), and a

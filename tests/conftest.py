@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
+from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

@@ -9,9 +9,9 @@ evo_sync = pytest.importorskip("evo.core.sync")
 from evo.core import metrics  # noqa: E402
 from evo.tools import file_interface  # noqa: E402
 
-from messages.recording import open_recording  # noqa: E402
+from nvbm.messages.recording import open_recording  # noqa: E402
 from nvbm.runner import run_offline  # noqa: E402
-from sim.generate import run_sim  # noqa: E402
+from nvbm.sim.generate import run_sim  # noqa: E402
 
 
 def test_evo_ape_reads_tdkf_tum_against_groundtruth(tmp_path):
@@ -35,8 +35,8 @@ def test_run_mcap_reads_back_with_the_mcap_reader(tmp_path):
 
     from mcap.reader import make_reader
 
-    from messages.events import ESTIMATE_DTYPE, NVBM_DTYPE, TRACK_DTYPE
-    from station.mcap_out import NVBM_TOPIC, TRACKS_TOPIC, RunMcapWriter
+    from nvbm.messages.events import ESTIMATE_DTYPE, NVBM_DTYPE, TRACK_DTYPE
+    from nvbm.station.mcap_out import NVBM_TOPIC, TRACKS_TOPIC, RunMcapWriter
 
     rng = np.random.default_rng(0)
     nv = np.zeros(5, NVBM_DTYPE)

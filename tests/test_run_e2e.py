@@ -8,12 +8,12 @@ import shutil
 import numpy as np
 import pytest
 
-from messages.outputs import read_nvbm_csv, read_tracks_csv, read_tum
-from messages.recording import open_recording
-from messages.rig import Camera, load_rig
+from nvbm.messages.outputs import read_nvbm_csv, read_tracks_csv, read_tum
+from nvbm.messages.recording import open_recording
+from nvbm.messages.rig import Camera, load_rig
 from nvbm.cli import main
 from nvbm.runner import parse_estimators, run_offline, RunError
-from sim.generate import run_sim
+from nvbm.sim.generate import run_sim
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +135,7 @@ def test_mars_far_range_distortion_lever_arm_occlusion(tmp_path):
     """10-11 m, distorted lens, lever arm, one landmark occluded for 1.5 s: <= 0.1 % of range, no divergence."""
     from dataclasses import replace
 
-    from sim.scenarios import get_scenario
+    from nvbm.sim.scenarios import get_scenario
 
     scenario = replace(get_scenario("mars-far"), occlusions=((2, 1.5, 3.0),))
     rec = run_sim(scenario, tmp_path / "rec", seed=7, duration_s=4.0, fmt="npz", progress=False)

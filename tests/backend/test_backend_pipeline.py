@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from backend.pipeline import BackEnd, BackEndConfig
-from frontend.pipeline import FrontEnd
-from messages.events import STATUS_DEGRADED, STATUS_LOST, STATUS_OK
-from messages.recording import open_recording
-from sim.generate import run_sim
-from station.metrics import PoseInterpolator
+from nvbm.backend.pipeline import BackEnd, BackEndConfig
+from nvbm.frontend.pipeline import FrontEnd
+from nvbm.messages.events import STATUS_DEGRADED, STATUS_LOST, STATUS_OK
+from nvbm.messages.recording import open_recording
+from nvbm.sim.generate import run_sim
+from nvbm.station.metrics import PoseInterpolator
 
 
 @pytest.fixture(scope="module")

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from backend import geometry
-from backend.geometry import quat_xyzw_from_R
-from backend.madgwick import Madgwick
-from backend.tdkf import Tdkf, _kron_I3, tdkf_matrices
+from nvbm.backend import geometry
+from nvbm.backend.geometry import quat_xyzw_from_R
+from nvbm.backend.madgwick import Madgwick
+from nvbm.backend.tdkf import Tdkf, _kron_I3, tdkf_matrices
 
 
 def _scipy_quat(R: np.ndarray) -> np.ndarray:

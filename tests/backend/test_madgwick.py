@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from backend.geometry import R_from_rpy, rotation_angle, rpy_from_R, wrap_angle
-from backend.madgwick import Madgwick
+from nvbm.backend.geometry import R_from_rpy, rotation_angle, rpy_from_R, wrap_angle
+from nvbm.backend.madgwick import Madgwick
 
 G = 9.81
 

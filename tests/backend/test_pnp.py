@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from backend.geometry import R_from_rpy, look_at_R_LB, rotation_angle, so3_log
-from backend.pnp import PnpResult, PnpSolver
-from messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
+from nvbm.backend.geometry import R_from_rpy, look_at_R_LB, rotation_angle, so3_log
+from nvbm.backend.pnp import PnpResult, PnpSolver
+from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
 
 R_CB = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 T_CB = np.array([0.05, -0.03, 0.10])  # a lever arm, metres

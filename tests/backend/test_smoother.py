@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from backend.smoother import BatchSmoother, FixedLagSmoother, SmootherConfig, SmootherEstimate
-from messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
+from nvbm.backend.smoother import BatchSmoother, FixedLagSmoother, SmootherConfig, SmootherEstimate
+from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
 
 LED_POSITIONS = np.array(
     [[0.0, 0.0, 0.5], [0.0, 1.0, 1.0], [1.0, -1.0, 1.5], [-1.0, 0.5, 2.0],

@@ -11,7 +11,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from backend.smoother import _finite, _imu_segments, _imu_segments_few, _insert_state
+from nvbm.backend.smoother import _finite, _imu_segments, _imu_segments_few, _insert_state
 
 
 def test_list_imu_segments_equal_the_numpy_ones_bit_for_bit():

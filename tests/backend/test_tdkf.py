@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from backend.tdkf import CHI2_3DOF_999, Tdkf, tdkf_matrices
+from nvbm.backend.tdkf import CHI2_3DOF_999, Tdkf, tdkf_matrices
 
 # continuous model per axis: x = [t, v, a_b], x' = A x + Bc u + G w
 A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [0.0, 0.0, 0.0]])

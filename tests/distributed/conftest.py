@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="session")
 def square3(tmp_path_factory) -> Path:
     """3 s of paper-square (seed 1): ~1.6 M events, 600 IMU samples, ground truth."""
-    from sim.generate import run_sim
+    from nvbm.sim.generate import run_sim
 
     return Path(run_sim("paper-square", tmp_path_factory.mktemp("rec") / "square3", seed=1, duration_s=3.0,
                         fmt="npz", progress=False))
@@ -29,7 +29,7 @@ def square3(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def square_long(tmp_path_factory) -> Path:
     """10 s of paper-square (seed 2) for the fault tests."""
-    from sim.generate import run_sim
+    from nvbm.sim.generate import run_sim
 
     return Path(run_sim("paper-square", tmp_path_factory.mktemp("rec") / "square10", seed=2, duration_s=10.0,
                         fmt="npz", progress=False))
@@ -49,7 +49,7 @@ class Cluster:
         (out / "logs").mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
         self._files = []
-        self.env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
 
     def start(self, name: str, role: str, *args: str, netns: str | None = None) -> subprocess.Popen:
         argv = [sys.executable, "-m", "nvbm.distributed", role, *args]
@@ -57,7 +57,7 @@ class Cluster:
             argv = ["ip", "netns", "exec", netns, *argv]
         f = open(self.out / "logs" / f"{name}.log", "a")
         self._files.append(f)
-        p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=self.env, cwd=str(REPO),
+        p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=self.env,
                              stdin=subprocess.DEVNULL)
         self.procs[name] = p
         return p
@@ -126,9 +126,9 @@ def wait_port(endpoint: str, timeout_s: float = 30.0) -> None:
 
 def position_errors(report_dir: Path, rec: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     """(t, |p_est - p_gt| m) of a station's TUM output against the recording's ground truth."""
-    from messages.outputs import read_tum
-    from messages.recording import open_recording
-    from station.metrics import PoseInterpolator
+    from nvbm.messages.outputs import read_tum
+    from nvbm.messages.recording import open_recording
+    from nvbm.station.metrics import PoseInterpolator
 
     est = read_tum(report_dir / f"{name}.tum")
     gt = open_recording(rec).groundtruth()

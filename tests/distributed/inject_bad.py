@@ -15,8 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import msgspec  # noqa: E402
 
-from messages.keys import Keys  # noqa: E402
-from messages.transport import SessionOptions, make_config, open_session  # noqa: E402
+from nvbm.messages.keys import Keys  # noqa: E402
+from nvbm.messages.transport import SessionOptions, make_config, open_session  # noqa: E402
 
 
 def main(endpoint: str, rounds: int) -> int:

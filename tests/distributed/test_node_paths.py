@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from messages.keys import Keys
-from messages.transport import HopLog, Received
-from messages.wire import decode, encode, imu_batch, track_set
+from nvbm.messages.keys import Keys
+from nvbm.messages.transport import HopLog, Received
+from nvbm.messages.wire import decode, encode, imu_batch, track_set
 
 
 class FakeIO:
@@ -45,9 +45,9 @@ class FakeIO:
 def steps(square3, closed_loop):
     """(imu sample, tracks at its camera time) of the first 0.8 s of square3, from the offline front end
     fed back by an offline back end (as `nvbm run` has them)."""
-    from backend.pipeline import BackEnd
-    from frontend.pipeline import FrontEnd
-    from messages.recording import open_recording
+    from nvbm.backend.pipeline import BackEnd
+    from nvbm.frontend.pipeline import FrontEnd
+    from nvbm.messages.recording import open_recording
 
     rec = open_recording(square3)
     loop = closed_loop(rec, FrontEnd(rec.rig), BackEnd(rec.rig), batch_events=100_000, until_s=0.8)
@@ -61,8 +61,8 @@ def _received(stream, msg, recv_ns):
 def test_filter_publishes_in_the_callback_as_soon_as_both_inputs_are_in(steps):
     """Each estimate leaves in the callback that brings the second of (sample, tracks) -- in either order,
     with nothing else to wait for -- and the estimates equal the offline BackEnd's on the same inputs."""
-    from backend.node import BackendNode, BackendNodeOptions
-    from backend.pipeline import BackEnd
+    from nvbm.backend.node import BackendNode, BackendNodeOptions
+    from nvbm.backend.pipeline import BackEnd
 
     rec, st = steps
     io = FakeIO()
@@ -98,7 +98,7 @@ def test_filter_publishes_in_the_callback_as_soon_as_both_inputs_are_in(steps):
 
 
 def test_a_sample_without_tracks_publishes_its_prediction_after_hold(steps):
-    from backend.node import BackendNode, BackendNodeOptions
+    from nvbm.backend.node import BackendNode, BackendNodeOptions
 
     rec, st = steps
     io = FakeIO()
@@ -156,9 +156,9 @@ ev.set()
 def test_front_end_warm_up_reaches_every_stage(square3):
     """The synthetic warm-up input yields NVBMs of every landmark (so the first live window finds the
     compiled kernels loaded) and leaves the node's own front end untouched."""
-    from frontend.node import FrontendNode, warm_up_data
-    from frontend.pipeline import FrontEnd
-    from messages.recording import open_recording
+    from nvbm.frontend.node import FrontendNode, warm_up_data
+    from nvbm.frontend.pipeline import FrontEnd
+    from nvbm.messages.recording import open_recording
 
     rig = open_recording(square3).rig
     ev, imu = warm_up_data(rig)
@@ -267,9 +267,9 @@ def test_smoother_loop_is_woken_by_the_imu_sample_its_nvbm_waits_for(steps):
     """A smoother-only node: an IMU sample that comes (by callback) while an NVBM waits for its window's
     closing sample wakes the loop through the inbox at once (the loop polls only every 2 ms); one that
     comes with no NVBM waiting does not, and the wake-up itself is ignored by route()."""
-    from backend.node import _WAKE, BackendNode, BackendNodeOptions
-    from messages.events import NVBM_DTYPE
-    from messages.wire import nvbm_batch
+    from nvbm.backend.node import _WAKE, BackendNode, BackendNodeOptions
+    from nvbm.messages.events import NVBM_DTYPE
+    from nvbm.messages.wire import nvbm_batch
 
     rec, st = steps
     io = FakeIO()
@@ -353,9 +353,9 @@ def test_front_end_does_not_wait_for_answers_while_behind(square3):
     """While the back end answers, a sample waits (up to ``sync_s``) for the answer to the previous one;
     a sample that already waited ``sync_max_lag_s`` in the queue does not (``sync_behind``): behind real
     time, each wait would add to the lag (a back-end restart once left the front end 2 s behind)."""
-    from frontend.node import FrontendNode
-    from messages.events import make_imu
-    from messages.recording import open_recording
+    from nvbm.frontend.node import FrontendNode
+    from nvbm.messages.events import make_imu
+    from nvbm.messages.recording import open_recording
 
     rig = open_recording(square3).rig
     node = FrontendNode(rig, Keys(), FakeIO(), FakeIO(), sync_s=0.002, sync_max_lag_s=0.05)

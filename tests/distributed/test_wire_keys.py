@@ -6,9 +6,9 @@ import msgspec
 import numpy as np
 import pytest
 
-from messages import wire
-from messages.events import ESTIMATE_DTYPE, EVENT_DTYPE, NVBM_DTYPE, POSE_DTYPE, TRACK_DTYPE, make_events, make_imu
-from messages.keys import Keys, KeysError
+from nvbm.messages import wire
+from nvbm.messages.events import ESTIMATE_DTYPE, EVENT_DTYPE, NVBM_DTYPE, POSE_DTYPE, TRACK_DTYPE, make_events, make_imu
+from nvbm.messages.keys import Keys, KeysError
 
 
 def _rng():
@@ -120,7 +120,7 @@ def test_a_session_close_that_times_out_is_logged_not_raised(monkeypatch, caplog
     it): open_session's exit logs it; an error raised inside the block still propagates."""
     import zenoh
 
-    from messages import transport
+    from nvbm.messages import transport
 
     closed = []
 
@@ -130,7 +130,7 @@ def test_a_session_close_that_times_out_is_logged_not_raised(monkeypatch, caplog
             raise zenoh.ZError("close operation timed out!")
 
     monkeypatch.setattr(zenoh, "open", lambda cfg: _Session())
-    with caplog.at_level("WARNING", logger="messages.transport"):
+    with caplog.at_level("WARNING", logger="nvbm.messages.transport"):
         with transport.open_session(None) as s:
             assert isinstance(s, _Session)
     assert closed == [True] and "close operation timed out" in caplog.text

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from messages.events import EVENT_DTYPE
+from nvbm.messages.events import EVENT_DTYPE
 
 
 @dataclass(frozen=True)

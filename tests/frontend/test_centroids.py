@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontend.centroids import blob_centroid, largest_blob
-from frontend.transitions import TransitionDetector
+from nvbm.frontend.centroids import blob_centroid, largest_blob
+from nvbm.frontend.transitions import TransitionDetector
 from frontend_synth import Led, led_events
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontend.clustering import GmmFit, LandmarkIdentifier, fit_gmm_bic, fit_gmm_bic_sklearn
-from frontend.transitions import TRANSITION_DTYPE, TransitionDetector
+from nvbm.frontend.clustering import GmmFit, LandmarkIdentifier, fit_gmm_bic, fit_gmm_bic_sklearn
+from nvbm.frontend.transitions import TRANSITION_DTYPE, TransitionDetector
 from frontend_synth import Led, SensorModel, scene_events, transition_like_freqs
 
 PAPER = (200.0, 250.0, 300.0, 350.0, 400.0, 500.0, 600.0)

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from backend.pipeline import BackEnd
-from frontend.pipeline import FrontEnd, FrontEndConfig, _period_mean_theta, _SplineGyroIntegral
-from frontend.transitions import TRANSITION_DTYPE
-from messages.recording import open_recording
-from sim.generate import run_sim
-from sim.scenarios import get_scenario
+from nvbm.backend.pipeline import BackEnd
+from nvbm.frontend.pipeline import FrontEnd, FrontEndConfig, _period_mean_theta, _SplineGyroIntegral
+from nvbm.frontend.transitions import TRANSITION_DTYPE
+from nvbm.messages.recording import open_recording
+from nvbm.sim.generate import run_sim
+from nvbm.sim.scenarios import get_scenario
 
 
 def _run(closed_loop, rec, config):

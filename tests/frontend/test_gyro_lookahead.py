@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from frontend.pipeline import FrontEndConfig, _ar_predict, _SplineGyroIntegral
+from nvbm.frontend.pipeline import FrontEndConfig, _ar_predict, _SplineGyroIntegral
 
 H = 0.005  # 200 Hz
 
@@ -133,7 +133,7 @@ def test_many_queries_give_the_same_theta_as_few():
 
 
 def test_monic_roots_match_numpy():
-    from frontend.pipeline import _monic_roots
+    from nvbm.frontend.pipeline import _monic_roots
 
     rng = np.random.default_rng(4)
     for _ in range(500):

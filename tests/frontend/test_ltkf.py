@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from frontend.ltkf import Ltkf, LtkfConfig, interaction_matrix
-from messages.camera import project_camera_points
-from messages.rig import Camera
+from nvbm.frontend.ltkf import Ltkf, LtkfConfig, interaction_matrix
+from nvbm.messages.camera import project_camera_points
+from nvbm.messages.rig import Camera
 
 CAM = Camera(640, 480, 772.5, 772.5, 320.0, 240.0)
 
@@ -147,7 +147,7 @@ def _vibrating_pan(ltkf: Ltkf, theta_fn, *, seed=0, sigma_px=0.3, T=1.0, f_vib=4
 
 
 def test_repredicting_with_the_spline_integral_beats_the_held_rate_under_vibration():
-    from frontend.pipeline import _SplineGyroIntegral
+    from nvbm.frontend.pipeline import _SplineGyroIntegral
 
     cfg = LtkfConfig(q_px2_per_s=2.0, q_gyro_only_px2_per_s=2.0, r_px2=0.09)
     held = _vibrating_pan(Ltkf(CAM, cfg), None)
@@ -160,7 +160,7 @@ def test_repredicting_with_the_spline_integral_beats_the_held_rate_under_vibrati
 
 
 def test_spline_gyro_integral():
-    from frontend.pipeline import _SplineGyroIntegral
+    from nvbm.frontend.pipeline import _SplineGyroIntegral
 
     t = np.arange(0, 0.1, 0.005)
     w = np.stack([0.3 + 2.0 * t, -t, np.full_like(t, 0.5)], -1)  # linear rates: integrated exactly

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontend.transitions import TRANSITION_DTYPE, TransitionDetector
+from nvbm.frontend.transitions import TRANSITION_DTYPE, TransitionDetector
 from frontend_synth import Led, SensorModel, led_events, noise_events, scene_events
-from messages.events import EVENT_DTYPE, make_events
+from nvbm.messages.events import EVENT_DTYPE, make_events
 
 
 def _harmonic(f):

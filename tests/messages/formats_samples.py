@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from messages.formats.aedat4 import DV_G_MS2
-from messages.formats.rosbag import EVENT_ARRAY, IMU_MSG, typestore
-from messages.outputs import read_nvbm_csv
-from messages.recording import open_recording, write_recording
-from messages.rig import Rig
+from nvbm.messages.formats.aedat4 import DV_G_MS2
+from nvbm.messages.formats.rosbag import EVENT_ARRAY, IMU_MSG, typestore
+from nvbm.messages.outputs import read_nvbm_csv
+from nvbm.messages.recording import open_recording, write_recording
+from nvbm.messages.rig import Rig
 
 EVENTS_TOPIC = "/dvs/events"
 IMU_TOPIC = "/dvs/imu"
@@ -48,7 +48,7 @@ def front_end_nvbm(rec, out: Path) -> np.ndarray:
 
 @pytest.fixture(scope="session")
 def sim_rec(tmp_path_factory) -> SimRec:
-    from sim.generate import run_sim
+    from nvbm.sim.generate import run_sim
 
     root = tmp_path_factory.mktemp("formats")
     folder = run_sim("tiny", root / "rec", seed=1, duration_s=0.5, progress=False)

@@ -3,8 +3,8 @@
 import cv2
 import numpy as np
 
-from messages.camera import distort_pixels, in_image, project_camera_points, undistort_pixels
-from messages.rig import Camera
+from nvbm.messages.camera import distort_pixels, in_image, project_camera_points, undistort_pixels
+from nvbm.messages.rig import Camera
 
 DAVIS = Camera(240, 180, 199.092366542, 198.82882047, 132.192071378, 110.712660011,
                (-0.368436311798, 0.150947243557, -0.000296130534385, -0.000759431726241, 0.0))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from formats_samples import assert_same_nvbm, front_end_nvbm, sim_rec, write_aedat4  # noqa: F401
-from messages.errors import RecordingError
-from messages.formats import open_any
+from nvbm.messages.errors import RecordingError
+from nvbm.messages.formats import open_any
 
 
 def test_aedat4_roundtrip_events_imu_and_nvbm(tmp_path, sim_rec):

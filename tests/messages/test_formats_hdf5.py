@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from formats_samples import assert_same_nvbm, front_end_nvbm, sim_rec, write_h5  # noqa: F401
-from messages.errors import RecordingError
-from messages.formats import open_any
-from messages.formats.hdf5 import write_hdf5
+from nvbm.messages.errors import RecordingError
+from nvbm.messages.formats import open_any
+from nvbm.messages.formats.hdf5 import write_hdf5
 
 
 def test_h5_roundtrip_events_imu_and_nvbm(tmp_path, sim_rec):

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from formats_samples import assert_same_nvbm, front_end_nvbm, sim_rec, write_aedat4, write_h5, write_rosbag1, write_rosbag2  # noqa: F401,E501
-from messages.errors import RecordingError
-from messages.formats import FORMATS, RecordingSource, detect, open_any
-from messages.recording import Recording, open_recording
+from nvbm.messages.errors import RecordingError
+from nvbm.messages.formats import FORMATS, RecordingSource, detect, open_any
+from nvbm.messages.recording import Recording, open_recording
 from nvbm.convert import convert
 
 

@@ -9,9 +9,9 @@ import pytest
 
 from formats_samples import (EVENTS_TOPIC, IMU_TOPIC, assert_same_nvbm, front_end_nvbm, sim_rec,  # noqa: F401
                              write_rosbag1, write_rosbag2)
-from messages.errors import RecordingError
-from messages.formats import open_any
-from messages.formats.rosbag import EVENT_ARRAY, decode_event_array, typestore
+from nvbm.messages.errors import RecordingError
+from nvbm.messages.formats import open_any
+from nvbm.messages.formats.rosbag import EVENT_ARRAY, decode_event_array, typestore
 
 KINDS = ("ros1", "ros2-sqlite3", "ros2-mcap")
 

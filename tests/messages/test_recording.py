@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from messages.errors import RecordingError
-from messages.events import EVENT_DTYPE, IMU_DTYPE, POSE_DTYPE, make_events, make_imu, make_poses
-from messages.recording import (
+from nvbm.messages.errors import RecordingError
+from nvbm.messages.events import EVENT_DTYPE, IMU_DTYPE, POSE_DTYPE, make_events, make_imu, make_poses
+from nvbm.messages.recording import (
     CALIB_TXT,
     EVENTS_NPZ,
     EVENTS_TXT,
@@ -31,7 +31,7 @@ from messages.recording import (
     write_imu_txt,
     write_recording,
 )
-from messages.rig import load_calib_txt
+from nvbm.messages.rig import load_calib_txt
 
 # ../shared next to the repo (CI keeps it there too)
 ECD = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ecd-shapes-rotation"
@@ -403,7 +403,7 @@ def test_groundtruth_errors_name_the_line(tmp_path, line, fragment):
 @pytest.mark.parametrize("quat", [False, True])
 def test_timed_table_order_is_checked_across_blocks(tmp_path, quat):
     # read_imu/read_groundtruth parse 8 MiB blocks; small blocks put every line on or near a boundary.
-    from messages.recording import IMU_COLUMNS, POSE_COLUMNS, _read_timed_table
+    from nvbm.messages.recording import IMU_COLUMNS, POSE_COLUMNS, _read_timed_table
 
     columns, dtype = (POSE_COLUMNS, POSE_DTYPE) if quat else (IMU_COLUMNS, IMU_DTYPE)
     rest = " 0 0 0 0 0 0 1" if quat else " 0 0 9.81 0 0 0"

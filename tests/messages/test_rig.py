@@ -7,8 +7,8 @@ import re
 import numpy as np
 import pytest
 
-from messages.errors import RigError
-from messages.rig import load_calib_txt, load_rig
+from nvbm.messages.errors import RigError
+from nvbm.messages.rig import load_calib_txt, load_rig
 
 DESIGN_RIG = """\
 [camera]

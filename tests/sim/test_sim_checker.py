@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from messages.camera import undistort_pixels
-from sim.generate import simulate
+from nvbm.messages.camera import undistort_pixels
+from nvbm.sim.generate import simulate
 
 WINDOW_S = 0.01
 

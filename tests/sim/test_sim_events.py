@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim.eventcam import SRC_HOT, SRC_LAMP, SRC_NOISE, apply_refractory
-from sim.generate import simulate
-from sim.physics import Physics
-from sim.scenarios import get_scenario
+from nvbm.sim.eventcam import SRC_HOT, SRC_LAMP, SRC_NOISE, apply_refractory
+from nvbm.sim.generate import simulate
+from nvbm.sim.physics import Physics
+from nvbm.sim.scenarios import get_scenario
 
 
 @pytest.fixture(scope="module")

@@ -7,10 +7,10 @@ import pytest
 from scipy.interpolate import make_interp_spline
 from scipy.spatial.transform import Rotation, Slerp
 
-from messages.events import imu_accel, imu_gyro, pose_positions, pose_quats_xyzw
-from sim.generate import simulate
-from sim.imu import imu_times
-from sim.scenarios import get_scenario
+from nvbm.messages.events import imu_accel, imu_gyro, pose_positions, pose_quats_xyzw
+from nvbm.sim.generate import simulate
+from nvbm.sim.imu import imu_times
+from nvbm.sim.scenarios import get_scenario
 
 QUIET_IMU = dict(imu_noise=False, imu_bias=False, imu_bias_walk=False)
 

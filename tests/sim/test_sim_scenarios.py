@@ -9,13 +9,13 @@ import cv2
 import numpy as np
 import pytest
 
-from messages.errors import NvbmError
-from messages.rig import load_rig
-from sim.errors import SimError
-from sim.eventcam import camera_points, project
-from sim.generate import run_sim, simulate
-from sim.physics import Physics
-from sim.scenarios import SCENARIOS, get_scenario, list_scenarios
+from nvbm.messages.errors import NvbmError
+from nvbm.messages.rig import load_rig
+from nvbm.sim.errors import SimError
+from nvbm.sim.eventcam import camera_points, project
+from nvbm.sim.generate import run_sim, simulate
+from nvbm.sim.physics import Physics
+from nvbm.sim.scenarios import SCENARIOS, get_scenario, list_scenarios
 
 
 def test_list_and_lookup():
@@ -136,8 +136,8 @@ def test_progress_is_reported_per_chunk():
 
 
 def test_run_sim_writes_a_readable_recording(tmp_path):
-    pytest.importorskip("messages.recording")
-    from messages.recording import open_recording
+    pytest.importorskip("nvbm.messages.recording")
+    from nvbm.messages.recording import open_recording
 
     seen = []
     out = run_sim("tiny", tmp_path / "rec", seed=4, duration_s=0.75, fmt="npz", progress=seen.append)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from messages.events import pose_quats_xyzw
-from sim.physics import Physics
-from sim.scenarios import get_scenario
-from sim.trajectory import build_trajectory
+from nvbm.messages.events import pose_quats_xyzw
+from nvbm.sim.physics import Physics
+from nvbm.sim.scenarios import get_scenario
+from nvbm.sim.trajectory import build_trajectory
 
 
 def _traj(name, physics=None, end_s=40.0, seed=0):

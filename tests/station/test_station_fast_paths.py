@@ -12,12 +12,12 @@ import json
 import numpy as np
 from mcap.reader import make_reader
 
-from messages.events import ESTIMATE_DTYPE, EVENT_DTYPE, TRACK_DTYPE
-from messages.wire import (Estimate, EventPacket, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch, event_packet, to_builtins,
+from nvbm.messages.events import ESTIMATE_DTYPE, EVENT_DTYPE, TRACK_DTYPE
+from nvbm.messages.wire import (Estimate, EventPacket, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch, event_packet, to_builtins,
                            track_set)
-from station import mcap_out
-from station.live import RATE_WINDOW_S, StationState
-from station.recorder import McapRecorder, json_schema
+from nvbm.station import mcap_out
+from nvbm.station.live import RATE_WINDOW_S, StationState
+from nvbm.station.recorder import McapRecorder, json_schema
 
 
 def _messages(rng: np.random.Generator) -> list:
