@@ -48,7 +48,10 @@ import math
 
 import numpy as np
 
-from .geometry import quat_xyzw_from_R, wrap_angle
+from nvbm.messages.checks import require_positive
+from nvbm.messages.rotations import R_from_quat_xyzw, quat_xyzw_from_R, quat_xyzw_from_R_3x3
+
+from .geometry import wrap_angle
 
 __all__ = ["Madgwick"]
 
@@ -89,8 +92,7 @@ class Madgwick:
         for name, v in (("beta", beta), ("gyro_bias_gain", gyro_bias_gain), ("yaw_bias_gain", yaw_bias_gain)):
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"Madgwick: {name} must be a finite number >= 0, got {v!r}")
-        if not (math.isfinite(yaw_bias_window_rad) and yaw_bias_window_rad > 0.0):
-            raise ValueError(f"Madgwick: yaw_bias_window_rad must be finite and > 0, got {yaw_bias_window_rad!r}")
+        require_positive("Madgwick", yaw_bias_window_rad=yaw_bias_window_rad)
         if not (0.0 <= yaw_gain <= 1.0):
             raise ValueError(f"Madgwick: yaw_gain must be in [0, 1], got {yaw_gain!r}")
         self.beta = float(beta)
@@ -122,13 +124,7 @@ class Madgwick:
         q = self._q
         if q is not self._R_of:  # built once per orientation (the back end reads it ~4 times a sample)
             w, x, y, z = q
-            self._R = np.array(
-                [
-                    [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                    [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                    [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-                ]
-            )
+            self._R = R_from_quat_xyzw((x, y, z, w), normalise=False)  # the state is kept unit
             self._R_of = q
         return self._R.copy()
 
@@ -294,7 +290,8 @@ class Madgwick:
             self.reset(quat_xyzw_from_R(R_meas))
             return
         # scalar quaternion algebra (scipy Rotation costs ~50 us per conversion here)
-        mw, mx, my, mz = _quat_from_R(R_meas)
+        q_meas = quat_xyzw_from_R_3x3(R_meas)
+        mx, my, mz, mw = q_meas if q_meas is not None else quat_xyzw_from_R(R_meas)
         w, x, y, z = self._q
         # q_err = q_meas * conj(q_est): the error rotation expressed in L
         ew = mw * w + mx * x + my * y + mz * z
@@ -335,23 +332,6 @@ class Madgwick:
         a = self.R_LB @ np.asarray(accel_B, dtype=np.float64)
         a[2] -= gravity
         return a
-
-
-def _quat_from_R(R: np.ndarray) -> tuple[float, float, float, float]:
-    """Rotation matrix -> unit quaternion (w, x, y, z), Shepperd's method on floats."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
-    tr = r00 + r11 + r22
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(1.0 + tr)
-        return 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
-    if r00 > r11 and r00 > r22:
-        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
-        return (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
-    if r11 > r22:
-        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
-        return (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
-    s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
-    return (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
 
 
 def _vec3(v, name: str) -> tuple[float, float, float]:

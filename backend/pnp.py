@@ -62,6 +62,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from nvbm.messages.checks import require_positive
 from nvbm.messages.rig import Rig
 
 from .geometry import cov_rpy_from_cov_rot, quat_xyzw_from_R, rotation_angle, yaw_from_R
@@ -177,16 +178,9 @@ class PnpSolver:
     ):
         if method not in PNP_METHODS:
             raise ValueError(f"PnpSolver: method must be one of {PNP_METHODS}, got {method!r}")
-        for name, v in (
-            ("sigma_px", sigma_px),
-            ("max_reproj_px", max_reproj_px),
-            ("prior_sigma_rot_deg", prior_sigma_rot_deg),
-            ("prior_sigma_t_m", prior_sigma_t_m),
-            ("prior_gate_chi2", prior_gate_chi2),
-            ("ambiguity_chi2", ambiguity_chi2),
-        ):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"PnpSolver: {name} must be a finite number > 0, got {v!r}")
+        require_positive("PnpSolver", sigma_px=sigma_px, max_reproj_px=max_reproj_px,
+                         prior_sigma_rot_deg=prior_sigma_rot_deg, prior_sigma_t_m=prior_sigma_t_m,
+                         prior_gate_chi2=prior_gate_chi2, ambiguity_chi2=ambiguity_chi2)
         if not (0.0 <= planar_ratio < 1.0):
             raise ValueError(f"PnpSolver: planar_ratio must be in [0, 1), got {planar_ratio!r}")
         if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 4:

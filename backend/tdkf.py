@@ -47,6 +47,8 @@ import math
 
 import numpy as np
 
+from nvbm.messages.checks import require_positive
+
 __all__ = ["Tdkf", "CHI2_3DOF_999", "tdkf_matrices"]
 
 #: 99.9 % quantile of chi-square with 3 degrees of freedom: the default innovation gate.
@@ -90,9 +92,8 @@ class Tdkf:
         P0: np.ndarray | None = None,
         max_rejects_in_row: int | None = 20,
     ):
-        for name, v in (("accel_noise_density", accel_noise_density), ("accel_bias_random_walk", accel_bias_random_walk)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0.0):
-                raise ValueError(f"Tdkf: {name} must be a finite number > 0, got {v!r}")
+        require_positive("Tdkf", accel_noise_density=accel_noise_density,
+                         accel_bias_random_walk=accel_bias_random_walk)
         if max_rejects_in_row is not None and (
             isinstance(max_rejects_in_row, bool) or not isinstance(max_rejects_in_row, int) or max_rejects_in_row < 1
         ):

@@ -35,6 +35,7 @@ import numpy as np
 
 from .errors import NvbmError
 from .events import ESTIMATE_DTYPE, EVENT_DTYPE, IMU_DTYPE, NVBM_DTYPE, POSE_DTYPE, TRACK_DTYPE
+from .rotations import R_from_quat_xyzw
 
 __all__ = [
     "WireError", "Message", "EventPacket", "ImuBatch", "NvbmBatch", "TrackSet", "Estimate", "TruthBatch",
@@ -172,20 +173,13 @@ class Estimate(Message, frozen=True):
     cov_pose: list[float] | None = None
 
     def R_LB(self) -> np.ndarray:
-        """The rotation matrix (3, 3) of ``q_xyzw`` (normalised here). The closed form on floats:
-        ~3 us against ~70 us for scipy's ``Rotation.from_quat`` under load, which the front end
-        paid for every estimate it received (~300 a second); the same matrix to rounding (tested).
-        Raises ``ValueError`` for a zero or non-finite quaternion."""
-        x, y, z, w = self.q_xyzw
-        n2 = x * x + y * y + z * z + w * w
-        if not (n2 > 0.0 and n2 < float("inf")):  # (also false for NaN)
-            raise ValueError(f"Estimate.q_xyzw: expected a finite non-zero quaternion, got {self.q_xyzw}")
-        s = 2.0 / n2
-        xx, yy, zz, xy, xz, yz = s * x * x, s * y * y, s * z * z, s * x * y, s * x * z, s * y * z
-        wx, wy, wz = s * w * x, s * w * y, s * w * z
-        return np.array([[1.0 - yy - zz, xy - wz, xz + wy],
-                         [xy + wz, 1.0 - xx - zz, yz - wx],
-                         [xz - wy, yz + wx, 1.0 - xx - yy]])
+        """The rotation matrix (3, 3) of ``q_xyzw`` (normalised here; the closed form of
+        :func:`nvbm.messages.rotations.R_from_quat_xyzw`, which the front end calls for every estimate
+        it receives). Raises ``ValueError`` for a zero or non-finite quaternion."""
+        try:
+            return R_from_quat_xyzw(self.q_xyzw)
+        except ValueError:
+            raise ValueError(f"Estimate.q_xyzw: expected a finite non-zero quaternion, got {self.q_xyzw}") from None
 
     def row(self) -> np.ndarray:
         """The ``ESTIMATE_DTYPE`` row (1,)."""

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from nvbm.backend import geometry
-from nvbm.backend.geometry import quat_xyzw_from_R
+from nvbm.messages import rotations
+from nvbm.messages.rotations import quat_xyzw_from_R
 from nvbm.backend.madgwick import Madgwick
 from nvbm.backend.tdkf import Tdkf, _kron_I3, tdkf_matrices
 
@@ -84,7 +84,7 @@ def test_sign_convention_w_nonnegative_and_half_turns_as_scipy():
         assert q[3] == 0.0 and q.tobytes() == _scipy_quat(R).tobytes()
 
 
-@pytest.mark.parametrize("n", [1, 2, 5, geometry._DIRECT_MAX_N, geometry._DIRECT_MAX_N + 1, 500])
+@pytest.mark.parametrize("n", [1, 2, 5, rotations._DIRECT_MAX_N, rotations._DIRECT_MAX_N + 1, 500])
 def test_stack_matches_scipy(n):
     rng = np.random.default_rng(n)
     mats = np.concatenate([_matrices(n)["near_180"][: n // 2], Rotation.random(n - n // 2, random_state=rng).as_matrix()])
