@@ -24,7 +24,7 @@ $(VENV)/.installed-test: pyproject.toml $(VENV)/.installed
 install: $(VENV)/.installed
 
 demo: $(VENV)/.installed
-	$(BIN)/nvbm demo --out $(DEMO_OUT)
+	$(BIN)/nvbm demo --out $(DEMO_OUT) --force
 
 test: $(VENV)/.installed-test
 	$(BIN)/python -m pytest -q

@@ -187,16 +187,21 @@ def check_parent_writable(path: str | Path) -> Path:
         OutputError: a component of the path is a file, or the place cannot be written.
     """
     path = Path(path)
-    parent = path.parent
+    return _mkdirs(path.parent, path)
+
+
+def _mkdirs(folder: Path, for_path: Path) -> Path:
+    """Create ``folder`` (and its parents) and check it is writable; errors name ``for_path``."""
     try:
-        parent.mkdir(parents=True, exist_ok=True)
+        folder.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError):
-        raise OutputError(f"{path}: cannot be created: a component of {parent} is a file, not a folder") from None
+        blocker = next((p for p in (folder, *folder.parents) if p.exists() and not p.is_dir()), folder)
+        raise OutputError(f"{for_path}: cannot be created: {blocker} is a file, not a folder") from None
     except OSError as exc:
-        raise OutputError(f"{path}: cannot create {parent} ({exc.strerror})") from None
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputError(f"{path}: {parent} is not writable (permission denied)")
-    return parent
+        raise OutputError(f"{for_path}: cannot create {folder} ({exc.strerror})") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"{for_path}: {folder} is not writable (permission denied)")
+    return folder
 
 
 def check_disjoint(inputs: Iterable[str | Path | None], outputs: Iterable[str | Path], *,
@@ -240,7 +245,7 @@ def prepare_dir(folder: str | Path, *, kind: str, force: bool = False, flag: str
     folder = Path(folder)
     if check_out_dir(folder, force=force, flag=flag) is not None:
         _clear(folder)
-    check_parent_writable(folder / MARKER)
+    _mkdirs(folder, folder)
     write_marker(folder, kind)
     return folder
 
@@ -252,7 +257,7 @@ def ensure_dir(folder: str | Path, *, kind: str) -> Path:
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise OutputError(f"{folder}: is a file; expected a folder (a new path or an existing folder)")
-    check_parent_writable(folder / MARKER)
+    _mkdirs(folder, folder)
     if not _names(folder):
         write_marker(folder, kind)
     return folder

@@ -2,6 +2,7 @@
 
 CSV files have a header line and one row per record; TUM lines are ``t x y z qx qy qz qw``
 (seconds, metres, ``T_LB``) with ``#`` comment lines allowed, as evo and the TUM tools read them.
+A TUM file is written whole or not at all (:func:`messages.outdir.atomic_write`).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import numpy as np
 
 from .errors import RecordingError
 from .events import NVBM_DTYPE, POSE_DTYPE, TRACK_DTYPE
+from .outdir import atomic_write
 
 NVBM_COLUMNS = ("t_s", "window_s", "landmark_id", "freq_hz", "u_px", "v_px", "n_transitions")
 NVBM_FORMATS = ("%.6f", "%.4f", "%d", "%.3f", "%.4f", "%.4f", "%d")
@@ -105,9 +107,9 @@ def json_default(o):
 
 
 def write_tum(path: str | Path, poses: np.ndarray) -> None:
-    """Write ``POSE_DTYPE`` rows as a TUM trajectory file."""
+    """Write ``POSE_DTYPE`` rows as a TUM trajectory file (renamed into place when complete)."""
     cols = np.column_stack([poses[k] for k in POSE_DTYPE.names])
-    with open(path, "w") as fh:
+    with atomic_write(path) as fh:
         fh.write("# t x y z qx qy qz qw  (T_LB, seconds, metres)\n")
         np.savetxt(fh, cols, fmt="%.6f " + " ".join(["%.9f"] * 7))
 

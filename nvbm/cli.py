@@ -3,6 +3,11 @@
 Each command is a plain typed function returning an exit code, callable from tests; argparse only
 lives in :func:`main`. ``-v``/``-q`` map to logging levels; the library itself installs no handlers.
 Imports of the heavy packages happen inside the commands so that ``nvbm --help`` stays fast.
+
+Every command that writes a folder (``sim``, ``run``, ``demo``, ``convert``) follows one rule
+(:mod:`messages.outdir`): a non-empty ``--out`` is refused unless ``--force``, and ``--force``
+replaces only a folder nvbm wrote; the output is built beside its final name and renamed into place
+when complete; an output that is, holds or lies inside an input is refused.
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ def _progress_bar(desc: str, enabled: bool = True):
 
 def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s: float | None = None,
             fmt: str = "txt", list_only: bool = False, overwrite: bool = False, progress: bool = True) -> int:
-    """``nvbm sim``: write a simulated recording (or list the scenarios)."""
+    """``nvbm sim``: write a simulated recording (or list the scenarios); ``overwrite`` is ``--force``."""
     from nvbm.sim import list_scenarios, run_sim
 
     if list_only or scenario is None:
@@ -48,51 +53,58 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
     if out is None:
         raise NvbmError("nvbm sim: --out DIR is required")
     out = Path(out)
-    if not overwrite and out.is_dir() and any(out.iterdir()):
-        raise NvbmError(f"nvbm sim: {out} is not empty; choose another --out or pass --force to overwrite")
     update, close = _progress_bar(f"sim {scenario}", progress)
     try:
         path = run_sim(scenario, out, seed=seed, duration_s=duration_s, fmt=fmt,
                        progress=(lambda f: update(f, 1.0)) if update else False, overwrite=overwrite)
     finally:
         close()
-    files = sorted(p.name for p in Path(path).iterdir())
+    files = sorted(p.name for p in Path(path).iterdir() if not p.name.startswith("."))
     print(f"wrote {path}: {', '.join(files)}")
     return 0
 
 
 def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: str | None = None,
             plots: bool = True, events_topic: str | None = None, imu_topic: str | None = None,
-            progress: bool = True) -> int:
-    """``nvbm run``: the offline pipeline over a recording (any readable format)."""
+            progress: bool = True, force: bool = False) -> int:
+    """``nvbm run``: the offline pipeline over a recording (any readable format); ``force`` replaces
+    an earlier nvbm output in ``out``."""
     from nvbm.messages.formats import open_any
+    from nvbm.messages.outdir import check_disjoint, check_out_dir
 
     from .runner import parse_estimators, run_offline
 
     est = parse_estimators(estimators)
+    check_disjoint([recording, rig], [out])
+    check_out_dir(out, force=force)  # before the recording is opened; run_offline checks again
     rec = open_any(recording, rig, events_topic=events_topic, imu_topic=imu_topic)
     update, close = _progress_bar(f"run {Path(recording).name}", progress)
     try:
-        res = run_offline(rec, out, estimators=est, progress=update, plots=plots)
+        res = run_offline(rec, out, estimators=est, progress=update, plots=plots, overwrite=force)
     finally:
         close()
     print(_summary(res))
     return 0
 
 
-def cmd_demo(out: Path, *, seed: int = 0, duration_s: float | None = None, progress: bool = True) -> int:
-    """``nvbm demo``: simulate the paper's square trajectory, run the pipeline on it, show the results."""
+def cmd_demo(out: Path, *, seed: int = 0, duration_s: float | None = None, progress: bool = True,
+             force: bool = False) -> int:
+    """``nvbm demo``: simulate the paper's square trajectory, run the pipeline on it, show the results.
+
+    ``out`` gets ``recording/`` and ``run/``; a non-empty ``out`` needs ``force`` (``make demo``
+    passes ``--force``), which clears it first when nvbm wrote it."""
+    from nvbm.messages.outdir import prepare_dir
     from nvbm.messages.recording import open_recording
     from nvbm.sim import run_sim
 
     from .runner import ESTIMATORS, run_offline
 
-    out = Path(out)
+    out = prepare_dir(out, kind="demo", force=force)
     rec_dir = out / "recording"
     update, close = _progress_bar("simulating paper-square", progress)
     try:
         run_sim("paper-square", rec_dir, seed=seed, duration_s=duration_s, fmt="npz",
-                progress=(lambda f: update(f, 1.0)) if update else False, overwrite=True)
+                progress=(lambda f: update(f, 1.0)) if update else False)
     finally:
         close()
     print(f"simulated paper-square (seed {seed}) -> {rec_dir}")
@@ -107,7 +119,8 @@ def cmd_demo(out: Path, *, seed: int = 0, duration_s: float | None = None, progr
 
 def cmd_convert(inp: Path, out: Path, *, fmt: str = "ecd", rig: Path | None = None, events_topic: str | None = None,
                 imu_topic: str | None = None, overwrite: bool = False, progress: bool = True) -> int:
-    """``nvbm convert``: any readable recording -> an ECD folder, ``events.npz`` folder or HDF5 file."""
+    """``nvbm convert``: any readable recording -> an ECD folder, ``events.npz`` folder or HDF5 file;
+    ``overwrite`` is ``--force`` (alias ``--overwrite``)."""
     from .convert import convert
 
     update, close = _progress_bar(f"convert {Path(inp).name}", progress)
@@ -178,6 +191,10 @@ def cmd_compile(rig: Path | None = None) -> int:
 # ----------------------------------------------------------------------------- argparse
 
 
+FORCE_HELP = ("replace an earlier nvbm output there (without it a non-empty output folder is refused; a folder "
+              "nvbm did not write, always)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="nvbm", description="Neuromorphic vision-based measurements: UAV-to-rover "
                                 "relative localization from flickering LEDs, an event camera and an IMU.")
@@ -192,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's)")
     s.add_argument("--format", choices=("txt", "npz"), default="txt", help="events file format (default txt)")
     s.add_argument("--list", action="store_true", help="list the scenarios")
-    s.add_argument("--force", action="store_true", help="overwrite an existing recording in --out")
+    s.add_argument("--force", action="store_true", help=FORCE_HELP)
 
     r = sub.add_parser("run", help="run the pipeline offline over a recording")
     r.add_argument("recording", type=Path,
@@ -204,6 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic (default: found by type)")
     r.add_argument("--estimators", default=None,
                    help="comma list of estimators, or 'none' for the front end alone (default: all available)")
+    r.add_argument("--force", action="store_true", help=FORCE_HELP)
 
     c = sub.add_parser("convert", help="convert a recording to an ECD folder, events.npz folder or HDF5 file")
     c.add_argument("input", type=Path, help="any readable recording (see `nvbm run --help`)")
@@ -212,7 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--rig", type=Path, default=None, help="rig.toml (default: beside the input)")
     c.add_argument("--events-topic", default=None)
     c.add_argument("--imu-topic", default=None)
-    c.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    c.add_argument("--force", "--overwrite", dest="force", action="store_true",
+                   help=FORCE_HELP + "; --overwrite is an alias. An input is never written over")
 
     from .distributed import add_commands  # play, frontend, backend, station, up (Zenoh nodes)
 
@@ -225,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's)")
+    d.add_argument("--force", action="store_true", help=FORCE_HELP)
     return p
 
 
@@ -241,14 +261,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators,
                            plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,
-                           progress=progress)
+                           progress=progress, force=args.force)
         if args.command == "convert":
             return cmd_convert(args.input, args.output, fmt=args.format, rig=args.rig, events_topic=args.events_topic,
-                               imu_topic=args.imu_topic, overwrite=args.overwrite, progress=progress)
+                               imu_topic=args.imu_topic, overwrite=args.force, progress=progress)
         if args.command == "compile":
             return cmd_compile(args.rig)
         if args.command == "demo":
-            return cmd_demo(args.out, seed=args.seed, duration_s=args.duration, progress=progress)
+            return cmd_demo(args.out, seed=args.seed, duration_s=args.duration, progress=progress, force=args.force)
         if getattr(args, "func", None) is not None:
             from .distributed import run_command
 
@@ -258,8 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     except NvbmError as exc:
         print(f"nvbm: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("nvbm: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:  # a run says where its partial output is (report.json: "interrupted")
+        print(f"nvbm: interrupted{f'; {exc}' if str(exc) else ''}", file=sys.stderr)
         return 130
 
 

@@ -374,9 +374,11 @@ def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None
                 listen: str | None = None, no_shm: bool = False, prefix: str = "nvbm", uav: str = "uav",
                 rover: str = "rover", view: str = "auto", record: bool = True, name: str = "ground") -> int:
     """``nvbm station``: the ground station (live view, MCAP recording, TUM files and report at the end)."""
+    from nvbm.messages.outdir import ensure_dir
     from nvbm.messages.transport import NodeIO, make_config, open_session
     from nvbm.station.node import StationNode
 
+    ensure_dir(out, kind="station")  # a bad --out fails here, before any session opens
     keys = _keys(prefix, uav, rover)
     stop = _stop_event()
     show = None
@@ -594,7 +596,8 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     if offline:
         from .runner import ESTIMATORS, run_offline
 
-        res = run_offline(rec, out / "offline", estimators=tuple(e for e in ESTIMATORS))
+        res = run_offline(rec, out / "offline", estimators=tuple(e for e in ESTIMATORS),
+                          overwrite=True)  # an earlier up's offline run is replaced
         off = res.report
     prio = "no real-time class"
     if rt:

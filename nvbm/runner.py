@@ -12,7 +12,10 @@ end's windows are closed by the IMU samples, in time order). Per IMU sample:
 
 Outputs are streamed to disk as they are produced (``nvbm.csv``, ``tracks.csv``, and the same rows
 in ``run.mcap`` with JSON schemas); estimates are kept (200 rows/s) for the TUM files, the MCAP
-file and the report.
+file and the report. The output folder is built under a temporary name beside its final one and
+renamed into place at the end (:class:`messages.outdir.StagedDir`); ``report.json`` says
+``"status": "complete"``, or ``"interrupted"`` for a run stopped by SIGINT (what it had by then:
+the CSV, MCAP and TUM files, no report.md or plots).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from nvbm.messages.camera import undistort_pixels
 from nvbm.messages.errors import NvbmError
 from nvbm.messages.events import ESTIMATE_DTYPE, STATUS_NAMES, estimates_to_poses
 from nvbm.messages.feedback import BackendFeedback
+from nvbm.messages.outdir import StagedDir, atomic_write, check_disjoint
 from nvbm.messages.outputs import json_default, nvbm_writer, read_nvbm_csv, read_tracks_csv, tracks_writer, write_tum
 from nvbm.messages.recording import Recording
 
@@ -191,28 +195,97 @@ def run_offline(
     progress: Callable[[float, float], None] | None = None,
     batch_events: int = 200_000,
     plots: bool = False,
+    overwrite: bool = False,
 ) -> RunResult:
     """Run the front end (and the selected estimators) over a recording and write the results.
 
     Args:
         rec: an opened recording.
-        out_dir: output folder (created).
+        out_dir: output folder, written whole when the run ends (see the module docstring); it
+            must not be, hold or lie inside the recording.
         estimators: names from :data:`ESTIMATORS`; empty runs the front end alone.
         progress: called as ``progress(t_done_s, t_total_s)`` after each event batch.
         plots: also write the PNG plots (needs matplotlib).
+        overwrite: replace an earlier nvbm output in ``out_dir`` (``nvbm run --force``); without
+            it a non-empty ``out_dir`` is an :class:`~messages.outdir.OutputError`, as is one nvbm
+            did not write.
+
+    Raises:
+        KeyboardInterrupt: after the interrupted run's folder is in place (its message says where).
     """
     for name in estimators:
         if name not in ESTIMATORS:
             raise RunError(f"unknown estimator {name!r} (available: {', '.join(ESTIMATORS)})")
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    rig_file = Path(rec.rig.source)
+    check_disjoint([rec.path, rig_file if rig_file.is_file() else None], [out_dir])
+    sofar = _SoFar()
+    with StagedDir(out_dir, kind="run", force=overwrite) as stage:
+        try:
+            res = _run(rec, stage.path, sofar, estimators=tuple(estimators), frontend_config=frontend_config,
+                       backend_config=backend_config, smoother_config=smoother_config, progress=progress,
+                       batch_events=batch_events, plots=plots)
+        except KeyboardInterrupt:
+            _write_interrupted(stage.path, rec, sofar)
+            final = stage.commit()
+            raise KeyboardInterrupt(f'the run so far is in {final} (report.json: "status": "interrupted")') from None
+        final = stage.commit()
+    res.out_dir = final
+    res.files = {k: final / Path(p).relative_to(stage.path) for k, p in res.files.items()}
+    return res
+
+
+@dataclass
+class _SoFar:
+    """What a run has done so far: the report of an interrupted one."""
+
+    events: int = 0
+    t_done_s: float = 0.0
+    total_s: float = 0.0
+    wall0: float = field(default_factory=time.perf_counter)
+    frontend: FrontEnd | None = None
+    estimators: "_Estimators | None" = None
+
+
+def _write_interrupted(out_dir: Path, rec: Recording, sofar: _SoFar) -> None:
+    """An interrupted run's folder: ``report.json`` with ``"status": "interrupted"`` and how far it
+    got, the TUM files of the estimates so far; nothing only a complete run has (report.md, plots)."""
+    for p in [out_dir / "report.md", *out_dir.glob("*.png")]:
+        p.unlink(missing_ok=True)
+    est = sofar.estimators
+    names = {"tdkf": "tdkf.tum", "smoother": "smoother.tum"}
+    if est is not None:
+        for name in est.names:
+            rows = est.estimates(name) if name in names else None
+            if rows is not None and rows.shape[0]:
+                write_tum(out_dir / names[name], estimates_to_poses(rows))
+    report = {
+        "status": "interrupted",
+        "recording": str(rec.path),
+        "rig": rec.rig.source,
+        "duration_s": sofar.total_s,
+        "processed_s": sofar.t_done_s,
+        "wall_s": time.perf_counter() - sofar.wall0,
+        "events": sofar.events,
+        "frontend": sofar.frontend.status if sofar.frontend is not None else None,
+        "estimators": list(est.names) if est is not None else [],
+    }
+    with atomic_write(out_dir / "report.json") as fh:
+        fh.write(json.dumps(report, indent=2, default=json_default) + "\n")
+
+
+def _run(rec: Recording, out_dir: Path, sofar: _SoFar, *, estimators: tuple[str, ...], frontend_config,
+         backend_config, smoother_config, progress, batch_events: int, plots: bool) -> RunResult:
+    """:func:`run_offline`'s work, into the (temporary) folder ``out_dir``; ``sofar`` follows it."""
     timer = BlockTimer()
     fe = FrontEnd(rec.rig, frontend_config, profiler=timer.block)
     est = _Estimators(rec.rig, tuple(estimators), timer, backend_config, smoother_config)
+    sofar.frontend, sofar.estimators = fe, est
     imu = rec.imu()
     t_imu_cam = imu["t"] + rec.rig.camera_imu.time_offset_s
     t_first, t_last = rec.duration_s()
     total = max(t_last - t_first, 1e-9)
+    sofar.total_s = total
     files = {"nvbm": out_dir / "nvbm.csv", "tracks": out_dir / "tracks.csv"}
     n_events = 0
     hist = _HistogramProbe(t_first + 0.5 * total)
@@ -260,6 +333,7 @@ def run_offline(
                 imu_step(j)
             k = k_end
             flush()
+            sofar.events, sofar.t_done_s = n_events, t_end - t_first
             if progress is not None:
                 progress(t_end - t_first, total)
         for j in range(k, imu.shape[0]):
@@ -290,6 +364,7 @@ def run_offline(
         write_tum(files[name], estimates_to_poses(rows))
 
     report: dict = {
+        "status": "complete",
         "recording": str(rec.path),
         "rig": rec.rig.source,
         "landmarks": {int(lm.id): lm.frequency_hz for lm in rec.rig.landmarks},
@@ -328,7 +403,8 @@ def run_offline(
     if hist.freqs is not None:
         report["histogram_window"] = {"t_s": hist.t, "freqs_hz": hist.freqs, "fit": hist.fit}
     files["report"] = out_dir / "report.json"
-    files["report"].write_text(json.dumps(report, indent=2, default=json_default) + "\n")
+    with atomic_write(files["report"]) as fh:
+        fh.write(json.dumps(report, indent=2, default=json_default) + "\n")
     from nvbm.station.report import write_report_md
 
     files["report_md"] = out_dir / "report.md"

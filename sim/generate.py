@@ -18,6 +18,11 @@ DIR/scenario.json           name, seed, duration, description, physics switches,
 
 Clocks: events, ground truth and projections are on the camera clock; ``imu`` is on the IMU
 clock (``t_camera = t_imu + time_offset_s``). Ground truth is ``T_LB`` at 200 Hz.
+
+The folder is written under a temporary name beside ``DIR`` and renamed into place when complete
+(:class:`messages.outdir.StagedDir`), so an interrupted or failed simulation leaves no partial
+recording for ``nvbm run`` to accept; a non-empty ``DIR`` is replaced only with ``overwrite`` and
+only when nvbm wrote it.
 """
 
 from __future__ import annotations
@@ -147,12 +152,31 @@ def _truth(scn: Scenario, traj: Trajectory, stream: EventStream, duration_s: flo
     return TruthProjections(t, rig.landmark_ids, c["u"], c["v"], c["u0"], c["v0"], c["z"], c["vis"])
 
 
+#: The shortest recording worth writing: one NVBM window of the front end (10 ms).
+MIN_WINDOW_S = 0.01
+
+
+def min_duration_s(scenario: Scenario) -> float:
+    """The shortest duration (camera seconds) with one 10 ms NVBM window, two IMU samples and two
+    ground-truth poses: anything shorter gives a recording the pipeline can make nothing of."""
+    rig = scenario.rig
+    rate, off = rig.imu.rate_hz, rig.camera_imu.time_offset_s
+    k0 = max(int(np.ceil(-off * rate - 1e-9)), 0)  # the first IMU sample at camera time >= 0 (imu_times)
+    second_imu = (k0 + 1) / rate + off
+    return float(max(MIN_WINDOW_S, second_imu, 1.0 / scenario.groundtruth_rate_hz))
+
+
 def _check_run_args(scenario: Scenario, seed: int, duration_s: float | None) -> float:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise SimError(f"seed: expected an integer >= 0, got {seed!r}")
     d = scenario.duration_s if duration_s is None else duration_s
     if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) or d <= 0:
         raise SimError(f"duration_s: expected a finite number of seconds > 0, got {d!r}")
+    d_min = min_duration_s(scenario)
+    if d < d_min - 1e-12:
+        raise SimError(f"duration {d!r} s is too short for scenario {scenario.name!r}; expected at least "
+                       f"{d_min:.4g} s (one {MIN_WINDOW_S * 1e3:.0f} ms NVBM window, two IMU samples at "
+                       f"{scenario.rig.imu.rate_hz:g} Hz)")
     return float(d)
 
 
@@ -200,13 +224,26 @@ def run_sim(
     Args:
         fmt: events as "txt" (``events.txt``) or "npz" (``events.npz``).
         progress: True shows a tqdm bar on stderr, a callable gets the fraction done, False none.
-        overwrite: replace a recording already in ``out`` (otherwise that is a RecordingError).
+        overwrite: replace an earlier nvbm output in ``out`` (``nvbm sim --force``); without it a
+            non-empty ``out`` is an :class:`~messages.outdir.OutputError`, as is one nvbm did not write.
     """
     if fmt not in ("txt", "npz"):
         raise SimError(f"fmt: expected 'txt' or 'npz', got {fmt!r}")
+    from nvbm.messages.outdir import StagedDir
+
+    scn = get_scenario(scenario) if isinstance(scenario, str) else scenario
+    _check_run_args(scn, seed, duration_s)  # before any folder is made
+    with StagedDir(out, kind="recording", force=overwrite) as stage:
+        _write_sim(scn, stage.path, seed=seed, duration_s=duration_s, fmt=fmt, progress=progress)
+        return stage.commit()
+
+
+def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | None, fmt: str,
+               progress: bool | Progress) -> Path:
+    """:func:`run_sim`'s work, into the (temporary) folder ``out``."""
+    from nvbm.messages.outdir import atomic_write
     from nvbm.messages.recording import write_recording  # the contract layer's writer
 
-    out = Path(out)
     bar = None
     if progress is True:
         from tqdm import tqdm
@@ -240,8 +277,7 @@ def run_sim(
             yield ch.events
 
     try:
-        written = write_recording(out, res.rig, counted(), res.imu, res.groundtruth, fmt=fmt, overwrite=overwrite)
-        path = Path(written)
+        path = Path(write_recording(out, res.rig, counted(), res.imu, res.groundtruth, fmt=fmt))
     finally:
         if bar is not None:
             bar.close()
@@ -275,7 +311,8 @@ def run_sim(
         },
         "events": {"total": total, "rate_hz": total / res.duration_s, "by_source": counts},
     }
-    (path / "scenario.json").write_text(json.dumps(meta, indent=2, default=json_default) + "\n")
+    with atomic_write(path / "scenario.json") as fh:
+        fh.write(json.dumps(meta, indent=2, default=json_default) + "\n")
     return path
 
 

@@ -3,9 +3,13 @@
 Subscribes to ``imu``, ``nvbm``, ``tracks``, both estimators, the ground truth, heartbeats and
 liveliness (never ``events``: they do not leave the UAV). Each message is handled in Zenoh's
 callback thread as it arrives (stamped first: the arrival time of the latency figures; no
-hand-over to the loop); everything is recorded into ``recording.mcap``; the loop redraws the
-terminal view (:mod:`station.live`) once a second; at the end :meth:`StationNode.finish` writes
-``tdkf.tum``, ``smoother.tum`` (the received estimates), ``report.json`` and ``report.md``.
+hand-over to the loop); everything is recorded into ``recording.mcap`` (``recording.mcap.partial``
+until the end, its chunks completed once a second: a killed station leaves what it had); the loop
+redraws the terminal view (:mod:`station.live`) once a second; at the end :meth:`StationNode.finish`
+writes ``tdkf.tum``, ``smoother.tum`` (the received estimates), ``report.json`` and ``report.md``,
+each complete or not at all (:mod:`messages.outdir`). The folder is the station's own: created and
+marked when new, its files of an earlier session replaced (a TUM file of an estimator that sent
+nothing this time is removed, so the folder never mixes two sessions).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from typing import Callable
 
 from nvbm.messages.events import estimates_to_poses
 from nvbm.messages.keys import Keys
+from nvbm.messages.outdir import atomic_path, atomic_write, ensure_dir
 from nvbm.messages.outputs import json_default, write_tum
 from nvbm.messages.transport import NodeIO, Received
 from nvbm.messages.wire import Estimate, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch
@@ -33,8 +38,7 @@ class StationNode:
     def __init__(self, keys: Keys, io: NodeIO, out_dir: str | Path, *, record: bool = True,
                  view: Callable[[str], None] | None = None):
         self.keys, self.io = keys, io
-        self.out = Path(out_dir)
-        self.out.mkdir(parents=True, exist_ok=True)
+        self.out = ensure_dir(out_dir, kind="station")
         self.state = StationState()
         self.recorder = McapRecorder(self.out / "recording.mcap") if record else None
         self.view = view
@@ -81,9 +85,17 @@ class StationNode:
                     topic = self.keys.status(r.msg.role, r.msg.name)
                 self.recorder.write(topic, r.msg, r.recv_ns)
 
+    def checkpoint(self) -> None:
+        """Complete the MCAP chunk in progress (what a kill would otherwise take with it)."""
+        with self._lock:
+            if self.recorder is not None and not self._finished:
+                self.recorder.flush()
+
     def run(self, stop: threading.Event) -> None:
-        """Redraw the view once a second until ``stop`` (the messages are handled in the callbacks)."""
+        """Redraw the view and checkpoint the MCAP once a second until ``stop`` (the messages are
+        handled in the callbacks)."""
         while not stop.wait(1.0):
+            self.checkpoint()
             with self._lock:
                 for stream, s in self.io.stats.items():
                     self.state.on_rx_error(stream, s.rx_errors)
@@ -103,18 +115,23 @@ class StationNode:
         files = {}
         for name in ("tdkf", "smoother"):
             est = self.state.estimates(name)
+            path = self.out / f"{name}.tum"
             if est.shape[0]:
-                files[name] = str(self.out / f"{name}.tum")
-                write_tum(files[name], estimates_to_poses(est))
+                files[name] = str(path)
+                write_tum(path, estimates_to_poses(est))
+            else:  # an earlier session's: not this one's result
+                path.unlink(missing_ok=True)
         if self.recorder is not None:
             self.recorder.close()
             files["mcap"] = str(self.recorder.path)
         rep["files"] = files
-        (self.out / "report.json").write_text(json.dumps(rep, indent=2, default=json_default) + "\n")
+        with atomic_write(self.out / "report.json") as fh:
+            fh.write(json.dumps(rep, indent=2, default=json_default) + "\n")
         try:
             from .report import write_report_md
 
-            write_report_md(rep, self.out / "report.md")
+            with atomic_path(self.out / "report.md") as tmp:
+                write_report_md(rep, tmp)
         except Exception as exc:  # the markdown table is a convenience; the JSON is the report
             log.warning("station: report.md not written (%s)", exc)
         return rep

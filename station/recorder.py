@@ -9,6 +9,11 @@ station's receive time, ``publish_time`` the publisher's ``stamp_ns``. Each esti
 ground truth likewise on ``/truth/pose``.
 
 Liveliness changes are recorded on ``/nvbm/links`` (role, name, alive).
+
+The file is written as ``NAME.partial`` and renamed to ``NAME`` by :meth:`McapRecorder.close` (a
+clean end): a writer killed before that leaves the ``.partial``, whose complete chunks an MCAP
+stream reader reads (:meth:`McapRecorder.flush` completes one; the station does once a second).
+A ``.partial`` already there (an earlier writer that died) is moved aside, never overwritten.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from typing import Any, Callable
 
 import msgspec
 
+from nvbm.messages.outdir import OutputError, check_parent_writable, partial_path
 from nvbm.messages.wire import Message, to_builtins
 
 #: JSON bytes of a builtins tree: msgspec's encoder, ~4x faster than ``json.dumps`` (17 -> 4 us for
@@ -81,14 +87,21 @@ def pose_in_frame(t_s: float, p, q_xyzw, frame_id: str = "L") -> dict:
 
 
 class McapRecorder:
-    """Write wire messages into an MCAP file (call :meth:`close`, or use ``with``)."""
+    """Write wire messages into an MCAP file (call :meth:`close`, or use ``with``); until then the
+    file is ``path`` + ``.partial`` (:attr:`partial`)."""
 
     def __init__(self, path: str | Path):
         from mcap.writer import Writer
 
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "wb")
+        check_parent_writable(self.path)
+        if self.path.is_dir():
+            raise OutputError(f"{self.path}: is a folder; expected an MCAP file path")
+        self.partial = partial_path(self.path)
+        try:
+            self._f = open(self.partial, "wb")
+        except OSError as exc:
+            raise OutputError(f"{self.partial}: cannot be written ({exc.strerror})") from None
         self._w = Writer(self._f)
         self._w.start(profile="", library="nvbm")
         self._schemas: dict[str, int] = {}
@@ -135,11 +148,24 @@ class McapRecorder:
         ch = self._channel("/nvbm/links", LINK_SCHEMA["title"], lambda: LINK_SCHEMA)
         self._add(ch, recv_ns, recv_ns, {"role": role, "name": name, "alive": bool(alive)})
 
+    def flush(self) -> None:
+        """Complete the chunk in progress and hand the file's bytes to the OS: what was written so
+        far survives the process being killed."""
+        if self._f.closed:
+            return
+        flush = getattr(self._w, "flush", None)  # newer mcap releases; otherwise only the chunks already completed
+        if flush is not None:
+            flush()
+        else:
+            self._f.flush()
+
     def close(self) -> None:
+        """Finish the file (summary, footer) and rename it from ``.partial`` to its name."""
         if self._f.closed:
             return
         self._w.finish()
         self._f.close()
+        self.partial.replace(self.path)
 
     def __enter__(self) -> "McapRecorder":
         return self

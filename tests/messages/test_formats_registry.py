@@ -10,6 +10,7 @@ import pytest
 from formats_samples import assert_same_nvbm, front_end_nvbm, sim_rec, write_aedat4, write_h5, write_rosbag1, write_rosbag2  # noqa: F401,E501
 from nvbm.messages.errors import RecordingError
 from nvbm.messages.formats import FORMATS, RecordingSource, detect, open_any
+from nvbm.messages.outdir import OutputError
 from nvbm.messages.recording import Recording, open_recording
 from nvbm.convert import convert
 
@@ -83,7 +84,7 @@ def test_convert_bag_to_each_output(fmt, tmp_path, sim_rec):
     np.testing.assert_array_equal(got["x"], ref["x"])
     np.testing.assert_allclose(rec.imu()["ax"], sim_rec.imu["ax"], rtol=0, atol=0)
     assert_same_nvbm(front_end_nvbm(rec, tmp_path / "run"), sim_rec.nvbm_us if fmt == "h5" else sim_rec.nvbm)
-    with pytest.raises(RecordingError, match="already"):
+    with pytest.raises(OutputError, match="already exists|not empty"):
         convert(bag, out, fmt=fmt, rig=sim_rec.folder / "rig.toml")
 
 

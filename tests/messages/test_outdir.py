@@ -108,7 +108,7 @@ def test_staged_dir_replaces_whole_or_not_at_all(tmp_path):
         StagedDir(out, kind="run")
     f = tmp_path / "file"
     f.write_text("x")
-    with pytest.raises(OutputError, match="component of .* is a file"):
+    with pytest.raises(OutputError, match="cannot be created: .*file is a file"):
         StagedDir(f / "sub", kind="run")
 
 
