@@ -267,6 +267,25 @@ def _temp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.partial-{os.getpid()}-{secrets.token_hex(3)}")
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, owned by another user
+        return True
+    return True
+
+
+def _remove_dead_partials(final: Path) -> None:
+    """Remove the temporary folders of ``final`` left by writers that were killed (their process
+    is gone): a killed simulation leaves hundreds of MB there, which nothing would ever read."""
+    for p in final.parent.glob(f".{final.name}.partial-*"):
+        pid = p.name[len(final.name) + len(".partial-") + 1:].split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)) and p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+
+
 class StagedDir:
     """An output folder built under a temporary name beside ``final`` and renamed into place by
     :meth:`commit` (the earlier folder, when ``force`` allowed replacing it, is removed only then).
@@ -283,6 +302,7 @@ class StagedDir:
         self.final, self.kind, self.force, self.flag = final, kind, force, flag
         self.replaces = check_out_dir(final, force=force, flag=flag)
         parent = check_parent_writable(final)
+        _remove_dead_partials(final)
         self.path = _temp_name(final)
         try:
             self.path.mkdir()

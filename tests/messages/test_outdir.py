@@ -155,3 +155,17 @@ def test_partial_path_moves_an_earlier_partial_aside(tmp_path):
     partial_path(p)
     assert (tmp_path / "recording.1.mcap.partial").read_text() == "first"
     assert (tmp_path / "recording.2.mcap.partial").read_text() == "second"
+
+
+def test_staged_dir_removes_what_killed_writers_left(tmp_path):
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    left = tmp_path / f".o.partial-{int(dead.stdout)}-abcdef"
+    _files(left, "events.txt")
+    alive = _files(tmp_path / f".o.partial-{os.getpid()}-123456", "events.txt")  # this process's: kept
+    other = _files(tmp_path / ".other.partial-1-abcdef", "x")  # another output's: kept
+    with StagedDir(tmp_path / "o", kind="run") as st:
+        st.commit()
+    assert not left.exists() and alive.is_dir() and other.is_dir()
