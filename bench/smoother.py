@@ -1,6 +1,7 @@
-"""Benchmark of the GTSAM smoother (backend/smoother.py): bounded cost per update, memory, batch cost.
+"""Benchmark of the GTSAM smoother (backend/smoother/): bounded cost per update, memory, batch cost.
 
     python bench/smoother.py [--minutes 10] [--batch-seconds 60] [--imu-factor imu+between|combined]
+                             [--marginalise-every-s 0.1] [--no-defer] [--no-covariance]
 
 A synthetic 100 Hz keyframe stream (a smooth flight 5-8 m in front of the paper's 7 LEDs, exact
 IMU at 200 Hz + white noise + bias, centroids + 0.3 px noise) is fed to the fixed-lag smoother in
@@ -107,7 +108,8 @@ def bench_fixed_lag(minutes: float, cfg: SmootherConfig, seed: int) -> None:
     ids = rig.landmark_ids
     sm = FixedLagSmoother(rig, cfg)
     print(f"fixed-lag: {minutes:g} min, {nv_t.size} keyframes at 100 Hz, lag {cfg.lag_s} s, "
-          f"imu_factor={cfg.imu_factor}, robust={cfg.robust}, covariance={cfg.compute_covariance}")
+          f"imu_factor={cfg.imu_factor}, robust={cfg.robust}, covariance={cfg.compute_covariance}, "
+          f"blocks {cfg.marginalise_every_s} s, deferred={cfg.defer_marginalisation}")
     print("kf: the keyframe update, up to its estimate; maint: the deferred marginalisation after it")
     print(f"{'minute':>6} {'kf mean':>8} {'p50':>6} {'p99':>6} {'max':>6} {'maint p99':>9} {'max':>6} {'imu mean':>9} "
           f"{'RSS MB':>7} {'pos RMS mm':>10} {'pos max mm':>10}")
@@ -183,10 +185,15 @@ def main(argv=None) -> int:
     ap.add_argument("--imu-factor", choices=("imu+between", "combined"), default=SmootherConfig.imu_factor)
     ap.add_argument("--bias-rw-scale", type=float, default=SmootherConfig.bias_rw_scale)
     ap.add_argument("--no-covariance", action="store_true", help="skip the per-keyframe marginal covariance")
+    ap.add_argument("--marginalise-every-s", type=float, default=SmootherConfig.marginalise_every_s,
+                    help="keyframes leave the window in blocks of this length (0: one at every update)")
+    ap.add_argument("--no-defer", action="store_true",
+                    help="marginalise inside the keyframe update instead of in maintain() after it")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     cfg = SmootherConfig(imu_factor=args.imu_factor, bias_rw_scale=args.bias_rw_scale,
-                         compute_covariance=not args.no_covariance)
+                         compute_covariance=not args.no_covariance, marginalise_every_s=args.marginalise_every_s,
+                         defer_marginalisation=not args.no_defer)
     print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())} ({os.cpu_count()} cores)")
     if args.minutes > 0:
         bench_fixed_lag(args.minutes, cfg, args.seed)

@@ -321,9 +321,8 @@ def test_occlusion_no_reset_no_jump(flight, hidden, t_occ):
 
 
 def test_outlier_is_down_weighted(flight, fixed_lag_run):
-    # 0.2 s with one centroid 50 px off. Measured over seeds: plain least squares is dragged
-    # ~200-400 mm, Huber (k = 2.5 sigma) bounds the pull to ~20 mm at the default sigma_px 0.7
-    # (5-7 mm at 0.5 px), Cauchy (the default) rejects it.
+    # 0.2 s with one centroid 50 px off: plain least squares is dragged far, Huber (k = 2.5 sigma)
+    # bounds the pull, Cauchy (the default) rejects it.
     k_out = set(range(300, 320))
     n = 420
 
@@ -544,10 +543,9 @@ def test_deferred_marginalisation_gives_the_same_estimates(flight, fixed_lag_run
 def test_marginalisation_leaves_the_next_keyframe_cheap(flight):
     """Every keyframe's update re-eliminates only the top of the Bayes tree, and so does every
     marginalisation of a block: maintain() keeps the tree in time order
-    (FixedLagSmoother._order_recent), so the block leaving the window is a set of leaves. Counted
-    in variables re-eliminated (iSAM2's own figures, not timings). Before: one block in ten
-    re-eliminated the whole window (~350 variables) and the keyframe after a marginalisation most
-    of it."""
+    (backend/smoother/ordering.py), so the block leaving the window is a set of leaves. Counted in
+    variables re-eliminated (iSAM2's own figures, not timings): without the ordering a block now
+    and then re-eliminates the whole window (~350 variables)."""
     sm = FixedLagSmoother(flight.rig)
     n = []
 
@@ -585,3 +583,55 @@ def test_imu_without_prediction_gives_the_same_keyframes(flight):
         assert (ea is None) == (eb is None)
         if ea is not None:
             assert np.array_equal(ea.p_LB, eb.p_LB) and np.array_equal(ea.R_LB, eb.R_LB)
+
+
+class _RecordingProfiler:
+    """A profiler that records every block it is asked for, and whether each one ended."""
+
+    def __init__(self):
+        self.entered: list[str] = []
+        self.exited: list[str] = []
+
+    def __call__(self, name):
+        prof = self
+
+        class _Block:
+            def __enter__(self):
+                prof.entered.append(name)
+
+            def __exit__(self, *exc):
+                prof.exited.append(name)
+
+        return _Block()
+
+
+def test_injected_profiler_sees_every_block_and_changes_nothing(flight, fixed_lag_run):
+    """The smoother's calls run as named blocks of the injected profiler (as FrontEnd and BackEnd
+    do); the estimates are those of the smoother without one, bit for bit."""
+    prof = _RecordingProfiler()
+    sm = FixedLagSmoother(flight.rig, profiler=prof)
+    n_imu = int(np.searchsorted(flight.imu_t, flight.nv_t[-1], side="right"))
+    maintained = []
+    out = flight.feed(sm, after=lambda: maintained.append(sm._clock_due is not None))
+    assert prof.entered == prof.exited  # every block ended, none nested in another
+    assert prof.entered.count("smoother_predict") == n_imu
+    assert prof.entered.count("smoother_keyframe") == flight.nv_t.size
+    # maintain() is a block only when a keyframe left it work (add_nvbm runs it first)
+    assert prof.entered.count("smoother_maintain") == sum(maintained[:-1]) > 400
+    ref = fixed_lag_run[1]
+    assert sum(e is not None for e in out) == sum(e is not None for e in ref) > 500
+    for a, b in zip(out, ref):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert np.array_equal(a.p_LB, b.p_LB) and np.array_equal(a.R_LB, b.R_LB)
+            assert np.array_equal(a.cov_pose, b.cov_pose) and math.isfinite(a.update_ms)
+    assert len(sm.stats["update_ms"]) == sum(e is not None for e in out)
+
+    f = make_flight(1.0, seed=4)
+    plain, profiled = BatchSmoother(f.rig), BatchSmoother(f.rig, profiler=(prof := _RecordingProfiler()))
+    f.feed(plain)
+    f.feed(profiled)
+    a, b = plain.solve(), profiled.solve()
+    assert prof.entered == prof.exited == ["smoother_batch"]
+    assert len(a) == len(b) > 50 and all(np.array_equal(x.p_LB, y.p_LB) for x, y in zip(a, b))
+    assert math.isfinite(profiled.stats["solve_ms"]) and b[0].update_ms == profiled.stats["solve_ms"] / len(b)

@@ -1,0 +1,249 @@
+"""The offline smoother: the fixed-lag smoother's factors over a whole recording, solved by
+Levenberg-Marquardt, initialised from PnP per keyframe (DESIGN: not from dead reckoning) or from a
+caller's trajectory."""
+
+from __future__ import annotations
+
+import bisect
+import math
+from typing import Callable
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from nvbm.messages.profiling import Profiler, no_profile
+from nvbm.messages.rig import Rig
+
+from .config import SmootherConfig, SmootherError, SmootherEstimate
+from .factors import GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, check_imu, check_nvbm, common_parts, insert_state, to_estimate
+from .timing import Timed
+
+
+class BatchSmoother:
+    """Offline smoother: the fixed-lag factors over a whole recording, solved by Levenberg-Marquardt.
+
+    :meth:`add_imu` / :meth:`add_nvbm` take the same inputs as :class:`FixedLagSmoother` and only
+    accumulate (they return ``None``); :meth:`solve` builds and optimises the graph. ``profiler``:
+    as for :class:`FixedLagSmoother` (block ``smoother_batch``).
+    """
+
+    def __init__(self, rig: Rig, config: SmootherConfig = SmootherConfig(), *, profiler: Profiler | None = None):
+        self.rig, self.config, self._f, self._pnp = common_parts("BatchSmoother", rig, config)
+        self._profile = profiler or no_profile
+        self._imu: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self._nvbm: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self.stats: dict = {"keyframes": 0, "rows_rejected": 0, "imu_rejected": 0, "iterations": 0,
+                            "error_initial": math.nan, "error_final": math.nan, "solve_ms": math.nan}
+
+    def add_imu(self, t_s: float, accel_B: np.ndarray, gyro_B: np.ndarray) -> None:
+        """Accumulate one IMU sample (m/s², rad/s in B, camera clock)."""
+        s = check_imu(t_s, accel_B, gyro_B)
+        if s is None:
+            self.stats["imu_rejected"] += 1
+            return None
+        self._imu.append(s)
+        return None
+
+    def add_nvbm(self, t_s: float, landmark_ids: np.ndarray, uv_undist: np.ndarray) -> None:
+        """Accumulate one NVBM window (ids (N,), undistorted centroids (N, 2) px at ``t_s``)."""
+        t, ids, uv = check_nvbm(t_s, landmark_ids, uv_undist)
+        ok = self._f.usable(ids, uv)
+        self.stats["rows_rejected"] += int((~ok).sum())
+        if math.isfinite(t):
+            self._nvbm.append((t, ids[ok], uv[ok]))
+        return None
+
+    # ------------------------------------------------------------------------------------------
+    def solve(
+        self,
+        initial: Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
+        progress: Callable[[int, int, float], None] | None = None,
+    ) -> list[SmootherEstimate]:
+        """Optimise the whole recording.
+
+        Args:
+            initial: ``t_s -> (R_LB (3, 3), p_LB (3,), v_L (3,))`` initial trajectory (e.g. the
+                filter's). Default: PnP at every keyframe with enough landmarks, interpolated
+                across the others, velocity from a local line fit of the PnP positions.
+            progress: called after every LM iteration as ``progress(iteration, max_iterations,
+                error)``.
+
+        Returns:
+            One :class:`SmootherEstimate` per keyframe (``update_ms`` is the solve time divided by
+            the number of keyframes; ``cov_pose`` only with ``batch_covariance``).
+        """
+        with Timed(self._profile("smoother_batch")) as tm:
+            kf, result, marg = self._solve(initial, progress)
+        ms = tm.ms
+        self.stats["solve_ms"] = ms
+        n = len(kf)
+        out = []
+        for k, (t, _, _) in enumerate(kf):
+            cov = marg.marginalCovariance(X(k)) if marg is not None else None
+            out.append(
+                to_estimate(
+                    t, result.atPose3(X(k)), result.atVector(V(k)), result.atConstantBias(B(k)), cov, ms / n, True
+                )
+            )
+        return out
+
+    # ------------------------------------------------------------------------------------------
+    def _solve(self, initial, progress) -> tuple[list, gtsam.Values, gtsam.Marginals | None]:
+        """:meth:`solve` up to the optimised values: (keyframes, values, marginals or ``None``)."""
+        cfg, f = self.config, self._f
+        kf = self._keyframes()
+        if initial is None:
+            R0, p0, v0, first = self._pnp_initial(kf)
+        else:
+            R0, p0, v0 = self._user_initial(kf, initial)
+            first = 0
+        kf = kf[first:]
+        R0, p0, v0 = R0[first:], p0[first:], v0[first:]
+        n = len(kf)
+        if n == 0:
+            raise SmootherError("BatchSmoother.solve: no keyframe to solve")
+        if self._imu:
+            imu_t = np.array([s[0] for s in self._imu])
+            order = np.argsort(imu_t, kind="stable")
+            imu_t, first_of = np.unique(imu_t[order], return_index=True)  # sorted, one sample per time
+            order = order[first_of]
+            imu_t = imu_t.tolist()  # lists: a keyframe's few samples are cheaper in Python (imu_segments)
+            imu_a = [self._imu[i][1] for i in order]
+            imu_w = [self._imu[i][2] for i in order]
+        else:
+            imu_t = None
+
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        mem = cfg.landmark_memory_s
+        segments: set[int] = set()  # landmark-memory segments with their own landmark variables
+        graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(gtsam.Rot3(R0[0]), p0[0]), f.init_pose_noise))
+        graph.add(gtsam.PriorFactorVector(V(0), v0[0], f.init_vel_noise))
+        graph.add(gtsam.PriorFactorConstantBias(B(0), f.zero_bias, f.init_bias_noise))
+        for k, (t, ids, uv) in enumerate(kf):
+            insert_state(values, k, gtsam.Pose3(gtsam.Rot3(R0[k]), p0[k]), v0[k], f.zero_bias)
+            seg = int((t - kf[0][0]) // mem) if mem > 0 else 0
+            if seg not in segments:
+                segments.add(seg)
+                f.landmark_priors(graph, values, seg)
+            f.projections(graph, k, ids, uv, seg)
+            if k == 0:
+                continue
+            pim = f.new_pim(f.zero_bias)
+            t_prev = kf[k - 1][0]
+            if imu_t is None:
+                a, w = f.hover_sample(R0[k - 1])
+                f.integrate(pim, [t_prev], [a], [w], t_prev, t)
+            else:
+                lo = max(bisect.bisect_right(imu_t, t_prev) - 1, 0)
+                hi = bisect.bisect_left(imu_t, t) + 1
+                f.integrate(pim, imu_t[lo:hi], imu_a[lo:hi], imu_w[lo:hi], t_prev, t)
+            f.imu(graph, k - 1, k, pim)
+
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(cfg.batch_max_iterations)
+        params.setRelativeErrorTol(cfg.batch_relative_tol)
+        params.setAbsoluteErrorTol(0.0)
+        try:
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+            err = opt.error()
+            self.stats["error_initial"] = err
+            it = 0
+            for it in range(1, cfg.batch_max_iterations + 1):
+                opt.iterate()
+                new_err = opt.error()
+                if progress is not None:
+                    progress(it, cfg.batch_max_iterations, new_err)
+                done = gtsam.checkConvergence(cfg.batch_relative_tol, 0.0, 0.0, err, new_err)
+                err = new_err
+                if done:
+                    break
+            result = opt.values()
+            marg = gtsam.Marginals(graph, result) if cfg.batch_covariance else None
+        except GTSAM_ERRORS as exc:
+            raise SmootherError(f"BatchSmoother.solve: optimisation failed over {n} keyframes: {exc}") from None
+        self.stats.update(keyframes=n, iterations=it, error_final=err)
+        return kf, result, marg
+
+    # ------------------------------------------------------------------------------------------
+    def _keyframes(self) -> list[tuple[float, np.ndarray, np.ndarray]]:
+        nv = sorted(self._nvbm, key=lambda m: m[0])
+        out: list[tuple[float, np.ndarray, np.ndarray]] = []
+        for m in nv:
+            if out and (m[0] <= out[-1][0] or m[0] - out[-1][0] < self.config.keyframe_min_dt_s - KEYFRAME_DT_SLACK_S):
+                continue
+            out.append(m)
+        return out
+
+    def _pnp_initial(self, kf):
+        n = len(kf)
+        R = np.zeros((n, 3, 3))
+        p = np.zeros((n, 3))
+        have = np.zeros(n, bool)
+        prior, t_prior = None, -math.inf
+        for k, (t, ids, uv) in enumerate(kf):
+            if ids.size < self.config.min_landmarks_init:
+                continue
+            sol = self._pnp.solve(ids, uv, prior=prior if t - t_prior < 0.5 else None)
+            if sol is None:
+                continue
+            R[k], p[k], have[k] = sol.R_LB, sol.t_LB, True
+            prior, t_prior = sol, t
+        if not have.any():
+            raise SmootherError(
+                f"BatchSmoother.solve: no keyframe of {n} has a PnP solution "
+                f"(need >= {self.config.min_landmarks_init} landmarks)"
+            )
+        first = int(np.argmax(have))
+        ts = np.array([m[0] for m in kf])
+        idx = np.flatnonzero(have)
+        for ax in range(3):
+            p[:, ax] = np.interp(ts, ts[idx], p[idx, ax])
+        if idx.size > 1:
+            from scipy.spatial.transform import Rotation, Slerp
+
+            slerp = Slerp(ts[idx], Rotation.from_matrix(R[idx]))
+            R = slerp(np.clip(ts, ts[idx[0]], ts[idx[-1]])).as_matrix()
+        else:
+            R[:] = R[idx[0]]
+        v = _local_slope(ts, p, have, half_window_s=0.1)
+        return R, p, v, first
+
+    def _user_initial(self, kf, initial):
+        n = len(kf)
+        R, p, v = np.zeros((n, 3, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        for k, (t, _, _) in enumerate(kf):
+            try:
+                Rk, pk, vk = initial(t)
+                R[k], p[k], v[k] = np.asarray(Rk).reshape(3, 3), np.asarray(pk).reshape(3), np.asarray(vk).reshape(3)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    "BatchSmoother.solve: initial(t) must return (R_LB (3, 3), p_LB (3,), v_L (3,))"
+                ) from None
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+            raise ValueError("BatchSmoother.solve: initial(t) returned non-finite values")
+        # Re-orthonormalise (a filter's rotation may drift off SO(3) slightly).
+        U, _, Vt = np.linalg.svd(R)
+        R = U @ Vt
+        return R, p, v
+
+
+def _local_slope(ts: np.ndarray, p: np.ndarray, have: np.ndarray, half_window_s: float) -> np.ndarray:
+    """(N, 3) least-squares slope of ``p`` over the ``have`` samples within ``±half_window_s`` of each time."""
+    w = have.astype(np.float64)
+    tc = ts - ts[0]  # conditioning
+    c0 = np.concatenate(([0.0], np.cumsum(w)))
+    c1 = np.concatenate(([0.0], np.cumsum(w * tc)))
+    c2 = np.concatenate(([0.0], np.cumsum(w * tc * tc)))
+    cp = np.vstack((np.zeros((1, 3)), np.cumsum(w[:, None] * p, axis=0)))
+    ctp = np.vstack((np.zeros((1, 3)), np.cumsum((w * tc)[:, None] * p, axis=0)))
+    lo = np.searchsorted(ts, ts - half_window_s, side="left")
+    hi = np.searchsorted(ts, ts + half_window_s, side="right")
+    n = c0[hi] - c0[lo]
+    st, stt = c1[hi] - c1[lo], c2[hi] - c2[lo]
+    sp, stp = cp[hi] - cp[lo], ctp[hi] - ctp[lo]
+    den = n * stt - st * st
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slope = (n[:, None] * stp - st[:, None] * sp) / den[:, None]
+    slope[~(np.abs(den) > 1e-12) | (n < 3)] = 0.0
+    return slope
