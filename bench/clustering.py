@@ -20,7 +20,8 @@ sys.path.insert(0, str(REPO / "tests" / "frontend"))  # the synthetic event gene
 sys.path.insert(0, str(REPO))  # before bench/ (the script's folder): bench/frontend.py is no package
 
 from nvbm.frontend.centroids import blob_centroid  # noqa: E402
-from nvbm.frontend.clustering import LandmarkIdentifier, fit_gmm_bic, fit_gmm_bic_sklearn  # noqa: E402
+from nvbm.frontend.clustering import fit_gmm_bic, fit_gmm_bic_sklearn  # noqa: E402
+from nvbm.frontend.identify import LandmarkIdentifier  # noqa: E402
 from nvbm.frontend.transitions import TransitionDetector  # noqa: E402
 from frontend_synth import Led, SensorModel, scene_events, transition_like_freqs  # noqa: E402
 

@@ -21,7 +21,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from nvbm.frontend.clustering import LandmarkIdentifier, fit_gmm_bic, fit_gmm_bic_sklearn  # noqa: E402
+from nvbm.frontend.clustering import fit_gmm_bic, fit_gmm_bic_sklearn  # noqa: E402
+from nvbm.frontend.identify import LandmarkIdentifier  # noqa: E402
 from nvbm.frontend.pipeline import FrontEnd  # noqa: E402
 from nvbm.frontend.transitions import TransitionDetector  # noqa: E402
 from nvbm.messages.recording import open_recording  # noqa: E402

@@ -1,13 +1,12 @@
-"""GMM + BIC (paper §III-B, Alg. 1): fast path vs scikit-learn; LandmarkIdentifier end to end."""
+"""The mixture fit (frontend/clustering.py; paper §III-B, Alg. 1): the fast GMM + BIC against scikit-learn's."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from nvbm.frontend.clustering import GmmFit, LandmarkIdentifier, fit_gmm_bic, fit_gmm_bic_sklearn
-from nvbm.frontend.transitions import TRANSITION_DTYPE, TransitionDetector
-from frontend_synth import Led, SensorModel, scene_events, transition_like_freqs
+from nvbm.frontend.clustering import MIXTURE_FITS, GmmFit, fit_gmm_bic, fit_gmm_bic_sklearn
+from frontend_synth import transition_like_freqs
 
 PAPER = (200.0, 250.0, 300.0, 350.0, 400.0, 500.0, 600.0)
 OTHER = (220.0, 310.0, 450.0, 530.0, 640.0, 720.0, 800.0)
@@ -123,148 +122,16 @@ def test_small_and_bad_inputs():
     assert np.array_equal(one.predict([399.0, 1000.0]), [0, 0])
 
 
-# --------------------------------------------------------------------------- identifier
-
-
-def _scene(seed, freqs, jitter_s, duration=0.25, vel=(0.0, 0.0), offset_rel=0.0, extra=None):
-    """Events of LEDs at ``freqs`` (true frequencies off nominal by up to ``offset_rel``), spread
-    over the sensor, plus background noise, 3 hot pixels, a 100 Hz mains lamp, and ``extra``."""
-    rng = np.random.default_rng(seed)
-    true = np.asarray(freqs) * (1.0 + offset_rel * rng.uniform(-1.0, 1.0, len(freqs)))
-    pos = [(60.0 + 75.0 * i, 80.0 + 45.0 * i) for i in range(len(freqs))]
-    leds = [Led(f, u, v, phase_s=rng.uniform(0, 1 / f), vel_px_s=vel) for f, (u, v) in zip(true, pos)]
-    leds += list(extra or [])
-    ev = scene_events(rng, leds, 0.0, duration, SensorModel(jitter_s=jitter_s), background_hz=50_000.0)
-    return TransitionDetector(640, 480)(ev), true, pos
-
-
-def _run(identifier, tr, duration, truth):
-    """Per 10 ms window: identifications checked against ``truth`` {landmark id: (f_true, (u, v), vel)}."""
-    edges = np.searchsorted(tr["t"], np.arange(0.0, duration + 1e-9, 0.01))
-    n_win, found, wrong, max_err = 0, 0, 0, 0.0
-    for w_i, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
-        w = tr[a:b]
-        ids = identifier(w)
-        if w_i == 0:
-            continue  # start-up: no pixel has a period yet for most of the window
-        n_win += 1
-        seen = set()
-        for r in ids:
-            assert r.landmark_id not in seen  # one landmark, one identification
-            seen.add(r.landmark_id)
-            if r.landmark_id not in truth:
-                wrong += 1
-                continue
-            f_true, (u, v), vel = truth[r.landmark_id]
-            t_mid = (w_i + 0.5) * 0.01
-            m = w[r.member]
-            if np.hypot(np.median(m["x"]) - u - vel[0] * t_mid, np.median(m["y"]) - v - vel[1] * t_mid) > 8.0:
-                wrong += 1  # right frequency, wrong spot
-                continue
-            found += 1
-            max_err = max(max_err, abs(r.freq_hz - f_true))
-    return n_win, found, wrong, max_err
-
-
-@pytest.mark.parametrize(
-    "freqs, jitter_s, vel, offset_rel",
-    [
-        (PAPER, 30e-6, (0.0, 0.0), 0.0),
-        (OTHER, 40e-6, (0.0, 0.0), 0.0),
-        ((600.0, 700.0, 800.0), 40e-6, (300.0, -150.0), 0.0),
-        (OTHER, 30e-6, (120.0, 60.0), 0.003),  # LEDs 0.3 % off nominal: track the true frequency
-    ],
-)
-def test_identifier_tracks_landmarks(freqs, jitter_s, vel, offset_rel):
-    duration = 0.25
-    tr, true, pos = _scene(3, freqs, jitter_s, duration, vel, offset_rel)
-    ident = LandmarkIdentifier(np.asarray(freqs), np.arange(1, len(freqs) + 1))
-    truth = {i + 1: (true[i], pos[i], vel) for i in range(len(freqs))}
-    n_win, found, wrong, max_err = _run(ident, tr, duration, truth)
-    assert wrong == 0
-    assert found >= 0.95 * n_win * len(freqs)
-    assert max_err <= 3.21  # the paper's figure, in every window
-
-
-def test_identifier_drops_mains_hot_pixels_and_unknown_frequencies():
-    # no rig LED in view: a mains lamp, hot pixels, noise, and an LED at 275 Hz between the rig's
-    # 250 and 300 (and 120 Hz, in the mains band) -> nothing may be identified
-    extra = [Led(275.0, 300.0, 300.0), Led(120.0, 500.0, 100.0, sigma_px=4.0)]
-    tr, _, _ = _scene(4, (), 30e-6, 0.2, extra=extra)
-    ident = LandmarkIdentifier(np.asarray(PAPER), np.arange(1, 8))
-    n_win, found, wrong, _ = _run(ident, tr, 0.2, {})
-    assert n_win == 19 and wrong == 0
-    assert ident.last_fit is not None and ident.last_fit.n_components >= 1  # it did see clusters
-
-
-def test_identifier_reports_only_landmarks_in_view():
-    tr, true, pos = _scene(5, (250.0, 500.0, 800.0), 30e-6, 0.15)
-    rig = np.array([200.0, 250.0, 300.0, 500.0, 650.0, 800.0])
-    ident = LandmarkIdentifier(rig, np.array([10, 11, 12, 13, 14, 15]))
-    truth = {11: (true[0], pos[0], (0, 0)), 13: (true[1], pos[1], (0, 0)), 15: (true[2], pos[2], (0, 0))}
-    n_win, found, wrong, max_err = _run(ident, tr, 0.15, truth)
-    assert wrong == 0 and found >= 0.95 * 3 * n_win and max_err <= 3.21
-    assert ident.tracked_frequency(10) is None
-    assert ident.tracked_frequency(11) == pytest.approx(250.0, abs=1.0)
-
-
-def test_identifier_close_rig_frequencies_one_cluster_one_landmark():
-    # rig frequencies 4 Hz apart: one LED at 402 Hz can name at most one of them
-    tr, true, pos = _scene(6, (402.0,), 25e-6, 0.1)
-    ident = LandmarkIdentifier(np.array([400.0, 404.0]), np.array([1, 2]))
-    edges = np.searchsorted(tr["t"], np.arange(0.0, 0.1 + 1e-9, 0.01))
-    for a, b in zip(edges[1:-1], edges[2:]):
-        assert len(ident(tr[a:b])) <= 1
-
-
-def test_identifier_empty_window_and_checks():
-    ident = LandmarkIdentifier(np.asarray(PAPER), np.arange(1, 8))
-    assert ident(np.empty(0, TRANSITION_DTYPE)) == []
-    assert ident.last_fit is None
-    with pytest.raises(ValueError):
-        LandmarkIdentifier([200.0, 250.0], [1])
-    with pytest.raises(ValueError):
-        LandmarkIdentifier([200.0, 200.0], [1, 2])
-    with pytest.raises(ValueError):
-        LandmarkIdentifier([90.0], [1], fd_hz=100.0)
-
-
-def _spot_transitions(rng, f_hz, sigma_hz, center, n, radius=4):
-    tr = np.zeros(n, TRANSITION_DTYPE)
-    ang, r = rng.uniform(0, 2 * np.pi, n), radius * np.sqrt(rng.uniform(0, 1, n))
-    tr["x"] = np.clip(np.rint(center[0] + r * np.cos(ang)), 0, 639)
-    tr["y"] = np.clip(np.rint(center[1] + r * np.sin(ang)), 0, 479)
-    tr["f"] = rng.normal(f_hz, sigma_hz, n)
-    tr["f_half"] = tr["f"]
-    tr["periods"] = 4
-    tr["t"] = np.sort(rng.uniform(0.0, 0.01, n))
-    return tr
-
-
-def test_close_high_frequencies_merged_by_the_mixture_are_split_in_the_image():
-    """760 and 800 Hz LEDs with 18 Hz transition spreads: the mixture sees one cluster (2.2 sigma
-    apart, unimodal); the two spots are apart in the image, so the merged component is cut into
-    its blobs and each matched on its own: both identified, neither mislabelled."""
-    F = (450.0, 600.0, 760.0, 800.0)
-    rng = np.random.default_rng(7)
-    found = {True: 0, False: 0}
-    for trial in range(6):
-        tr = np.concatenate([
-            _spot_transitions(rng, 450.0, 5.0, (100, 100), 150),
-            _spot_transitions(rng, 600.0, 8.0, (300, 120), 150),
-            _spot_transitions(rng, 760.0, 18.0, (200, 300), 200),
-            _spot_transitions(rng, 800.0, 18.0, (450, 330), 200),
-        ])
-        tr = tr[np.argsort(tr["t"], kind="stable")]
-        for split in (True, False):
-            ident = LandmarkIdentifier(F, (1, 2, 3, 4), split_merged=split)
-            out = {i.landmark_id: i for i in ident(tr)}
-            assert set(out) <= {1, 2, 3, 4}
-            for lid, (cx, cy) in ((3, (200, 300)), (4, (450, 330))):
-                if lid in out:  # never the other spot's pixels
-                    xs, ys = tr["x"][out[lid].index].astype(float), tr["y"][out[lid].index].astype(float)
-                    assert abs(xs.mean() - cx) < 2 and abs(ys.mean() - cy) < 2
-                    assert abs(out[lid].window_freq_hz - F[lid - 1]) < 5.0
-            found[split] += (3 in out) + (4 in out)
-    assert found[True] == 12, found  # both, in every window
-    assert found[False] < found[True], found  # the mixture alone merges them
+def test_the_fits_by_name_are_the_two_fits():
+    """MIXTURE_FITS, what ``FrontEndConfig.clustering`` names: "fast" is fit_gmm_bic (warm start
+    used), "sklearn" the reference (warm start ignored)."""
+    rng = np.random.default_rng(5)
+    f = transition_like_freqs(rng, (250.0, 400.0, 600.0), (90, 70, 120), jitter_s=25e-6, periods=(3, 4))
+    assert sorted(MIXTURE_FITS) == ["fast", "sklearn"]
+    init = np.array([251.0, 399.0, 601.0])
+    fast, ref = MIXTURE_FITS["fast"](f, 10, init), MIXTURE_FITS["sklearn"](f, 10, init)
+    want_fast, want_ref = fit_gmm_bic(f, init=init), fit_gmm_bic_sklearn(f)
+    for got, want in ((fast, want_fast), (ref, want_ref)):
+        assert got.n_components == want.n_components == 3
+        np.testing.assert_array_equal(got.means, want.means)
+        np.testing.assert_array_equal(got.labels, want.labels)

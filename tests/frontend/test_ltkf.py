@@ -147,36 +147,13 @@ def _vibrating_pan(ltkf: Ltkf, theta_fn, *, seed=0, sigma_px=0.3, T=1.0, f_vib=4
 
 
 def test_repredicting_with_the_spline_integral_beats_the_held_rate_under_vibration():
-    from nvbm.frontend.pipeline import _SplineGyroIntegral
+    from nvbm.frontend.gyro import GyroIntegral
 
     cfg = LtkfConfig(q_px2_per_s=2.0, q_gyro_only_px2_per_s=2.0, r_px2=0.09)
     held = _vibrating_pan(Ltkf(CAM, cfg), None)
-    spline = _vibrating_pan(Ltkf(CAM, cfg), _SplineGyroIntegral)
+    spline = _vibrating_pan(Ltkf(CAM, cfg), GyroIntegral)
     # the held rate integrates a 40 Hz, 0.1 deg (1.35 px) wobble from one sample per 5 ms
     assert spline < 0.7 * held, (held, spline)
     # noise-free centroids: what is left is the causal integral's error alone (< 0.15 px)
-    exact = _vibrating_pan(Ltkf(CAM, cfg), _SplineGyroIntegral, sigma_px=1e-6)
+    exact = _vibrating_pan(Ltkf(CAM, cfg), GyroIntegral, sigma_px=1e-6)
     assert exact < 0.15, exact
-
-
-def test_spline_gyro_integral():
-    from nvbm.frontend.pipeline import _SplineGyroIntegral
-
-    t = np.arange(0, 0.1, 0.005)
-    w = np.stack([0.3 + 2.0 * t, -t, np.full_like(t, 0.5)], -1)  # linear rates: integrated exactly
-    F = _SplineGyroIntegral(t, w)
-    x = np.array([0.0, 0.0123, 0.05, t[-1], t[-1] + 0.002])
-    expect = np.stack([0.3 * x + x**2, -0.5 * x**2, 0.5 * x], -1)
-    expect[-1] = expect[-2] + 0.002 * w[-1]  # held after the last sample
-    np.testing.assert_allclose(F(x) - F(np.zeros(1)), expect, atol=1e-12)
-    # a 50 Hz rate sampled at 200 Hz: over the newest 3.2 ms (no sample after it) the natural
-    # spline's integral error is well under the piecewise-linear one's (measured ~0.4x)
-    om = 2 * np.pi * 50
-    ws = np.cos(om * t)[:, None] * np.ones(3)
-    G = _SplineGyroIntegral(t, ws)
-    a, b = t[-1] - 0.0032, t[-1]
-    exact = (np.sin(om * b) - np.sin(om * a)) / om
-    lin_w = np.interp([a, b], t, ws[:, 0])
-    lin = 0.5 * (lin_w[0] + lin_w[1]) * (b - a)
-    spl = (G(np.array([b])) - G(np.array([a])))[0, 0]
-    assert abs(spl - exact) < 0.6 * abs(lin - exact), (exact, lin, spl)

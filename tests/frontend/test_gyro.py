@@ -1,18 +1,20 @@
-"""The gyro rate's predicted continuation (frontend/pipeline.py: _ar_predict, _SplineGyroIntegral
-with ``lookahead``): what the LTKF's tracks are carried with between corrections."""
+"""The gyro rotation model (frontend/gyro.py): the natural spline's integral, the rate's predicted
+continuation (``lookahead``, _ar_predict) and its local spectral model (_mode_fit, _monic_roots),
+what the LTKF's tracks and the centroids' carry use between gyro samples."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from nvbm.frontend.pipeline import FrontEndConfig, _ar_predict, _SplineGyroIntegral
+from nvbm.frontend.gyro import GyroIntegral, _ar_predict, _monic_roots
+from nvbm.frontend.pipeline import FrontEndConfig
 
 H = 0.005  # 200 Hz
 
 
 def _configured(t, w, cfg=FrontEndConfig()):
     """Theta as the front end builds it (prediction and spectral model as configured)."""
-    return _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit,
+    return GyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit,
                                cfg.gyro_model_span, cfg.gyro_model_tol)
 
 
@@ -23,6 +25,27 @@ def _wobble(t, f=(37.0, 52.0, 23.0), amp=0.6, drift=(0.2, -0.1, 0.05)):
     w = amp * np.sin(2 * np.pi * f * t[:, None] + ph) + np.asarray(drift) * t[:, None]
     th = -amp / (2 * np.pi * f) * np.cos(2 * np.pi * f * t[:, None] + ph) + 0.5 * np.asarray(drift) * t[:, None] ** 2
     return w, th
+
+
+def test_natural_spline_integrates_linear_rates_exactly_and_beats_the_trapezoid():
+    t = np.arange(0, 0.1, 0.005)
+    w = np.stack([0.3 + 2.0 * t, -t, np.full_like(t, 0.5)], -1)  # linear rates: integrated exactly
+    F = GyroIntegral(t, w)
+    x = np.array([0.0, 0.0123, 0.05, t[-1], t[-1] + 0.002])
+    expect = np.stack([0.3 * x + x**2, -0.5 * x**2, 0.5 * x], -1)
+    expect[-1] = expect[-2] + 0.002 * w[-1]  # held after the last sample
+    np.testing.assert_allclose(F(x) - F(np.zeros(1)), expect, atol=1e-12)
+    # a 50 Hz rate sampled at 200 Hz: over the newest 3.2 ms (no sample after it) the natural
+    # spline's integral error is well under the piecewise-linear one's
+    om = 2 * np.pi * 50
+    ws = np.cos(om * t)[:, None] * np.ones(3)
+    G = GyroIntegral(t, ws)
+    a, b = t[-1] - 0.0032, t[-1]
+    exact = (np.sin(om * b) - np.sin(om * a)) / om
+    lin_w = np.interp([a, b], t, ws[:, 0])
+    lin = 0.5 * (lin_w[0] + lin_w[1]) * (b - a)
+    spl = (G(np.array([b])) - G(np.array([a])))[0, 0]
+    assert abs(spl - exact) < 0.6 * abs(lin - exact), (exact, lin, spl)
 
 
 def test_ar_predicts_a_sampled_wobble():
@@ -61,27 +84,17 @@ def test_lookahead_carries_the_newest_interval_better():
         _, th_a = _wobble(np.array([t_a]))
         truth = th[-1] - th_a[0]
         for la in errs:
-            sp = _SplineGyroIntegral(t, w, la, cfg.gyro_ar_order, cfg.gyro_ar_fit)
+            sp = GyroIntegral(t, w, la, cfg.gyro_ar_order, cfg.gyro_ar_fit)
             assert sp.predicted == la  # trusted on a clean wobble
             th_sp = sp(np.array([t_a, t[-1]]))
             errs[la].append(np.abs(th_sp[1] - th_sp[0] - truth).max())
     e0, e1 = np.mean(errs[0]), np.mean(errs[cfg.gyro_lookahead])
     assert e1 < 0.3 * e0, (e0, e1)
     # and the samples themselves are still interpolated: Theta between two old samples unchanged
-    sp0 = _SplineGyroIntegral(t, w)
-    sp1 = _SplineGyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit)
+    sp0 = GyroIntegral(t, w)
+    sp1 = GyroIntegral(t, w, cfg.gyro_lookahead, cfg.gyro_ar_order, cfg.gyro_ar_fit)
     q = np.array([t[3], t[4]])
     np.testing.assert_allclose(np.diff(sp1(q), axis=0), np.diff(sp0(q), axis=0), atol=1e-8)
-
-
-def test_config_rejects_a_predictor_it_cannot_fit():
-    import pytest
-
-    for bad in (dict(gyro_lookahead=-1), dict(gyro_ar_order=0), dict(gyro_ar_fit=4, gyro_ar_order=4),
-                dict(gyro_lookahead=True), dict(gyro_ar_fit=2.5)):
-        with pytest.raises(ValueError, match="FrontEndConfig.gyro_"):
-            FrontEndConfig(**bad)
-    assert FrontEndConfig(gyro_lookahead=0).gyro_lookahead == 0  # off: the plain natural spline
 
 
 def test_spectral_model_carries_a_wobble_near_the_gyro_nyquist_frequency():
@@ -100,7 +113,7 @@ def test_spectral_model_carries_a_wobble_near_the_gyro_nyquist_frequency():
         assert sp.modelled.all()
         q = sp(np.array([t_a, t[-1]]))
         e_model.append(np.abs(q[1] - q[0] - truth).max())
-        q0 = _SplineGyroIntegral(t, w)(np.array([t_a, t[-1]]))
+        q0 = GyroIntegral(t, w)(np.array([t_a, t[-1]]))
         e_spline.append(np.abs(q0[1] - q0[0] - truth).max())
     rot = 0.6 / (2 * np.pi * 71.0)  # rad: the wobble's own amplitude in angle
     assert np.mean(e_model) < 0.02 * rot, (np.mean(e_model), rot)
@@ -112,10 +125,10 @@ def test_spectral_model_is_not_used_where_it_does_not_fit():
     t = H * np.arange(30)
     cfg = FrontEndConfig()
     noise = rng.normal(0.0, 0.1, (30, 3))
-    sp = _SplineGyroIntegral(t, noise, 0, cfg.gyro_ar_order, cfg.gyro_ar_fit, cfg.gyro_model_span, cfg.gyro_model_tol)
+    sp = GyroIntegral(t, noise, 0, cfg.gyro_ar_order, cfg.gyro_ar_fit, cfg.gyro_model_span, cfg.gyro_model_tol)
     assert not sp.modelled.any()
     q = np.linspace(t[0], t[-1] + 0.004, 17)
-    np.testing.assert_array_equal(sp(q), _SplineGyroIntegral(t, noise)(q))  # the plain spline, exactly
+    np.testing.assert_array_equal(sp(q), GyroIntegral(t, noise)(q))  # the plain spline, exactly
 
 
 def test_many_queries_give_the_same_theta_as_few():
@@ -133,8 +146,6 @@ def test_many_queries_give_the_same_theta_as_few():
 
 
 def test_monic_roots_match_numpy():
-    from nvbm.frontend.pipeline import _monic_roots
-
     rng = np.random.default_rng(4)
     for _ in range(500):
         c = rng.normal(0.0, 1.0, 4)
