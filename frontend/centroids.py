@@ -3,24 +3,25 @@
 The paper masks the largest blob of a cluster's transition events (binary image ``M_j``) and takes
 its image moments for the centre ``c_j = [u, v]``. Here:
 
-- the image is built over the points' bounding box only (a full 640x480 frame costs ~0.8 ms in
-  ``cv2.connectedComponentsWithStats``, a 40x40 box ~13 us); when the box is large (outliers far
-  apart) a coarse pass on 8x8-pixel cells first keeps the cell blob holding most transitions;
+- the image is built over the points' bounding box only (labelling costs in proportion to the
+  image, and a spot's box is a few hundred pixels against a frame's 300 k); when the box is large
+  (outliers far apart) a coarse pass on 8x8-pixel cells first keeps the cell blob holding most
+  transitions;
 - dilation and labelling are one compiled (numba) pass, an 8-connected flood fill numbering the
   blobs in OpenCV's order, so the blob chosen, ties included, is the one OpenCV's
-  ``dilate`` + ``connectedComponents`` gave (tested): ~5 us per landmark against ~23 us;
+  ``dilate`` + ``connectedComponents`` gave (tested), without OpenCV's per-call overhead
+  (``bench/clustering.py`` prints the time per landmark);
 - the binary image is dilated by ``dilate_px`` (3x3 for 1) before the 8-connected components, so a
   sparse spot whose lit pixels are one pixel apart is still one blob; the blob's pixels are the
   original ones (the dilation only decides connectivity);
 - "largest" is the blob holding the most transitions (a dense spot beats a spread of noise pixels);
 - the centre is the transition-count-weighted first moment of the blob's pixels (``m10 / m00``
   of the count image; ``weighted=False`` gives the binary mask's moments, the paper's ``M_j``).
-  Measured (tests/frontend/test_centroids.py): on the LED -> events -> transitions chain (spots
-  of sigma 1.5-4 px, one 10 ms window) both are unbiased, ~0.1 px rms (binary 0.08-0.13, weighted
-  0.12-0.15 px); on spots whose transition counts follow the intensity the weighted one converges
-  to the true centre and the binary one only knows the support (~0.3 px off); a stray pixel
-  touching the blob shifts the binary centre by its offset / n_pixels and the weighted one by
-  ~10x less. So the weighted moments are the default.
+  On the LED -> events -> transitions chain both are unbiased, under 0.2 px rms; on
+  spots whose transition counts follow the intensity the weighted one converges to the true
+  centre while the binary one only knows the support, and a stray pixel touching the blob shifts
+  the binary centre by its offset / n_pixels, the weighted one by far less
+  (tests/frontend/test_centroids.py). So the weighted moments are the default.
 
 Coordinates are raw sensor pixels, pixel centres at integer coordinates.
 """
@@ -139,7 +140,7 @@ def blob_centroid(
     ``width, height``: sensor size (px), for validation; ``weighted``: transition-count-weighted
     moments (default) or binary-mask moments; ``dilate_px``: dilation deciding connectivity;
     ``find_blob=False``: the points already are one blob (e.g. the members of a
-    :class:`~frontend.clustering.LandmarkIdentifier` with ``spatial_refine``, cut to their
+    :class:`~nvbm.frontend.identify.LandmarkIdentifier` with ``spatial_refine``, cut to their
     :func:`largest_blob` with the same ``dilate_px``, for which a second pass keeps every point),
     so only the moments are taken. Returns
     raw-pixel coordinates (pixel centres at integers) and the blob's number of distinct pixels, or

@@ -35,11 +35,10 @@ since the last correction, where each past step's control is the *current* best 
 rate's integral over it. Why: the gyro samples a band-limited rate at 200 Hz while the motor
 vibration sits at 20-60 Hz (3-10 samples a period); a step's integral from its two end samples
 (trapezoid, or the control held from the previous sample) is off by up to ~30 % at 60 Hz, and
-the samples that arrive after a step fix its integral. Measured on the simulated paper-square
-(seed 5, 6 s, exact truth): mean track error 0.54 px with the per-step trapezoid, 0.43 px with
-the exact piecewise-linear integral, 0.26 px with the re-predicted causal spline (centroids
-0.42 px; 0.16 px with the true twist). ``P`` is propagated step by step (``P += Q dt``) as before. Without ``theta`` the held
-``w_C`` is integrated step by step (zero-order hold), as in the paper.
+the samples that arrive after a step fix its integral (tests/frontend/test_ltkf.py: re-predicted
+with the gyro model of :mod:`nvbm.frontend.gyro`, tracks under vibration beat the held rate).
+``P`` is propagated step by step (``P += Q dt``) either way. Without ``theta`` the held ``w_C``
+is integrated step by step (zero-order hold), as in the paper.
 
 Gyro-only mode. The rotational columns of ``L_s`` do not depend on Z: when no back-end estimate is
 fresh (start-up, link loss, or older than ``stale_s``), the prediction uses ``w`` alone, the

@@ -9,8 +9,8 @@ What is measured here, and why it departs from the letter of eq. 2
 -----------------------------------------------------------------
 1. Runs, not single events. A real DVS pixel fires a *burst* of 2-6 same-polarity events at each LED
    edge (20-50 us apart); "the previous OFF event" of eq. 2 is then the end of the OFF burst and the
-   half period comes out short by the burst's length (measured with 6-event bursts: +8 % in f at 250
-   Hz, +24 % at 600 Hz; it varies with pixel brightness). Events are grouped into *runs*
+   half period comes out short by the burst's length (tens of percent in f at a few hundred Hz,
+   varying with pixel brightness). Events are grouped into *runs*
    (consecutive events of one polarity at one pixel; a polarity change, or a silence longer than
    ``run_gap_s``, starts a new run) and times are taken at a run's first event, i.e. at the edge. A
    pixel's very first run is not an edge (the stream may start inside a burst) and is never used.
@@ -39,8 +39,8 @@ Per-pixel state (last event's polarity and time, the last two run starts, the la
 ``max(periods_max, 2)`` ON run starts and the validity of the period ending at each) lives in flat
 arrays over ``width * height`` pixels and carries across batches, so any split of a stream into
 batches gives the same transitions as one batch. A batch is one compiled (numba) pass over its
-events in arrival order, O(1) work per event on its pixel's state (30-40 M events/s on one core,
-against ~12 M/s for the former sort-based numpy version, which gave the same transitions).
+events in arrival order, O(1) work per event on its pixel's state (``bench/clustering.py`` prints
+the events per second).
 """
 
 from __future__ import annotations
