@@ -50,6 +50,14 @@ def _pixel_transitions(ev, width, pixels):
     return np.array(offon), np.array(onon)
 
 
+def _visible_ids(res) -> list[int]:
+    """The landmarks whose projection is in view at some time of the run, in rig order (not empty)."""
+    vis = res.truth.visible.any(axis=0)
+    ids = [int(i) for i, v in zip(res.truth.landmark_ids, vis) if v]
+    assert ids, "no landmark in view: the loop would check nothing"
+    return ids
+
+
 def _central_pixels(res, lid, t_window, radius=1.0):
     """Pixels within ``radius`` px of the LED's mean true projection over the window."""
     tt = np.linspace(*t_window, 200)
@@ -142,6 +150,7 @@ def test_off_latency_biases_off_to_on_by_the_configured_amount(ground_hover):
     (the bias the front end faces), while whole ON->ON periods stay unbiased."""
     res, ev, _ = ground_hover
     extra = res.scenario.physics.latency_off_extra_s
+    checked = []
     for lm in res.rig.landmarks:
         px = _central_pixels(res, lm.id, (0.0, 1.0))
         if not px:
@@ -150,12 +159,15 @@ def test_off_latency_biases_off_to_on_by_the_configured_amount(ground_hover):
         bias = np.median(offon) - 0.5 / lm.frequency_hz
         assert bias == pytest.approx(-extra, abs=20e-6), lm.id
         assert 1.0 / np.median(onon) == pytest.approx(lm.frequency_hz, rel=0.01), lm.id
+        checked.append(lm.id)
+    assert checked == _visible_ids(res)  # the four LEDs in view on the ground, each checked
 
 
 def test_burst_timing_after_each_edge(ground_hover):
     """Bursts follow their edge after ~100-300 us, OFF 50 us later than ON, events tens of us apart."""
     res, ev, src = ground_hover
     leds = res.leds
+    checked = []
     for i, lid in enumerate(leds.ids):
         m = src == lid
         if not m.any():
@@ -169,6 +181,8 @@ def test_burst_timing_after_each_edge(ground_hover):
         assert 80e-6 < first_on < 400e-6, lid
         assert first_off - first_on == pytest.approx(50e-6, abs=20e-6), lid
         assert since.min() > 15e-6 and since.max() < 0.5 / f  # every event follows its own edge
+        checked.append(int(lid))
+    assert checked == _visible_ids(res)  # every LED in view fired and was checked
     # within a burst (same pixel, same polarity, consecutive) events are tens of microseconds apart
     led = src > 0
     pix = _pix(ev[led], 640)
@@ -185,6 +199,7 @@ def test_ideal_physics_fires_exactly_at_the_edges():
     ev, src = res.all_events()
     assert np.all(src > 0)  # LED events only
     leds = res.leds
+    checked = []
     for i, lid in enumerate(leds.ids):
         m = src == lid
         if not m.any():
@@ -194,6 +209,8 @@ def test_ideal_physics_fires_exactly_at_the_edges():
         cyc = np.where(p == 1, t * f - ph, t * f - ph - leds.duty)
         assert np.abs(cyc - np.rint(cyc)).max() < 1e-9
         assert f == res.rig.landmark(lid).frequency_hz  # no frequency error in ideal physics
+        checked.append(int(lid))
+    assert checked == _visible_ids(res)  # every LED in view fired and was checked
 
 
 def test_same_seed_same_stream_different_seed_different():
