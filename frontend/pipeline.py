@@ -80,11 +80,11 @@ from .transitions import TRANSITION_DTYPE, TransitionDetector
 
 @dataclass(frozen=True)
 class FrontEndConfig:
-    """:class:`FrontEnd` tuning; every field is checked here (``ValueError`` naming it).
+    """:class:`FrontEnd` tuning; a checked field with a bad value raises ``ValueError`` naming it.
 
     ``clustering`` selects the mixture fit the landmark identifier runs on each window
     (:data:`~nvbm.frontend.clustering.MIXTURE_FITS`): ``"fast"`` (default), the binned EM of
-    :func:`~nvbm.frontend.clustering.fit_gmm_bic`, about a millisecond a window; or ``"sklearn"``,
+    :func:`~nvbm.frontend.clustering.fit_gmm_bic`, well inside the 10 ms window; or ``"sklearn"``,
     the reference, scikit-learn's ``GaussianMixture`` fitted for J = 1..``j_max`` and the J of least
     BIC kept (:func:`~nvbm.frontend.clustering.fit_gmm_bic_sklearn`): orders of magnitude slower
     (``bench/clustering.py``), far from real time, so for checking the fast fit offline rather than
