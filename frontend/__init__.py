@@ -7,6 +7,9 @@ the gyro rate), ``ltkf`` (landmark tracking Kalman filter), ``pipeline`` (:class
 chains them), ``node`` (the Zenoh node around it).
 """
 
+if __name__ != "nvbm.frontend":  # a bare `import frontend` from a checkout would cache numba kernels under that name
+    raise ImportError("import nvbm.frontend, not frontend: the project's folders install as the nvbm package")
+
 from .centroids import blob_centroid, largest_blob
 from .clustering import MIXTURE_FITS, GmmFit, fit_gmm_bic, fit_gmm_bic_sklearn
 from .gyro import GyroIntegral

@@ -3,6 +3,9 @@
 Imports neither zenoh nor gtsam at module level.
 """
 
+if __name__ != "nvbm.messages":  # a bare `import messages` from a checkout would cache numba kernels under that name
+    raise ImportError("import nvbm.messages, not messages: the project's folders install as the nvbm package")
+
 from .errors import NvbmError, RecordingError, RigError
 from .events import (
     EVENT_DTYPE,

@@ -6,6 +6,9 @@ Realism numbers the front end faces are in :mod:`sim.physics`; the scenarios in
 :mod:`sim.scenarios`.
 """
 
+if __name__ != "nvbm.sim":  # a bare `import sim` from a checkout would cache numba kernels under that name
+    raise ImportError("import nvbm.sim, not sim: the project's folders install as the nvbm package")
+
 from .errors import SimError
 from .generate import SimResult, TruthProjections, run_sim, simulate
 from .physics import Physics
