@@ -93,7 +93,10 @@ def test_filter_publishes_in_the_callback_as_soon_as_both_inputs_are_in(steps):
     h = node.hops.summary()["tdkf"]
     assert h["n"] == len(ref_rows)
     assert h["uav_to_rover"]["p50"] == pytest.approx(0.2, abs=1e-9)  # the second input's arrival: +0.2 ms
-    assert all(h[k]["p50"] >= 0 for k in ("inbox", "wait", "estimator"))
+    assert set(h["inbox"]) == {"p50", "p99", "max"}  # (from the test's made-up receive stamps to this host's clock)
+    for k in ("wait", "estimator"):  # stamps taken in path order on this host's clock: ms, not epoch-sized
+        assert set(h[k]) == {"p50", "p99", "max"} and 0.0 <= h[k]["p50"] <= h[k]["p99"] <= h[k]["max"] < 1e4, h[k]
+    assert h["estimator"]["max"] > 0.0  # its stamps bracket the update, not both taken before it
     assert node.counters["tracks_missing"] == 0
 
 
