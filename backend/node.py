@@ -13,8 +13,19 @@ Every estimate's path is stamped (:attr:`BackendNode.hops`, the per-hop figures 
 ``max_backlog_s`` behind the newest one (``smoother_dropped``) instead of lagging further.
 
 Order: Zenoh keeps the order of one key only, so the filter pairs samples and tracks by time:
-sample j waits (``hold_s``) for its tracks before sample j+1 is predicted; an NVBM waits for the
-IMU sample that closed its window.
+sample j waits (``hold_s`` from its arrival, not from its turn: a backlog never waits once per
+sample) for its tracks before sample j+1 is predicted, and not at all once later tracks are in
+(one key keeps its order: its own are lost); an NVBM waits for the IMU sample that closed its
+window.
+
+Input boundary: IMU samples, tracks and NVBMs all carry the UAV's data clock and pass through one
+:class:`~nvbm.messages.streamclock.StreamClock` before anything else sees them: a sample far from
+the clock (``t = 1e6`` once stopped the filter for good) is dropped and counted
+(``time_dropped.<stream>``, reasons ``clock.*``), logged at most once a second; a run of
+consistent samples more than a second behind is the source starting again (the same recording
+replayed into a running back end): logged once, and the TDKF, Madgwick, PnP and the smoother
+start afresh (``clock.restarts``). Payloads over the rig's limits (an IMU batch of more than 1 s)
+are rejected by the codec (``rx_errors``).
 
 The TDKF wiring is the offline runner's: per IMU sample ``process_imu`` then ``process_tracks``
 with the tracks of that sample; the published row is the corrected one if there is one, else the
@@ -37,9 +48,11 @@ import numpy as np
 from nvbm.messages.camera import undistort_pixels
 from nvbm.messages.events import ESTIMATE_DTYPE, STATUS_OK
 from nvbm.messages.keys import Keys
+from nvbm.messages.ratelimit import RateLimitedLog
 from nvbm.messages.rig import Rig
+from nvbm.messages.streamclock import JUMP, RESTART, ClockConfig, StreamClock
 from nvbm.messages.transport import HopLog, NodeIO, Received
-from nvbm.messages.wire import ImuBatch, NvbmBatch, TrackSet, estimate_from_row
+from nvbm.messages.wire import ImuBatch, NvbmBatch, TrackSet, WireLimits, estimate_from_row
 
 from .pipeline import BackEnd, BackEndConfig
 
@@ -47,6 +60,7 @@ log = logging.getLogger(__name__)
 
 ESTIMATORS = ("tdkf", "smoother")
 _WAKE = Received("wake", None, 0, 0)  # wakes the node's loop (an awaited input came in by a callback)
+_WHAT = {"imu": "an IMU sample", "tracks": "a track set", "nvbm": "an NVBM window"}
 
 
 @dataclass(frozen=True)
@@ -55,6 +69,7 @@ class BackendNodeOptions:
     gap_reset_s: float = 0.5
     hold_s: float = 0.02  # how long a message waits for the one that must precede it
     max_backlog_s: float = 0.1  # the smoother drops NVBM windows this much older than the newest (stays real time)
+    clock: ClockConfig = ClockConfig()  # the input boundary (messages/streamclock.py)
 
     def __post_init__(self) -> None:
         bad = [e for e in self.estimators if e not in ESTIMATORS]
@@ -76,12 +91,12 @@ class BackendNode:
                  config: BackEndConfig | None = None, smoother_config=None):
         self.rig, self.keys, self.io, self.options = rig, keys, io, options
         self._config = config
+        self._smoother_config = smoother_config
         self.be = BackEnd(rig, config) if "tdkf" in options.estimators else None
-        self.smoother = None
-        if "smoother" in options.estimators:
-            from .smoother import FixedLagSmoother, SmootherConfig
-
-            self.smoother = FixedLagSmoother(rig, smoother_config or SmootherConfig())
+        self.smoother = self._new_smoother() if "smoother" in options.estimators else None
+        # the smoother lives in the loop's thread only: a restart (in a callback thread) raises _sm_gen, and
+        # the loop builds a fresh smoother and drops the input of older generations (_sm_built)
+        self._sm_gen = self._sm_built = 0
         self.offset = rig.camera_imu.time_offset_s
         prio = {"tdkf": "interactive_high", "smoother": "data_high"}  # the filter's path first on every link
         self.put = {name: io.publisher(name, keys.estimate(name), drop=True, priority=prio[name])
@@ -89,10 +104,10 @@ class BackendNode:
         self.seq = {name: 0 for name in options.estimators}
         self.imu_q: deque = deque()  # (sample, t_cam, stamp_ns, recv_ns, picked_ns) not yet in the filter
         self.tracks_by_t: dict[int, tuple[TrackSet, int, int]] = {}  # by t_cam in us: (msg, recv_ns, picked_ns)
-        self.slow_imu: deque[ImuBatch] = deque()
-        self.slow_nvbm: deque[tuple[Received, int]] = deque()  # (message, picked_ns)
+        self.slow_imu: deque = deque()  # (generation, t_cam, sample) for the smoother
+        self.slow_nvbm: deque = deque()  # (generation, message, picked_ns)
         self._sm_imu_t = -np.inf
-        # (t_cam, prediction, compute ms, wall ns processed, imu stamp, imu recv ns, imu picked ns): the
+        # (t_cam, prediction, compute ms, wall ns its hold started, imu stamp, imu recv ns, imu picked ns): the
         # sample waiting for its tracks
         self._pending: tuple | None = None
         # wall-clock stamps of each estimate's path (the latency figures of bench/latency.py)
@@ -104,31 +119,106 @@ class BackendNode:
         self.t_data = 0.0
         self.counters: dict[str, float] = {"imu": 0, "tracks": 0, "tracks_late": 0, "tracks_missing": 0,
                                            "nvbm": 0, "smoother_dropped": 0, "gap_resets": 0, "tdkf_ms_max": 0.0, "smoother_ms_max": 0.0,
-                                           "errors": 0}
-        self._filter_lock = threading.Lock()
+                                           "errors": 0, "time_dropped.imu": 0, "time_dropped.tracks": 0,
+                                           "time_dropped.nvbm": 0}
+        self.clock = StreamClock(options.clock)  # the UAV's data clock (camera clock), all three inputs
+        self._log = RateLimitedLog(log)
+        self._filter_lock = threading.Lock()  # the filter's state and the clock
+        limits = WireLimits.for_rig(rig)
         # the filter runs in Zenoh's callback threads (no hand-over to the loop: one thread wake-up less
         # per message); the smoother's IMU samples wait in slow_imu, its NVBMs wake the loop (inbox)
         if self.be is not None:
-            io.subscribe("imu", keys.imu, ImuBatch, callback=self._on_fast)
-            io.subscribe("tracks", keys.tracks, TrackSet, callback=self._on_fast)
+            io.subscribe("imu", keys.imu, ImuBatch, callback=self._on_fast, limits=limits)
+            io.subscribe("tracks", keys.tracks, TrackSet, callback=self._on_fast, limits=limits)
         else:
-            io.subscribe("imu", keys.imu, ImuBatch, callback=self._on_smoother_imu)
+            io.subscribe("imu", keys.imu, ImuBatch, callback=self._on_smoother_imu, limits=limits)
         if self.smoother is not None:
-            io.subscribe("nvbm", keys.nvbm, NvbmBatch)
+            io.subscribe("nvbm", keys.nvbm, NvbmBatch, limits=limits)
+
+    def _new_smoother(self):
+        from .smoother import FixedLagSmoother, SmootherConfig
+
+        return FixedLagSmoother(self.rig, self._smoother_config or SmootherConfig())
 
     def _on_smoother_imu(self, r: Received) -> None:
         """An IMU sample for the smoother alone (Zenoh's callback thread): queued; if an NVBM waits
         for it (its window's closing sample), the loop is woken at once instead of at its next 2 ms
         poll (the ``wait`` hop: p50 0.4 ms before)."""
-        self.slow_imu.append(r.msg)
+        with self._filter_lock:
+            self._admit(r)
         if self.slow_nvbm:
             self.io.inbox.put(_WAKE)
+
+    # ------------------------------------------------------------------ the input boundary
+    def _admit(self, r: Received) -> None:
+        """Pass each sample of ``r`` through the clock and use what it accepts (the caller holds
+        ``_filter_lock``)."""
+        picked_ns = time.time_ns()
+        msg = r.msg
+        if r.stream == "imu":
+            s = msg.samples()
+            ts = (s["t"] + self.offset).tolist()
+            for j, t in enumerate(ts):
+                self._check(t, ("imu", t, s[j : j + 1], msg.stamp_ns, r.recv_ns, picked_ns))
+        elif r.stream == "tracks":
+            self._check(msg.t_s, ("tracks", msg.t_s, msg, r.recv_ns, picked_ns))
+        elif r.stream == "nvbm":
+            self._check(msg.t_s, ("nvbm", msg.t_s, r, picked_ns))
+
+    def _check(self, t: float, item: tuple) -> None:
+        a = self.clock.check(t, item)
+        for it, reason in a.dropped:
+            stream = it[0]
+            self.counters[f"time_dropped.{stream}"] += 1
+            self._log.warning(f"{stream}/{reason}", "backend: dropped %s at t = %.9g s: %s (the clock is at %s) "
+                              "[%d dropped on %s so far]", _WHAT[stream], it[1], self.clock.why(reason),
+                              "none yet" if self.clock.t is None else f"{self.clock.t:.9g} s",
+                              self.counters[f"time_dropped.{stream}"], stream)
+        if a.event == RESTART:
+            self._restart(a.gap_s, len(a.accepted))
+        elif a.event == JUMP:
+            log.info("backend: the UAV's data clock jumped %.2f s ahead (%d consistent samples)", a.gap_s,
+                     len(a.accepted))
+        for it in a.accepted:
+            self._use(it)
+
+    def _use(self, item: tuple) -> None:
+        """One accepted sample into the estimators' queues."""
+        stream = item[0]
+        if stream == "imu":
+            _, t, sample, stamp, recv_ns, picked_ns = item
+            if self.be is not None:
+                self.counters["imu"] += 1
+                self.imu_q.append((sample, t, stamp, recv_ns, picked_ns))
+            if self.smoother is not None:
+                self.slow_imu.append((self._sm_gen, t, sample))
+        elif stream == "tracks" and self.be is not None:
+            _, _t, msg, recv_ns, picked_ns = item
+            self.on_tracks(msg, recv_ns, picked_ns)
+        elif stream == "nvbm" and self.smoother is not None:
+            _, _t, r, picked_ns = item
+            self.slow_nvbm.append((self._sm_gen, r, picked_ns))
+
+    def _restart(self, gap_s: float, n: int) -> None:
+        """The UAV's data clock went back: its source started again (e.g. the recording replayed). Fresh
+        estimators; the smoother is rebuilt by the loop (its thread)."""
+        log.warning("backend: the UAV's data clock went back %.2f s (%d consistent samples): its source started "
+                    "again; the %s start afresh", -gap_s, n,
+                    " and ".join(x for x, on in (("TDKF, Madgwick and PnP", self.be is not None),
+                                                 ("smoother", self.smoother is not None)) if on))
+        if self.be is not None:
+            self.be = BackEnd(self.rig, self._config)
+        self.imu_q.clear()
+        self.tracks_by_t.clear()
+        self._pending = None
+        self._last_imu_t = None
+        self._sm_gen += 1
 
     # ------------------------------------------------------------------ the filter (fast queue)
     def _on_fast(self, r: Received) -> None:
         """An IMU sample or a track set, in Zenoh's callback thread: the filter steps right away."""
         with self._filter_lock:
-            self.route(r)
+            self._admit(r)
             self._safely(self.step_filter, time.time_ns())
 
     def _publish(self, name: str, row: np.ndarray, compute_ms: float, origin_ns: int, hops: tuple = (), **kw) -> None:
@@ -148,13 +238,6 @@ class BackendNode:
                       gyro_bias_B=None if fb is None else fb.gyro_bias_B)
         self.counters["tdkf_ms_max"] = max(self.counters["tdkf_ms_max"], compute_ms)
 
-    def on_imu(self, msg: ImuBatch, recv_ns: int = 0, picked_ns: int = 0) -> None:
-        samples = msg.samples()
-        for j in range(samples.shape[0]):
-            self.counters["imu"] += 1
-            self.imu_q.append((samples[j : j + 1], float(samples["t"][j]) + self.offset, msg.stamp_ns, recv_ns,
-                               picked_ns))
-
     def on_tracks(self, msg: TrackSet, recv_ns: int = 0, picked_ns: int = 0) -> None:
         self.counters["tracks"] += 1
         self.tracks_by_t[round(msg.t_s * 1e6)] = (msg, recv_ns, picked_ns)
@@ -162,13 +245,16 @@ class BackendNode:
     def step_filter(self, now_ns: int) -> None:
         """Run the filter as far as the order allows: sample j's tracks before sample j+1.
 
-        A sample waits at most ``hold_s`` for its tracks (then its prediction is published).
+        A sample waits for its tracks at most until ``hold_s`` after it was taken in (then its
+        prediction is published) -- counted from its arrival, so that a backlog of samples waits
+        once, not once per sample -- and not at all once tracks of a later time are in.
         """
         hold_ns = self.options.hold_s * 1e9
         while True:
             if self._pending is not None:
                 t, pred, ms, since_ns, stamp, i_recv, i_picked = self._pending
-                got = self.tracks_by_t.pop(round(t * 1e6), None)
+                key = round(t * 1e6)
+                got = self.tracks_by_t.pop(key, None)
                 if got is not None:
                     ts, t_recv, t_picked = got
                     self._pending = None
@@ -180,7 +266,7 @@ class BackendNode:
                     hops = (max(i_recv, t_recv), max(i_picked, t_picked), start_ns)
                     self._publish_tdkf(corr if corr.shape[0] else pred, ms, ts.stamp_ns, hops)
                     continue
-                if now_ns - since_ns > hold_ns:
+                if now_ns - since_ns > hold_ns or any(k > key for k in self.tracks_by_t):
                     self._pending = None
                     self.counters["tracks_missing"] += 1
                     self._publish_tdkf(pred, ms, stamp)
@@ -198,7 +284,8 @@ class BackendNode:
             self._last_imu_t = t
             t0 = time.perf_counter()
             pred = self.be.process_imu(s)
-            self._pending = (t, pred, (time.perf_counter() - t0) * 1e3, now_ns, stamp, i_recv, i_picked)
+            self._pending = (t, pred, (time.perf_counter() - t0) * 1e3, min(i_picked or now_ns, now_ns), stamp, i_recv,
+                             i_picked)
             self.t_data = t
         if self._last_imu_t is not None and self.tracks_by_t:
             current = round(self._last_imu_t * 1e6)
@@ -209,22 +296,35 @@ class BackendNode:
     # ------------------------------------------------------------------ the smoother (slow queue)
     def step_smoother(self, now_ns: int, budget: int = 1) -> None:
         """Feed the smoother: every waiting IMU sample, then at most ``budget`` NVBM windows -- each once
-        the IMU sample that closed its window is in (or after ``hold_s``)."""
+        the IMU sample that closed its window is in (or after ``hold_s``). Runs in the loop's thread
+        only (the smoother's own); after a restart it first builds a fresh smoother."""
+        gen = self._sm_gen
+        if gen != self._sm_built:
+            self.smoother = self._new_smoother()
+            self._sm_built = gen
+            self._sm_imu_t = -np.inf
         sm = self.smoother
         while self.slow_imu:
-            msg = self.slow_imu.popleft()
-            s = msg.samples()
-            for j in range(s.shape[0]):
-                t = float(s["t"][j]) + self.offset
-                sm.add_imu(t, np.array([s["ax"][j], s["ay"][j], s["az"][j]]), np.array([s["gx"][j], s["gy"][j], s["gz"][j]]),
-                           predict=False)  # only keyframe estimates are published
-                self._sm_imu_t = max(self._sm_imu_t, t)
+            g, t, s = self.slow_imu[0]
+            if g > gen:
+                break  # a newer restart: its smoother is built at the next call
+            self.slow_imu.popleft()
+            if g < gen:
+                continue  # input of the run before the restart
+            sm.add_imu(t, np.array([s["ax"][0], s["ay"][0], s["az"][0]]), np.array([s["gx"][0], s["gy"][0], s["gz"][0]]),
+                       predict=False)  # only keyframe estimates are published
+            self._sm_imu_t = max(self._sm_imu_t, t)
         while budget > 0 and self.slow_nvbm:
-            r, picked_ns = self.slow_nvbm[0]
+            g, r, picked_ns = self.slow_nvbm[0]
+            if g > gen:
+                return
+            if g < gen:
+                self.slow_nvbm.popleft()
+                continue
             if r.msg.t_s > self._sm_imu_t + 1e-6 and now_ns - r.recv_ns < self.options.hold_s * 1e9:
                 return
             self.slow_nvbm.popleft()
-            if self.slow_nvbm and self.slow_nvbm[-1][0].msg.t_s - r.msg.t_s > self.options.max_backlog_s:
+            if self.slow_nvbm and self.slow_nvbm[-1][1].msg.t_s - r.msg.t_s > self.options.max_backlog_s:
                 self.counters["smoother_dropped"] += 1  # behind: skip windows rather than lag further
                 continue
             budget -= 1
@@ -236,7 +336,8 @@ class BackendNode:
         self.counters["nvbm"] += 1
         rows = msg.rows()
         uv = undistort_pixels(self.rig.camera, np.stack([rows["u_px"], rows["v_px"]], axis=-1))
-        est = self.smoother.add_nvbm(msg.t_s, rows["landmark_id"].astype(np.int64), uv)
+        sm = self.smoother
+        est = sm.add_nvbm(msg.t_s, rows["landmark_id"].astype(np.int64), uv)
         if est is None:
             return
         row = smoother_row(est)
@@ -245,12 +346,13 @@ class BackendNode:
         self._publish("smoother", row, est.update_ms, msg.stamp_ns, (r.recv_ns, picked_ns or r.recv_ns, start_ns),
                       cov_p_m2=cov_p, cov_pose=est.cov_pose)
         self.counters["smoother_ms_max"] = max(self.counters["smoother_ms_max"], est.update_ms)
-        self.smoother.maintain()  # the deferred marginalisation, now that the estimate is out
+        sm.maintain()  # the deferred marginalisation, now that the estimate is out
 
     # ------------------------------------------------------------------ loop
     def all_counters(self) -> dict[str, float]:
         """The node's counters and its estimators' statistics."""
         c = dict(self.counters)
+        c.update(self.clock.counters())
         if self.be is not None:
             c.update({f"tdkf.{k}": v for k, v in self.be.stats.items()})
         if self.smoother is not None:
@@ -258,25 +360,20 @@ class BackendNode:
         return c
 
     def route(self, r: Received) -> None:
+        """A message from the inbox (NVBMs; the loop's thread)."""
         if r is _WAKE:
             return
-        picked_ns = time.time_ns()
-        if r.stream == "imu":
-            if self.be is not None:
-                self.on_imu(r.msg, r.recv_ns, picked_ns)
-            if self.smoother is not None:
-                self.slow_imu.append(r.msg)
-        elif r.stream == "tracks" and self.be is not None:
-            self.on_tracks(r.msg, r.recv_ns, picked_ns)
-        elif r.stream == "nvbm" and self.smoother is not None:
-            self.slow_nvbm.append((r, picked_ns))
+        with self._filter_lock:
+            self._admit(r)
 
     def _safely(self, fn, *args) -> None:
         try:
             fn(*args)
         except Exception:  # one bad message never ends the node
             self.counters["errors"] += 1
-            log.exception("backend: %s failed", getattr(fn, "__name__", fn))
+            name = getattr(fn, "__name__", str(fn))
+            self._log.exception(f"error/{name}", "backend: %s failed [%d errors so far]", name,
+                                self.counters["errors"])
 
     def run(self, stop: threading.Event) -> None:
         import queue

@@ -25,6 +25,15 @@ behind real time, each wait for an answer would add to the lag. Without that, a 
 and restarted mid-run left the front end ~2 s behind for the rest of a run on a slow host (the
 lock-step of sample, answer, sample, ... could not catch up), and its samples were still queued
 when the run ended.
+
+Input boundary: events and IMU samples from the sensor source share one
+:class:`~nvbm.messages.streamclock.StreamClock` (camera clock) before the front end sees them: a
+sample far from the clock is dropped, counted (``time_dropped.<stream>``, reasons ``clock.*``) and
+logged at most once a second; it is not relayed to the back end either. A run of consistent
+samples more than a second behind is the source starting again (a recording replayed): logged
+once, and a fresh :class:`FrontEnd` (LTKF, windows) takes over. The back end's estimates answer this
+node's own samples: one more than a second from the clock is dropped (``time_dropped.tdkf``).
+Payloads over the rig's limits (an IMU batch of more than 1 s) are rejected by the codec.
 """
 
 from __future__ import annotations
@@ -33,20 +42,23 @@ import logging
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from nvbm.messages.events import make_events, make_imu
 from nvbm.messages.feedback import BackendFeedback
 from nvbm.messages.keys import Keys
+from nvbm.messages.ratelimit import RateLimitedLog
 from nvbm.messages.rig import Rig
+from nvbm.messages.streamclock import RESTART, ClockConfig, StreamClock
 from nvbm.messages.transport import HopLog, NodeIO, Received, drain
-from nvbm.messages.wire import Estimate, EventPacket, ImuBatch, imu_batch, nvbm_batch, track_set
+from nvbm.messages.wire import Estimate, EventPacket, ImuBatch, WireLimits, imu_batch, nvbm_batch, track_set
 
 from .pipeline import FrontEnd, FrontEndConfig
 
 log = logging.getLogger(__name__)
+_WHAT = {"events": "an event packet", "imu": "an IMU sample", "tdkf": "a TDKF estimate"}
 
 
 def feedback_from_estimate(est: Estimate) -> BackendFeedback | None:
@@ -127,15 +139,19 @@ class FrontendStats:
     sync_behind: int = 0  # samples processed without waiting for that answer: the loop was behind
     unordered: int = 0  # messages processed without their predecessor (lost or later than hold)
     errors: int = 0
+    time_dropped: dict = field(default_factory=lambda: {"events": 0, "imu": 0, "tdkf": 0})  # far from the clock
 
 
 class FrontendNode:
     """The node's state: one :class:`FrontEnd` fed from ``local`` and published on ``link``."""
 
     def __init__(self, rig: Rig, keys: Keys, local: NodeIO, link: NodeIO, config: FrontEndConfig | None = None,
-                 sync_s: float = 0.01, sync_max_lag_s: float = 0.05):
+                 sync_s: float = 0.01, sync_max_lag_s: float = 0.05, clock: ClockConfig = ClockConfig()):
         self.config = config
         self.fe = FrontEnd(rig, config)
+        self.clock = StreamClock(clock)  # the sensor's data clock (camera clock): events and IMU
+        self._log = RateLimitedLog(log)
+        self._done = {"events": 0, "imu": 0}  # the newest seq processed per stream (run()'s order)
         self.keys = keys
         self.local, self.link = local, link
         self.stats = FrontendStats()
@@ -158,9 +174,10 @@ class FrontendNode:
         self.put_imu = link.publisher("imu", keys.imu, drop=True, priority="interactive_high")
         self.put_tracks = link.publisher("tracks", keys.tracks, drop=True, priority="interactive_high")
         self.put_nvbm = link.publisher("nvbm", keys.nvbm, drop=True, priority="data_high")
-        local.subscribe("events", keys.events, EventPacket)
-        local.subscribe("imu", keys.imu, ImuBatch)
-        link.subscribe("tdkf", keys.estimate("tdkf"), Estimate, callback=self._on_estimate)
+        limits = WireLimits.for_rig(rig)
+        local.subscribe("events", keys.events, EventPacket, limits=limits)
+        local.subscribe("imu", keys.imu, ImuBatch, limits=limits)
+        link.subscribe("tdkf", keys.estimate("tdkf"), Estimate, callback=self._on_estimate, limits=limits)
         link.watch_alive(self._on_alive)
 
     def warm_up(self) -> int:
@@ -169,6 +186,10 @@ class FrontendNode:
         return warm_up(self.fe.rig, self.config)
 
     def _on_estimate(self, r: Received) -> None:
+        if not self.clock.near(r.msg.t_s):  # it answers none of this node's recent samples
+            self._dropped("tdkf", r.msg.t_s, "ahead" if self.clock.t is not None and r.msg.t_s > self.clock.t
+                          else "behind" if self.clock.t is not None else "unsettled")
+            return
         fb = feedback_from_estimate(r.msg)
         with self._fb_cond:
             self._feedback = fb
@@ -205,39 +226,79 @@ class FrontendNode:
         return self._seq[stream]
 
     def handle(self, r: Received) -> None:
+        """One message from the sensor source: each sample through the clock, then into the front end."""
         t0 = time.perf_counter()
         if r.stream == "events":
             ev = r.msg.events()
-            self.stats.events += int(ev.shape[0])
-            out = self.fe.process_events(ev)
-            self._publish_nvbms(out.nvbms)
+            if ev.shape[0]:
+                t = float(ev["t"][-1])
+                self._admit(t, ("events", t, r, ev))
         elif r.stream == "imu":
             samples = r.msg.samples()
-            offset = self.fe.rig.camera_imu.time_offset_s
-            for j in range(samples.shape[0]):
-                s = samples[j : j + 1]
-                picked = time.time_ns()
-                self.put_imu(imu_batch(s, self._next("imu"), picked))  # first: the back end predicts meanwhile
-                if self._last_t is not None:
-                    if picked - r.recv_ns <= self.sync_max_lag_ns:
-                        self._wait_answer(self._last_t, self.sync_s)
-                    else:  # behind real time: no wait for the answer (see the module docstring)
-                        self.stats.sync_behind += 1
-                with self._fb_lock:
-                    fb = self._feedback
-                self.fe.set_estimate(fb)
-                self._last_t = float(s["t"][0]) + offset
-                out = self.fe.process_imu(s)
-                stamp = time.time_ns()
-                self.stats.imu += 1
-                if self.fe.ltkf.mode != "full":
-                    self.stats.gyro_only_imu += 1
-                self.put_tracks(track_set(out.tracks, float(s["t"][0]) + offset, self._next("tracks"), stamp,
-                                          window_closed=bool(out.nvbms.shape[0])))
-                self.stats.tracks += 1
-                self.hops.add("imu", r.msg.stamp_ns, r.recv_ns, picked, stamp)
-                self._publish_nvbms(out.nvbms, stamp)
+            ts = (samples["t"] + self.fe.rig.camera_imu.time_offset_s).tolist()
+            for j, t in enumerate(ts):
+                self._admit(t, ("imu", t, r, samples[j : j + 1]))
         self.stats.process_ms_max = max(self.stats.process_ms_max, (time.perf_counter() - t0) * 1e3)
+
+    def _admit(self, t: float, item: tuple) -> None:
+        a = self.clock.check(t, item)
+        for (stream, t_item, _r, _data), reason in a.dropped:
+            self._dropped(stream, t_item, reason)
+        if a.event == RESTART:
+            self._restart(a.gap_s, a.accepted)
+        for stream, _t, r, data in a.accepted:
+            if stream == "events":
+                self._events(data)
+            else:
+                self._imu_sample(r, data)
+
+    def _dropped(self, stream: str, t: float, reason: str) -> None:
+        n = self.stats.time_dropped[stream] = self.stats.time_dropped[stream] + 1
+        self._log.warning(f"{stream}/{reason}", "frontend: dropped %s at t = %.9g s: %s (the clock is at %s) "
+                          "[%d dropped on %s so far]", _WHAT[stream], t, self.clock.why(reason),
+                          "none yet" if self.clock.t is None else f"{self.clock.t:.9g} s", n, stream)
+
+    def _restart(self, gap_s: float, run: tuple) -> None:
+        """The sensor's clock went back: its source started again. A fresh front end; the back end's
+        answers and the player's order start again too."""
+        log.warning("frontend: the sensor's data clock went back %.2f s (%d consistent samples): its source "
+                    "started again; the front end (LTKF, windows) starts afresh", -gap_s, len(run))
+        self.fe = FrontEnd(self.fe.rig, self.config)
+        self._last_t = None
+        with self._fb_cond:
+            self._feedback = None
+            self._answered_t = -float("inf")
+        self._done = {s: max((r.msg.seq for st, _t, r, _d in run if st == s), default=0) for s in ("events", "imu")}
+
+    def _events(self, ev: np.ndarray) -> None:
+        self.stats.events += int(ev.shape[0])
+        out = self.fe.process_events(ev)
+        self._publish_nvbms(out.nvbms)
+
+    def _imu_sample(self, r: Received, s: np.ndarray) -> None:
+        """One IMU sample: relayed, then the LTKF with the back end's latest answer, then tracks and NVBMs out."""
+        offset = self.fe.rig.camera_imu.time_offset_s
+        picked = time.time_ns()
+        self.put_imu(imu_batch(s, self._next("imu"), picked))  # first: the back end predicts meanwhile
+        if self._last_t is not None:
+            if picked - r.recv_ns <= self.sync_max_lag_ns:
+                self._wait_answer(self._last_t, self.sync_s)
+            else:  # behind real time: no wait for the answer (see the module docstring)
+                self.stats.sync_behind += 1
+        with self._fb_lock:
+            fb = self._feedback
+        self.fe.set_estimate(fb)
+        self._last_t = float(s["t"][0]) + offset
+        out = self.fe.process_imu(s)
+        stamp = time.time_ns()
+        self.stats.imu += 1
+        if self.fe.ltkf.mode != "full":
+            self.stats.gyro_only_imu += 1
+        self.put_tracks(track_set(out.tracks, float(s["t"][0]) + offset, self._next("tracks"), stamp,
+                                  window_closed=bool(out.nvbms.shape[0])))
+        self.stats.tracks += 1
+        self.hops.add("imu", r.msg.stamp_ns, r.recv_ns, picked, stamp)
+        self._publish_nvbms(out.nvbms, stamp)
 
     def _publish_nvbms(self, nv: np.ndarray, stamp: int | None = None) -> None:
         if nv.shape[0] == 0:
@@ -250,8 +311,10 @@ class FrontendNode:
     def counters(self) -> dict[str, float]:
         s = self.stats
         return {"events": s.events, "imu": s.imu, "nvbm_windows": s.nvbm_windows, "tracks": s.tracks,
-                "feedback_rx": s.feedback_rx, "gyro_only_imu": s.gyro_only_imu, "process_ms_max": s.process_ms_max, "unordered": s.unordered, "sync_timeouts": s.sync_timeouts, "sync_behind": s.sync_behind, "errors": s.errors,
-                "ltkf_full": float(self.fe.ltkf.mode == "full")}
+                "feedback_rx": s.feedback_rx, "gyro_only_imu": s.gyro_only_imu, "process_ms_max": s.process_ms_max,
+                "unordered": s.unordered, "sync_timeouts": s.sync_timeouts, "sync_behind": s.sync_behind,
+                "errors": s.errors, "ltkf_full": float(self.fe.ltkf.mode == "full"),
+                **{f"time_dropped.{k}": v for k, v in s.time_dropped.items()}, **self.clock.counters()}
 
     def run(self, stop: threading.Event, hold_s: float = 0.05) -> None:
         """Process the local inbox until ``stop`` is set; heartbeats once a second.
@@ -262,7 +325,6 @@ class FrontendNode:
         """
         last_hb = 0.0
         t_data = 0.0
-        done = {"events": 0, "imu": 0}
         q: dict[str, deque[Received]] = {"events": deque(), "imu": deque()}
         after = {"events": "imu", "imu": "events"}  # which stream's seq a message waits for
         while not stop.is_set():
@@ -271,11 +333,11 @@ class FrontendNode:
                     q[r.stream].append(r)
             now_ns = time.time_ns()
             while not stop.is_set():
-                r = self._next_in_order(q, done, after, now_ns, hold_s)
+                r = self._next_in_order(q, self._done, after, now_ns, hold_s)
                 if r is None:
                     break
-                done[r.stream] = max(done[r.stream], r.msg.seq)
-                self._safely(r)
+                self._done[r.stream] = max(self._done[r.stream], r.msg.seq)
+                self._safely(r)  # (a restart of the source resets _done)
                 if r.stream == "imu" and r.msg.t:
                     t_data = r.msg.t[-1]
             now = time.monotonic()
@@ -304,4 +366,5 @@ class FrontendNode:
             self.handle(r)
         except Exception:  # a bad sample must not end the node; it is logged and skipped
             self.stats.errors += 1
-            log.exception("frontend: failed on a %s message", r.stream)
+            self._log.exception(f"error/{r.stream}", "frontend: failed on a %s message [%d errors so far]", r.stream,
+                                self.stats.errors)

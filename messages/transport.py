@@ -9,8 +9,9 @@ can hang at exit; never ``fork`` after opening one.
 :class:`NodeIO` is what a node holds: its liveliness token, a heartbeat publisher, encoding
 publishers, and subscribers that decode payloads into an inbox queue or hand them to a callback
 (run in a Python thread of its own per subscriber: Zenoh's default, indirect callbacks) -- a
-payload that fails to decode (malformed, unknown schema or version) is counted per stream and
-logged (rate-limited), never raised into the node. Publishers are express (no batching) with a Zenoh priority per
+payload that fails to decode (malformed, unknown schema or version, over the subscriber's
+:class:`~nvbm.messages.wire.WireLimits`) is counted per stream and logged (rate-limited), never
+raised into the node. Publishers are express (no batching) with a Zenoh priority per
 stream (:data:`PRIORITIES`); :class:`HopLog` keeps the wall-clock stamps of a message's path for
 the per-hop latency figures (``bench/latency.py``).
 """
@@ -30,7 +31,8 @@ from typing import Any, Callable, Iterator, Sequence
 
 from .errors import NvbmError
 from .keys import Keys
-from .wire import Message, Status, WireError, decode, encode
+from .ratelimit import RateLimitedLog
+from .wire import DEFAULT_LIMITS, Message, Status, WireError, WireLimits, decode, encode
 
 log = logging.getLogger(__name__)
 
@@ -177,7 +179,7 @@ class NodeIO:
         self.inbox: queue.Queue[Received] = inbox if inbox is not None else queue.Queue()
         self.stats: dict[str, StreamStats] = {}
         self._lock = threading.Lock()
-        self._last_log = 0.0
+        self._bad_log = RateLimitedLog(log)  # a flood of garbage must not flood the log
         self._entities: list[Any] = []
         self._pubs: dict[str, Any] = {}
         self._status_seq = 0
@@ -241,8 +243,9 @@ class NodeIO:
 
     # ---------------------------------------------------------------- subscribe
     def subscribe(self, stream: str, key: str, expect: type[Message] | None = None,
-                  callback: Callable[[Received], None] | None = None) -> None:
-        """Decode every sample on ``key`` into the inbox (or hand it to ``callback``, in zenoh's thread)."""
+                  callback: Callable[[Received], None] | None = None, limits: WireLimits = DEFAULT_LIMITS) -> None:
+        """Decode every sample on ``key`` into the inbox (or hand it to ``callback``, in zenoh's thread);
+        ``limits``: the largest batches accepted (a node passes its rig's, :meth:`WireLimits.for_rig`)."""
         st = self._stats(stream)
         sink = callback or self.inbox.put
 
@@ -250,7 +253,7 @@ class NodeIO:
             recv_ns = time.time_ns()
             data = sample.payload.to_bytes()
             try:
-                msg = decode(data, expect)
+                msg = decode(data, expect, limits)
             except WireError as exc:
                 st.rx_errors += 1
                 self._log_bad(stream, str(sample.key_expr), exc)
@@ -260,7 +263,8 @@ class NodeIO:
             try:
                 sink(Received(stream, msg, recv_ns, len(data)))
             except Exception:  # a node's callback bug must not kill zenoh's thread silently
-                log.exception("%s/%s: handler for %s failed", self.role, self.name, stream)
+                self._bad_log.exception(f"handler/{stream}", "%s/%s: handler for %s failed", self.role, self.name,
+                                        stream)
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
 
@@ -276,11 +280,8 @@ class NodeIO:
         self._entities.append(self.session.liveliness().declare_subscriber(self.keys.all_alive, on_token, history=True))
 
     def _log_bad(self, stream: str, key: str, exc: Exception) -> None:
-        now = time.monotonic()
-        if now - self._last_log > 1.0:  # rate-limited: a flood of garbage must not flood the log
-            self._last_log = now
-            log.warning("%s/%s: dropped a bad payload on %s (%s): %s [%d so far on this stream]", self.role,
-                        self.name, stream, key, exc, self._stats(stream).rx_errors)
+        self._bad_log.warning(stream, "%s/%s: dropped a bad payload on %s (%s): %s [%d so far on this stream]",
+                              self.role, self.name, stream, key, exc, self._stats(stream).rx_errors)
 
     def rx_errors(self) -> int:
         return sum(s.rx_errors for s in self.stats.values())

@@ -24,11 +24,20 @@ and NVBMs carry their data times.
 Times: ``stamp_ns`` is the publisher's wall clock (``time.time_ns()``) when the message was
 made -- used only for latencies and link monitoring; ``t_s`` / ``t`` are the data clocks
 (camera clock, except ``ImuBatch.t`` which is the IMU clock, as recorded).
+
+Validation (:func:`decode`): besides the types, a body is rejected as malformed when its parallel
+lists disagree in length (2 times, 1 acceleration), a data time is NaN or infinite, an event
+packet's times go backwards, a fixed-size field has the wrong size, an integer does not fit its
+numpy field, or a batch is larger than the receiver's :class:`WireLimits` (a 140,000-sample IMU
+batch once kept a back end busy for 45 minutes). Whether a time is plausible for its stream is
+the node's question, not the codec's (``messages/streamclock.py``).
 """
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+import math
+from dataclasses import dataclass
+from typing import Annotated, Any, ClassVar
 
 import msgspec
 import numpy as np
@@ -39,10 +48,46 @@ from .events import ESTIMATE_DTYPE, EVENT_DTYPE, IMU_DTYPE, NVBM_DTYPE, POSE_DTY
 __all__ = [
     "WireError", "Message", "EventPacket", "ImuBatch", "NvbmBatch", "TrackSet", "Estimate", "TruthBatch",
     "Status", "encode", "decode", "SCHEMAS", "imu_batch", "event_packet", "nvbm_batch", "track_set",
-    "truth_batch", "estimate_from_row", "ESTIMATE_SOURCES",
+    "truth_batch", "estimate_from_row", "ESTIMATE_SOURCES", "WireLimits", "MAX_EVENTS",
 ]
 
 _EVENT_LE = EVENT_DTYPE.newbyteorder("<")
+
+# integers that must fit the numpy field they go to (a larger one is a malformed body, not an OverflowError later)
+Int32 = Annotated[int, msgspec.Meta(ge=-(2**31), le=2**31 - 1)]
+Int64 = Annotated[int, msgspec.Meta(ge=-(2**63), le=2**63 - 1)]
+UInt8 = Annotated[int, msgspec.Meta(ge=0, le=255)]
+
+#: Events per :class:`EventPacket`: 2^18, room for 10 ms at 26 Mev/s (a packet is one IMU interval, 5 ms at 200 Hz).
+MAX_EVENTS = 262_144
+
+
+@dataclass(frozen=True)
+class WireLimits:
+    """The largest batches a receiver decodes; a larger one is rejected like a malformed payload.
+
+    ``imu_samples``: samples per :class:`ImuBatch` (1 s of samples: :meth:`for_rig`); ``events``:
+    events per :class:`EventPacket`; ``rows``: entries of every other list (landmarks of an NVBM
+    window or a track set, poses of a truth batch, counters of a status).
+    """
+
+    imu_samples: int = 4001  # 1 s at 4 kHz: a receiver without a rig (the station)
+    events: int = MAX_EVENTS
+    rows: int = 4096
+
+    def __post_init__(self) -> None:
+        for name in ("imu_samples", "events", "rows"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"WireLimits.{name}: expected an integer >= 1, got {v!r}")
+
+    @classmethod
+    def for_rig(cls, rig, seconds: float = 1.0) -> "WireLimits":
+        """Limits for a node of this rig: IMU batches of at most ``seconds`` at the rig's IMU rate."""
+        return cls(imu_samples=math.ceil(rig.imu.rate_hz * seconds) + 1)
+
+
+DEFAULT_LIMITS = WireLimits()
 
 
 class WireError(NvbmError):
@@ -60,11 +105,11 @@ class EventPacket(Message, frozen=True):
     """A time-ordered packet of raw events (camera clock), same host only (never over a vehicle link)."""
 
     SCHEMA: ClassVar[str] = "nvbm.EventPacket"
-    seq: int
-    stamp_ns: int
-    n: int
+    seq: Int64
+    stamp_ns: Int64
+    n: Annotated[int, msgspec.Meta(ge=0)]
     data: bytes  # n * 13 bytes, EVENT_DTYPE little-endian packed
-    imu_seq: int = 0  # seq of the last ImuBatch published before this packet (same-host ordering)
+    imu_seq: Int64 = 0  # seq of the last ImuBatch published before this packet (same-host ordering)
 
     def events(self) -> np.ndarray:
         """The ``EVENT_DTYPE`` array (a copy)."""
@@ -75,12 +120,12 @@ class ImuBatch(Message, frozen=True):
     """IMU samples, IMU clock: ``t`` (N,) s, ``accel`` (N, 3) m/s^2 and ``gyro`` (N, 3) rad/s in B."""
 
     SCHEMA: ClassVar[str] = "nvbm.ImuBatch"
-    seq: int
-    stamp_ns: int
+    seq: Int64
+    stamp_ns: Int64
     t: list[float]
     accel: list[tuple[float, float, float]]
     gyro: list[tuple[float, float, float]]
-    events_seq: int = 0  # seq of the last EventPacket published before these samples (same-host ordering)
+    events_seq: Int64 = 0  # seq of the last EventPacket published before these samples (same-host ordering)
 
     def samples(self) -> np.ndarray:
         """The ``IMU_DTYPE`` rows."""
@@ -99,15 +144,15 @@ class NvbmBatch(Message, frozen=True):
     """The NVBMs of one window (camera clock ``t_s`` = the window's end; raw sensor pixels)."""
 
     SCHEMA: ClassVar[str] = "nvbm.NvbmBatch"
-    seq: int
-    stamp_ns: int
+    seq: Int64
+    stamp_ns: Int64
     t_s: float
     window_s: float
-    landmark_id: list[int]
+    landmark_id: list[Int32]
     freq_hz: list[float]
     u_px: list[float]
     v_px: list[float]
-    n_transitions: list[int]
+    n_transitions: list[Int32]
 
     def rows(self) -> np.ndarray:
         """The ``NVBM_DTYPE`` rows."""
@@ -123,10 +168,10 @@ class TrackSet(Message, frozen=True):
     """Every live LTKF track at one IMU sample (camera clock ``t_s``; undistorted pixels); may be empty."""
 
     SCHEMA: ClassVar[str] = "nvbm.TrackSet"
-    seq: int
-    stamp_ns: int
+    seq: Int64
+    stamp_ns: Int64
     t_s: float
-    landmark_id: list[int]
+    landmark_id: list[Int32]
     u_px: list[float]
     v_px: list[float]
     var_px2: list[float]
@@ -155,18 +200,18 @@ class Estimate(Message, frozen=True):
     """
 
     SCHEMA: ClassVar[str] = "nvbm.Estimate"
-    seq: int
-    stamp_ns: int
+    seq: Int64
+    stamp_ns: Int64
     source: str
     t_s: float
     p_LB: tuple[float, float, float]
     q_xyzw: tuple[float, float, float, float]
     v_L: tuple[float, float, float]
     cov_p_m2: list[float]
-    status: int
+    status: UInt8
     n_landmarks: int
     compute_ms: float
-    origin_stamp_ns: int
+    origin_stamp_ns: Int64
     feedback: bool = False
     gyro_bias_B: tuple[float, float, float] | None = None
     cov_pose: list[float] | None = None
@@ -200,8 +245,8 @@ class TruthBatch(Message, frozen=True):
     """Ground-truth poses ``T_LB`` (camera clock): ``t`` (N,), ``p`` (N, 3) m, ``q_xyzw`` (N, 4)."""
 
     SCHEMA: ClassVar[str] = "nvbm.TruthBatch"
-    seq: int
-    stamp_ns: int
+    seq: Int64
+    stamp_ns: Int64
     t: list[float]
     p: list[tuple[float, float, float]]
     q_xyzw: list[tuple[float, float, float, float]]
@@ -226,8 +271,8 @@ class Status(Message, frozen=True):
     """
 
     SCHEMA: ClassVar[str] = "nvbm.Status"
-    seq: int
-    stamp_ns: int
+    seq: Int64
+    stamp_ns: Int64
     role: str
     name: str
     state: str
@@ -249,11 +294,83 @@ def encode(msg: Message) -> bytes:
     return _encoder.encode((msg.SCHEMA, msg.VERSION, msg))
 
 
-def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None = None) -> Message:
-    """Decode a payload; ``expect`` restricts it to one type.
+def _max_body_bytes(cls: type[Message], limits: WireLimits) -> int:
+    """An upper bound of a valid body's size (msgpack: at most 9 B a number), checked before decoding it:
+    an oversized batch is refused without building its lists."""
+    if cls is ImuBatch:
+        return 256 + 70 * limits.imu_samples
+    if cls is EventPacket:
+        return 256 + EVENT_DTYPE.itemsize * limits.events + 8
+    return 4096 + 256 * limits.rows
+
+
+def _finite(name: str, v: float) -> None:
+    if not math.isfinite(v):
+        raise ValueError(f"{name} = {v}: expected a finite time")
+
+
+def _lengths(limit: int, **lists) -> None:
+    n = {k: len(v) for k, v in lists.items()}
+    if len(set(n.values())) > 1:
+        raise ValueError("parallel lists disagree in length (" + ", ".join(f"{k} {v}" for k, v in n.items())
+                         + "): expected one entry per sample in each")
+    first = next(iter(n))
+    if n[first] > limit:
+        raise ValueError(f"{n[first]} entries in {'/'.join(n)}: over the limit of {limit}")
+
+
+def _validate(msg: Message, limits: WireLimits) -> None:
+    """The checks msgspec's types cannot express (see the module docstring); raises ``ValueError``."""
+    if isinstance(msg, ImuBatch):
+        _lengths(limits.imu_samples, t=msg.t, accel=msg.accel, gyro=msg.gyro)
+        if not all(map(math.isfinite, msg.t)):
+            raise ValueError(f"t = {msg.t[:8]}...: expected finite times" if len(msg.t) > 8
+                             else f"t = {msg.t}: expected finite times")
+    elif isinstance(msg, EventPacket):
+        if msg.n > limits.events:
+            raise ValueError(f"n = {msg.n} events: over the limit of {limits.events} a packet")
+        if len(msg.data) != msg.n * EVENT_DTYPE.itemsize:
+            raise ValueError(f"{len(msg.data)} data bytes for n={msg.n} events, expected {msg.n * EVENT_DTYPE.itemsize}")
+        if msg.n:
+            t = np.frombuffer(msg.data, dtype=_EVENT_LE, count=msg.n)["t"]
+            if not np.isfinite(t).all():
+                raise ValueError("an event time is NaN or infinite: expected finite times")
+            if msg.n > 1 and (np.diff(t) < 0).any():
+                raise ValueError("event times go backwards: expected a time-ordered packet")
+    elif isinstance(msg, NvbmBatch):
+        _finite("t_s", msg.t_s)
+        if not (math.isfinite(msg.window_s) and msg.window_s >= 0):
+            raise ValueError(f"window_s = {msg.window_s}: expected a finite length >= 0")
+        _lengths(limits.rows, landmark_id=msg.landmark_id, freq_hz=msg.freq_hz, u_px=msg.u_px, v_px=msg.v_px,
+                 n_transitions=msg.n_transitions)
+    elif isinstance(msg, TrackSet):
+        _finite("t_s", msg.t_s)
+        _lengths(limits.rows, landmark_id=msg.landmark_id, u_px=msg.u_px, v_px=msg.v_px, var_px2=msg.var_px2)
+    elif isinstance(msg, Estimate):
+        _finite("t_s", msg.t_s)
+        if msg.source not in ESTIMATE_SOURCES:
+            raise ValueError(f"source {msg.source!r}: expected one of {ESTIMATE_SOURCES}")
+        if len(msg.cov_p_m2) != 9:
+            raise ValueError(f"cov_p_m2 has {len(msg.cov_p_m2)} entries: expected 9 (3x3 row-major)")
+        if msg.cov_pose is not None and len(msg.cov_pose) != 36:
+            raise ValueError(f"cov_pose has {len(msg.cov_pose)} entries: expected 36 (6x6 row-major) or nil")
+    elif isinstance(msg, TruthBatch):
+        _lengths(limits.rows, t=msg.t, p=msg.p, q_xyzw=msg.q_xyzw)
+        if not all(map(math.isfinite, msg.t)):
+            raise ValueError("a time is NaN or infinite: expected finite times")
+    elif isinstance(msg, Status):
+        if len(msg.counters) > limits.rows:
+            raise ValueError(f"{len(msg.counters)} counters: over the limit of {limits.rows}")
+
+
+def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None = None,
+           limits: WireLimits = DEFAULT_LIMITS) -> Message:
+    """Decode and validate a payload; ``expect`` restricts it to one type, ``limits`` bounds its batches.
 
     Raises:
-        WireError: malformed header or body, unknown schema, unknown version, unexpected type.
+        WireError: malformed header or body (also: parallel lists of different lengths, a
+            non-finite time, a batch over ``limits``), unknown schema, unknown version,
+            unexpected type.
     """
     try:
         schema, version, body = _header.decode(payload)
@@ -266,12 +383,17 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None
         raise WireError(f"{schema}: unknown version {version}, this build reads version {cls.VERSION}")
     if expect is not None and cls is not expect:
         raise WireError(f"unexpected schema {schema!r}: expected {expect.SCHEMA!r}")
+    size, cap = len(body), _max_body_bytes(cls, limits)
+    if size > cap:
+        raise WireError(f"{schema} v{version}: body of {size} B, over the limit of {cap} B "
+                        f"({limits.imu_samples} IMU samples, {limits.events} events, {limits.rows} rows)")
     try:
         msg = _decoders[schema].decode(body)
+        _validate(msg, limits)
     except (msgspec.DecodeError, msgspec.ValidationError) as exc:
         raise WireError(f"{schema} v{version}: malformed body ({exc})") from None
-    if isinstance(msg, EventPacket) and len(msg.data) != msg.n * EVENT_DTYPE.itemsize:
-        raise WireError(f"{schema}: {len(msg.data)} data bytes for n={msg.n} events, expected {msg.n * 13}")
+    except ValueError as exc:
+        raise WireError(f"{schema} v{version}: {exc}") from None
     return msg
 
 

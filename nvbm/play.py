@@ -24,7 +24,7 @@ import numpy as np
 from nvbm.messages.events import EVENT_DTYPE
 from nvbm.messages.keys import Keys
 from nvbm.messages.recording import Recording
-from nvbm.messages.wire import event_packet, imu_batch, truth_batch
+from nvbm.messages.wire import MAX_EVENTS, event_packet, imu_batch, truth_batch
 
 log = logging.getLogger(__name__)
 
@@ -142,10 +142,10 @@ def play(rec: Recording, local_io, link_io, keys: Keys, options: PlayOptions, st
         else:
             res.late_ms_max = max(res.late_ms_max, -delay * 1e3)
         ev = cursor.take_until(float(t_cam[j]))
-        if ev.shape[0]:
+        for k in range(0, ev.shape[0], MAX_EVENTS):  # (one packet unless the IMU has a gap: the codec's limit)
             seq_ev += 1
-            put_events(event_packet(ev, seq_ev, time.time_ns(), imu_seq=seq_imu))
-            res.events += int(ev.shape[0])
+            put_events(event_packet(ev[k : k + MAX_EVENTS], seq_ev, time.time_ns(), imu_seq=seq_imu))
+        res.events += int(ev.shape[0])
         seq_imu += 1
         put_imu(imu_batch(imu[j : j + 1], seq_imu, time.time_ns(), events_seq=seq_ev))
         res.imu += 1
@@ -163,10 +163,12 @@ def play(rec: Recording, local_io, link_io, keys: Keys, options: PlayOptions, st
             for io in (local_io, link_io):
                 if io is not None:
                     io.heartbeat("running", float(t_cam[j]), counters)
-    # events after the last IMU sample (a recording with no IMU): one last packet
+    # events after the last IMU sample (a recording with no IMU): the last packets
     ev = cursor.take_until(np.inf)
     if ev.shape[0] and not stop.is_set():
-        put_events(event_packet(ev, seq_ev + 1, time.time_ns(), imu_seq=seq_imu))
+        for k in range(0, ev.shape[0], MAX_EVENTS):
+            seq_ev += 1
+            put_events(event_packet(ev[k : k + MAX_EVENTS], seq_ev, time.time_ns(), imu_seq=seq_imu))
         res.events += int(ev.shape[0])
     res.wall_s = time.perf_counter() - wall0
     counters = {"events": res.events, "imu": res.imu, "late_ms_max": res.late_ms_max}

@@ -5,10 +5,17 @@ final report need: the estimates of each source, the ground truth, per-stream co
 end-to-end latencies (station receive time minus the ``origin_stamp_ns`` of the UAV message the
 estimate answers -- the window close on the UAV for the filter's tracks and the smoother's
 NVBMs), liveliness changes and gaps. :func:`render` formats a snapshot as a text block.
+
+Each series (the estimates of each source, the ground truth) passes through its own
+:class:`~nvbm.messages.streamclock.StreamClock`: a sample far from its series' clock is left out of
+the series and counted (the report's ``time_dropped``); a run of consistent samples more than a
+second behind is its source starting again (a recording replayed): logged once, and the series
+starts afresh (``restarts``), so the TUM files and errors describe the latest run.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -16,7 +23,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nvbm.messages.events import ESTIMATE_DTYPE, POSE_DTYPE, STATUS_NAMES, estimates_to_poses
+from nvbm.messages.ratelimit import RateLimitedLog
+from nvbm.messages.streamclock import RESTART, ClockConfig, StreamClock
 from nvbm.messages.wire import Estimate, Status, TruthBatch
+
+log = logging.getLogger(__name__)
 
 RATE_WINDOW_S = 2.0
 GAP_S = 0.5  # an estimate stream silent this long is an outage
@@ -58,11 +69,16 @@ class _Source:
     compute_ms: list = field(default_factory=list)
     recv_ns: list = field(default_factory=list)
     runs: list = field(default_factory=list)  # last seq of each publisher run (a restart starts at 1)
+    seq_base: int = 0  # seqs before the series started afresh (a restart of its source), not expected of it
 
 
 class StationState:
-    def __init__(self):
+    def __init__(self, clock: ClockConfig = ClockConfig()):
         self.t0_ns = time.time_ns()
+        self._clock_config = clock
+        self.clocks: dict[str, StreamClock] = {}  # per series: each source's estimates, "truth"
+        self.time_dropped: dict[str, int] = {}
+        self._log = RateLimitedLog(log)
         self.streams: dict[str, _Stream] = {}
         self.sources: dict[str, _Source] = {}
         self.truth = _Rows(POSE_DTYPE)
@@ -87,7 +103,35 @@ class StationState:
             while recent[0][0] < cutoff:
                 recent.popleft()
 
+    def _clock(self, series: str) -> StreamClock:
+        c = self.clocks.get(series)
+        if c is None:
+            c = self.clocks[series] = StreamClock(self._clock_config)
+        return c
+
+    def _admit(self, series: str, t: float, item):
+        """The items of ``series`` its clock accepts now (dropped ones counted and logged); ``None`` after the
+        items when the series must start afresh first."""
+        clock = self._clock(series)
+        a = clock.check(t, item)
+        for _it, reason in a.dropped:
+            n = self.time_dropped[series] = self.time_dropped.get(series, 0) + 1
+            self._log.warning(f"{series}/{reason}", "station: dropped a %s sample: %s (the clock is at %s) "
+                              "[%d dropped so far]", series, clock.why(reason),
+                              "none yet" if clock.t is None else f"{clock.t:.9g} s", n)
+        if a.event == RESTART:
+            log.warning("station: the %s series went back %.2f s (%d consistent samples): its source started "
+                        "again; the series starts afresh", series, -a.gap_s, len(a.accepted))
+        return a
+
     def on_estimate(self, msg: Estimate, recv_ns: int) -> None:
+        a = self._admit(msg.source, msg.t_s, (msg, recv_ns))
+        if a.event == RESTART:
+            self.sources[msg.source] = _Source(seq_base=a.accepted[0][0].seq - 1)
+        for m, r_ns in a.accepted:
+            self._add_estimate(m, r_ns)
+
+    def _add_estimate(self, msg: Estimate, recv_ns: int) -> None:
         src = self.sources.setdefault(msg.source, _Source())
         if not src.runs or msg.seq <= src.runs[-1]:
             src.runs.append(msg.seq)
@@ -101,8 +145,13 @@ class StationState:
 
     def on_truth(self, msg: TruthBatch) -> None:
         poses = msg.poses()
-        if poses.shape[0] and (self.truth.n == 0 or poses["t"][0] > self.truth.view["t"][-1]):
-            self.truth.extend(poses)
+        for j, t in enumerate(poses["t"].tolist()):
+            a = self._admit("truth", t, poses[j : j + 1])
+            if a.event == RESTART:
+                self.truth = _Rows(POSE_DTYPE)
+            for row in a.accepted:
+                if self.truth.n == 0 or row["t"][0] > self.truth.view["t"][-1]:
+                    self.truth.extend(row)
 
     def on_alive(self, role: str, name: str, alive: bool, recv_ns: int) -> None:
         self.alive[(role, name)] = alive
@@ -180,10 +229,13 @@ class StationState:
         for name, src in sorted(self.sources.items()):
             rows = src.rows.view
             lat = np.asarray(src.latency_ms)
-            expected = int(sum(src.runs))
+            expected = int(sum(src.runs)) - src.seq_base
+            clock = self._clock(name)
             rep["estimates"][name] = {"received": int(rows.shape[0]), "expected": expected,
                                       "ratio": rows.shape[0] / expected if expected else None,
                                       "publisher_runs": len(src.runs),
+                                      "time_dropped": self.time_dropped.get(name, 0),
+                                      "restarts": clock.stats["restarts"],
                                       "status": {v: int((rows["status"] == k).sum()) for k, v in STATUS_NAMES.items()}}
             if lat.size:
                 rep["latency_ms"][name] = {"n": int(lat.size), "p50": float(np.percentile(lat, 50)),
@@ -202,6 +254,8 @@ class StationState:
                 from .metrics import pose_metrics
 
                 rep[f"{name}_metrics"] = pose_metrics(gt, estimates_to_poses(rows), t_start_s=t_start_s)
+        rep["time_dropped"] = {k: self.time_dropped.get(k, 0) for k in sorted(self.clocks)}
+        rep["clock"] = {k: c.counters("") for k, c in sorted(self.clocks.items())}
         rep["wall_s"] = wall
         spans = [v.view["t"] for v in [self.truth] + [s.rows for s in self.sources.values()] if v.n]
         rep["duration_s"] = float(max(t[-1] for t in spans) - min(t[0] for t in spans)) if spans else 0.0

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from nvbm.messages.keys import Keys
+from nvbm.messages.streamclock import ClockConfig
 from nvbm.messages.transport import HopLog, Received
 from nvbm.messages.wire import decode, encode, imu_batch, track_set
 
@@ -31,8 +32,9 @@ class FakeIO:
         self.priorities[stream] = priority
         return lambda msg: self.sent[stream].append(decode(encode(msg))) or 0
 
-    def subscribe(self, stream, key, expect=None, callback=None):
+    def subscribe(self, stream, key, expect=None, callback=None, limits=None):
         self.callbacks[stream] = callback
+        self.limits = limits
 
     def heartbeat(self, *a, **k):
         pass
@@ -58,6 +60,10 @@ def _received(stream, msg, recv_ns):
     return Received(stream, msg, recv_ns, 0)
 
 
+#: the input clock set by the first sample: these tests are about the callbacks' timing, not the boundary
+FIRST_SETS_CLOCK = ClockConfig(settle_n=1)
+
+
 def test_filter_publishes_in_the_callback_as_soon_as_both_inputs_are_in(steps):
     """Each estimate leaves in the callback that brings the second of (sample, tracks) -- in either order,
     with nothing else to wait for -- and the estimates equal the offline BackEnd's on the same inputs."""
@@ -66,7 +72,7 @@ def test_filter_publishes_in_the_callback_as_soon_as_both_inputs_are_in(steps):
 
     rec, st = steps
     io = FakeIO()
-    node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("tdkf",)))
+    node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("tdkf",), clock=FIRST_SETS_CLOCK))
     assert set(io.callbacks) == {"imu", "tracks"} and all(io.callbacks.values())  # no inbox on the filter's path
     assert io.priorities["tdkf"] == "interactive_high"
     ref, ref_rows = BackEnd(rec.rig), []
@@ -102,7 +108,7 @@ def test_a_sample_without_tracks_publishes_its_prediction_after_hold(steps):
 
     rec, st = steps
     io = FakeIO()
-    node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("tdkf",), hold_s=0.02))
+    node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("tdkf",), hold_s=0.02, clock=FIRST_SETS_CLOCK))
     for j, (s, tr, t) in enumerate(st[:150]):
         stamp = j * 5_000_000
         io.callbacks["imu"](_received("imu", imu_batch(s, j + 1, stamp), time.time_ns()))
@@ -273,7 +279,7 @@ def test_smoother_loop_is_woken_by_the_imu_sample_its_nvbm_waits_for(steps):
 
     rec, st = steps
     io = FakeIO()
-    node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("smoother",)))
+    node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("smoother",), clock=FIRST_SETS_CLOCK))
     assert set(io.callbacks) == {"imu", "nvbm"} and io.callbacks["nvbm"] is None  # NVBMs come by the inbox
     s0, _tr, _t = st[0]
     io.callbacks["imu"](_received("imu", imu_batch(s0, 1, 0), time.time_ns()))
@@ -358,7 +364,7 @@ def test_front_end_does_not_wait_for_answers_while_behind(square3):
     from nvbm.messages.recording import open_recording
 
     rig = open_recording(square3).rig
-    node = FrontendNode(rig, Keys(), FakeIO(), FakeIO(), sync_s=0.002, sync_max_lag_s=0.05)
+    node = FrontendNode(rig, Keys(), FakeIO(), FakeIO(), sync_s=0.002, sync_max_lag_s=0.05, clock=FIRST_SETS_CLOCK)
     g = np.array([[0.0, 0.0, 9.81]])
 
     def sample(k: int, age_s: float):
