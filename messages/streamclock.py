@@ -41,7 +41,7 @@ REASONS = {
     "nonfinite": "not a finite time",
     "ahead": "more than {tol:g} s ahead of the stream's clock",
     "behind": "more than {tol:g} s behind the stream's clock (too few such samples for a restart)",
-    "unsettled": "disagrees with the samples that set the stream's clock",
+    "unsettled": "came before the stream's clock was set, and the samples after it disagree with it",
 }
 
 

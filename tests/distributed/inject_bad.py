@@ -1,44 +1,137 @@
-"""Publish malformed and unknown-version payloads on the nvbm keys (run as a separate process).
+"""Publish bad input on the nvbm keys (run as a separate process), once the nodes are listening.
 
-``python tests/distributed/inject_bad.py ENDPOINT N``: N rounds over imu, tracks, nvbm and the
-tdkf estimate: garbage bytes, an unknown schema, a known schema with version 99, a truncated
-valid payload. Prints the number of payloads sent.
+``python tests/distributed/inject_bad.py ENDPOINT [--rounds N] [--imu-times T,T,...] [--big-imu N]
+[--mismatch] [--peer] [--wait-for ROLES]``
+
+- ``--rounds N``: N rounds over imu, tracks, nvbm and the tdkf estimate of garbage bytes, an
+  unknown schema, a known schema with version 99 and a truncated valid payload (16 payloads a round);
+- ``--imu-times``: one single-sample IMU batch on the IMU key per time (``1e300``, ``1e6``, ``nan``);
+- ``--big-imu N``: one valid IMU batch of N samples (5 ms apart);
+- ``--mismatch``: one IMU batch with 2 times and 1 acceleration;
+- ``--after-imu N``: send only once the back end's heartbeat says it took in N IMU samples (during a
+  replay, whatever the host's load);
+- ``--drain N``: send nothing; wait until the front end's heartbeat says it took in N IMU samples (a
+  loaded host's front end can lag seconds behind the player), then half a second more.
+
+It first waits (up to ``--wait-s``) for the liveliness token of every role in ``--wait-for``
+(``nvbm/alive/<role>/*``, as ``nvbm play --wait-for`` does) and for each publisher to match a
+subscriber: a node announces its token only once its subscribers are declared (after a front
+end's warm-up), so nothing is sent before anyone listens. ``--peer``: connect as a peer (the
+front end's local bus) instead of a client of the hub. Prints the number of payloads sent.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
+import threading
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+import msgspec
+import numpy as np
 
-import msgspec  # noqa: E402
+from nvbm.messages.events import make_imu
+from nvbm.messages.keys import Keys
+from nvbm.messages.transport import SessionOptions, make_config, open_session
+from nvbm.messages.wire import ImuBatch, Status, decode, encode, imu_batch
+from nvbm.play import wait_for_roles
 
-from nvbm.messages.keys import Keys  # noqa: E402
-from nvbm.messages.transport import SessionOptions, make_config, open_session  # noqa: E402
 
-
-def main(endpoint: str, rounds: int) -> int:
-    keys = Keys()
+def _payloads(a: argparse.Namespace, keys: Keys) -> list[tuple[str, bytes]]:
+    """(key, payload) in the order they are sent, built before connecting (a big batch takes a while)."""
+    out: list[tuple[str, bytes]] = []
+    g = [0.0, 0.0, 9.81]
+    for k, t in enumerate(float(x) for x in a.imu_times.split(",") if x.strip()):
+        out.append((keys.imu, encode(ImuBatch(900_000 + k, time.time_ns(), [t], [tuple(g)], [(0.0, 0.0, 0.0)]))))
+    if a.big_imu:
+        n = a.big_imu
+        out.append((keys.imu, encode(imu_batch(make_imu(np.arange(n) * 0.005, np.tile(g, (n, 1)), np.zeros((n, 3))),
+                                               910_000, time.time_ns()))))
+    if a.mismatch:
+        out.append((keys.imu, encode(ImuBatch(920_000, time.time_ns(), [0.0, 0.005], [tuple(g)], [(0.0, 0.0, 0.0)] * 2))))
     bad = [b"\xc1garbage", msgspec.msgpack.encode(["nvbm.Bogus", 1, []]),
            msgspec.msgpack.encode(["nvbm.ImuBatch", 99, [1, 2]]), msgspec.msgpack.encode(["nvbm.TrackSet", 1, [1]])]
+    for _ in range(a.rounds):
+        for key in (keys.imu, keys.tracks, keys.nvbm, keys.estimate("tdkf")):
+            out += [(key, b) for b in bad]
+        out.append(("", b""))  # a pause between rounds
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("endpoint")
+    p.add_argument("--rounds", type=int, default=0)
+    p.add_argument("--imu-times", default="")
+    p.add_argument("--big-imu", type=int, default=0)
+    p.add_argument("--mismatch", action="store_true")
+    p.add_argument("--after-imu", type=int, default=0)
+    p.add_argument("--drain", type=int, default=0)
+    p.add_argument("--peer", action="store_true")
+    p.add_argument("--wait-for", default="frontend,backend,station")
+    p.add_argument("--wait-s", type=float, default=120.0)
+    a = p.parse_args(argv)
+    keys = Keys()
+    todo = _payloads(a, keys)
+    mode = "peer" if a.peer else "client"
+    seen: dict = {}
     n = 0
-    with open_session(make_config(None, SessionOptions(mode="client", connect=(endpoint,), shared_memory=False))) as s:
-        pubs = [s.declare_publisher(k) for k in (keys.imu, keys.tracks, keys.nvbm, keys.estimate("tdkf"))]
-        time.sleep(1.0)
-        for _ in range(rounds):
-            for p in pubs:
-                for b in bad:
-                    p.put(b)
-                    n += 1
-            time.sleep(0.05)
-        time.sleep(0.3)
-        for p in pubs:
-            p.undeclare()
+    with open_session(make_config(None, SessionOptions(mode=mode, connect=(a.endpoint,), shared_memory=False))) as s:
+        import zenoh
+
+        def on_token(sample) -> None:
+            rn = keys.parse_alive(str(sample.key_expr))
+            if rn is not None:
+                seen[rn] = sample.kind == zenoh.SampleKind.PUT
+
+        sub = s.liveliness().declare_subscriber(keys.all_alive, on_token, history=True)
+        roles = tuple(r for r in a.wait_for.split(",") if r)
+        if not wait_for_roles(seen, roles, a.wait_s, threading.Event()):
+            print(f"inject_bad: {roles} not all alive after {a.wait_s:.0f} s: {seen}", file=sys.stderr)
+            return 1
+        if a.drain:
+            got = _wait_imu(s, keys, "frontend", a.drain, a.wait_s)
+            time.sleep(0.5)  # the back end's and the station's share
+            print(got, flush=True)
+            return 0 if got >= a.drain else 1
+        if a.after_imu and _wait_imu(s, keys, "backend", a.after_imu, a.wait_s) < a.after_imu:
+            print(f"inject_bad: the back end took in fewer than {a.after_imu} IMU samples", file=sys.stderr)
+            return 1
+        # BLOCK: each payload is delivered (the tests count them), never dropped on a busy queue
+        pubs = {k: s.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in {k for k, _b in todo if k}}
+        t_end = time.monotonic() + a.wait_s
+        while not all(pb.matching_status.matching for pb in pubs.values()) and time.monotonic() < t_end:
+            time.sleep(0.02)
+        for key, payload in todo:
+            if not key:
+                time.sleep(0.05)
+                continue
+            pubs[key].put(payload)
+            n += 1
+        time.sleep(0.3)  # let them leave before the session closes
+        for pb in pubs.values():
+            pb.undeclare()
+        sub.undeclare()
     print(n, flush=True)
     return 0
 
 
+def _wait_imu(session, keys: Keys, role: str, n_imu: int, wait_s: float) -> int:
+    """Wait (at most ``wait_s``) until a heartbeat of ``role`` counts ``n_imu`` IMU samples; returns its count."""
+    got = [0.0]
+
+    def on_status(sample) -> None:
+        msg = decode(sample.payload.to_bytes(), Status)
+        got[0] = max(got[0], msg.counters.get("imu", 0.0))
+
+    sub = session.declare_subscriber(keys.status(role, "*"), on_status)
+    t_end = time.monotonic() + wait_s
+    while got[0] < n_imu and time.monotonic() < t_end:
+        time.sleep(0.05)
+    sub.undeclare()
+    return int(got[0])
+
+
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1], int(sys.argv[2])))
+    sys.exit(main())

@@ -32,8 +32,9 @@ def _start_all(cluster, rec: Path, hub: str, local: str, rate: float = 1.0, back
 def test_malformed_payloads_are_counted_and_never_crash_a_node(cluster, square3):
     hub, local = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     _start_all(cluster, square3, hub, local)
-    inj = subprocess.run([sys.executable, str(HERE / "inject_bad.py"), hub, "20"], capture_output=True, text=True,
-                         timeout=60)
+    # (the injector waits for the nodes' tokens: a front end still in its warm-up counted 12 of 80 once)
+    inj = subprocess.run([sys.executable, str(HERE / "inject_bad.py"), hub, "--rounds", "20"], capture_output=True,
+                         text=True, timeout=150)
     assert inj.returncode == 0, inj.stderr
     n_bad = int(inj.stdout.split()[-1])
     assert n_bad == 20 * 4 * 4
