@@ -118,9 +118,9 @@ class BackendNode:
         self._last_imu_t: float | None = None
         self.t_data = 0.0
         self.counters: dict[str, float] = {"imu": 0, "tracks": 0, "tracks_late": 0, "tracks_missing": 0,
-                                           "nvbm": 0, "smoother_dropped": 0, "gap_resets": 0, "tdkf_ms_max": 0.0, "smoother_ms_max": 0.0,
-                                           "errors": 0, "time_dropped.imu": 0, "time_dropped.tracks": 0,
-                                           "time_dropped.nvbm": 0}
+                                           "nvbm": 0, "smoother_dropped": 0, "gap_resets": 0, "tdkf_ms_max": 0.0,
+                                           "smoother_ms_max": 0.0, "errors": 0, "time_dropped.imu": 0,
+                                           "time_dropped.tracks": 0, "time_dropped.nvbm": 0}
         self.clock = StreamClock(options.clock)  # the UAV's data clock (camera clock), all three inputs
         self._log = RateLimitedLog(log)
         self._filter_lock = threading.Lock()  # the filter's state and the clock
@@ -311,8 +311,9 @@ class BackendNode:
             self.slow_imu.popleft()
             if g < gen:
                 continue  # input of the run before the restart
-            sm.add_imu(t, np.array([s["ax"][0], s["ay"][0], s["az"][0]]), np.array([s["gx"][0], s["gy"][0], s["gz"][0]]),
-                       predict=False)  # only keyframe estimates are published
+            # (predict=False: only keyframe estimates are published)
+            sm.add_imu(t, np.array([s["ax"][0], s["ay"][0], s["az"][0]]),
+                       np.array([s["gx"][0], s["gy"][0], s["gz"][0]]), predict=False)
             self._sm_imu_t = max(self._sm_imu_t, t)
         while budget > 0 and self.slow_nvbm:
             g, r, picked_ns = self.slow_nvbm[0]

@@ -91,7 +91,7 @@ DEFAULT_LIMITS = WireLimits()
 
 
 class WireError(NvbmError):
-    """A payload could not be decoded: malformed, unknown schema, or unknown version."""
+    """A payload could not be decoded: malformed (also: over the receiver's limits), unknown schema, or unknown version."""
 
 
 class Message(msgspec.Struct, array_like=True, frozen=True):
@@ -330,7 +330,8 @@ def _validate(msg: Message, limits: WireLimits) -> None:
         if msg.n > limits.events:
             raise ValueError(f"n = {msg.n} events: over the limit of {limits.events} a packet")
         if len(msg.data) != msg.n * EVENT_DTYPE.itemsize:
-            raise ValueError(f"{len(msg.data)} data bytes for n={msg.n} events, expected {msg.n * EVENT_DTYPE.itemsize}")
+            raise ValueError(f"{len(msg.data)} data bytes for n={msg.n} events, "
+                             f"expected {msg.n * EVENT_DTYPE.itemsize}")
         if msg.n:
             t = np.frombuffer(msg.data, dtype=_EVENT_LE, count=msg.n)["t"]
             if not np.isfinite(t).all():

@@ -48,7 +48,8 @@ def _payloads(a: argparse.Namespace, keys: Keys) -> list[tuple[str, bytes]]:
         out.append((keys.imu, encode(imu_batch(make_imu(np.arange(n) * 0.005, np.tile(g, (n, 1)), np.zeros((n, 3))),
                                                910_000, time.time_ns()))))
     if a.mismatch:
-        out.append((keys.imu, encode(ImuBatch(920_000, time.time_ns(), [0.0, 0.005], [tuple(g)], [(0.0, 0.0, 0.0)] * 2))))
+        two_times_one_accel = ImuBatch(920_000, time.time_ns(), [0.0, 0.005], [tuple(g)], [(0.0, 0.0, 0.0)] * 2)
+        out.append((keys.imu, encode(two_times_one_accel)))
     bad = [b"\xc1garbage", msgspec.msgpack.encode(["nvbm.Bogus", 1, []]),
            msgspec.msgpack.encode(["nvbm.ImuBatch", 99, [1, 2]]), msgspec.msgpack.encode(["nvbm.TrackSet", 1, [1]])]
     for _ in range(a.rounds):

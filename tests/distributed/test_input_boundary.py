@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from .conftest import free_port, position_errors, wait_port
@@ -20,7 +19,8 @@ HERE = Path(__file__).resolve().parent
 FLOOR = 0.9
 
 
-def _inject(endpoint: str, *args: str, peer: bool = False, wait_for: str = "frontend,backend,station") -> subprocess.Popen:
+def _inject(endpoint: str, *args: str, peer: bool = False,
+            wait_for: str = "frontend,backend,station") -> subprocess.Popen:
     argv = [sys.executable, str(HERE / "inject_bad.py"), endpoint, "--wait-for", wait_for, *args]
     return subprocess.Popen(argv + (["--peer"] if peer else []), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
@@ -96,7 +96,8 @@ def test_poisoned_and_oversized_imu_input_does_not_stop_the_filter(cluster, squa
         text = cluster.log(name)
         assert "Traceback" not in text, text[-3000:]
         assert text.count("\n") < 40, text[-3000:]  # rate-limited: a few lines, not thousands
-    assert "dropped a bad payload on imu" in cluster.log("backend") and "dropped an IMU sample" in cluster.log("backend")
+    assert "dropped a bad payload on imu" in cluster.log("backend")
+    assert "dropped an IMU sample" in cluster.log("backend")
 
 
 def test_a_recording_replayed_twice_restarts_the_estimators_once(cluster, square3):

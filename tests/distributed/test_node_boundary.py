@@ -110,7 +110,7 @@ def test_a_sample_does_not_wait_once_later_tracks_are_in(steps):
     node, io = _backend(rec, hold_s=10.0)  # a hold that would never expire here
     _feed(io, st[:100])
     n0 = len(io.sent["tdkf"])
-    (s1, _tr1, _t1), (s2, tr2, t2) = st[100], st[101]
+    s1, (s2, tr2, t2) = st[100][0], st[101]
     now = time.time_ns()
     io.callbacks["imu"](_received("imu", imu_batch(s1, 501, now), now))
     assert len(io.sent["tdkf"]) == n0  # waits for its tracks

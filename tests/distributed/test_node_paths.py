@@ -108,7 +108,8 @@ def test_a_sample_without_tracks_publishes_its_prediction_after_hold(steps):
 
     rec, st = steps
     io = FakeIO()
-    node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("tdkf",), hold_s=0.02, clock=FIRST_SETS_CLOCK))
+    node = BackendNode(rec.rig, Keys(), io,
+                       BackendNodeOptions(estimators=("tdkf",), hold_s=0.02, clock=FIRST_SETS_CLOCK))
     for j, (s, tr, t) in enumerate(st[:150]):
         stamp = j * 5_000_000
         io.callbacks["imu"](_received("imu", imu_batch(s, j + 1, stamp), time.time_ns()))

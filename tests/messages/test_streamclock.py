@@ -110,7 +110,8 @@ def test_a_gap_ahead_is_a_jump_after_a_few_consistent_samples():
     resumed = [ts[-1] + 5.0 + k * DT for k in range(10)]
     got = [c.check(t, t) for t in resumed]
     assert all(a.accepted == () for a in got[:4])
-    assert got[4].event == JUMP and got[4].accepted == tuple(resumed[:5]) and got[4].gap_s == pytest.approx(5.0 + 4 * DT)
+    assert got[4].event == JUMP and got[4].accepted == tuple(resumed[:5])
+    assert got[4].gap_s == pytest.approx(5.0 + 4 * DT)
     assert c.stats["jumps"] == 1 and c.dropped == 0
 
 

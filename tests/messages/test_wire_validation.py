@@ -34,8 +34,8 @@ def _valid_messages() -> list[wire.Message]:
     gt = np.zeros(2, POSE_DTYPE)
     gt["t"], gt["qw"] = [0.0, 0.005], 1.0
     return [wire.event_packet(ev, 1, 10), wire.imu_batch(imu, 2, 11, events_seq=1), wire.nvbm_batch(nv, 3, 12),
-            wire.track_set(tr, 0.5, 4, 13), wire.estimate_from_row(est, "tdkf", 5, 14, compute_ms=0.5, origin_stamp_ns=9,
-                                                                   cov_pose=np.eye(6)),
+            wire.track_set(tr, 0.5, 4, 13),
+            wire.estimate_from_row(est, "tdkf", 5, 14, compute_ms=0.5, origin_stamp_ns=9, cov_pose=np.eye(6)),
             wire.truth_batch(gt, 6, 15), wire.Status(7, 16, "backend", "rover", "running", 1.0, {"imu": 3.0})]
 
 
@@ -180,8 +180,8 @@ def test_arbitrary_bytes_give_a_message_or_a_wire_error(data):
 
 _LEAVES = (st.none() | st.booleans() | st.integers(min_value=-(2**63), max_value=2**64 - 1)
            | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=8) | st.binary(max_size=30))
-_VALUES = st.recursive(_LEAVES, lambda ch: st.lists(ch, max_size=4) | st.dictionaries(st.text(max_size=4), ch, max_size=3),
-                       max_leaves=8)
+_VALUES = st.recursive(_LEAVES, lambda ch: st.lists(ch, max_size=4) | st.dictionaries(st.text(max_size=4), ch,
+                                                                                     max_size=3), max_leaves=8)
 
 
 def _nodes(x, path=()):
