@@ -333,10 +333,11 @@ def _validate(msg: Message, limits: WireLimits) -> None:
             raise ValueError(f"{len(msg.data)} data bytes for n={msg.n} events, "
                              f"expected {msg.n * EVENT_DTYPE.itemsize}")
         if msg.n:
-            t = np.frombuffer(msg.data, dtype=_EVENT_LE, count=msg.n)["t"]
-            if not np.isfinite(t).all():
-                raise ValueError("an event time is NaN or infinite: expected finite times")
-            if msg.n > 1 and (np.diff(t) < 0).any():
+            t = np.frombuffer(msg.data, dtype=_EVENT_LE, count=msg.n)["t"].copy()  # (contiguous: 3x faster below)
+            # one pass: ordered ends finite -> all finite (a NaN fails every comparison)
+            if not (math.isfinite(t[0]) and math.isfinite(t[-1]) and (t[1:] >= t[:-1]).all()):
+                if not np.isfinite(t).all():
+                    raise ValueError("an event time is NaN or infinite: expected finite times")
                 raise ValueError("event times go backwards: expected a time-ordered packet")
     elif isinstance(msg, NvbmBatch):
         _finite("t_s", msg.t_s)
