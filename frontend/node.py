@@ -151,7 +151,7 @@ class FrontendNode:
         self.fe = FrontEnd(rig, config)
         self.clock = StreamClock(clock)  # the sensor's data clock (camera clock): events and IMU
         self._log = RateLimitedLog(log)
-        self._done = {"events": 0, "imu": 0}  # the newest seq processed per stream (run()'s order)
+        self._done = {"events": 0, "imu": 0}  # the last seq processed per stream (run()'s order)
         self.keys = keys
         self.local, self.link = local, link
         self.stats = FrontendStats()
@@ -336,8 +336,10 @@ class FrontendNode:
                 r = self._next_in_order(q, self._done, after, now_ns, hold_s)
                 if r is None:
                     break
-                self._done[r.stream] = max(self._done[r.stream], r.msg.seq)
-                self._safely(r)  # (a restart of the source resets _done)
+                # the last seq, not the largest: one stray message with a huge seq must not let every later
+                # one skip its wait for its predecessor (a restart of the source resets _done too)
+                self._done[r.stream] = r.msg.seq
+                self._safely(r)
                 if r.stream == "imu" and r.msg.t:
                     t_data = r.msg.t[-1]
             now = time.monotonic()

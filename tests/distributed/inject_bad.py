@@ -18,14 +18,19 @@ It first waits (up to ``--wait-s``) for the liveliness token of every role in ``
 subscriber: a node announces its token only once its subscribers are declared (after a front
 end's warm-up), so nothing is sent before anyone listens. ``--peer``: connect as a peer (the
 front end's local bus) instead of a client of the hub. Prints the number of payloads sent.
+
+The tests start it with :func:`start` and read its count with :func:`sent`; :func:`drain` waits for
+a lagging front end before the nodes are stopped.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import msgspec
 import numpy as np
@@ -35,6 +40,29 @@ from nvbm.messages.keys import Keys
 from nvbm.messages.transport import SessionOptions, make_config, open_session
 from nvbm.messages.wire import ImuBatch, Status, decode, encode, imu_batch
 from nvbm.play import wait_for_roles
+
+
+def start(endpoint: str, *args: str, peer: bool = False,
+          wait_for: str = "frontend,backend,station") -> subprocess.Popen:
+    """This script as a process (``args``: its options)."""
+    argv = [sys.executable, str(Path(__file__).resolve()), endpoint, "--wait-for", wait_for, *args]
+    return subprocess.Popen(argv + (["--peer"] if peer else []), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def sent(p: subprocess.Popen, timeout_s: float = 150.0) -> int:
+    """The count a :func:`start` process printed (it must have succeeded)."""
+    out, err = p.communicate(timeout=timeout_s)
+    if p.returncode != 0:
+        raise AssertionError(f"inject_bad.py failed ({p.returncode}): {err[-2000:]}")
+    return int(out.split()[-1])
+
+
+def drain(hub: str, n_imu: int) -> None:
+    """Wait until the front end took in ``n_imu`` IMU samples (it can lag the player on a loaded host)."""
+    got = sent(start(hub, "--drain", str(n_imu)))
+    if got < n_imu:
+        raise AssertionError(f"the front end took in {got} of {n_imu} IMU samples")
 
 
 def _payloads(a: argparse.Namespace, keys: Keys) -> list[tuple[str, bytes]]:

@@ -4,16 +4,14 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from . import inject_bad
 from .conftest import free_port, position_errors, wait_port
 
-HERE = Path(__file__).resolve().parent
 
 
 def _start_all(cluster, rec: Path, hub: str, local: str, rate: float = 1.0, backend_name: str = "backend"):
@@ -33,13 +31,9 @@ def test_malformed_payloads_are_counted_and_never_crash_a_node(cluster, square3)
     hub, local = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     _start_all(cluster, square3, hub, local)
     # (the injector waits for the nodes' tokens: a front end still in its warm-up counted 12 of 80 once)
-    inj = subprocess.run([sys.executable, str(HERE / "inject_bad.py"), hub, "--rounds", "20"], capture_output=True,
-                         text=True, timeout=150)
-    assert inj.returncode == 0, inj.stderr
-    n_bad = int(inj.stdout.split()[-1])
-    assert n_bad == 20 * 4 * 4
+    assert inject_bad.sent(inject_bad.start(hub, "--rounds", "20")) == 20 * 4 * 4
     assert cluster.wait("play", 60) == 0
-    time.sleep(1.0)
+    inject_bad.drain(hub, cluster.last_json("play")["play"]["imu"])  # a loaded host's front end lags the player
     for name in ("frontend", "backend", "station"):
         assert cluster.stop(name) == 0, cluster.log(name)[-3000:]
     be = cluster.last_json("backend")["backend"]

@@ -8,28 +8,13 @@ A clean run of square3 delivers >= 95 % of its 600 IMU samples as TDKF estimates
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 from .conftest import free_port, position_errors, wait_port
+from .inject_bad import drain, sent, start
 from .test_faults_local import _start_all
 
-HERE = Path(__file__).resolve().parent
 FLOOR = 0.9
-
-
-def _inject(endpoint: str, *args: str, peer: bool = False,
-            wait_for: str = "frontend,backend,station") -> subprocess.Popen:
-    argv = [sys.executable, str(HERE / "inject_bad.py"), endpoint, "--wait-for", wait_for, *args]
-    return subprocess.Popen(argv + (["--peer"] if peer else []), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-
-
-def _sent(p: subprocess.Popen) -> int:
-    out, err = p.communicate(timeout=150)
-    assert p.returncode == 0, err
-    return int(out.split()[-1])
 
 
 def _start_nodes(cluster, rec: Path, hub: str, local: str) -> None:
@@ -47,11 +32,6 @@ def _start_nodes(cluster, rec: Path, hub: str, local: str) -> None:
 def _play(cluster, name: str, rec: Path, hub: str, local: str) -> None:
     cluster.start(name, "play", str(rec), "--local", local, "--mode", "client", "--connect", hub,
                   "--wait-for", "frontend,backend,station", "--no-shm")
-
-
-def _drain(hub: str, n_imu: int) -> None:
-    """Wait until the front end took in ``n_imu`` IMU samples (it can lag the player on a loaded host)."""
-    assert _sent(_inject(hub, "--drain", str(n_imu))) >= n_imu
 
 
 def _stop_nodes(cluster) -> tuple[dict, dict, dict]:
@@ -72,14 +52,14 @@ def test_poisoned_and_oversized_imu_input_does_not_stop_the_filter(cluster, squa
     hub, local = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     _start_nodes(cluster, square3, hub, local)
     before = ("--imu-times", "1e300,1e6,nan", "--big-imu", "140000", "--mismatch")
-    inj = [_inject(hub, *before), _inject(local, *before, peer=True, wait_for="frontend")]
-    assert [_sent(p) for p in inj] == [5, 5]
-    during = _inject(hub, "--imu-times", "1e6,-1e3,nan", "--big-imu", "140000", "--after-imu", "200")  # 1 s in
+    inj = [start(hub, *before), start(local, *before, peer=True, wait_for="frontend")]
+    assert [sent(p) for p in inj] == [5, 5]
+    during = start(hub, "--imu-times", "1e6,-1e3,nan", "--big-imu", "140000", "--after-imu", "200")  # 1 s in
     _play(cluster, "play", square3, hub, local)
-    assert _sent(during) == 4
+    assert sent(during) == 4
     assert cluster.wait("play", 60) == 0
     n_imu = cluster.last_json("play")["play"]["imu"]
-    _drain(hub, n_imu)
+    drain(hub, n_imu)
     be, fe, rep = _stop_nodes(cluster)
     assert be["published"]["tdkf"] >= FLOOR * n_imu, (be, n_imu)
     tdkf = rep["estimates"]["tdkf"]
@@ -111,7 +91,7 @@ def test_a_recording_replayed_twice_restarts_the_estimators_once(cluster, square
     _play(cluster, "play2", square3, hub, local)
     assert cluster.wait("play2", 60) == 0
     n_imu = cluster.last_json("play")["play"]["imu"] + cluster.last_json("play2")["play"]["imu"]
-    _drain(hub, n_imu)
+    drain(hub, n_imu)
     be, fe, rep = _stop_nodes(cluster)
     assert be["published"]["tdkf"] >= FLOOR * n_imu, (be, n_imu)
     assert be["clock.restarts"] == 1 and fe["clock.restarts"] == 1, (be, fe)
