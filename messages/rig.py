@@ -1,10 +1,12 @@
 """The rig: camera, camera-IMU extrinsic and clock offset, IMU noise, landmark map.
 
 Loaded from ``rig.toml`` exactly as DESIGN.md writes it and validated once, here, at the
-boundary: a missing or unknown key, a non-finite number, a non-orthonormal ``R_CB``, duplicate
-landmark ids or frequencies, or a frequency under ``2 * f_d`` is a :class:`RigError` naming the
-file and key. When the rig has no ``[camera]`` table, an ECD ``calib.txt`` beside it supplies the
-camera (``fx fy cx cy k1 k2 p1 p2 k3``).
+boundary: a missing or unknown key, a non-finite number, a sensor size outside 1..4096 px, a
+non-orthonormal ``R_CB``, duplicate landmark ids or frequencies, or a frequency under ``2 * f_d``
+is a :class:`RigError` naming the file, the line and the key (``rig.toml:14 [camera.fx]: ...``;
+tomllib gives no lines, so the key's line is looked up in the text). The file is UTF-8, with or
+without a byte-order mark. When the rig has no ``[camera]`` table, an ECD ``calib.txt`` beside it
+supplies the camera (``fx fy cx cy k1 k2 p1 p2 k3``).
 
 Conventions: ``p_C = R_CB @ p_B + t_CB``; ``t_camera = t_imu + time_offset_s``.
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -28,6 +31,12 @@ log = logging.getLogger(__name__)
 DEFAULT_FD_HZ = 100.0
 #: Landmark position uncertainty used when a landmark has no ``position_sigma_m`` (metres).
 DEFAULT_LANDMARK_SIGMA_M = 1e-3
+
+#: Largest sensor side accepted (px). Event sensors are at most 1280 px wide today (Prophesee
+#: IMX636 1280x720, Samsung Gen4 1280x960); the front end keeps ~90 bytes of state per pixel
+#: (transition detector and blob labelling), so 4096x4096 is already ~1.5 GB: a larger size is
+#: a typo (or a unit error), not a camera.
+MAX_SENSOR_PX = 4096
 
 #: Sensor sizes tried, smallest first, when only a calib.txt (no size) describes the camera.
 KNOWN_SENSORS = ((240, 180), (320, 240), (346, 260), (640, 480), (1280, 720))
@@ -214,14 +223,88 @@ _LANDMARK_REQUIRED = {"id", "frequency_hz", "position"}
 _TOP_KEYS = {"camera", "camera_imu", "imu", "landmark"}
 
 
-class _Checker:
-    """Typed access to a parsed TOML table, raising RigError with file and key."""
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z0-9_.\-\s]+?)\s*\]\]?\s*(#.*)?$")
+_KEY = re.compile(r"^\s*([A-Za-z0-9_\-]+(?:\s*\.\s*[A-Za-z0-9_\-]+)*)\s*=(.*)$")
 
-    def __init__(self, path: str):
+
+def _bracket_depth(value: str) -> int:
+    """Net ``[``/``{`` opened by a TOML value fragment (strings and comments skipped)."""
+    depth, quote, i = 0, "", 0
+    while i < len(value):
+        c = value[i]
+        if quote:
+            if c == "\\" and quote == '"':
+                i += 1
+            elif c == quote:
+                quote = ""
+        elif c in "\"'":
+            quote = c
+        elif c == "#":
+            break
+        elif c in "[{":
+            depth += 1
+        elif c in "]}":
+            depth -= 1
+        i += 1
+    return depth
+
+
+def toml_key_lines(text: str) -> dict[str, int]:
+    """1-based line of every table and key of a TOML text, by dotted name.
+
+    Tables are ``camera``, arrays of tables ``landmark`` (their first entry) and their entries
+    ``landmark[0]``, keys ``camera.fx`` or
+    ``landmark[2].frequency_hz``. Values spanning lines (matrices) are skipped over. A layout
+    this scanner does not follow (multi-line strings, quoted keys) only loses lines, never
+    misplaces one: the name is then absent.
+    """
+    lines: dict[str, int] = {}
+    table, counts, depth = "", {}, 0
+    for number, raw in enumerate(text.split("\n"), start=1):  # tomllib's lines: "\n" only
+        if depth > 0:  # inside a value continued from an earlier line
+            depth += _bracket_depth(raw)
+            continue
+        m = _HEADER.match(raw)
+        if m:
+            name = re.sub(r"\s*\.\s*", ".", m.group(2).strip())
+            if m.group(1) == "[[":
+                lines.setdefault(name, number)  # the array: its first entry
+                k = counts.get(name, 0)
+                counts[name] = k + 1
+                name = f"{name}[{k}]"
+            table = name
+            lines.setdefault(table, number)
+            continue
+        m = _KEY.match(raw)
+        if m:
+            key = re.sub(r"\s*\.\s*", ".", m.group(1))
+            lines.setdefault(f"{table}.{key}" if table else key, number)
+            depth = max(_bracket_depth(m.group(2)), 0)
+    return lines
+
+
+class _Checker:
+    """Typed access to a parsed TOML table, raising RigError with file, line and key."""
+
+    def __init__(self, path: str, text: str | None = None):
         self.path = path
+        self.text = text
+        self._lines: dict[str, int] | None = None
+
+    def line_of(self, key: str) -> int | None:
+        """The line of ``key`` in the text, else of the nearest enclosing table (None without text)."""
+        if self.text is None:
+            return None
+        if self._lines is None:
+            self._lines = toml_key_lines(self.text)
+        while key:
+            if key in self._lines:
+                return self._lines[key]
+            key = key[: key.rindex("[")] if key.endswith("]") else key.rpartition(".")[0]
+        return None
 
     def fail(self, key: str, msg: str) -> RigError:
-        return RigError(f"{where(self.path, key=key)}: {msg}")
+        return RigError(f"{where(self.path, self.line_of(key), key)}: {msg}")
 
     def keys(self, table: Any, name: str, allowed: set[str], required: set[str]) -> dict:
         if not isinstance(table, dict):
@@ -274,6 +357,13 @@ def _camera_from_table(ck: _Checker, t: dict) -> Camera:
     ck.keys(t, "camera", _CAMERA_KEYS, _CAMERA_REQUIRED)
     width = ck.integer(t, "camera", "width", positive=True)
     height = ck.integer(t, "camera", "height", positive=True)
+    for key, v in (("width", width), ("height", height)):
+        if v > MAX_SENSOR_PX:
+            raise ck.fail(
+                f"camera.{key}",
+                f"expected a sensor size in 1..{MAX_SENSOR_PX} px, got {v} (event sensors are at most 1280 px "
+                "wide; the front end keeps ~90 bytes of state per pixel)",
+            )
     fx = ck.number(t, "camera", "fx", positive=True)
     fy = ck.number(t, "camera", "fy", positive=True)
     cx = ck.number(t, "camera", "cx")
@@ -294,10 +384,7 @@ def load_calib_txt(path: str | Path, width: int | None = None, height: int | Non
     principal point is taken, with a log message saying so.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise RigError(f"{path}: cannot read calibration ({exc.strerror})") from None
+    text = read_text_file(path, "calibration")
     tokens = text.split()
     try:
         vals = [float(v) for v in tokens]
@@ -311,6 +398,9 @@ def load_calib_txt(path: str | Path, width: int | None = None, height: int | Non
     dist = tuple((vals[4:] + [0.0] * 5)[:5])
     if fx <= 0 or fy <= 0:
         raise RigError(f"{path}:1: focal lengths must be > 0, got fx={fx}, fy={fy}")
+    for name, v in (("width", width), ("height", height)):
+        if v is not None and not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 0 < v <= MAX_SENSOR_PX):
+            raise RigError(f"{path}: sensor {name} {v!r}; expected an integer in 1..{MAX_SENSOR_PX} px")
     if width is None or height is None:
         for w, h in KNOWN_SENSORS:
             if abs(cx - w / 2) < 0.25 * w and abs(cy - h / 2) < 0.25 * h:
@@ -333,20 +423,51 @@ def load_rig(path: str | Path, *, fd_hz: float = DEFAULT_FD_HZ, calib: str | Pat
             (default: ``calib.txt`` beside the rig).
     """
     path = Path(path)
+    text = read_text_file(path, "rig")
     try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise RigError(f"{path}: cannot read rig ({exc.strerror})") from None
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise RigError(f"{path}: not valid TOML: {exc}") from None
-    return rig_from_dict(data, source=str(path), fd_hz=fd_hz, calib=calib or path.with_name("calib.txt"))
+        raise RigError(_toml_error(path, exc)) from None
+    return rig_from_dict(data, source=str(path), fd_hz=fd_hz, calib=calib or path.with_name("calib.txt"), text=text)
+
+
+def read_text_file(path: Path, what: str) -> str:
+    """The UTF-8 text of ``path`` (a leading byte-order mark dropped), or RigError saying why not."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise RigError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise RigError(
+            f"{where(path, line)}: byte {data[exc.start]:#04x} is not UTF-8 text; expected a UTF-8 {what} file "
+            "(is it binary, or saved as Latin-1?)"
+        ) from None
+
+
+_TOML_AT = re.compile(r"\s*\(at line (\d+), column (\d+)\)\s*$")
+
+
+def _toml_error(path: Path, exc: tomllib.TOMLDecodeError) -> str:
+    """``file:line: not valid TOML: what (column c)`` from tomllib's ``what (at line l, column c)``."""
+    msg = str(exc)
+    m = _TOML_AT.search(msg)
+    if m is None:
+        return f"{path}: not valid TOML: {msg}"
+    return f"{where(path, int(m.group(1)))}: not valid TOML: {msg[: m.start()]} (column {m.group(2)})"
 
 
 def rig_from_dict(
-    data: dict, *, source: str = "<memory>", fd_hz: float = DEFAULT_FD_HZ, calib: str | Path | None = None
+    data: dict, *, source: str = "<memory>", fd_hz: float = DEFAULT_FD_HZ, calib: str | Path | None = None,
+    text: str | None = None,
 ) -> Rig:
-    """Validate a parsed rig (the structure of ``rig.toml``) and build a :class:`Rig`."""
-    ck = _Checker(source)
+    """Validate a parsed rig (the structure of ``rig.toml``) and build a :class:`Rig`.
+
+    ``text``: the TOML text ``data`` was parsed from, so that errors give the key's line.
+    """
+    ck = _Checker(source, text)
     unknown = sorted(set(data) - _TOP_KEYS)
     if unknown:
         raise ck.fail(unknown[0], f"unknown table (allowed: {', '.join(sorted(_TOP_KEYS))})")
