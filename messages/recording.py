@@ -8,7 +8,8 @@ A recording is a folder (DESIGN.md, "Recording folder")::
     groundtruth.txt  t px py pz qx qy qz qw     T_LB (B in L), camera clock; optional
     rig.toml         the rig (calib.txt beside it supplies the camera when it has no [camera])
 
-The text files may hold ``#`` comments and blank lines. Events are streamed in batches and never
+The text files may hold ``#`` comments and blank lines, and may start with a UTF-8 byte-order
+mark. Events are streamed in batches and never
 held whole in memory: text is parsed a block of lines at a time with numpy's C ``loadtxt``
 (millions of events per second), ``.npz`` members are read incrementally out of the zip.
 Everything read is validated -- column count, numbers, NaN/inf, polarity 0/1, integer pixels
@@ -72,6 +73,45 @@ def _num(v: float) -> str:
     return repr(float(v)) if not math.isfinite(v) or float(v) != int(v) else str(int(v))
 
 
+def _order_culprit(t, i: int, prev_t: float, *, strict: bool) -> int:
+    """The row to blame when ``t[i]`` is not after ``t[i - 1]``: ``i``, or ``i - 1`` when that one
+    is the odd one out.
+
+    Row ``i - 1`` is out of order when dropping it restores the order (``t[i - 2] <= t[i]``) and
+    dropping row ``i`` would not (``t[i - 1] > t[i + 1]``): a single time that jumps ahead, e.g.
+    ``0.02 0.5 0.03``. Otherwise (a time that jumps back, a swap, a restart) row ``i``. Only rows
+    inside the batch are weighed (``t[i - 2]`` may be ``prev_t``).
+    """
+    if i < 1 or i + 1 >= len(t):
+        return i
+    before = float(t[i - 2]) if i >= 2 else prev_t
+    now, ahead, nxt = float(t[i]), float(t[i - 1]), float(t[i + 1])
+    fits = before < now if strict else before <= now
+    drops_next = not (ahead < nxt if strict else ahead <= nxt)
+    return i - 1 if fits and drops_next else i
+
+
+def _order_error(t, i: int, prev_t: float, loc: Locator, *, strict: bool) -> RecordingError:
+    """The time-order error at row ``i`` of a batch (``t[i]`` not after the row before it)."""
+    expected = "strictly increasing" if strict else "non-decreasing"
+    j = _order_culprit(t, i, prev_t, strict=strict)
+    if j == i - 1:
+        at, _ = loc(j)
+        _, next_ref = loc(i)
+        before = float(t[j - 1]) if j >= 1 else prev_t
+        return RecordingError(
+            f"{at}: t = {float(t[j]):.9f} s is out of order: later than t = {float(t[i]):.9f} s at {next_ref} "
+            f"after it (the time before it is t = {before:.9f} s); expected {expected} timestamps"
+        )
+    at, _ = loc(i)
+    prev = float(t[i - 1]) if i > 0 else prev_t
+    _, prev_ref = loc(i - 1)
+    verb = "goes back in time from" if not strict else "is not after"
+    return RecordingError(
+        f"{at}: t = {float(t[i]):.9f} s {verb} t = {prev:.9f} s at {prev_ref}; expected {expected} timestamps"
+    )
+
+
 def check_events(t, x, y, p, prev_t: float, loc: Locator, width: int | None, height: int | None) -> None:
     """Raise RecordingError at the first invalid event of the columns ``t x y p`` (any numeric dtype).
 
@@ -114,12 +154,7 @@ def check_events(t, x, y, p, prev_t: float, loc: Locator, width: int | None, hei
     pv = float(p[i])
     if pv not in (0.0, 1.0):
         raise RecordingError(f"{at}: polarity p = {_num(pv)}; expected 0 or 1")
-    prev = float(t[i - 1]) if i > 0 else prev_t
-    _, prev_ref = loc(i - 1)
-    raise RecordingError(
-        f"{at}: t = {ti:.9f} s goes back in time from t = {prev:.9f} s at {prev_ref}; "
-        "expected non-decreasing timestamps"
-    )
+    raise _order_error(t, i, prev_t, loc, strict=False)
 
 
 def check_timed_rows(rows: np.ndarray, columns: tuple[str, ...], prev_t: float, loc: Locator, *, quat: bool) -> None:
@@ -146,11 +181,7 @@ def check_timed_rows(rows: np.ndarray, columns: tuple[str, ...], prev_t: float, 
             raise RecordingError(f"{at}: {name} is {float(rows[i, j])!r}; expected finite numbers")
     prev = float(t[i - 1]) if i > 0 else prev_t
     if not t[i] > prev:
-        _, prev_ref = loc(i - 1)
-        raise RecordingError(
-            f"{at}: t = {float(t[i]):.9f} s is not after t = {prev:.9f} s at {prev_ref}; "
-            "expected strictly increasing timestamps"
-        )
+        raise _order_error(t, i, prev_t, loc, strict=True)
     n = float(np.linalg.norm(rows[i, -4:]))
     raise RecordingError(
         f"{at}: quaternion norm |q| = {n:.6g}; expected a unit quaternion qx qy qz qw "
@@ -267,6 +298,14 @@ def _parse_block(path: Path, text: str, first_line: int, columns: tuple[str, ...
     return _TextBlock(rows, first_line, text)
 
 
+_BOM = b"\xef\xbb\xbf"
+
+
+def _drop_bom(data: bytes) -> bytes:
+    """``data`` without a leading UTF-8 byte-order mark (editors on Windows write one)."""
+    return data[len(_BOM):] if data.startswith(_BOM) else data
+
+
 def _open_for_reading(path: Path):
     try:
         return open(path, "rb")
@@ -283,6 +322,8 @@ def _iter_text_blocks(path: Path, columns: tuple[str, ...], block_bytes: int) ->
                 chunk = f.read(block_bytes)
             except OSError as exc:
                 raise RecordingError(f"{path}: read failed ({exc.strerror})") from None
+            if line == 1 and not carry:
+                chunk = _drop_bom(chunk)
             data = carry + chunk
             if chunk:
                 cut = data.rfind(b"\n") + 1
@@ -514,7 +555,7 @@ def read_events(
     suffix = path.suffix.lower()
     if suffix not in (".txt", ".npz"):
         raise RecordingError(f"{path}: unknown events format {suffix!r}; expected .txt (t x y p) or .npz")
-    if not path.is_file():
+    if not is_file(path):
         raise RecordingError(f"{path}: no such events file")
     pieces = (_events_txt_pieces if suffix == ".txt" else _events_npz_pieces)(path, width, height, batch_events)
     return rebatch(pieces, batch_events)
@@ -540,6 +581,8 @@ def _txt_time_span(path: Path) -> tuple[float, float]:
     with _open_for_reading(path) as f:
         first = None
         for number, line in enumerate(f, start=1):
+            if number == 1:
+                line = _drop_bom(line)
             if not _content(line.decode("latin-1")):
                 continue
             first = _parse_event_line(line)
@@ -831,13 +874,14 @@ def open_recording(path: str | Path, rig: Rig | str | Path | None = None) -> Rec
         RigError: the rig fails validation.
     """
     folder = Path(path)
-    if not folder.is_dir():
+    if not is_dir(folder):
         raise RecordingError(f"{folder}: no such recording folder")
     calib = folder / CALIB_TXT
+    has_calib = is_file(calib)
     if rig is None:
-        if (folder / RIG_TOML).is_file():
+        if is_file(folder / RIG_TOML):
             rig = load_rig(folder / RIG_TOML)
-        elif calib.is_file():
+        elif has_calib:
             raise RecordingError(
                 f"{folder}: has a {CALIB_TXT} but no {RIG_TOML}; the camera is known but the landmarks are "
                 f"not: give a rig (--rig RIG.toml; one without [camera] uses this {CALIB_TXT})"
@@ -845,9 +889,9 @@ def open_recording(path: str | Path, rig: Rig | str | Path | None = None) -> Rec
         else:
             raise RecordingError(f"{folder}: no {RIG_TOML}; expected the rig beside the events (or --rig RIG.toml)")
     elif not isinstance(rig, Rig):
-        rig = load_rig(Path(rig), calib=calib if calib.is_file() else None)
+        rig = load_rig(Path(rig), calib=calib if has_calib else None)
     for name in (EVENTS_TXT, EVENTS_NPZ):
-        if (folder / name).is_file():
+        if is_file(folder / name):
             events_path = folder / name
             break
     else:
@@ -858,9 +902,39 @@ def open_recording(path: str | Path, rig: Rig | str | Path | None = None) -> Rec
         path=folder,
         rig=rig,
         events_path=events_path,
-        imu_path=imu_path if imu_path.is_file() else None,
-        groundtruth_path=gt_path if gt_path.is_file() else None,
+        imu_path=imu_path if is_file(imu_path) else None,
+        groundtruth_path=gt_path if is_file(gt_path) else None,
     )
+
+
+def _probe(path: Path, test) -> bool:
+    try:
+        return test(path)
+    except OSError as exc:  # EACCES on a folder without read/search permission (mode 000), ...
+        raise RecordingError(f"{path}: cannot read ({exc.strerror or exc})") from None
+
+
+def is_file(path: Path) -> bool:
+    """``path.is_file()``, but a path that cannot be looked at is a RecordingError, not an OSError."""
+    return _probe(Path(path), Path.is_file)
+
+
+def is_dir(path: Path) -> bool:
+    """``path.is_dir()``, but a path that cannot be looked at is a RecordingError, not an OSError."""
+    return _probe(Path(path), Path.is_dir)
+
+
+def text_row_line(path: str | Path, row: int) -> int | None:
+    """1-based line of the ``row``-th data row (0-based; comments and blank lines skipped) of a
+    text table, or None past its end. Reads the file up to that row: for error messages."""
+    with _open_for_reading(Path(path)) as f:
+        k = -1
+        for number, line in enumerate(f, start=1):
+            if _content((_drop_bom(line) if number == 1 else line).decode("latin-1")):
+                k += 1
+                if k == row:
+                    return number
+    return None
 
 
 def write_recording(

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import RecordingError, where
 from ..events import EVENT_DTYPE, IMU_DTYPE, POSE_DTYPE
-from ..recording import RIG_TOML, check_events, check_timed_rows, is_int, rebatch
+from ..recording import RIG_TOML, check_events, check_timed_rows, is_dir, is_file, is_int, rebatch
 from ..rig import Rig, load_rig
 
 __all__ = ["resolve_rig", "EventChecker", "make_event_batch", "rebatch", "check_batch_events", "check_imu", "check_poses", "US_PER_S"]
@@ -37,9 +37,9 @@ def resolve_rig(path: Path, rig: Rig | str | Path | None, what: str) -> Rig:
         return rig
     if rig is not None:
         return load_rig(Path(rig))
-    candidates = ([path / RIG_TOML] if path.is_dir() else []) + [path.parent / RIG_TOML]
+    candidates = ([path / RIG_TOML] if is_dir(path) else []) + [path.parent / RIG_TOML]
     for c in candidates:
-        if c.is_file():
+        if is_file(c):
             return load_rig(c)
     raise RecordingError(
         f"{path}: no rig for this {what}; expected --rig RIG.toml, or a {RIG_TOML} beside it "

@@ -19,7 +19,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..errors import RecordingError
-from ..recording import EVENTS_NPZ, EVENTS_TXT, open_recording
+from ..recording import EVENTS_NPZ, EVENTS_TXT, is_dir, is_file, open_recording
 from ..rig import Rig
 
 __all__ = ["RecordingSource", "Opener", "FORMATS", "detect", "open_any", "sniff", "check_signature"]
@@ -155,20 +155,20 @@ def detect(path: str | Path) -> str:
             not match its suffix (a ``.bag`` that is really HDF5, ...).
     """
     path = Path(path)
-    if path.is_dir():
-        if (path / "metadata.yaml").is_file():
+    if is_dir(path):
+        if is_file(path / "metadata.yaml"):
             return "rosbag2"
-        if (path / EVENTS_TXT).is_file() or (path / EVENTS_NPZ).is_file():
+        if is_file(path / EVENTS_TXT) or is_file(path / EVENTS_NPZ):
             return "ecd"
         raise RecordingError(
             f"{path}: not a recording folder; expected {EVENTS_TXT} or {EVENTS_NPZ} (ECD folder) or "
             "metadata.yaml (ROS 2 bag)"
         )
-    if not path.is_file():
+    if not is_file(path):
         raise RecordingError(f"{path}: no such recording file or folder")
     suffix = path.suffix.lower()
     if suffix in (".mcap", ".db3"):
-        if (path.parent / "metadata.yaml").is_file():
+        if is_file(path.parent / "metadata.yaml"):
             return "rosbag2"
         raise RecordingError(
             f"{path}: a ROS 2 bag file without its metadata.yaml; expected the bag folder "
