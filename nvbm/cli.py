@@ -63,7 +63,7 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
 
 def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: str | None = None,
             plots: bool = True, events_topic: str | None = None, imu_topic: str | None = None,
-            progress: bool = True) -> int:
+            progress: bool = True, allow_gaps: bool = False) -> int:
     """``nvbm run``: the offline pipeline over a recording (any readable format)."""
     from nvbm.messages.formats import open_any
 
@@ -73,7 +73,7 @@ def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: 
     rec = open_any(recording, rig, events_topic=events_topic, imu_topic=imu_topic)
     update, close = _progress_bar(f"run {Path(recording).name}", progress)
     try:
-        res = run_offline(rec, out, estimators=est, progress=update, plots=plots)
+        res = run_offline(rec, out, estimators=est, progress=update, plots=plots, allow_gaps=allow_gaps)
     finally:
         close()
     print(_summary(res))
@@ -204,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic (default: found by type)")
     r.add_argument("--estimators", default=None,
                    help="comma list of estimators, or 'none' for the front end alone (default: all available)")
+    r.add_argument("--allow-gaps", action="store_true",
+                   help="accept gaps over 60 s between events or IMU samples (default: an error saying where)")
 
     c = sub.add_parser("convert", help="convert a recording to an ECD folder, events.npz folder or HDF5 file")
     c.add_argument("input", type=Path, help="any readable recording (see `nvbm run --help`)")
@@ -241,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators,
                            plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,
-                           progress=progress)
+                           progress=progress, allow_gaps=args.allow_gaps)
         if args.command == "convert":
             return cmd_convert(args.input, args.output, fmt=args.format, rig=args.rig, events_topic=args.events_topic,
                                imu_topic=args.imu_topic, overwrite=args.overwrite, progress=progress)

@@ -191,6 +191,7 @@ def run_offline(
     progress: Callable[[float, float], None] | None = None,
     batch_events: int = 200_000,
     plots: bool = False,
+    allow_gaps: bool = False,
 ) -> RunResult:
     """Run the front end (and the selected estimators) over a recording and write the results.
 
@@ -200,10 +201,14 @@ def run_offline(
         estimators: names from :data:`ESTIMATORS`; empty runs the front end alone.
         progress: called as ``progress(t_done_s, t_total_s)`` after each event batch.
         plots: also write the PNG plots (needs matplotlib).
+        allow_gaps: accept gaps over a minute in the events or the IMU (:mod:`nvbm.messages.validate`).
     """
     for name in estimators:
         if name not in ESTIMATORS:
             raise RunError(f"unknown estimator {name!r} (available: {', '.join(ESTIMATORS)})")
+    from nvbm.messages.validate import check_for_run
+
+    rec = check_for_run(rec, tuple(estimators), allow_gaps=allow_gaps)  # whole-recording checks (#14 items 5-7)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     timer = BlockTimer()
