@@ -7,6 +7,7 @@ CSV files have a header line and one row per record; TUM lines are ``t x y z qx 
 from __future__ import annotations
 
 import io
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +66,9 @@ def _read_csv(path: Path, columns: tuple[str, ...]) -> np.ndarray:
             header = fh.readline().strip()
             if tuple(header.split(",")) != columns:
                 raise RecordingError(f"{path}:1: expected header {','.join(columns)!r}, got {header!r}")
-            data = np.loadtxt(fh, delimiter=",", ndmin=2)
+            with warnings.catch_warnings():  # a header-only file (no rows) is valid: no "no data" warning
+                warnings.simplefilter("ignore", UserWarning)
+                data = np.loadtxt(fh, delimiter=",", ndmin=2)
     except OSError as exc:
         raise RecordingError(f"{path}: cannot read ({exc.strerror})") from None
     except ValueError as exc:

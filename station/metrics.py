@@ -7,6 +7,8 @@ distortion; undistorted pixels without).
 
 from __future__ import annotations
 
+import logging
+import zipfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +17,11 @@ from scipy.spatial.transform import Rotation, Slerp
 from nvbm.messages.camera import in_image, project_camera_points
 from nvbm.messages.events import pose_positions, pose_quats_xyzw
 from nvbm.messages.rig import Rig
+
+log = logging.getLogger(__name__)
+
+#: Windows projected at once for the identification rate (bounds memory on long recordings).
+_WINDOW_CHUNK = 100_000
 
 
 @dataclass
@@ -76,8 +83,20 @@ class PixelTruth:
 
     @classmethod
     def load(cls, path) -> "PixelTruth":
-        z = np.load(path)
-        return cls(z["t"], z["landmark_ids"], z["u_ideal"], z["v_ideal"])
+        """Read ``truth_projections.npz``; OSError, or ValueError/KeyError naming what is wrong."""
+        try:
+            with np.load(path) as z:
+                t, ids, u, v = (np.asarray(z[k]) for k in ("t", "landmark_ids", "u_ideal", "v_ideal"))
+        except (zipfile.BadZipFile, EOFError) as exc:
+            raise ValueError(f"{path}: not a readable .npz ({exc})") from None
+        if t.ndim != 1 or ids.ndim != 1 or u.shape != (t.size, ids.size) or v.shape != u.shape:
+            raise ValueError(f"{path}: shapes t {t.shape}, landmark_ids {ids.shape}, u_ideal {u.shape}, v_ideal "
+                             f"{v.shape}; expected (T,), (M,), (T, M), (T, M)")
+        return cls(t, ids, u, v)
+
+    def covers(self, landmark_ids) -> bool:
+        """True when every one of ``landmark_ids`` has a column."""
+        return set(int(i) for i in landmark_ids) <= set(int(i) for i in self.landmark_ids)
 
     def at(self, t: np.ndarray, landmark_ids: np.ndarray) -> np.ndarray:
         """(N, 2) true undistorted pixels of ``landmark_ids[i]`` at ``t[i]``."""
@@ -100,7 +119,10 @@ def frontend_metrics(rig: Rig, groundtruth: np.ndarray, nvbms: np.ndarray, track
     true projection (``mislabelled`` when it lies within ``wrong_px`` of another landmark's).
     The identification rate counts (window, landmark in view) pairs, a landmark being in view when
     its true projection is at least ``visible_margin_px`` inside the sensor at the window's end.
-    Track errors use ``pixel_truth`` when given (``track_reference`` says which was used).
+    Track errors use ``pixel_truth`` when given and it has every rig landmark; otherwise (a
+    ``--rig`` other than the simulator's) the interpolated ground truth, with a warning: the
+    run's other results stand, so an auxiliary file must not fail it (``track_reference`` says
+    which was used).
     """
     interp = PoseInterpolator.from_poses(groundtruth)
     ids = rig.landmark_ids
@@ -139,9 +161,15 @@ def frontend_metrics(rig: Rig, groundtruth: np.ndarray, nvbms: np.ndarray, track
     if t_range is None and nv.shape[0]:
         t_range = (float(nv["t"].min()), float(nv["t"].max()))
     if t_range is not None:
-        t_end = np.arange(np.ceil(t_range[0] / window_s - 1e-6), np.floor(t_range[1] / window_s + 1e-6) + 1) * window_s
+        # only windows inside the ground truth are scored: clip first (a stray late time must not
+        # make the window grid huge)
+        lo, hi = max(t_range[0], interp.t[0]), min(t_range[1], interp.t[-1])
+        t_end = np.arange(np.ceil(lo / window_s - 1e-6), np.floor(hi / window_s + 1e-6) + 1) * window_s if lo <= hi else np.empty(0)
         t_end = t_end[interp.covers(t_end)]
-        _, vis = true_projections(rig, interp, t_end, margin_px=visible_margin_px)
+        vis = np.concatenate(
+            [true_projections(rig, interp, t_end[s : s + _WINDOW_CHUNK], margin_px=visible_margin_px)[1]
+             for s in range(0, t_end.size, _WINDOW_CHUNK)]
+        ) if t_end.size else np.zeros((0, ids.size), bool)
         got = np.zeros_like(vis)
         wi = np.rint(nv["t"] / window_s).astype(np.int64) - np.rint(t_end[0] / window_s).astype(np.int64) if t_end.size else np.empty(0, int)
         if t_end.size and nv.shape[0]:
@@ -159,6 +187,12 @@ def frontend_metrics(rig: Rig, groundtruth: np.ndarray, nvbms: np.ndarray, track
     if tracks is not None and tracks.shape[0]:
         tk = tracks[interp.covers(tracks["t"])]
         if tk.shape[0]:
+            if pixel_truth is not None and not pixel_truth.covers(ids):
+                missing = sorted(set(int(i) for i in ids) - set(int(i) for i in pixel_truth.landmark_ids))
+                log.warning("the pixel truth has no landmark %s of the rig (another rig than the simulator's?): "
+                            "scoring the tracks against the interpolated ground truth",
+                            ", ".join(map(str, missing)))
+                pixel_truth = None
             if pixel_truth is not None:
                 ok_t = (tk["t"] >= pixel_truth.t[0]) & (tk["t"] <= pixel_truth.t[-1])
                 tk = tk[ok_t]
