@@ -582,3 +582,105 @@ def test_duration_of_a_recording_without_events_is_an_error(tmp_path, paper_rig)
     assert read_all(rec.events_path).shape == (0,)  # an empty stream is valid
     with pytest.raises(RecordingError, match=r"events\.txt: no events; expected lines 't x y p'"):
         rec.duration_s()
+
+
+# ---------------------------------------------------------------------------------------------
+# #14 item 11: BOM, the out-of-order line; item 10: a folder that cannot be read
+
+
+def test_utf8_bom_at_the_start_of_text_files_is_accepted(tmp_path, paper_rig):
+    bom = b"\xef\xbb\xbf"
+    ev = random_events(30, width=640, height=480)
+    write_events_txt(tmp_path / EVENTS_TXT, ev)
+    imu, poses = random_imu(), random_poses()
+    write_imu_txt(tmp_path / IMU_TXT, imu)
+    write_groundtruth_txt(tmp_path / GROUNDTRUTH_TXT, poses)
+    for name in (EVENTS_TXT, IMU_TXT, GROUNDTRUTH_TXT):
+        p = tmp_path / name
+        p.write_bytes(bom + p.read_bytes())
+    assert_events_equal(read_all(tmp_path / EVENTS_TXT, batch_events=7), ev, T_ATOL)
+    np.testing.assert_allclose(read_imu(tmp_path / IMU_TXT)["gx"], imu["gx"])
+    np.testing.assert_allclose(read_groundtruth(tmp_path / GROUNDTRUTH_TXT)["px"], poses["px"])
+    paper_rig.save(tmp_path / RIG_TOML)
+    assert open_recording(tmp_path).duration_s() == (ev["t"][0], ev["t"][-1])
+    # only at the start: a BOM later in the file is an odd byte at its line
+    (tmp_path / "late.txt").write_bytes(b"1.0 0 0 9.81 0 0 0\n" + bom + b"1.1 0 0 9.81 0 0 0\n")
+    with pytest.raises(RecordingError, match=r"late\.txt:2: column 1 \(t\): cannot read"):
+        read_imu(tmp_path / "late.txt")
+
+
+def test_a_time_that_jumps_ahead_is_blamed_not_the_line_after_it(tmp_path):
+    """Weighed inside a parse block (8 MiB: the neighbours of a line are in its block but at a block's edge)."""
+    lines = event_lines(40)
+    lines[9] = f"{float(lines[9].split()[0]) + 100.0:.9f} 1 1 1"  # line 10 jumps ahead; 11 is in order
+    p = write_lines(tmp_path / "events.txt", lines)
+    t10 = lines[9].split()[0]
+    with pytest.raises(RecordingError, match=rf"events\.txt:10: t = {t10} s is out of order: later than .* at line 11"):
+        read_all(p)
+
+
+def test_a_time_that_jumps_back_is_blamed_on_its_own_line(tmp_path):
+    lines = event_lines(40)
+    lines[9] = f"{float(lines[0].split()[0]) - 1.0:.9f} 1 1 1"  # line 10 jumps back below line 9
+    with pytest.raises(RecordingError, match=r"events\.txt:10: t = .* goes back in time from .* at line 9"):
+        read_all(write_lines(tmp_path / "events.txt", lines))
+
+
+def test_an_imu_time_that_jumps_ahead_is_blamed(tmp_path):
+    imu = random_imu(20)
+    imu["t"][5] += 50.0  # line 6
+    rows = [" ".join(repr(float(v)) for v in imu[k].tolist()) for k in range(20)]
+    p = write_lines(tmp_path / "imu.txt", ["# t ax ay az gx gy gz"] + rows)
+    with pytest.raises(RecordingError, match=r"imu\.txt:7: t = 60\.025000000 s is out of order: later than t = 10\.030000000 s at line 8"):
+        read_imu(p)
+
+
+def test_a_recording_folder_that_cannot_be_read_is_a_recording_error(tmp_path, paper_rig, monkeypatch, capsys):
+    """A folder of mode 000: a non-root user's stat of anything inside fails with EACCES (root,
+    which runs the tests, reads it anyway, so the failure is injected where the OS raises it)."""
+    import errno
+    import os
+    import pathlib
+
+    from nvbm.cli import main
+
+    rec = write_recording(tmp_path / "rec", paper_rig, random_events(20, width=640, height=480), random_imu(), None)
+    real_stat = pathlib.Path.stat
+
+    def stat(self, *a, **kw):
+        if str(self).startswith(str(rec) + os.sep):
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(self))
+        return real_stat(self, *a, **kw)
+
+    monkeypatch.setattr(pathlib.Path, "stat", stat)
+    with pytest.raises(RecordingError, match=r"rec/calib\.txt: cannot read \(Permission denied\)"):
+        open_recording(rec)
+    assert main(["-q", "run", str(rec), "--out", str(tmp_path / "out"), "--no-plots"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"nvbm: error: {rec}/metadata.yaml: cannot read (Permission denied)"]
+
+
+def test_multi_line_library_messages_become_one_line(tmp_path, paper_rig, capsys):
+    """A broken metadata.yaml of a ROS 2 bag: the YAML parser's report spans 6 lines with a caret."""
+    from nvbm.cli import main
+
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  version: [\n  x: 1\n")
+    paper_rig.save(tmp_path / "rig.toml")
+    assert main(["-q", "run", str(bag), "--rig", str(tmp_path / "rig.toml"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("nvbm: error: ") and "metadata.yaml" in err, err
+
+
+def test_zenoh_json5_errors_are_one_line(tmp_path):
+    from nvbm.messages.errors import NvbmError
+    from nvbm.messages.transport import make_config
+
+    p = tmp_path / "bad.json5"
+    p.write_text('{ mode: "peer",\n  listen: { endpoints: [ }\n}\n')
+    with pytest.raises(NvbmError) as exc:
+        make_config(p)
+    text = str(exc.value)
+    assert "\n" not in text and text.startswith(f"{p}: invalid zenoh JSON5 config"), text
+    assert "endpoints" in text  # the offending line is kept, the caret drawing dropped

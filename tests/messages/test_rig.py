@@ -77,35 +77,35 @@ def test_round_trip_through_toml(tmp_path, paper_rig):
 
 
 @pytest.mark.parametrize(
-    "old, new, key, message",
+    "old, new, key, line, message",
     [
-        ("fx = 772.5", "fx = 772.5\nfocal = 3", "camera.focal", "unknown key"),
-        ("gravity = 9.81", "gravty = 9.81", "imu.gravty", "unknown key"),
-        ("fy = 772.5\n", "", "camera.fy", "missing required key"),
-        ("rate_hz = 200.0", "rate_hz = -200.0", "imu.rate_hz", "> 0"),
-        ("fx = 772.5", "fx = nan", "camera.fx", "finite"),
-        ("fx = 772.5", 'fx = "wide"', "camera.fx", "expected a number"),
-        ("R_CB = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]", "R_CB = [[0, -1, 0], [0, 0, -1], [1, 0, 0.5]]", "camera_imu.R_CB", "orthonormal"),
-        ("R_CB = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]", "R_CB = [[0, 1, 0], [0, 0, -1], [1, 0, 0]]", "camera_imu.R_CB", "det"),
-        ("R_CB = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]", "R_CB = [[0, -1], [0, 0]]", "camera_imu.R_CB", "shape"),
-        ("t_CB = [0.0, 0.0, 0.0]", "t_CB = [0.0, 0.0]", "camera_imu.t_CB", "shape"),
-        ("time_offset_s = 0.0032", "time_offset_s = 3.2", "camera_imu.time_offset_s", "seconds"),
-        ("id = 2", "id = 1", "landmark[1].id", "duplicate landmark id 1"),
-        ("frequency_hz = 250.0", "frequency_hz = 200.0", "landmark[1].frequency_hz", "duplicate frequency"),
-        ("frequency_hz = 250.0", "frequency_hz = 150.0", "landmark[1].frequency_hz", "under 2 x f_d"),
-        ("position = [0.0, 1.0, 1.0]", "position = [0.0, 1.0]", "landmark[1].position", "shape"),
-        ("cx = 320.0", "cx = 900.0", "camera.cx", "outside"),
-        ("width = 640", "width = 640.5", "camera.width", "integer"),
+        ("fx = 772.5", "fx = 772.5\nfocal = 3", "camera.focal", 5, "unknown key"),
+        ("gravity = 9.81", "gravty = 9.81", "imu.gravty", 21, "unknown key"),
+        ("fy = 772.5\n", "", "camera.fy", 1, "missing required key"),
+        ("rate_hz = 200.0", "rate_hz = -200.0", "imu.rate_hz", 16, "> 0"),
+        ("fx = 772.5", "fx = nan", "camera.fx", 4, "finite"),
+        ("fx = 772.5", 'fx = "wide"', "camera.fx", 4, "expected a number"),
+        ("R_CB = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]", "R_CB = [[0, -1, 0], [0, 0, -1], [1, 0, 0.5]]", "camera_imu.R_CB", 11, "orthonormal"),
+        ("R_CB = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]", "R_CB = [[0, 1, 0], [0, 0, -1], [1, 0, 0]]", "camera_imu.R_CB", 11, "det"),
+        ("R_CB = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]", "R_CB = [[0, -1], [0, 0]]", "camera_imu.R_CB", 11, "shape"),
+        ("t_CB = [0.0, 0.0, 0.0]", "t_CB = [0.0, 0.0]", "camera_imu.t_CB", 12, "shape"),
+        ("time_offset_s = 0.0032", "time_offset_s = 3.2", "camera_imu.time_offset_s", 13, "seconds"),
+        ("id = 2", "id = 1", "landmark[1].id", 29, "duplicate landmark id 1"),
+        ("frequency_hz = 250.0", "frequency_hz = 200.0", "landmark[1].frequency_hz", 30, "duplicate frequency"),
+        ("frequency_hz = 250.0", "frequency_hz = 150.0", "landmark[1].frequency_hz", 30, "under 2 x f_d"),
+        ("position = [0.0, 1.0, 1.0]", "position = [0.0, 1.0]", "landmark[1].position", 31, "shape"),
+        ("cx = 320.0", "cx = 900.0", "camera.cx", 6, "outside"),
+        ("width = 640", "width = 640.5", "camera.width", 2, "integer"),
     ],
 )
-def test_validation_errors_name_file_and_key(tmp_path, old, new, key, message):
+def test_validation_errors_name_file_line_and_key(tmp_path, old, new, key, line, message):
+    """tomllib gives no lines: the key's line (the table's, for a missing key) is found in the text."""
     assert old in DESIGN_RIG
     p = write(tmp_path, DESIGN_RIG.replace(old, new, 1))
     with pytest.raises(RigError) as exc:
         load_rig(p)
     text = str(exc.value)
-    assert str(p) in text
-    assert f"[{key}]" in text
+    assert text.startswith(f"{p}:{line} [{key}]: "), text
     assert message in text
 
 
@@ -146,3 +146,60 @@ def test_calib_txt_errors(tmp_path):
         load_calib_txt(p)
     cam = load_calib_txt(write(tmp_path, "500 500 320 240\n", "calib.txt"), 640, 480)
     assert cam.distortion == (0.0,) * 5 and cam.width == 640
+
+
+def test_missing_key_of_a_landmark_names_its_table_line(tmp_path):
+    p = write(tmp_path, DESIGN_RIG.replace("position = [0.0, 1.0, 1.0]\n", ""))
+    with pytest.raises(RigError, match=rf"^{re.escape(str(p))}:28 \[landmark\[1\]\.position\]: missing required key"):
+        load_rig(p)
+
+
+def test_a_matrix_over_several_lines_keeps_the_lines_after_it(tmp_path):
+    text = DESIGN_RIG.replace("R_CB = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]",
+                              "R_CB = [\n  [0, -1, 0],  # x\n  [0, 0, -1],\n  [1, 0, 0],\n]")
+    p = write(tmp_path, text.replace("t_CB = [0.0, 0.0, 0.0]", "t_CB = [0.0, 0.0]"))
+    with pytest.raises(RigError, match=rf"^{re.escape(str(p))}:16 \[camera_imu\.t_CB\]: expected numbers of shape"):
+        load_rig(p)
+
+
+def test_toml_syntax_error_gives_file_and_line(tmp_path):
+    p = write(tmp_path, DESIGN_RIG.replace("cy = 240.0", "cy = = 240.0"))
+    with pytest.raises(RigError, match=rf"^{re.escape(str(p))}:7: not valid TOML: .*\(column \d+\)$"):
+        load_rig(p)
+
+
+def test_utf8_bom_is_accepted(tmp_path):
+    p = tmp_path / "rig.toml"
+    p.write_bytes(b"\xef\xbb\xbf" + DESIGN_RIG.encode())
+    assert load_rig(p).camera.width == 640
+    (tmp_path / "calib.txt").write_bytes(b"\xef\xbb\xbf500 500 320 240\n")
+    assert load_calib_txt(tmp_path / "calib.txt", 640, 480).fx == 500.0
+
+
+@pytest.mark.parametrize(
+    "data, line",
+    [
+        (b"\xff\xfe\x00\x01binary\x00", 1),  # a binary file
+        (DESIGN_RIG.replace("# 3.71 on Mars", "# 3.71 sur Mars, d\xe9j\xe0").encode("latin-1"), 21),  # Latin-1
+    ],
+)
+def test_binary_or_latin1_rig_is_a_rig_error_with_its_line(tmp_path, data, line):
+    p = tmp_path / "rig.toml"
+    p.write_bytes(data)
+    with pytest.raises(RigError, match=rf"^{re.escape(str(p))}:{line}: byte 0x[0-9a-f]{{2}} is not UTF-8 text"):
+        load_rig(p)
+    (tmp_path / "calib.txt").write_bytes(b"500 500 320 240 # \xe9\n")
+    with pytest.raises(RigError, match=r"calib\.txt:1: byte 0xe9 is not UTF-8"):
+        load_calib_txt(tmp_path / "calib.txt", 640, 480)
+
+
+@pytest.mark.parametrize("key, value", [("width", 100_000_000), ("height", 4097), ("width", 0)])
+def test_sensor_size_is_bounded(tmp_path, key, value):
+    """A sensor side over MAX_SENSOR_PX was a ValueError from the transition detector (or, under
+    65536 px, gigabytes of per-pixel state): a rig error naming the key and the bound."""
+    p = write(tmp_path, DESIGN_RIG.replace(f"{key} = {640 if key == 'width' else 480}", f"{key} = {value}"))
+    want = "expected an integer > 0" if value == 0 else r"expected a sensor size in 1\.\.4096 px"
+    with pytest.raises(RigError, match=rf"^{re.escape(str(p))}:{2 if key == 'width' else 3} \[camera\.{key}\]: {want}"):
+        load_rig(p)
+    with pytest.raises(RigError, match="expected an integer in 1..4096 px"):
+        load_calib_txt(write(tmp_path, "500 500 320 240\n", "calib.txt"), 8192, 480)
