@@ -29,6 +29,7 @@ import struct
 import tempfile
 import warnings
 import zipfile
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -170,7 +171,8 @@ def check_timed_rows(rows: np.ndarray, columns: tuple[str, ...], prev_t: float, 
     bad[0] |= not t[0] > prev_t
     bad[1:] |= ~(t[1:] > t[:-1])
     if quat:
-        norm = np.linalg.norm(rows[:, -4:], axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):  # |q| of a 1e200 component: inf, reported below
+            norm = np.linalg.norm(rows[:, -4:], axis=1)
         bad |= ~(np.abs(norm - 1.0) <= QUAT_NORM_TOL)
     if not bad.any():
         return
@@ -182,7 +184,7 @@ def check_timed_rows(rows: np.ndarray, columns: tuple[str, ...], prev_t: float, 
     prev = float(t[i - 1]) if i > 0 else prev_t
     if not t[i] > prev:
         raise _order_error(t, i, prev_t, loc, strict=True)
-    n = float(np.linalg.norm(rows[i, -4:]))
+    n = float(norm[i])
     raise RecordingError(
         f"{at}: quaternion norm |q| = {n:.6g}; expected a unit quaternion qx qy qz qw "
         f"(|q| within {QUAT_NORM_TOL:g} of 1)"
@@ -434,6 +436,13 @@ def _events_txt_pieces(path: Path, width, height, batch_events: int) -> Iterator
         yield ev
 
 
+#: What reading a damaged zip member raises besides BadZipFile: a corrupt deflate stream
+#: (zlib.error), a cut archive (EOFError, struct.error), an unknown compression method
+#: (NotImplementedError), an encrypted member (RuntimeError), a bad .npy header (ValueError).
+_ZIP_ERRORS = (OSError, zipfile.BadZipFile, EOFError, zlib.error, struct.error, NotImplementedError, RuntimeError,
+               ValueError)
+
+
 @dataclass
 class _NpyMember:
     """An opened ``.npy`` member of a zip, positioned at its data."""
@@ -460,7 +469,7 @@ def _open_npy_member(zf: zipfile.ZipFile, path: Path, name: str) -> _NpyMember:
             f"{where(path, key=name)}: array missing; expected arrays {', '.join(EVENT_COLUMNS)} "
             "(np.savez(path, t=..., x=..., y=..., p=...))"
         ) from None
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+    except _ZIP_ERRORS as exc:
         raise RecordingError(f"{where(path, key=name)}: not a readable .npy array ({exc})") from None
     if len(shape) != 1 or dtype.hasobject:
         raise RecordingError(f"{where(path, key=name)}: shape {shape} dtype {dtype}; expected a 1-D numeric array")
@@ -476,7 +485,7 @@ def _read_exact(member: _NpyMember, path: Path, count: int) -> np.ndarray:
     nbytes = count * member.dtype.itemsize
     try:
         buf = member.file.read(nbytes)
-    except (OSError, zipfile.BadZipFile, EOFError) as exc:
+    except _ZIP_ERRORS as exc:
         raise RecordingError(f"{where(path, key=member.name)}: read failed ({exc})") from None
     if len(buf) != nbytes:
         raise RecordingError(f"{where(path, key=member.name)}: array data truncated; expected {member.n} values")
@@ -488,7 +497,7 @@ def _open_zip(path: Path) -> zipfile.ZipFile:
         return zipfile.ZipFile(path)
     except OSError as exc:
         raise RecordingError(f"{path}: cannot read ({exc.strerror})") from None
-    except zipfile.BadZipFile as exc:
+    except _ZIP_ERRORS as exc:
         raise RecordingError(f"{path}: not a valid .npz (zip) file ({exc}); is it truncated?") from None
 
 
@@ -634,7 +643,7 @@ def _npz_time_span(path: Path) -> tuple[float, float]:
             else:
                 m.file.seek(last_at)
                 buf = m.file.read(m.dtype.itemsize)
-        except (OSError, zipfile.BadZipFile, struct.error) as exc:
+        except _ZIP_ERRORS as exc:
             raise RecordingError(f"{where(path, key='t')}: read failed ({exc})") from None
         finally:
             m.file.close()

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, settings
 
 from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
 
@@ -13,6 +15,17 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 
 PAPER_FREQS = (200.0, 250.0, 300.0, 350.0, 400.0, 500.0, 600.0)
+
+# Property-based tests (marker `property`): "ci" is the bounded default of `make test` --
+# derandomized, so every run tries the same examples and a CI failure reproduces; "fuzz"
+# (`make fuzz`, HYPOTHESIS_PROFILE=fuzz) tries thousands of random ones per test. No deadline:
+# the machine is shared and tests do not assert on wall-clock time. No example database: the
+# falsifying example is printed.
+settings.register_profile("ci", max_examples=50, deadline=None, derandomize=True, database=None,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("fuzz", max_examples=2000, deadline=None, database=None, print_blob=True,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def make_rig(

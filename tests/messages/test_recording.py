@@ -684,3 +684,17 @@ def test_zenoh_json5_errors_are_one_line(tmp_path):
     text = str(exc.value)
     assert "\n" not in text and text.startswith(f"{p}: invalid zenoh JSON5 config"), text
     assert "endpoints" in text  # the offending line is kept, the caret drawing dropped
+
+
+def test_a_corrupt_compressed_npz_is_a_recording_error(tmp_path):
+    """Found by `make fuzz`: a damaged deflate stream raised zlib.error out of the reader."""
+    np.savez_compressed(tmp_path / "events.npz", **npz_arrays(200))
+    data = bytearray((tmp_path / "events.npz").read_bytes())
+    with zipfile.ZipFile(tmp_path / "events.npz") as zf:
+        info = zf.getinfo("x.npy")
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    for k in range(start + 10, start + 40):
+        data[k] ^= 0x5A
+    (tmp_path / "events.npz").write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=r"events\.npz \[x\]: (read failed|not a readable \.npy array)"):
+        read_all(tmp_path / "events.npz")
