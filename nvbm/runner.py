@@ -208,7 +208,7 @@ def run_offline(
             raise RunError(f"unknown estimator {name!r} (available: {', '.join(ESTIMATORS)})")
     from nvbm.messages.validate import check_for_run
 
-    rec = check_for_run(rec, tuple(estimators), allow_gaps=allow_gaps)  # whole-recording checks (#14 items 5-7)
+    rec = check_for_run(rec, tuple(estimators), allow_gaps=allow_gaps)  # IMU, landmarks, span, gaps: before any output
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     timer = BlockTimer()
