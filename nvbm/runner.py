@@ -196,6 +196,7 @@ def run_offline(
     batch_events: int = 200_000,
     plots: bool = False,
     overwrite: bool = False,
+    allow_gaps: bool = False,
 ) -> RunResult:
     """Run the front end (and the selected estimators) over a recording and write the results.
 
@@ -206,6 +207,7 @@ def run_offline(
         estimators: names from :data:`ESTIMATORS`; empty runs the front end alone.
         progress: called as ``progress(t_done_s, t_total_s)`` after each event batch.
         plots: also write the PNG plots (needs matplotlib).
+        allow_gaps: accept gaps over a minute in the events or the IMU (:mod:`nvbm.messages.validate`).
         overwrite: replace an earlier nvbm output in ``out_dir`` (``nvbm run --force``); without
             it a non-empty ``out_dir`` is an :class:`~messages.outdir.OutputError`, as is one nvbm
             did not write.
@@ -216,6 +218,9 @@ def run_offline(
     for name in estimators:
         if name not in ESTIMATORS:
             raise RunError(f"unknown estimator {name!r} (available: {', '.join(ESTIMATORS)})")
+    from nvbm.messages.validate import check_for_run
+
+    rec = check_for_run(rec, tuple(estimators), allow_gaps=allow_gaps)  # IMU, landmarks, span, gaps: before any output
     out_dir = Path(out_dir)
     rig_file = Path(rec.rig.source)
     check_disjoint([rec.path, rig_file if rig_file.is_file() else None], [out_dir])
