@@ -21,10 +21,9 @@ up to ``sync_s`` (10 ms) for it before processing j+1, while the back end answer
 live and offline give the same numbers when the loop keeps up, and a slow or dead back end costs
 at most ``sync_s`` per sample (``sync_timeouts`` counts them). A sample that already waited
 ``sync_max_lag_s`` (50 ms) in the queue is processed without waiting (``sync_behind`` counts them):
-behind real time, each wait for an answer would add to the lag. Without that, a back end killed
-and restarted mid-run left the front end ~2 s behind for the rest of a run on a slow host (the
-lock-step of sample, answer, sample, ... could not catch up), and its samples were still queued
-when the run ended.
+behind real time, each wait for an answer would add to the lag, and the lock-step of sample,
+answer, sample, ... could never catch up (tests/distributed/test_faults_local.py, the back-end
+restart).
 
 Input boundary: events and IMU samples from the sensor source share one
 :class:`~nvbm.messages.streamclock.StreamClock` (camera clock) before the front end sees them: a
@@ -104,8 +103,8 @@ def warm_up(rig: Rig, config: FrontEndConfig | None = None) -> int:
     """Run a throwaway :class:`FrontEnd` over :func:`warm_up_data` and its gyro model on a vibrating
     rate: every compiled (numba) kernel of the front end is loaded -- or, on a first run or after
     the sources changed, compiled into numba's cache (about a minute on 2 cores; ``nvbm compile``
-    does it at install) -- now rather than on the first live window (a first window stalled ~0.4 s
-    on loading, the first vibration ~2 s). Returns the NVBMs the warm-up produced."""
+    does it at install) -- now rather than as a stall on the first live window or the first
+    vibration. Returns the NVBMs the warm-up produced."""
     ev, imu = warm_up_data(rig)
     fe = FrontEnd(rig, config)
     t_cam = imu["t"] + rig.camera_imu.time_offset_s
