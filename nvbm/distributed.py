@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import signal
 import socket
@@ -45,6 +46,58 @@ DEPLOY = Path(__import__("nvbm.deploy", fromlist=["_"]).__file__).resolve().pare
 
 class UpError(NvbmError):
     """``nvbm up`` could not start or finish its processes."""
+
+
+class FlagError(NvbmError):
+    """A command-line flag's value is outside what the command accepts (checked before anything starts)."""
+
+
+#: The roles of the nodes' liveliness tokens (``nvbm play --wait-for``).
+ROLES = ("play", "frontend", "backend", "station")
+
+
+def check_seconds(flag: str, value: float | None, *, zero: bool = False,
+                  what: str = "a finite number of seconds") -> None:
+    """``value`` of ``flag`` must be a finite number > 0 (>= 0 with ``zero``); ``None`` is accepted
+    (the flag's default). Raises :class:`FlagError` naming the flag and what was expected."""
+    if value is None:
+        return
+    v = float(value)
+    if not math.isfinite(v) or v < 0 or (v == 0 and not zero):
+        raise FlagError(f"{flag} {value:g}: expected {what} {'>= 0' if zero else '> 0'}")
+
+
+def check_rate(value: float) -> None:
+    """``--rate``: the replay's speed factor, finite and > 0."""
+    check_seconds("--rate", value, what="a finite speed factor (x real time)")
+
+
+def check_realtime(flag: str, value: int) -> None:
+    """A ``SCHED_RR`` priority flag: 0 (off) or 1..99."""
+    if not 0 <= value <= 99:
+        raise FlagError(f"{flag} {value}: expected a SCHED_RR priority 1..99 (0: off)")
+
+
+def parse_estimators(spec: str, flag: str = "--estimators") -> tuple[str, ...]:
+    """``"tdkf,smoother"`` -> ``("tdkf", "smoother")``: a non-empty comma list of the live estimators."""
+    from nvbm.backend.node import ESTIMATORS
+
+    names = tuple(e.strip() for e in spec.split(",") if e.strip())
+    bad = [e for e in names if e not in ESTIMATORS]
+    if bad or not names:
+        raise FlagError(f"{flag} {spec!r}: expected a comma list of {', '.join(ESTIMATORS)}"
+                        + (f" (unknown: {', '.join(bad)})" if bad else ""))
+    return names
+
+
+def parse_roles(spec: str, flag: str = "--wait-for") -> tuple[str, ...]:
+    """``"frontend,backend"`` -> the roles (of :data:`ROLES`) a player waits for; ``""``: none."""
+    names = tuple(r.strip() for r in spec.split(",") if r.strip())
+    bad = [r for r in names if r not in ROLES]
+    if bad:
+        raise FlagError(f"{flag} {spec!r}: unknown role {', '.join(bad)}; expected a comma list of "
+                        f"{', '.join(ROLES)} (empty: wait for none)")
+    return names
 
 
 #: ``nvbm up`` runs the filter's path (front end -> back end -> station) ``SCHED_RR`` at this
@@ -184,11 +237,10 @@ def _prioritised(fn):
     throttling, a 50 ms stall of every real-time thread there)."""
 
     def run(a: argparse.Namespace) -> int:
+        check_realtime("--realtime", getattr(a, "realtime", 0) or 0)
         if getattr(a, "nice", 0):
             renice(a.nice)
         _REALTIME_PENDING[0] = getattr(a, "realtime", 0) or 0
-        if _REALTIME_PENDING[0] and not 1 <= _REALTIME_PENDING[0] <= 99:
-            raise UpError(f"--realtime {_REALTIME_PENDING[0]}: expected a SCHED_RR priority 1..99 (0: off)")
         return fn(a)
 
     return run
@@ -262,16 +314,26 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
              mode: str | None = None, connect: str | None = None, listen: str | None = None, no_shm: bool = False,
              rig: Path | None = None, prefix: str = "nvbm", uav: str = "uav", rover: str = "rover",
              wait_for: str = "frontend", wait_s: float = 180.0, events_topic: str | None = None,
-             imu_topic: str | None = None) -> int:
-    """``nvbm play``: replay a recording of any readable format (events + IMU on the local bus, truth on the link)."""
+             imu_topic: str | None = None, loop: bool = False, loop_s: float | None = None) -> int:
+    """``nvbm play``: replay a recording of any readable format (events + IMU on the local bus, truth on the link).
+
+    ``loop``: pass after pass with continuous time (:mod:`nvbm.play`), until stopped or, with
+    ``loop_s``, that many seconds of replayed time (``loop_s`` implies ``loop``)."""
     from nvbm.messages.formats import open_any
     from nvbm.messages.transport import NodeIO, make_config, open_session
 
     from .play import PlayOptions, play
 
-    rec = open_any(recording, rig, events_topic=events_topic, imu_topic=imu_topic)
+    check_rate(rate)
+    check_seconds("--wait-s", wait_s, zero=True)
+    check_seconds("--loop-s", loop_s)
+    roles = parse_roles(wait_for)
     keys = _keys(prefix, uav, rover)
-    opts = PlayOptions(rate=rate, wait_for=tuple(r for r in wait_for.split(",") if r), wait_s=wait_s)
+    rec = open_any(recording, rig, events_topic=events_topic, imu_topic=imu_topic)
+    loop = loop or loop_s is not None
+    if loop and not rec.imu().shape[0]:
+        raise FlagError(f"--loop: {recording} has no IMU samples; a looped replay needs them (they pace it)")
+    opts = PlayOptions(rate=rate, wait_for=roles, wait_s=wait_s, loop=loop, loop_s=loop_s)
     stop = _stop_event()
     seen: dict = {}
 
@@ -299,7 +361,8 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
                 kio.close()
             lio.close()
     print(json.dumps({"play": {"events": res.events, "imu": res.imu, "truth": res.truth, "wall_s": round(res.wall_s, 3),
-                               "late_ms_max": round(res.late_ms_max, 2), "stopped": res.stopped}}), flush=True)
+                               "late_ms_max": round(res.late_ms_max, 2), "stopped": res.stopped,
+                               "passes": res.passes}}), flush=True)
     return 0
 
 
@@ -314,6 +377,8 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
     from nvbm.frontend.pipeline import FrontEndConfig
     from nvbm.messages.transport import NodeIO, make_config, open_session
 
+    check_seconds("--stale-s", stale_s)
+    check_seconds("--sync-s", sync_s, zero=True)
     r = _load_rig(rig)
     keys = _keys(prefix, uav, rover)
     stop = _stop_event()
@@ -350,9 +415,10 @@ def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str 
     from nvbm.backend.node import BackendNode, BackendNodeOptions
     from nvbm.messages.transport import NodeIO, make_config, open_session
 
+    est = parse_estimators(estimators)
     r = _load_rig(rig)
     keys = _keys(prefix, uav, rover)
-    opts = BackendNodeOptions(estimators=tuple(e.strip() for e in estimators.split(",") if e.strip()))
+    opts = BackendNodeOptions(estimators=est)
     stop = _stop_event()
     with open_session(make_config(zenoh, _options(mode, listen, connect, no_shm))) as s:
         io = NodeIO(s, keys, "backend", name or rover)
@@ -507,7 +573,7 @@ def _compile_front_end(rig) -> None:
 def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, duration_s: float | None = None,
            estimators: str = "tdkf,smoother", offline: bool = True, live: bool = False,
            timeout_s: float | None = None, nice: dict[str, int] | None = None,
-           realtime: int = UP_REALTIME, smoother_realtime: int | None = None) -> int:
+           realtime: int = UP_REALTIME, smoother_realtime: int | None = None, loop_s: float | None = None) -> int:
     """``nvbm up``: play, front end, back end and station as separate processes on localhost.
 
     ``realtime``: ``SCHED_RR`` priority of :data:`UP_REALTIME_NODES` where this process may use it
@@ -515,11 +581,27 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     least 1; see :func:`up_priorities`). ``nice``: niceness
     increment per process (``play``, ``frontend``, ``backend``, ``smoother``, ``station``); default
     :data:`UP_NICE`, or :data:`UP_NICE_NO_REALTIME` when the filter's path is not real-time.
+    ``loop_s``: the player replays the recording in a loop (``nvbm play --loop-s``) for that many
+    seconds of replayed time. Every argument is checked before anything is simulated or started.
     """
+    check_rate(rate)
+    check_seconds("--duration", duration_s)
+    check_seconds("--loop-s", loop_s)
+    check_seconds("timeout_s", timeout_s)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise FlagError(f"--seed {seed}: expected an integer >= 0")
+    est = list(parse_estimators(estimators))
+    if "tdkf" not in est:
+        raise UpError(f"--estimators {estimators!r}: must include tdkf (it feeds the front end's LTKF)")
+    check_realtime("--realtime", realtime)
+    up_priorities(realtime, smoother_realtime)  # checks --smoother-realtime
+    bad = sorted(set(nice or {}) - {"play", "frontend", "backend", "smoother", "station"})
+    if bad:
+        raise UpError(f"--nice names {', '.join(bad)}: expected play, frontend, backend, smoother or station")
     rt = realtime if realtime and realtime_permitted(realtime) else 0
     if realtime and not rt:
         log.warning("up: SCHED_RR not permitted here; the filter's path runs at the normal priority")
-    rt_of = up_priorities(rt, smoother_realtime)  # (a bad --smoother-realtime fails here, before anything starts)
+    rt_of = up_priorities(rt, smoother_realtime)
     out = Path(out).resolve()  # absolute before it crosses a process boundary
     out.mkdir(parents=True, exist_ok=True)
     rec_dir = resolve_recording(recording, out, seed=seed, duration_s=duration_s).resolve()
@@ -535,7 +617,6 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     logs.mkdir(exist_ok=True)
     live_dir = out / "live"
     common = ["--no-shm", "--prefix", "nvbm"]
-    est = [e.strip() for e in estimators.split(",") if e.strip()]
     specs = [("backend", ["--rig", rig, "--mode", "router", "--listen", hub, "--estimators", "tdkf", *common])]
     if "smoother" in est:  # its own process: a GTSAM update holds the GIL and would delay the filter
         specs.append(("smoother", ["--rig", rig, "--mode", "client", "--connect", hub, "--estimators", "smoother",
@@ -544,21 +625,17 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
         ("station", ["--out", str(live_dir), "--mode", "client", "--connect", hub,
                      "--view", "tty" if live else "none", *common]),
         ("frontend", ["--rig", rig, "--mode", "client", "--connect", hub, "--local", local, *common]),
-        ("play", [str(rec_dir), "--rate", str(rate), "--local", local, "--mode", "client", "--connect", hub,
-                  "--wait-for", "frontend,backend,station", "--wait-s", str(UP_WAIT_S), *common]),
+        ("play", [str(rec_dir), "--rate", repr(rate), "--local", local, "--mode", "client", "--connect", hub,
+                  "--wait-for", "frontend,backend,station", "--wait-s", str(UP_WAIT_S), *common,
+                  *(["--loop-s", repr(loop_s)] if loop_s is not None else [])]),
     ]
-    if "tdkf" not in est:
-        raise UpError("nvbm up: --estimators must include tdkf (it feeds the front end's LTKF)")
     nice = dict((UP_NICE if rt else UP_NICE_NO_REALTIME) if nice is None else nice)
-    bad = sorted(set(nice) - {n for n, _a in specs} - {"smoother"})
-    if bad:
-        raise UpError(f"nvbm up: --nice names {bad}: expected play, frontend, backend, smoother or station")
     specs = [(n, [*a, *(["--nice", str(nice[n])] if nice.get(n) else []),
                   *(["--realtime", str(rt_of[n])] if n in rt_of else [])]) for n, a in specs]
     procs: list[tuple[str, subprocess.Popen]] = []
     files = []
     env = _child_env()
-    budget = timeout_s if timeout_s is not None else (t1 - t0) / rate + 60.0 + UP_WAIT_S
+    budget = timeout_s if timeout_s is not None else (t1 - t0 if loop_s is None else loop_s) / rate + 60.0 + UP_WAIT_S
     try:
         for name, args in specs:
             f = open(logs / f"{name}.log", "w")
@@ -604,10 +681,13 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     text = comparison_text(report, off, rate=rate) + f"\npriorities: {prio}"
     (out / "comparison.md").write_text(text + "\n")
     print(text)
+    # an estimator that delivered nothing is a failed run, not an empty table with status 0
+    none = [n for n in est if not (report.get("estimates", {}).get(n) or {}).get("received")]
+    if none:
+        print(f"\nnvbm up: no {' or '.join(none)} estimates reached the station (see {logs})")
     if bad:
         print(f"\nnon-zero exit codes: {bad} (see {logs})")
-        return 1
-    return 0
+    return 1 if bad or none else 0
 
 
 def comparison_text(report: dict, offline: dict | None, *, rate: float) -> str:
@@ -679,10 +759,16 @@ def add_commands(sub) -> None:
                         "compiles its kernels, about a minute; `nvbm compile` does it beforehand)")
     p.add_argument("--events-topic", default=None, help="ROS bags: the dvs_msgs/EventArray topic (default: by type)")
     p.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic (default: by type)")
+    p.add_argument("--loop", action="store_true",
+                   help="replay the recording again and again with continuous time (each pass shifted by the "
+                        "recording's span plus one IMU interval: no node sees a restart), until stopped")
+    p.add_argument("--loop-s", type=float, default=None, metavar="S",
+                   help="loop for S seconds of replayed time, then stop (implies --loop)")
     _link_args(p)
     p.set_defaults(func=_prioritised(lambda a: cmd_play(a.recording, rate=a.rate, local=a.local, rig=a.rig,
                                                   wait_for=a.wait_for, wait_s=a.wait_s, events_topic=a.events_topic,
-                                                  imu_topic=a.imu_topic, **_link_kw(a))))
+                                                  imu_topic=a.imu_topic, loop=a.loop, loop_s=a.loop_s,
+                                                  **_link_kw(a))))
 
     p = sub.add_parser("frontend", help="UAV front end: events -> NVBMs and LTKF tracks, to the rover")
     p.add_argument("--rig", type=Path, required=True)
@@ -729,10 +815,13 @@ def add_commands(sub) -> None:
                         f"0: the normal class); above --realtime it comes first, at the filter's expense")
     p.add_argument("--nice", default=None, metavar="NODE=N,...",
                    help="niceness increments, e.g. smoother=5 (default: none, or smoother=5 without --realtime)")
+    p.add_argument("--loop-s", type=float, default=None, metavar="S",
+                   help="the player replays the recording in a loop for S seconds (nvbm play --loop-s): a long "
+                        "run from a short recording (bench/soak.py)")
     p.set_defaults(func=lambda a: cmd_up(a.recording, a.out, rate=a.rate, seed=a.seed, duration_s=a.duration,
                                          estimators=a.estimators, offline=not a.no_offline, live=a.live,
                                          realtime=a.realtime, smoother_realtime=a.smoother_realtime,
-                                         nice=parse_nice(a.nice)))
+                                         nice=parse_nice(a.nice), loop_s=a.loop_s))
 
 
 NODE_COMMANDS = ("play", "frontend", "backend", "station")
@@ -794,7 +883,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return run_command(args, argv)
     except NvbmError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"nvbm: error: {exc}", file=sys.stderr)
         return 2
 
 

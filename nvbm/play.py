@@ -9,11 +9,18 @@ session (``truth/<uav>``), in batches of 10 samples, as the time it describes is
 Pacing: the IMU sample at camera time ``t`` is published at wall time ``t0 + (t - t_first)/rate``.
 IMU samples are published up to ``tail_s`` past the last event (the runner's rule), then a
 heartbeat with state ``done``.
+
+Loop (``PlayOptions.loop``, ``nvbm play --loop``): the recording is replayed pass after pass with
+continuous time -- pass ``k`` has every time (events, IMU, ground truth) shifted by ``k`` times
+:func:`loop_period` (the pass's span plus one IMU sample interval), and the sequence numbers go on
+counting -- so that no node sees a restart of its source: a long run (a soak) from a short
+recording. ``loop_s`` bounds it (seconds of replayed time), else it runs until stopped.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -37,10 +44,14 @@ class PlayOptions:
     batch_events: int = 100_000
     wait_for: tuple[str, ...] = ("frontend",)  # roles to wait for before starting
     wait_s: float = 180.0  # a front end's first start compiles its kernels (about a minute)
+    loop: bool = False  # replay pass after pass with continuous time (see the module docstring)
+    loop_s: float | None = None  # with ``loop``: stop after this many seconds of replayed time
 
     def __post_init__(self) -> None:
-        if not self.rate > 0:
-            raise ValueError(f"PlayOptions.rate must be > 0, got {self.rate}")
+        if not (math.isfinite(self.rate) and self.rate > 0):
+            raise ValueError(f"PlayOptions.rate must be finite and > 0, got {self.rate}")
+        if self.loop_s is not None and not (math.isfinite(self.loop_s) and self.loop_s > 0):
+            raise ValueError(f"PlayOptions.loop_s must be finite and > 0, got {self.loop_s}")
 
 
 @dataclass
@@ -51,6 +62,35 @@ class PlayResult:
     wall_s: float = 0.0
     late_ms_max: float = 0.0  # how far behind schedule the player fell (ms)
     stopped: bool = False
+    passes: int = 0  # passes over the recording begun (1 without a loop)
+
+
+def loop_period(t_start: float, t_end: float, dt: float) -> float:
+    """The time shift between two passes of a looped replay: the pass's span ``t_end - t_start``
+    (its first and last published time, camera clock) plus one sample interval ``dt``, so that the
+    next pass's first sample comes one interval after this pass's last one."""
+    if not (math.isfinite(t_start) and math.isfinite(t_end) and t_end >= t_start):
+        raise ValueError(f"loop_period: expected finite t_start <= t_end, got {t_start}, {t_end}")
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"loop_period: expected a finite sample interval dt > 0, got {dt}")
+    return t_end - t_start + dt
+
+
+def shifted(rows: np.ndarray, k: int, period_s: float) -> np.ndarray:
+    """``rows`` (any structured array with a ``t`` field: events, IMU, poses) of pass ``k`` of a
+    looped replay: a copy with ``t + k * period_s`` (pass 0: ``rows`` itself, not copied)."""
+    if k == 0:
+        return rows
+    out = rows.copy()
+    out["t"] += k * period_s
+    return out
+
+
+def sample_interval(t: np.ndarray, fallback_s: float) -> float:
+    """The median interval of the sample times ``t`` (``fallback_s`` with fewer than two)."""
+    d = np.diff(t)
+    d = d[d > 0]
+    return float(np.median(d)) if d.size else float(fallback_s)
 
 
 class _EventCursor:
@@ -109,6 +149,16 @@ def play(rec: Recording, local_io, link_io, keys: Keys, options: PlayOptions, st
     (``link_io`` may be ``None``: no truth is published). ``seen``: liveliness state kept by the caller;
     ``on_start()`` is called when the replay starts (after the waits)."""
     res = PlayResult()
+    imu = rec.imu()
+    offset = rec.rig.camera_imu.time_offset_s
+    t_cam = imu["t"] + offset
+    t_first, t_last = rec.duration_s()
+    n_imu = int(np.searchsorted(t_cam, t_last + options.tail_s, side="right"))
+    if options.loop and not n_imu:
+        raise ValueError("play: a looped replay needs IMU samples (they pace it); the recording has none")
+    t_start = min(t_first, float(t_cam[0])) if n_imu else t_first
+    period = (loop_period(t_start, max(t_last, float(t_cam[n_imu - 1])),
+                          sample_interval(t_cam[:n_imu], 1.0 / rec.rig.imu.rate_hz)) if options.loop else 0.0)
     put_events = local_io.publisher("events", keys.events)  # express like imu: the order must hold
     put_imu = local_io.publisher("imu", keys.imu)
     if options.wait_for and not wait_for_roles(seen, options.wait_for, options.wait_s, stop):
@@ -117,60 +167,71 @@ def play(rec: Recording, local_io, link_io, keys: Keys, options: PlayOptions, st
     while not (local_io.matching["events"]() and local_io.matching["imu"]()) and time.monotonic() < t_end:
         stop.wait(0.02)  # the token can come before the subscribers are known here
     put_truth = link_io.publisher("truth", keys.truth, drop=True, priority="data_low") if link_io is not None else None
-    imu = rec.imu()
-    offset = rec.rig.camera_imu.time_offset_s
-    t_cam = imu["t"] + offset
-    t_first, t_last = rec.duration_s()
     gt = rec.groundtruth() if put_truth is not None else None
-    n_imu = int(np.searchsorted(t_cam, t_last + options.tail_s, side="right"))
-    cursor = _EventCursor(rec.events(batch_events=options.batch_events))
-    t_start = min(t_first, float(t_cam[0])) if n_imu else t_first
     if on_start is not None:
         on_start()
     wall0 = time.perf_counter()
     seq_ev = seq_imu = seq_gt = 0
-    gt_k = 0
     last_hb = 0.0
-    for j in range(n_imu):
-        if stop.is_set():
-            res.stopped = True
+    t_sent = t_last if not n_imu else float(t_cam[0])  # the last published camera time
+    t_gt_sent = -np.inf  # the last published ground-truth time
+    for k in range(2**62 if options.loop else 1):
+        res.passes += 1
+        tc = t_cam + k * period
+        imu_k = shifted(imu, k, period)
+        gt_k = shifted(gt, k, period) if gt is not None else None
+        gt_i = int(np.searchsorted(gt_k["t"], t_gt_sent, side="right")) if gt_k is not None else 0
+        cursor = _EventCursor(shifted(b, k, period) for b in rec.events(batch_events=options.batch_events))
+        ended = False  # stopped, or loop_s reached
+        for j in range(n_imu):
+            if stop.is_set():
+                res.stopped = ended = True
+                break
+            if options.loop_s is not None and tc[j] - t_start > options.loop_s:
+                ended = True
+                break
+            target = wall0 + (float(tc[j]) - t_start) / options.rate
+            delay = target - time.perf_counter()
+            if delay > 0:
+                stop.wait(delay)
+            else:
+                res.late_ms_max = max(res.late_ms_max, -delay * 1e3)
+            ev = cursor.take_until(float(tc[j]))
+            if ev.shape[0]:
+                seq_ev += 1
+                put_events(event_packet(ev, seq_ev, time.time_ns(), imu_seq=seq_imu))
+                res.events += int(ev.shape[0])
+            seq_imu += 1
+            put_imu(imu_batch(imu_k[j : j + 1], seq_imu, time.time_ns(), events_seq=seq_ev))
+            res.imu += 1
+            t_sent = float(tc[j])
+            if gt_k is not None:
+                n = int(np.searchsorted(gt_k["t"], tc[j], side="right"))
+                if n - gt_i >= options.truth_every or (j == n_imu - 1 and n > gt_i):
+                    seq_gt += 1
+                    put_truth(truth_batch(gt_k[gt_i:n], seq_gt, time.time_ns()))
+                    res.truth += n - gt_i
+                    gt_i = n
+                    t_gt_sent = float(gt_k["t"][n - 1])
+            now = time.monotonic()
+            if now - last_hb > 1.0:
+                last_hb = now
+                counters = {"events": res.events, "imu": res.imu, "late_ms_max": res.late_ms_max,
+                            "passes": res.passes}
+                for io in (local_io, link_io):
+                    if io is not None:
+                        io.heartbeat("running", t_sent, counters)
+        if ended:
             break
-        target = wall0 + (float(t_cam[j]) - t_start) / options.rate
-        delay = target - time.perf_counter()
-        if delay > 0:
-            stop.wait(delay)
-        else:
-            res.late_ms_max = max(res.late_ms_max, -delay * 1e3)
-        ev = cursor.take_until(float(t_cam[j]))
-        if ev.shape[0]:
+        # events after the pass's last IMU sample (a recording with no IMU): one last packet
+        ev = cursor.take_until(np.inf)
+        if ev.shape[0] and not stop.is_set():
             seq_ev += 1
             put_events(event_packet(ev, seq_ev, time.time_ns(), imu_seq=seq_imu))
             res.events += int(ev.shape[0])
-        seq_imu += 1
-        put_imu(imu_batch(imu[j : j + 1], seq_imu, time.time_ns(), events_seq=seq_ev))
-        res.imu += 1
-        if gt is not None:
-            k = int(np.searchsorted(gt["t"], t_cam[j], side="right"))
-            if k - gt_k >= options.truth_every or (j == n_imu - 1 and k > gt_k):
-                seq_gt += 1
-                put_truth(truth_batch(gt[gt_k:k], seq_gt, time.time_ns()))
-                res.truth += k - gt_k
-                gt_k = k
-        now = time.monotonic()
-        if now - last_hb > 1.0:
-            last_hb = now
-            counters = {"events": res.events, "imu": res.imu, "late_ms_max": res.late_ms_max}
-            for io in (local_io, link_io):
-                if io is not None:
-                    io.heartbeat("running", float(t_cam[j]), counters)
-    # events after the last IMU sample (a recording with no IMU): one last packet
-    ev = cursor.take_until(np.inf)
-    if ev.shape[0] and not stop.is_set():
-        put_events(event_packet(ev, seq_ev + 1, time.time_ns(), imu_seq=seq_imu))
-        res.events += int(ev.shape[0])
     res.wall_s = time.perf_counter() - wall0
-    counters = {"events": res.events, "imu": res.imu, "late_ms_max": res.late_ms_max}
+    counters = {"events": res.events, "imu": res.imu, "late_ms_max": res.late_ms_max, "passes": res.passes}
     for io in (local_io, link_io):
         if io is not None:
-            io.heartbeat("done", float(t_cam[n_imu - 1]) if n_imu else t_last, counters)
+            io.heartbeat("done", t_sent, counters)
     return res
