@@ -111,6 +111,11 @@ def warm_up(rig: Rig, config: FrontEndConfig | None = None) -> int:
     theta = fe._gyro_integral(t_w, w_w)
     theta(t_w[-1:] + 0.002)
     theta(np.linspace(t_w[-4], t_w[-1] + 0.01, 40))
+    # the clustering's blob split and refinement call the largest-blob kernel directly, on paths the
+    # synthetic input does not take (a cold first window stalled ~8 s compiling it)
+    from .centroids import largest_blob
+
+    largest_blob(np.array([0, 1, 9]), np.array([0, 0, 9]))
     return n
 
 
