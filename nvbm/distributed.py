@@ -10,6 +10,10 @@ The UAV's same-host bus (``events`` and raw ``imu`` from the player to the front
 local-only session: the front end listens on ``--local`` (default ``tcp/127.0.0.1:7448``), the
 player connects to it, and nothing on it is routed to the rover.
 
+Numeric and list flags (rates, durations, waits, priorities, estimator and role names) are checked
+before a recording is read, a session opened or a process started: a bad one is one
+:class:`FlagError` line naming the flag and what it expects.
+
 A node stops cleanly on SIGINT/SIGTERM: its loop ends, its Zenoh entities are undeclared and its
 session closed (``with``), the station writes its outputs.
 
@@ -681,13 +685,19 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     text = comparison_text(report, off, rate=rate) + f"\npriorities: {prio}"
     (out / "comparison.md").write_text(text + "\n")
     print(text)
-    # an estimator that delivered nothing is a failed run, not an empty table with status 0
-    none = [n for n in est if not (report.get("estimates", {}).get(n) or {}).get("received")]
+    none = silent_estimators(report, est)
     if none:
         print(f"\nnvbm up: no {' or '.join(none)} estimates reached the station (see {logs})")
     if bad:
         print(f"\nnon-zero exit codes: {bad} (see {logs})")
     return 1 if bad or none else 0
+
+
+def silent_estimators(report: dict, estimators) -> list[str]:
+    """The ``estimators`` of which the station's ``report`` received no estimate: ``nvbm up`` then
+    fails (exit 1) instead of printing an empty table with status 0 (a front end stalled by a
+    compile on a cold start delivered nothing that way)."""
+    return [n for n in estimators if not (report.get("estimates", {}).get(n) or {}).get("received")]
 
 
 def comparison_text(report: dict, offline: dict | None, *, rate: float) -> str:

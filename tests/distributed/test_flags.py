@@ -79,3 +79,11 @@ def test_the_checks_accept_the_edges():
     d.check_realtime("--realtime", 99)
     assert d.parse_estimators(" tdkf , smoother") == ("tdkf", "smoother")
     assert d.parse_roles("") == () and d.parse_roles("frontend,station") == ("frontend", "station")
+
+
+def test_up_fails_when_an_estimator_delivered_nothing():
+    """nvbm up's exit status: an estimator with no estimate at the station is a failed run."""
+    rep = {"estimates": {"tdkf": {"received": 76, "expected": 76}, "smoother": {"received": 0, "expected": 0}}}
+    assert d.silent_estimators(rep, ["tdkf", "smoother"]) == ["smoother"]
+    assert d.silent_estimators({"estimates": {}}, ["tdkf"]) == ["tdkf"]  # the cold start's report
+    assert d.silent_estimators(rep, ["tdkf"]) == []
