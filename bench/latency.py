@@ -143,48 +143,72 @@ def hop_figures(report: dict, hops: dict) -> None:
     print(f"| **end to end** (station) | {f(lat.get('tdkf'))} | {f(lat.get('smoother'))} |")
 
 
-def phase_figures(mcap: Path, settle_s: float = 2.0) -> None:
-    """End-to-end latency per estimator over the first ``settle_s`` of estimates (start-up: the
-    smoother's warm-up and its first relinearisations) and after, from the station's MCAP (each
-    estimate's receive time there minus its ``origin_stamp_ns``)."""
+def estimate_rows(mcap: Path) -> dict[str, np.ndarray]:
+    """``{estimator: (N, 4) array}`` of the estimates in a station's MCAP, in arrival order: the
+    station's receive time (ns, its ``log_time``), the estimate's ``origin_stamp_ns`` (the window
+    close on the UAV), its ``seq`` (the estimator's publish count) and its ``t_s``. Latency =
+    receive - origin, as the station's report computes it."""
     from mcap.reader import make_reader
 
     rows: dict[str, list] = {}
     with open(mcap, "rb") as fh:
-        for _schema, channel, message in make_reader(fh).iter_messages():
-            name = channel.topic.rsplit("/", 1)[-1]
-            if "/estimate/" in channel.topic:
-                d = json.loads(message.data)
-                rows.setdefault(name, []).append((d["t_s"], (message.log_time - d["origin_stamp_ns"]) / 1e6))
+        reader = make_reader(fh)
+        topics = [c.topic for c in reader.get_summary().channels.values() if "/estimate/" in c.topic]
+        for _schema, channel, message in reader.iter_messages(topics=topics):
+            d = json.loads(message.data)
+            rows.setdefault(channel.topic.rsplit("/", 1)[-1], []).append(
+                (message.log_time, d["origin_stamp_ns"], d["seq"], d["t_s"]))
+    return {name: np.array(r, dtype=np.float64) for name, r in rows.items()}
+
+
+def phase_figures(mcap: Path, settle_s: float = 2.0) -> None:
+    """End-to-end latency per estimator over the first ``settle_s`` of estimates (start-up: the
+    smoother's warm-up and its first relinearisations) and after, from the station's MCAP (each
+    estimate's receive time there minus its ``origin_stamp_ns``)."""
     print(f"\n| estimator | first {settle_s:g} s: n, p50 / p99 / max ms | after: n, p50 / p99 / max ms |")
     print("|---|---|---|")
-    for name, r in sorted(rows.items()):
-        a = np.array(r)
-        early = a[:, 0] < a[0, 0] + settle_s
-        cells = [f"{m.sum()}, {np.median(a[m, 1]):.2f} / {np.percentile(a[m, 1], 99):.2f} / {a[m, 1].max():.1f}"
+    for name, r in sorted(estimate_rows(mcap).items()):
+        t, lat = r[:, 3], (r[:, 0] - r[:, 1]) / 1e6
+        early = t < t[0] + settle_s
+        cells = [f"{m.sum()}, {np.median(lat[m]):.2f} / {np.percentile(lat[m], 99):.2f} / {lat[m].max():.1f}"
                  if m.any() else "–" for m in (early, ~early)]
         print(f"| {name} | {cells[0]} | {cells[1]} |")
 
 
-_ROLES = (("play", " play "), ("frontend", " frontend "), ("backend (tdkf + router)", "--estimators tdkf"),
-          ("smoother", "--estimators smoother"), ("station", " station "))
+ROLES = (("play", " play "), ("frontend", " frontend "), ("backend (tdkf + router)", "--estimators tdkf"),
+         ("smoother", "--estimators smoother"), ("station", " station "))
 
 
-def _node_pids() -> dict[str, int]:
-    """``{role: pid}`` of the running ``nvbm.distributed`` node processes (from /proc)."""
+def node_pids(parent: int | None = None) -> dict[str, int]:
+    """``{role: pid}`` of the running ``nvbm.distributed`` node processes (from /proc) that are
+    children of ``parent`` (default: this process, which runs ``nvbm up`` in-process: the nodes of
+    other runs on the machine are not counted)."""
+    parent = os.getpid() if parent is None else parent
     out = {}
     for d in os.listdir("/proc"):
         if not d.isdigit():
             continue
         try:
             cmd = open(f"/proc/{d}/cmdline", "rb").read().replace(b"\0", b" ").decode(errors="replace") + " "
-        except OSError:
+            ppid = int(open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
             continue
-        if "nvbm.distributed" in cmd:
-            for role, marker in _ROLES:
+        if "nvbm.distributed" in cmd and ppid == parent:
+            for role, marker in ROLES:
                 if marker in cmd:
                     out[role] = int(d)
     return out
+
+
+def rss_kb(pid: int) -> int | None:
+    """The resident set size of ``pid`` (``VmRSS`` in /proc/PID/status, kB); None once it has gone."""
+    try:
+        for line in open(f"/proc/{pid}/status"):
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
 
 
 def _proc_counts(pid: int) -> tuple[int, int]:
@@ -227,11 +251,11 @@ class NodeLoad:
     def _run(self) -> None:
         t_play = None
         while not self._stop.wait(self.every_s):
-            pids = _node_pids()
+            pids = node_pids()
             now = time.monotonic()
             if "play" in pids and t_play is None:
                 t_play = now
-            if t_play is None or now - t_play < self.skip_s or len(pids) < len(_ROLES):
+            if t_play is None or now - t_play < self.skip_s or len(pids) < len(ROLES):
                 continue
             try:
                 self.samples.append((now, {r: _proc_counts(p) for r, p in pids.items()}))

@@ -114,6 +114,9 @@ UP_REALTIME = 10
 # an install without `nvbm compile` or a change of its sources) compiles its kernels, ~1 min on 2 cores
 UP_WAIT_S = 300.0
 UP_REALTIME_NODES = ("frontend", "backend", "station")
+# how much slower than asked the player may replay before nvbm up gives up on it: a normal-class process,
+# it was measured at 0.47x real time on a 2-core host busy with other real-time nodes (bench/soak.py)
+UP_SLOW_PLAYER = 3.0
 UP_SMOOTHER_BELOW = 5
 
 #: Niceness increments of ``nvbm up``'s processes when the filter's path is real-time (none) and
@@ -639,7 +642,9 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     procs: list[tuple[str, subprocess.Popen]] = []
     files = []
     env = _child_env()
-    budget = timeout_s if timeout_s is not None else (t1 - t0 if loop_s is None else loop_s) / rate + 60.0 + UP_WAIT_S
+    # the player's time limit: its replay up to UP_SLOW_PLAYER x slower than asked (a busy host), the start-up waits
+    span = t1 - t0 if loop_s is None else loop_s
+    budget = timeout_s if timeout_s is not None else UP_SLOW_PLAYER * span / rate + 60.0 + UP_WAIT_S
     try:
         for name, args in specs:
             f = open(logs / f"{name}.log", "w")
