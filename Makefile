@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 DEMO_OUT ?= out/demo
 
-.PHONY: demo test fuzz bench install clean
+.PHONY: demo test test-fast fuzz bench install clean
 
 $(BIN)/python:
 	$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "nvbm needs Python >= 3.11, found " + sys.version)'
@@ -28,6 +28,10 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed-test
 	$(BIN)/python -m pytest -q
+
+# The edit loop: everything but the tests marked slow (node processes, wheel installs; tests/conftest.py).
+test-fast: $(VENV)/.installed-test
+	$(BIN)/python -m pytest -q -m "not slow"
 
 # The property-based tests with thousands of examples each (tests/conftest.py, profile "fuzz").
 fuzz: $(VENV)/.installed-test

@@ -27,6 +27,19 @@ settings.register_profile("fuzz", max_examples=2000, deadline=None, database=Non
                           suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
+#: Tests that start node processes, simulate seconds of recording in a fixture, or build and install a
+#: wheel: marked ``slow`` here, by what they use, so that ``make test-fast`` (``-m "not slow"``) leaves
+#: them out of the edit loop; ``make test`` runs everything.
+SLOW_FIXTURES = {"cluster", "square3", "square_long", "steps"}
+SLOW_FILES = {"test_faults_local.py", "test_input_boundary.py", "test_netns_faults.py", "test_nvbm_up.py",
+              "test_wheel.py", "test_recorder_partial.py", "test_run_e2e.py", "test_evo_mcap_outputs.py"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in SLOW_FILES or SLOW_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
 
 def make_rig(
     freqs=PAPER_FREQS,

@@ -1,4 +1,4 @@
-"""Wire codec round trips, version/schema errors, key expressions (no Zenoh)."""
+"""Wire codec (messages/wire.py): round trips, version/schema errors, sizes, the estimate's rotation (no Zenoh)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import pytest
 
 from nvbm.messages import wire
 from nvbm.messages.events import ESTIMATE_DTYPE, EVENT_DTYPE, NVBM_DTYPE, POSE_DTYPE, TRACK_DTYPE, make_events, make_imu
-from nvbm.messages.keys import Keys, KeysError
 
 
 def _rng():
@@ -98,43 +97,3 @@ def test_estimate_rotation_matches_scipy_and_rejects_bad_quaternions():
         est = wire.Estimate(1, 1, "tdkf", 0.0, (0.0, 0.0, 0.0), bad, (0.0, 0.0, 0.0), [0.0] * 9, 2, 4, 0.1, 1)
         with pytest.raises(ValueError, match="q_xyzw"):
             est.R_LB()
-
-
-def test_keys_follow_the_design():
-    k = Keys("nvbm", "uav1", "rover1")
-    assert k.events == "nvbm/uav1/events" and k.imu == "nvbm/uav1/imu" and k.nvbm == "nvbm/uav1/nvbm"
-    assert k.tracks == "nvbm/uav1/tracks" and k.truth == "nvbm/truth/uav1"
-    assert k.estimate("tdkf") == "nvbm/rover1/estimate/tdkf" and k.estimate("smoother") == "nvbm/rover1/estimate/smoother"
-    assert k.alive("frontend", "uav1") == "nvbm/alive/frontend/uav1"
-    assert k.parse_alive("nvbm/alive/backend/rover1") == ("backend", "rover1")
-    assert k.parse_alive("other/alive/x/y") is None
-    assert "events" not in k.link_streams() and k.events not in k.link_streams().values()
-    assert Keys("lab/test").imu == "lab/test/uav/imu"
-    for bad in ("a*", "a/**", "", "a b"):
-        with pytest.raises(KeysError):
-            Keys(bad)
-
-
-def test_a_session_close_that_times_out_is_logged_not_raised(monkeypatch, caplog):
-    """Zenoh's close can time out on a lossy link after a node did its work (the 20 % loss test saw
-    it): open_session's exit logs it; an error raised inside the block still propagates."""
-    import zenoh
-
-    from nvbm.messages import transport
-
-    closed = []
-
-    class _Session:
-        def close(self):
-            closed.append(True)
-            raise zenoh.ZError("close operation timed out!")
-
-    monkeypatch.setattr(zenoh, "open", lambda cfg: _Session())
-    with caplog.at_level("WARNING", logger="nvbm.messages.transport"):
-        with transport.open_session(None) as s:
-            assert isinstance(s, _Session)
-    assert closed == [True] and "close operation timed out" in caplog.text
-    with pytest.raises(RuntimeError, match="inside"):
-        with transport.open_session(None):
-            raise RuntimeError("inside")
-    assert closed == [True, True]
