@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nvbm.messages.checks import require_positive
 from nvbm.messages.events import ESTIMATE_DTYPE, IMU_DTYPE, STATUS_DEGRADED, STATUS_LOST, STATUS_OK
 from nvbm.messages.feedback import BackendFeedback
 from nvbm.messages.profiling import Profiler, no_profile
@@ -70,10 +71,8 @@ class BackEndConfig:
             raise ValueError(f"BackEndConfig.orientation must be 'yaw' or 'full', got {self.orientation!r}")
         if self.min_landmarks < 4:
             raise ValueError(f"BackEndConfig.min_landmarks must be >= 4, got {self.min_landmarks}")
-        for name in ("sigma_px", "pnp_rate_hz", "r_inflation", "accel_noise_density", "accel_bias_random_walk",
-                     "lost_after_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"BackEndConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        require_positive("BackEndConfig", **{n: getattr(self, n) for n in (
+            "sigma_px", "pnp_rate_hz", "r_inflation", "accel_noise_density", "accel_bias_random_walk", "lost_after_s")})
 
 
 class BackEnd:

@@ -55,6 +55,7 @@ import numpy as np
 from numba import njit
 
 from nvbm.messages.camera import distort_pixels, in_image
+from nvbm.messages.checks import require_positive
 from nvbm.messages.rig import Camera
 
 
@@ -71,9 +72,8 @@ class LtkfConfig:
     view_margin_px: float = 0.0  # remove a track whose prediction leaves the sensor by this margin
 
     def __post_init__(self) -> None:
-        for name in ("q_px2_per_s", "q_gyro_only_px2_per_s", "r_px2", "p0_px2", "max_unseen_s", "stale_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"LtkfConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        require_positive("LtkfConfig", **{n: getattr(self, n) for n in (
+            "q_px2_per_s", "q_gyro_only_px2_per_s", "r_px2", "p0_px2", "max_unseen_s", "stale_s")})
 
 
 def interaction_matrix(camera: Camera, uv: np.ndarray, Z: np.ndarray | None) -> np.ndarray:

@@ -3,11 +3,11 @@ its error (:class:`SmootherError`), shared by both forms."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from nvbm.messages.checks import require_non_negative, require_positive
 from nvbm.messages.errors import NvbmError
 
 from ..geometry import quat_xyzw_from_R
@@ -132,14 +132,9 @@ class SmootherConfig:
             "init_sigma_pos_m", "init_sigma_vel_mps", "relinearize_threshold",
             "max_keyframe_gap_s", "batch_relative_tol",
         )
-        for name in positive:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"SmootherConfig.{name}: expected a finite number > 0, got {v!r}")
-        for name in ("keyframe_min_dt_s", "marginalise_every_s", "landmark_memory_s"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"SmootherConfig.{name}: expected a finite number >= 0, got {v!r}")
+        require_positive("SmootherConfig", **{n: getattr(self, n) for n in positive})
+        require_non_negative("SmootherConfig", **{n: getattr(self, n) for n in
+                                                  ("keyframe_min_dt_s", "marginalise_every_s", "landmark_memory_s")})
         for name in ("compute_covariance", "batch_covariance", "defer_marginalisation"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"SmootherConfig.{name}: expected True or False, got {getattr(self, name)!r}")
