@@ -61,6 +61,7 @@ def test_backend_restart_mid_run(cluster, square_long):
     cluster.start("backend2", "backend", "--rig", str(square_long / "rig.toml"), "--mode", "router", "--listen", hub,
                   "--estimators", "tdkf", "--no-shm")
     assert cluster.wait("play", 90) == 0
+    inject_bad.drain(hub, cluster.last_json("play")["play"]["imu"])  # (a loaded host: the front end lags the player)
     time.sleep(1.0)
     for name in ("frontend", "backend2", "station"):
         assert cluster.stop(name) == 0, cluster.log(name)[-3000:]
