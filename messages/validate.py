@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import RecordingError, RigError, where
-from .recording import IMU_TXT, Recording, text_row_line
+from .formats.ecd import IMU_TXT, text_row_line
+from .recording import Recording
 from .rig import DEFAULT_FD_HZ, Rig, toml_key_lines
 
 log = logging.getLogger(__name__)

@@ -19,7 +19,8 @@ from typing import Callable, Literal
 from nvbm.messages.formats import open_any
 from nvbm.messages.outdir import (OutputError, StagedDir, atomic_path, atomic_write, check_disjoint,
                                   check_parent_writable)
-from nvbm.messages.recording import RIG_TOML, write_recording
+from nvbm.messages.formats.common import RIG_TOML
+from nvbm.messages.recording import write_recording
 
 __all__ = ["convert", "FORMATS_OUT"]
 

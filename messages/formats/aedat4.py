@@ -28,7 +28,8 @@ import numpy as np
 from ..errors import RecordingError
 from ..events import IMU_DTYPE
 from ..rig import Rig
-from .common import US_PER_S, EventChecker, check_batch_events, check_imu, make_event_batch, rebatch, resolve_rig
+from .checks import EventChecker, check_batch_events, check_imu
+from .common import US_PER_S, make_event_batch, rebatch, resolve_rig
 
 __all__ = ["Aedat4Recording", "open_aedat4", "DV_G_MS2"]
 

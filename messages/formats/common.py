@@ -1,23 +1,31 @@
-"""Helpers shared by the format readers: the rig beside a file, batch validation, units.
+"""Helpers shared by the format readers and writers: the rig beside a file, batching, units.
 
 Every reader yields the project's ``EVENT_DTYPE`` batches (t float64 seconds, x/y uint16,
-p uint8 0/1), validated with the same checks as the ECD reader (:mod:`messages.recording`):
-pixels inside the rig's sensor, polarity 0/1, finite non-decreasing times across batches.
+p uint8 0/1) of a fixed size (:func:`rebatch`), validated with the checks in
+:mod:`messages.formats.checks`: pixels inside the rig's sensor, polarity 0/1, finite
+non-decreasing times across batches. The streaming events writers (``events.txt``,
+``events.npz``) share their validation and bookkeeping (:class:`EventsWriterBase`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import RecordingError, where
-from ..events import EVENT_DTYPE, IMU_DTYPE, POSE_DTYPE
-from ..recording import RIG_TOML, check_events, check_timed_rows, is_dir, is_file, is_int, rebatch
+from ..events import EVENT_DTYPE
 from ..rig import Rig, load_rig
+from .checks import as_structured, check_events, is_dir, is_file
 
-__all__ = ["resolve_rig", "EventChecker", "make_event_batch", "rebatch", "check_batch_events", "check_imu", "check_poses", "US_PER_S"]
+__all__ = ["RIG_TOML", "EVENT_COLUMNS", "US_PER_S", "resolve_rig", "make_event_batch", "rebatch", "EventsWriterBase"]
+
+#: The rig file of a recording: inside an ECD folder, or beside any other recording file.
+RIG_TOML = "rig.toml"
+
+EVENT_COLUMNS = ("t", "x", "y", "p")
 
 #: Microseconds per second (AEDAT4 and HDF5 times are integer µs). Readers divide by it: the
 #: quotient is the double nearest the exact decimal, as parsing the same time from text gives.
@@ -47,39 +55,6 @@ def resolve_rig(path: Path, rig: Rig | str | Path | None, what: str) -> Rig:
     )
 
 
-def check_batch_events(batch_events) -> int:
-    if not is_int(batch_events) or batch_events < 1:
-        raise ValueError(f"batch_events must be an integer >= 1, got {batch_events!r}")
-    return int(batch_events)
-
-
-class EventChecker:
-    """Validate successive event batches of one stream against the rig's sensor size.
-
-    Call it on each ``EVENT_DTYPE`` batch in order; it raises RecordingError at the first bad
-    event (``"file [event i]: ..."``, i 0-based over the whole stream).
-    """
-
-    def __init__(self, path: Path, rig: Rig, stream: str = "event"):
-        self.path = path
-        self.width, self.height = rig.camera.width, rig.camera.height
-        self.stream = stream
-        self.n = 0
-        self.prev_t = -math.inf
-
-    def __call__(self, t, x, y, p) -> None:
-        n0 = self.n
-
-        def loc(i: int) -> tuple[str, str]:
-            ref = f"{self.stream} {n0 + i}"
-            return where(self.path, key=ref), ref
-
-        check_events(t, x, y, p, self.prev_t, loc, self.width, self.height)
-        if len(t):
-            self.prev_t = float(t[-1])
-        self.n += len(t)
-
-
 def make_event_batch(t_s, x, y, p) -> np.ndarray:
     """``EVENT_DTYPE`` array from columns already validated (t seconds, p 0/1 or bool)."""
     ev = np.empty(len(t_s), dtype=EVENT_DTYPE)
@@ -87,27 +62,56 @@ def make_event_batch(t_s, x, y, p) -> np.ndarray:
     return ev
 
 
-
-def _check_table(arr: np.ndarray, dtype: np.dtype, path: Path, key: str, quat: bool) -> np.ndarray:
-    rows = np.stack([np.asarray(arr[n], dtype=np.float64) for n in dtype.names], axis=-1).reshape(-1, len(dtype.names))
-
-    def loc(i: int) -> tuple[str, str]:
-        return where(path, key=f"{key} {i}"), f"{key} {i}"
-
-    check_timed_rows(rows, dtype.names, -math.inf, loc, quat=quat)
-    out = np.empty(rows.shape[0], dtype=dtype)
-    if quat and rows.shape[0]:
-        rows[:, -4:] /= np.linalg.norm(rows[:, -4:], axis=1, keepdims=True)
-    for j, n in enumerate(dtype.names):
-        out[n] = rows[:, j]
-    return out
-
-
-def check_imu(imu: np.ndarray, path: Path, key: str = "imu") -> np.ndarray:
-    """Validated ``IMU_DTYPE`` copy of ``imu`` (finite, strictly increasing t) or RecordingError."""
-    return _check_table(imu, IMU_DTYPE, path, key, quat=False)
+def rebatch(pieces: Iterator[np.ndarray], batch_events: int) -> Iterator[np.ndarray]:
+    """Regroup a stream of event arrays into batches of exactly ``batch_events`` (last: fewer)."""
+    buf: list[np.ndarray] = []
+    n = 0
+    for piece in pieces:
+        buf.append(piece)
+        n += piece.shape[0]
+        if n < batch_events:
+            continue
+        merged = np.concatenate(buf) if len(buf) > 1 else buf[0]
+        full = (n // batch_events) * batch_events
+        for s in range(0, full, batch_events):
+            yield merged[s : s + batch_events]
+        buf, n = ([merged[full:]], n - full) if n > full else ([], 0)
+    if n:
+        yield np.concatenate(buf) if len(buf) > 1 else buf[0]
 
 
-def check_poses(poses: np.ndarray, path: Path, key: str = "pose") -> np.ndarray:
-    """Validated, normalised ``POSE_DTYPE`` copy of ``poses`` or RecordingError."""
-    return _check_table(poses, POSE_DTYPE, path, key, quat=True)
+class EventsWriterBase:
+    """Validation and bookkeeping common to the streaming events writers."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.n_events = 0
+        self._last_t = -math.inf
+        self._closed = False
+
+    def _validated(self, events) -> np.ndarray:
+        if self._closed:
+            raise RecordingError(f"{self.path}: write after close")
+        ev = as_structured(events, EVENT_DTYPE, self.path, "events")
+        n0 = self.n_events
+
+        def loc(i: int) -> tuple[str, str]:
+            return f"writing {where(self.path, key=f'event {n0 + i}')}", f"event {n0 + i}"
+
+        check_events(ev["t"], ev["x"], ev["y"], ev["p"], self._last_t, loc, None, None)
+        if ev.dtype != EVENT_DTYPE:
+            conv = np.empty(ev.shape[0], dtype=EVENT_DTYPE)
+            for name in EVENT_COLUMNS:
+                conv[name] = ev[name]
+            ev = conv
+        if ev.shape[0]:
+            self._last_t = float(ev["t"][-1])
+        self.n_events += ev.shape[0]
+        return ev
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        # Always finalise: what was written so far is a valid, time-ordered recording.
+        self.close()

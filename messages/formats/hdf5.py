@@ -37,7 +37,8 @@ import numpy as np
 from ..errors import RecordingError, where
 from ..events import IMU_DTYPE, POSE_DTYPE
 from ..rig import Rig
-from .common import US_PER_S, EventChecker, check_batch_events, check_imu, check_poses, make_event_batch, rebatch, resolve_rig
+from .checks import EventChecker, check_batch_events, check_imu, check_poses
+from .common import US_PER_S, make_event_batch, rebatch, resolve_rig
 
 __all__ = ["Hdf5Recording", "open_hdf5", "Hdf5Writer", "write_hdf5", "EVENTS_GROUP", "IMU_GROUP", "GROUNDTRUTH_GROUP"]
 

@@ -19,8 +19,10 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..errors import RecordingError
-from ..recording import EVENTS_NPZ, EVENTS_TXT, is_dir, is_file, open_recording
 from ..rig import Rig
+from .checks import is_dir, is_file
+from .ecd import EVENTS_TXT
+from .npz import EVENTS_NPZ
 
 __all__ = ["RecordingSource", "Opener", "FORMATS", "detect", "open_any", "sniff", "check_signature"]
 
@@ -107,6 +109,10 @@ def check_signature(path: Path, kind: str) -> None:
 
 def _open_ecd(path: Path, rig, *, events_topic=None, imu_topic=None) -> RecordingSource:
     """An ECD folder, or an ``events.txt``/``events.npz`` file (its folder's imu/groundtruth/rig)."""
+    # Lazy like the other backends, and because messages.recording imports this package's format
+    # modules (importing it here at the top would be a cycle through formats/__init__).
+    from ..recording import open_recording
+
     if events_topic is not None or imu_topic is not None:
         raise RecordingError(f"{path}: an ECD recording has no topics; expected no --events-topic/--imu-topic")
     if path.is_dir():
@@ -134,8 +140,8 @@ def _open_rosbag(path, rig, *, events_topic=None, imu_topic=None):
     return open_rosbag(path, rig, events_topic=events_topic, imu_topic=imu_topic)
 
 
-#: Backends keyed by what the path is (see :func:`detect`); imports of h5py, aedat and rosbags
-#: are lazy, in the backend.
+#: Backends keyed by what the path is (see :func:`detect`); each imports its module when called, so
+#: h5py, aedat and rosbags are loaded only for their formats.
 FORMATS: dict[str, Opener] = {
     "ecd": _open_ecd,
     "hdf5": _open_hdf5,

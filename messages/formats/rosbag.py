@@ -42,7 +42,8 @@ import numpy as np
 from ..errors import RecordingError, where
 from ..events import IMU_DTYPE
 from ..rig import Rig
-from .common import EventChecker, check_batch_events, check_imu, make_event_batch, rebatch, resolve_rig
+from .checks import EventChecker, check_batch_events, check_imu
+from .common import make_event_batch, rebatch, resolve_rig
 
 __all__ = ["RosbagRecording", "open_rosbag", "typestore", "EVENT_ARRAY", "IMU_MSG", "DVS_MSGS_ROS1", "DVS_MSGS_ROS2",
            "decode_event_array"]

@@ -31,7 +31,9 @@ from hypothesis import strategies as st
 
 from nvbm.messages.errors import NvbmError
 from nvbm.messages.events import EVENT_DTYPE, IMU_DTYPE, POSE_DTYPE
-from nvbm.messages.recording import QUAT_NORM_TOL, open_recording, read_events, read_groundtruth, read_imu
+from nvbm.messages.formats.checks import QUAT_NORM_TOL
+from nvbm.messages.formats.ecd import read_groundtruth, read_imu
+from nvbm.messages.recording import open_recording, read_events
 from nvbm.messages.rig import MAX_SENSOR_PX, Camera, CameraImu, ImuNoise, Landmark, Rig, load_calib_txt, load_rig
 from nvbm.messages.validate import check_for_run
 

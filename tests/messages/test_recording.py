@@ -11,26 +11,21 @@ import pytest
 
 from nvbm.messages.errors import RecordingError
 from nvbm.messages.events import EVENT_DTYPE, IMU_DTYPE, POSE_DTYPE, make_events, make_imu, make_poses
-from nvbm.messages.recording import (
+from nvbm.messages.formats.common import RIG_TOML
+from nvbm.messages.formats.ecd import (
     CALIB_TXT,
-    EVENTS_NPZ,
     EVENTS_TXT,
     GROUNDTRUTH_TXT,
     IMU_TXT,
-    RIG_TOML,
-    EventsNpzWriter,
     EventsTxtWriter,
-    Recording,
-    open_recording,
-    read_events,
     read_groundtruth,
     read_imu,
-    write_events_npz,
     write_events_txt,
     write_groundtruth_txt,
     write_imu_txt,
-    write_recording,
 )
+from nvbm.messages.formats.npz import EVENTS_NPZ, EventsNpzWriter, write_events_npz
+from nvbm.messages.recording import Recording, open_recording, read_events, write_recording
 from nvbm.messages.rig import load_calib_txt
 
 # ../shared next to the repo (CI keeps it there too)
@@ -403,7 +398,7 @@ def test_groundtruth_errors_name_the_line(tmp_path, line, fragment):
 @pytest.mark.parametrize("quat", [False, True])
 def test_timed_table_order_is_checked_across_blocks(tmp_path, quat):
     # read_imu/read_groundtruth parse 8 MiB blocks; small blocks put every line on or near a boundary.
-    from nvbm.messages.recording import IMU_COLUMNS, POSE_COLUMNS, _read_timed_table
+    from nvbm.messages.formats.ecd import IMU_COLUMNS, POSE_COLUMNS, _read_timed_table
 
     columns, dtype = (POSE_COLUMNS, POSE_DTYPE) if quat else (IMU_COLUMNS, IMU_DTYPE)
     rest = " 0 0 0 0 0 0 1" if quat else " 0 0 9.81 0 0 0"

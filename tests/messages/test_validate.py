@@ -13,7 +13,8 @@ import pytest
 from nvbm.cli import main
 from nvbm.messages.errors import RecordingError, RigError
 from nvbm.messages.events import make_events, make_imu, make_poses
-from nvbm.messages.recording import IMU_TXT, open_recording, write_recording
+from nvbm.messages.formats.ecd import IMU_TXT
+from nvbm.messages.recording import open_recording, write_recording
 from nvbm.messages.validate import MAX_GAP_S, check_for_run
 
 ALL = ("tdkf", "smoother", "batch")
