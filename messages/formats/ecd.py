@@ -244,10 +244,11 @@ def read_groundtruth(path: str | Path) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
-# Events: the streaming reader (checked by messages.recording.read_events, which rebatches)
+# Events: the streaming reader (messages.recording.read_events checks its arguments and rebatches)
 
 
 def iter_events_txt(path: Path, width, height, batch_events: int) -> Iterator[np.ndarray]:
+    """Validated ``EVENT_DTYPE`` pieces of ``events.txt`` in file order (errors name the line)."""
     prev_t, prev_line = -math.inf, 0
     for block in _iter_text_blocks(path, EVENT_COLUMNS, _block_bytes(batch_events)):
         rows = block.rows
@@ -282,6 +283,7 @@ def _parse_event_line(line: bytes) -> float | None:
 
 
 def txt_time_span(path: Path) -> tuple[float, float]:
+    """(first, last) event time of an ``events.txt`` from its first and last lines only."""
     with _open_for_reading(path) as f:
         first = None
         for number, line in enumerate(f, start=1):

@@ -100,10 +100,11 @@ def _open_zip(path: Path) -> zipfile.ZipFile:
 
 
 # ---------------------------------------------------------------------------------------------
-# Events: the streaming reader (checked by messages.recording.read_events, which rebatches)
+# Events: the streaming reader (messages.recording.read_events checks its arguments and rebatches)
 
 
 def iter_events_npz(path: Path, width, height, batch_events: int) -> Iterator[np.ndarray]:
+    """Validated ``EVENT_DTYPE`` pieces of ``events.npz`` in file order (errors name the event index)."""
     with _open_zip(path) as zf:
         members = [_open_npy_member(zf, path, name) for name in EVENT_COLUMNS]
         try:
@@ -132,6 +133,7 @@ def iter_events_npz(path: Path, width, height, batch_events: int) -> Iterator[np
 
 
 def npz_time_span(path: Path) -> tuple[float, float]:
+    """(first, last) event time of an ``events.npz`` from the ends of its ``t`` member only."""
     with _open_zip(path) as zf:
         m = _open_npy_member(zf, path, "t")
         try:
