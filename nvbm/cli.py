@@ -140,7 +140,7 @@ def _summary(res) -> str:
         f"({res.realtime_factor:.1f}x real time)",
         f"NVBMs: {res.n_nvbm:,} rows, tracks: {res.n_track_rows:,} rows",
     ]
-    from nvbm.station.report import table_i_rows
+    from nvbm.evaluation.report import table_i_rows
 
     if any(r.get(f"{n}_metrics", {}).get("n") for n in ("tdkf", "smoother", "batch")):
         lines += ["", "Relative localization vs the paper's Table I (after 1 s of convergence):", ""] + table_i_rows(r)

@@ -10,12 +10,22 @@ end's windows are closed by the IMU samples, in time order). Per IMU sample:
 3. the fixed-lag smoother integrates the sample, then makes a keyframe per NVBM window;
 4. the front end gets the back end's estimate back (TDKF, else the smoother) for its LTKF.
 
-Outputs are streamed to disk as they are produced (``nvbm.csv``, ``tracks.csv``, and the same rows
-in ``run.mcap`` with JSON schemas); estimates are kept (200 rows/s) for the TUM files, the MCAP
-file and the report. The output folder is built under a temporary name beside its final one and
-renamed into place at the end (:class:`messages.outdir.StagedDir`); ``report.json`` says
-``"status": "complete"``, or ``"interrupted"`` for a run stopped by SIGINT (what it had by then:
-the CSV, MCAP and TUM files, no report.md or plots).
+Computing and writing are apart (evo's core and tools): :func:`compute_run` runs the pipeline,
+scores it against ground truth (:mod:`nvbm.evaluation`) and returns an :class:`OfflineRun` -- the
+estimates, the front end's outputs and the report dict -- without writing a file;
+:func:`~nvbm.run_files.write_run` writes one (CSV, MCAP, TUM, ``report.json``, ``report.md``,
+plots). :func:`run_offline`, what ``nvbm run`` and the tests call, does both into an output folder.
+
+The front end's outputs stream: :func:`compute_run` hands each event batch's NVBMs and tracks to a
+sink (:class:`~nvbm.run_files.FrontEndSink`) instead of keeping a long recording's rows for the
+whole run, and :func:`run_offline`'s sink (:class:`~nvbm.run_files.RunFiles`) appends them to
+``nvbm.csv``, ``tracks.csv`` and ``run.mcap`` as they are produced; the front-end metrics then read
+them back from the CSV files. Estimates are kept (200 rows/s) for the TUM files, the MCAP file and
+the report. The output folder
+is built under a temporary name beside its final one and renamed into place at the end
+(:class:`messages.outdir.StagedDir`); ``report.json`` says ``"status": "complete"``, or
+``"interrupted"`` for a run stopped by SIGINT (what it had by then: the CSV, MCAP and TUM files, no
+report.md or plots).
 """
 
 from __future__ import annotations
@@ -35,10 +45,12 @@ from nvbm.messages.errors import NvbmError
 from nvbm.messages.events import ESTIMATE_DTYPE, STATUS_NAMES, estimates_to_poses
 from nvbm.messages.feedback import BackendFeedback
 from nvbm.messages.outdir import StagedDir, atomic_write, check_disjoint
-from nvbm.messages.outputs import json_default, nvbm_writer, read_nvbm_csv, read_tracks_csv, tracks_writer, write_tum
+from nvbm.messages.outputs import json_default, write_tum
 from nvbm.messages.recording import Recording
+from nvbm.messages.rig import Rig
 
 from .profiling import BlockTimer
+from .run_files import FrontEndSink, MemorySink, RunFiles, write_run
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +81,8 @@ def parse_estimators(spec: str | None) -> tuple[str, ...]:
 
 @dataclass
 class RunResult:
+    """What :func:`run_offline` wrote: the folder, its files (name -> path), counts, the report."""
+
     out_dir: Path
     files: dict[str, Path]
     n_events: int
@@ -81,6 +95,26 @@ class RunResult:
     @property
     def realtime_factor(self) -> float:
         return self.recording_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+@dataclass
+class OfflineRun:
+    """What :func:`compute_run` computed, before anything is written (:func:`write_run`)."""
+
+    rig: Rig
+    groundtruth: np.ndarray | None  # POSE_DTYPE T_LB, as the recording has it (None: no ground truth)
+    estimates: dict[str, np.ndarray]  # estimator name -> ESTIMATE_DTYPE rows (camera clock)
+    sink: FrontEndSink  # holds the front end's outputs (frontend_outputs())
+    report: dict  # what report.json says
+    n_events: int
+    n_nvbm: int
+    n_track_rows: int
+    recording_s: float
+    wall_s: float
+
+    def frontend_outputs(self) -> tuple[np.ndarray, np.ndarray]:
+        """All NVBM rows and all track rows (``NVBM_DTYPE``, ``TRACK_DTYPE``), from the sink."""
+        return self.sink.rows()
 
 
 def _smoother_rows(estimates) -> np.ndarray:
@@ -197,7 +231,9 @@ def run_offline(
     plots: bool = False,
     overwrite: bool = False,
 ) -> RunResult:
-    """Run the front end (and the selected estimators) over a recording and write the results.
+    """Run the front end (and the selected estimators) over a recording and write the results:
+    :func:`compute_run`, its front-end outputs streamed into the folder's files (:class:`RunFiles`),
+    then :func:`write_run`.
 
     Args:
         rec: an opened recording.
@@ -219,7 +255,7 @@ def run_offline(
     out_dir = Path(out_dir)
     rig_file = Path(rec.rig.source)
     check_disjoint([rec.path, rig_file if rig_file.is_file() else None], [out_dir])
-    sofar = _SoFar()
+    sofar = RunSoFar()
     with StagedDir(out_dir, kind="run", force=overwrite) as stage:
         try:
             res = _run(rec, stage.path, sofar, estimators=tuple(estimators), frontend_config=frontend_config,
@@ -236,8 +272,9 @@ def run_offline(
 
 
 @dataclass
-class _SoFar:
-    """What a run has done so far: the report of an interrupted one."""
+class RunSoFar:
+    """What a run has done so far (:func:`compute_run` keeps it up to date): the report of an
+    interrupted one."""
 
     events: int = 0
     t_done_s: float = 0.0
@@ -247,7 +284,7 @@ class _SoFar:
     estimators: "_Estimators | None" = None
 
 
-def _write_interrupted(out_dir: Path, rec: Recording, sofar: _SoFar) -> None:
+def _write_interrupted(out_dir: Path, rec: Recording, sofar: RunSoFar) -> None:
     """An interrupted run's folder: ``report.json`` with ``"status": "interrupted"`` and how far it
     got, the TUM files of the estimates so far; nothing only a complete run has (report.md, plots)."""
     for p in [out_dir / "report.md", *out_dir.glob("*.png")]:
@@ -274,94 +311,130 @@ def _write_interrupted(out_dir: Path, rec: Recording, sofar: _SoFar) -> None:
         fh.write(json.dumps(report, indent=2, default=json_default) + "\n")
 
 
-def _run(rec: Recording, out_dir: Path, sofar: _SoFar, *, estimators: tuple[str, ...], frontend_config,
+def _run(rec: Recording, out_dir: Path, sofar: RunSoFar, *, estimators: tuple[str, ...], frontend_config,
          backend_config, smoother_config, progress, batch_events: int, plots: bool) -> RunResult:
-    """:func:`run_offline`'s work, into the (temporary) folder ``out_dir``; ``sofar`` follows it."""
+    """:func:`run_offline`'s work, into the (temporary) folder ``out_dir``; ``sofar`` follows it.
+
+    The front end's outputs stream into the folder's files as they come (:class:`RunFiles`); the
+    files written so far are closed, complete up to the interruption, when a run is interrupted.
+    """
+    with RunFiles(out_dir) as sink:
+        run = compute_run(rec, estimators=estimators, frontend_config=frontend_config, backend_config=backend_config,
+                          smoother_config=smoother_config, progress=progress, batch_events=batch_events, sink=sink,
+                          sofar=sofar)
+        files = write_run(run, out_dir, plots=plots)
+    return RunResult(out_dir, files, run.n_events, run.n_nvbm, run.n_track_rows, run.recording_s, run.wall_s,
+                     run.report)
+
+
+def _check_estimators(names) -> tuple[str, ...]:
+    for name in names:
+        if name not in ESTIMATORS:
+            raise RunError(f"unknown estimator {name!r} (available: {', '.join(ESTIMATORS)})")
+    return tuple(names)
+
+
+def compute_run(
+    rec: Recording,
+    *,
+    estimators: tuple[str, ...] = (),
+    frontend_config: FrontEndConfig | None = None,
+    backend_config=None,
+    smoother_config=None,
+    progress: Callable[[float, float], None] | None = None,
+    batch_events: int = 200_000,
+    sink: FrontEndSink | None = None,
+    sofar: RunSoFar | None = None,
+) -> OfflineRun:
+    """Run the front end (and the selected estimators) over a recording and score the results
+    against its ground truth (when it has some); writes no file.
+
+    Args:
+        rec: an opened recording (read: events, IMU, ground truth, ``truth_projections.npz``).
+        estimators: names from :data:`ESTIMATORS`; empty runs the front end alone.
+        progress: called as ``progress(t_done_s, t_total_s)`` after each event batch.
+        sink: gets the front end's outputs, one :meth:`~FrontEndSink.write` per event batch, and
+            gives them back for the front-end metrics (:meth:`~FrontEndSink.rows`). The default,
+            :class:`MemorySink`, keeps the whole run's rows in memory; for a long recording pass
+            a streaming one, as :func:`run_offline` does (:class:`RunFiles`: the run's CSV and
+            MCAP files, written as the rows come). The metrics score what the sink gives back:
+            the rows as written to the CSV files (1 us, 1e-4 px) or, in memory, unrounded.
+        sofar: kept up to date as the run goes (what an interrupted run's report says).
+
+    Returns:
+        the estimates, the front end's outputs (in ``sink``) and the report dict (``report.json``).
+    """
+    estimators = _check_estimators(estimators)
+    sink = MemorySink() if sink is None else sink
+    sofar = RunSoFar() if sofar is None else sofar
     timer = BlockTimer()
     fe = FrontEnd(rec.rig, frontend_config, profiler=timer.block)
-    est = _Estimators(rec.rig, tuple(estimators), timer, backend_config, smoother_config)
+    est = _Estimators(rec.rig, estimators, timer, backend_config, smoother_config)
     sofar.frontend, sofar.estimators = fe, est
     imu = rec.imu()
     t_imu_cam = imu["t"] + rec.rig.camera_imu.time_offset_s
     t_first, t_last = rec.duration_s()
     total = max(t_last - t_first, 1e-9)
     sofar.total_s = total
-    files = {"nvbm": out_dir / "nvbm.csv", "tracks": out_dir / "tracks.csv"}
     n_events = 0
     hist = _HistogramProbe(t_first + 0.5 * total)
     wall0 = time.perf_counter()
-    from nvbm.station.mcap_out import RunMcapWriter
 
-    files["mcap"] = out_dir / "run.mcap"
-    with nvbm_writer(files["nvbm"]) as nw, tracks_writer(files["tracks"]) as tw, RunMcapWriter(files["mcap"]) as mc:
+    pending: list[FrontEndOutput] = []
 
-        pending: list[FrontEndOutput] = []
+    def emit(o: FrontEndOutput) -> None:
+        pending.append(o)
 
-        def emit(o: FrontEndOutput) -> None:
-            pending.append(o)
+    def flush() -> None:  # one sink write per event batch, not per IMU sample (a formatted CSV write each)
+        if pending:
+            sink.write(np.concatenate([o.nvbms for o in pending]), np.concatenate([o.tracks for o in pending]))
+            pending.clear()
 
-        def flush() -> None:  # one formatted write per event batch, not per IMU sample
-            if pending:
-                nv = np.concatenate([o.nvbms for o in pending])
-                tk = np.concatenate([o.tracks for o in pending])
-                nw.write(nv)
-                tw.write(tk)
-                mc.write_rows("/nvbm", nv)
-                mc.write_rows("/tracks", tk)
-                pending.clear()
+    def imu_step(j: int) -> None:
+        sample = imu[j : j + 1]
+        o = fe.process_imu(sample)
+        emit(o)
+        hist.look(fe, o)
+        if estimators:
+            fe.set_estimate(est.step(sample, o))
 
-        def imu_step(j: int) -> None:
-            sample = imu[j : j + 1]
-            o = fe.process_imu(sample)
-            emit(o)
-            hist.look(fe, o)
-            if estimators:
-                fe.set_estimate(est.step(sample, o))
-
-        # Events are fed ahead in big batches (transitions are vectorised per batch); the IMU
-        # samples, in order, then close the windows and drive the LTKF and the back ends.
-        has_imu = imu.shape[0] > 0
-        k = 0  # next IMU sample
-        for batch in rec.events(batch_events=batch_events):
-            if batch.shape[0] == 0:
-                continue
-            n_events += int(batch.shape[0])
-            t_end = float(batch["t"][-1])
-            emit(fe.process_events(batch, close_windows=not has_imu))
-            k_end = int(np.searchsorted(t_imu_cam, t_end, side="right"))
-            for j in range(k, k_end):
-                imu_step(j)
-            k = k_end
-            flush()
-            sofar.events, sofar.t_done_s = n_events, t_end - t_first
-            if progress is not None:
-                progress(t_end - t_first, total)
-        for j in range(k, imu.shape[0]):
-            if t_imu_cam[j] > t_last + fe.config.window_s:
-                break
+    # Events are fed ahead in big batches (transitions are vectorised per batch); the IMU
+    # samples, in order, then close the windows and drive the LTKF and the back ends.
+    has_imu = imu.shape[0] > 0
+    k = 0  # next IMU sample
+    for batch in rec.events(batch_events=batch_events):
+        if batch.shape[0] == 0:
+            continue
+        n_events += int(batch.shape[0])
+        t_end = float(batch["t"][-1])
+        emit(fe.process_events(batch, close_windows=not has_imu))
+        k_end = int(np.searchsorted(t_imu_cam, t_end, side="right"))
+        for j in range(k, k_end):
             imu_step(j)
-        emit(fe.flush())
+        k = k_end
         flush()
-        n_nvbm, n_tracks = nw.rows, tw.rows
+        sofar.events, sofar.t_done_s = n_events, t_end - t_first
+        if progress is not None:
+            progress(t_end - t_first, total)
+    for j in range(k, imu.shape[0]):
+        if t_imu_cam[j] > t_last + fe.config.window_s:
+            break
+        imu_step(j)
+    emit(fe.flush())
+    flush()
 
-        results: dict[str, np.ndarray] = {}
-        if est.tdkf is not None:
-            results["tdkf"] = est.estimates("tdkf")
-        if est.smoother is not None:
-            results["smoother"] = est.estimates("smoother")
-        if est.batch is not None:
-            try:
-                results["batch"] = est.solve_batch()
-            except NvbmError as exc:
-                log.warning("batch smoother failed: %s", exc)
-                results["batch"] = np.empty(0, ESTIMATE_DTYPE)
-        for name, rows in results.items():
-            mc.write_estimates(name, rows)
+    results: dict[str, np.ndarray] = {}
+    if est.tdkf is not None:
+        results["tdkf"] = est.estimates("tdkf")
+    if est.smoother is not None:
+        results["smoother"] = est.estimates("smoother")
+    if est.batch is not None:
+        try:
+            results["batch"] = est.solve_batch()
+        except NvbmError as exc:
+            log.warning("batch smoother failed: %s", exc)
+            results["batch"] = np.empty(0, ESTIMATE_DTYPE)
     wall = time.perf_counter() - wall0
-    names = {"tdkf": "tdkf.tum", "smoother": "smoother.tum", "batch": "smoother_batch.tum"}
-    for name, rows in results.items():
-        files[name] = out_dir / names[name]
-        write_tum(files[name], estimates_to_poses(rows))
 
     report: dict = {
         "status": "complete",
@@ -385,7 +458,7 @@ def _run(rec: Recording, out_dir: Path, sofar: _SoFar, *, estimators: tuple[str,
         report["smoother"] = {k: v for k, v in st.items() if isinstance(v, (int, float, str))}
     gt = rec.groundtruth()
     if gt is not None and gt.shape[0] >= 2:
-        from nvbm.station.metrics import PixelTruth, frontend_metrics, pose_metrics
+        from nvbm.evaluation.metrics import PixelTruth, frontend_metrics, pose_metrics
 
         pixel_truth = None
         truth_file = Path(rec.path) / "truth_projections.npz"  # the simulator's, when present
@@ -395,25 +468,14 @@ def _run(rec: Recording, out_dir: Path, sofar: _SoFar, *, estimators: tuple[str,
             except (OSError, KeyError, ValueError) as exc:
                 log.warning("%s: unreadable, scoring tracks against the interpolated ground truth (%s)", truth_file, exc)
         report["frontend_metrics"] = frontend_metrics(
-            rec.rig, gt, read_nvbm_csv(files["nvbm"]), read_tracks_csv(files["tracks"]),
+            rec.rig, gt, *sink.rows(),
             window_s=fe.config.window_s, t_range=(t_first + fe.config.window_s, t_last), pixel_truth=pixel_truth,
         )
         for name, rows in results.items():
             report[f"{name}_metrics"] = pose_metrics(gt, estimates_to_poses(rows), t_start_s=t_first)
     if hist.freqs is not None:
         report["histogram_window"] = {"t_s": hist.t, "freqs_hz": hist.freqs, "fit": hist.fit}
-    files["report"] = out_dir / "report.json"
-    with atomic_write(files["report"]) as fh:
-        fh.write(json.dumps(report, indent=2, default=json_default) + "\n")
-    from nvbm.station.report import write_report_md
-
-    files["report_md"] = out_dir / "report.md"
-    write_report_md(report, files["report_md"])
-    if plots:
-        from nvbm.station.plots import make_plots
-
-        files.update(make_plots(out_dir, rec, report, results))
-    return RunResult(out_dir, files, n_events, n_nvbm, n_tracks, total, wall, report)
+    return OfflineRun(rec.rig, gt, results, sink, report, n_events, sink.n_nvbm, sink.n_tracks, total, wall)
 
 
 class _HistogramProbe:

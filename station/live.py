@@ -199,7 +199,7 @@ class StationState:
                                                transit_max=float(transit.max()))
             rep["outages"][name] = self.gaps(name)
             if gt.shape[0] >= 2 and rows.shape[0]:
-                from .metrics import pose_metrics
+                from nvbm.evaluation.metrics import pose_metrics
 
                 rep[f"{name}_metrics"] = pose_metrics(gt, estimates_to_poses(rows), t_start_s=t_start_s)
         rep["wall_s"] = wall

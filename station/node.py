@@ -128,7 +128,7 @@ class StationNode:
         with atomic_write(self.out / "report.json") as fh:
             fh.write(json.dumps(rep, indent=2, default=json_default) + "\n")
         try:
-            from .report import write_report_md
+            from nvbm.evaluation.report import write_report_md
 
             with atomic_path(self.out / "report.md") as tmp:
                 write_report_md(rep, tmp)

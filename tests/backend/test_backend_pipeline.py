@@ -10,7 +10,7 @@ from nvbm.frontend.pipeline import FrontEnd
 from nvbm.messages.events import STATUS_DEGRADED, STATUS_LOST, STATUS_OK
 from nvbm.messages.recording import open_recording
 from nvbm.sim.generate import run_sim
-from nvbm.station.metrics import PoseInterpolator
+from nvbm.evaluation.metrics import PoseInterpolator
 
 
 @pytest.fixture(scope="module")

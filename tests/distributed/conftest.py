@@ -128,7 +128,7 @@ def position_errors(report_dir: Path, rec: Path, name: str) -> tuple[np.ndarray,
     """(t, |p_est - p_gt| m) of a station's TUM output against the recording's ground truth."""
     from nvbm.messages.outputs import read_tum
     from nvbm.messages.recording import open_recording
-    from nvbm.station.metrics import PoseInterpolator
+    from nvbm.evaluation.metrics import PoseInterpolator
 
     est = read_tum(report_dir / f"{name}.tum")
     gt = open_recording(rec).groundtruth()

@@ -55,6 +55,13 @@ def table_i_rows(report: dict) -> list[str]:
 
 
 def write_report_md(report: dict, path: str | Path) -> None:
+    """Write :func:`report_md` of ``report`` to ``path``."""
+    Path(path).write_text(report_md(report))
+
+
+def report_md(report: dict) -> str:
+    """The markdown report of an offline run's or the station's report dict: what it received
+    (station), Table I per estimator, the front end against ground truth, Table II timings."""
     lines = [f"# nvbm: {Path(str(report.get('recording', ''))).name or 'live'}", ""]
     if "events" in report:  # an offline run (the station's live report has no event count)
         lines += [
@@ -98,4 +105,4 @@ def write_report_md(report: dict, path: str | Path) -> None:
             if key not in {k for k, _ in PAPER_TABLE_II.values()}:
                 lines.append(f"| {key} | – | {v['mean_ms']:.3f} | {v['p99_ms']:.3f} |")
         lines.append("")
-    Path(path).write_text("\n".join(lines))
+    return "\n".join(lines)

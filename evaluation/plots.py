@@ -1,4 +1,8 @@
-"""PNG plots of an offline run, as a reader of the paper expects them (matplotlib, Agg backend)."""
+"""PNG plots of an offline run, as a reader of the paper expects them (matplotlib, Agg backend).
+
+They take arrays (estimates, the front end's NVBM and track rows, ground truth), not files: the
+caller reads or keeps them, so the same plots serve the offline runner and a later calibration.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +12,7 @@ import numpy as np
 
 from nvbm.messages.camera import undistort_pixels
 from nvbm.messages.events import estimates_to_poses, pose_positions, pose_quats_xyzw
-from nvbm.messages.outputs import read_nvbm_csv, read_tracks_csv
+from nvbm.messages.rig import Rig
 
 from .metrics import PoseInterpolator, true_projections
 
@@ -25,14 +29,24 @@ def _plt():
     return plt
 
 
-def make_plots(out_dir: Path, rec, report: dict, results: dict[str, np.ndarray]) -> dict[str, Path]:
-    """Write the plots into ``out_dir``; returns name -> path of what was written."""
+def make_plots(out_dir: Path, *, rig: Rig, groundtruth: np.ndarray | None, report: dict,
+               estimates: dict[str, np.ndarray], nvbms: np.ndarray, tracks: np.ndarray) -> dict[str, Path]:
+    """Write the plots into ``out_dir``; returns name -> path of what was written.
+
+    Args:
+        rig: the recording's rig (landmarks, camera).
+        groundtruth: ``POSE_DTYPE`` ``T_LB`` or None; the error plots need at least two poses.
+        report: the run's report (its ``histogram_window`` gives the frequency histogram).
+        estimates: estimator name (``tdkf``, ``smoother``, ``batch``) -> ``ESTIMATE_DTYPE`` rows.
+        nvbms, tracks: the front end's ``NVBM_DTYPE`` and ``TRACK_DTYPE`` rows (raw and undistorted
+            pixels), for the LTKF-against-centroids plot.
+    """
     plt = _plt()
     out_dir = Path(out_dir)
     files: dict[str, Path] = {}
-    gt = rec.groundtruth()
+    gt = groundtruth
     interp = PoseInterpolator.from_poses(gt) if gt is not None and gt.shape[0] >= 2 else None
-    poses = {k: estimates_to_poses(v) for k, v in results.items() if v.shape[0]}
+    poses = {k: estimates_to_poses(v) for k, v in estimates.items() if v.shape[0]}
 
     if poses:
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
@@ -89,35 +103,33 @@ def make_plots(out_dir: Path, rec, report: dict, results: dict[str, np.ndarray])
             sd = max(sd, 1e-3)
             pdf += w * np.exp(-0.5 * ((x - mu) / sd) ** 2) / (sd * np.sqrt(2 * np.pi))
         ax.plot(x, pdf, "tab:blue", label=f"GMM, J_opt = {len(fit['means'])} (BIC)")
-        for lm in rec.rig.landmarks:
+        for lm in rig.landmarks:
             ax.axvline(lm.frequency_hz, color="tab:red", ls=":", lw=0.8)
         ax.set_xlabel("f (Hz)"), ax.set_ylabel("density"), ax.legend(fontsize=8)
         ax.set_title(f"One 10 ms window at t = {h['t_s']:.2f} s (dotted: rig frequencies)")
         files["plot_frequency_histogram"] = _save(fig, out_dir / "frequency_histogram.png")
 
-    nv_path, tk_path = out_dir / "nvbm.csv", out_dir / "tracks.csv"
-    if nv_path.exists() and tk_path.exists():
-        nv, tk = read_nvbm_csv(nv_path), read_tracks_csv(tk_path)
-        if nv.shape[0] and tk.shape[0]:
-            ids, counts = np.unique(nv["landmark_id"], return_counts=True)
-            lid = int(ids[np.argmax(counts)])
-            n1, t1 = nv[nv["landmark_id"] == lid], tk[tk["landmark_id"] == lid]
-            uv = undistort_pixels(rec.rig.camera, np.stack([n1["u_px"], n1["v_px"]], -1))
-            fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-            if interp is not None:
-                k = list(rec.rig.landmark_ids).index(lid)
-                tt = t1["t"][interp.covers(t1["t"])]
-                uvt, _ = true_projections(rec.rig, interp, tt, distort=False)
-                for a in range(2):
-                    ax[a].plot(tt, uvt[:, k, a], "k", lw=1.5, label="truth")
-            for a, n in enumerate("uv"):
-                ax[a].plot(n1["t"], uv[:, a], ".", ms=2.5, color="tab:gray", label="raw centroid (100 Hz)")
-                ax[a].plot(t1["t"], t1[f"{n}_px"], color="tab:blue", lw=0.8, label="LTKF (200 Hz)")
-                ax[a].set_ylabel(f"{n} (undistorted px)"), ax[a].grid(alpha=0.3)
-            ax[0].legend(fontsize=8), ax[1].set_xlabel("t (s)")
-            freq = rec.rig.landmark(lid).frequency_hz
-            fig.suptitle(f"LTKF vs raw centroids, landmark {lid} ({freq:g} Hz)")
-            files["plot_ltkf"] = _save(fig, out_dir / "ltkf_vs_centroids.png")
+    nv, tk = nvbms, tracks
+    if nv.shape[0] and tk.shape[0]:
+        ids, counts = np.unique(nv["landmark_id"], return_counts=True)
+        lid = int(ids[np.argmax(counts)])
+        n1, t1 = nv[nv["landmark_id"] == lid], tk[tk["landmark_id"] == lid]
+        uv = undistort_pixels(rig.camera, np.stack([n1["u_px"], n1["v_px"]], -1))
+        fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+        if interp is not None:
+            k = list(rig.landmark_ids).index(lid)
+            tt = t1["t"][interp.covers(t1["t"])]
+            uvt, _ = true_projections(rig, interp, tt, distort=False)
+            for a in range(2):
+                ax[a].plot(tt, uvt[:, k, a], "k", lw=1.5, label="truth")
+        for a, n in enumerate("uv"):
+            ax[a].plot(n1["t"], uv[:, a], ".", ms=2.5, color="tab:gray", label="raw centroid (100 Hz)")
+            ax[a].plot(t1["t"], t1[f"{n}_px"], color="tab:blue", lw=0.8, label="LTKF (200 Hz)")
+            ax[a].set_ylabel(f"{n} (undistorted px)"), ax[a].grid(alpha=0.3)
+        ax[0].legend(fontsize=8), ax[1].set_xlabel("t (s)")
+        freq = rig.landmark(lid).frequency_hz
+        fig.suptitle(f"LTKF vs raw centroids, landmark {lid} ({freq:g} Hz)")
+        files["plot_ltkf"] = _save(fig, out_dir / "ltkf_vs_centroids.png")
     return files
 
 
