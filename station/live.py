@@ -81,8 +81,8 @@ class StationState:
         recent = s.recent
         recent.append((recv_ns, size))
         if len(recent) > 64:
-            # drop what left the rate window from the front (the oldest first): O(1) a message, where
-            # a search over the whole window (a list and an array of ~400 stamps) cost ~25 us
+            # drop what left the rate window from the front (the oldest first): O(1) a message, not
+            # a search over the window's ~400 stamps (bench/station.py)
             cutoff = recv_ns - RATE_WINDOW_S * 1e9
             while recent[0][0] < cutoff:
                 recent.popleft()

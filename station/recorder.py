@@ -29,10 +29,10 @@ import msgspec
 from nvbm.messages.outdir import OutputError, check_parent_writable, partial_path
 from nvbm.messages.wire import Message, to_builtins
 
-#: JSON bytes of a builtins tree: msgspec's encoder, ~4x faster than ``json.dumps`` (17 -> 4 us for
-#: an IMU message, 68 -> 9 us for a smoother estimate; the station writes ~1000 a second), and a
-#: NaN or infinity becomes ``null``: JSON has no such numbers, and ``json.dumps``'s bare ``NaN``
-#: made a message that a strict parser (Foxglove's ``JSON.parse``) refuses.
+#: JSON bytes of a builtins tree: msgspec's encoder, several times cheaper a message than
+#: ``json.dumps`` (the station writes ~1000 a second; ``bench/station.py``), and a NaN or infinity
+#: becomes ``null``: JSON has no such numbers, and ``json.dumps`` writes a bare ``NaN``, which a
+#: strict parser (Foxglove's ``JSON.parse``) refuses.
 _json_encode = msgspec.json.Encoder().encode
 
 _PRIMS = {int: {"type": "integer"}, float: {"type": "number"}, str: {"type": "string"},
@@ -111,7 +111,8 @@ class McapRecorder:
 
     def _channel(self, topic: str, title: str, schema: dict | Callable[[], dict]) -> int:
         """The channel id of ``topic``, registered on first use with ``schema`` -- a dict, or a function
-        returning it that is only called then (building a schema per message cost 0.35 ms)."""
+        returning it that is only called then (building a schema costs far more than a message:
+        ``bench/station.py``)."""
         ch = self._channels.get(topic)
         if ch is None:
             sid = self._schemas.get(title)
