@@ -10,6 +10,9 @@ Modules: ``metrics`` (interpolated ground truth, true projections, front-end and
 Agg backend, imported when a plot is made).
 """
 
+if __name__ != "nvbm.evaluation":  # a bare `import evaluation` from a checkout: one namespace, as the other folders
+    raise ImportError("import nvbm.evaluation, not evaluation: the project's folders install as the nvbm package")
+
 from .metrics import PixelTruth, PoseInterpolator, frontend_metrics, pose_metrics, true_projections
 from .plots import make_plots
 from .report import PAPER_TABLE_I, PAPER_TABLE_II, report_md, table_i_rows, write_report_md
