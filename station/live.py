@@ -97,8 +97,8 @@ class StationState:
         recent = s.recent
         recent.append((recv_ns, size))
         if len(recent) > 64:
-            # drop what left the rate window from the front (the oldest first): O(1) a message, where
-            # a search over the whole window (a list and an array of ~400 stamps) cost ~25 us
+            # drop what left the rate window from the front (the oldest first): O(1) a message, not
+            # a search over the window's ~400 stamps (bench/station.py)
             cutoff = recv_ns - RATE_WINDOW_S * 1e9
             while recent[0][0] < cutoff:
                 recent.popleft()
@@ -251,7 +251,7 @@ class StationState:
                                                transit_max=float(transit.max()))
             rep["outages"][name] = self.gaps(name)
             if gt.shape[0] >= 2 and rows.shape[0]:
-                from .metrics import pose_metrics
+                from nvbm.evaluation.metrics import pose_metrics
 
                 rep[f"{name}_metrics"] = pose_metrics(gt, estimates_to_poses(rows), t_start_s=t_start_s)
         rep["time_dropped"] = {k: self.time_dropped.get(k, 0) for k in sorted(self.clocks)}
