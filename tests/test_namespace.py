@@ -11,7 +11,7 @@ import pytest
 
 import nvbm
 
-SUBPACKAGES = ("messages", "frontend", "backend", "sim", "station")
+SUBPACKAGES = ("messages", "frontend", "backend", "sim", "station", "evaluation")
 
 
 def test_every_module_imports_through_nvbm():
