@@ -326,7 +326,7 @@ def zenoh_reference(rate: float = 1000.0, dur_s: float = 6.0) -> dict | None:
     """CPU of Zenoh itself: a publisher -> router -> Python subscriber of 250 B messages at ``rate``
     (three processes, as a node, the back end's router and the station are), measured over the
     middle of ``dur_s``. The fixed cost every message of the live system pays."""
-    from nvbm.distributed import free_port
+    from nvbm.up import free_port
 
     port = str(free_port())
     py = [sys.executable, "-c", _ZENOH_PROBE]
@@ -354,7 +354,7 @@ def zenoh_reference(rate: float = 1000.0, dur_s: float = 6.0) -> dict | None:
 
 
 def run_loopback(rec: Path, rate: float, out: Path) -> tuple[dict, dict, NodeLoad]:
-    from nvbm.distributed import cmd_up
+    from nvbm.up import cmd_up
 
     with NodeLoad() as load:
         cmd_up(str(rec), out, rate=rate, estimators="tdkf,smoother", offline=False, timeout_s=120)

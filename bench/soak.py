@@ -234,7 +234,7 @@ def main() -> int:
     a = ap.parse_args()
     if a.minutes < 1:
         raise SystemExit("soak: --minutes must be >= 1")
-    from nvbm.distributed import cmd_up, parse_nice
+    from nvbm.up import cmd_up, parse_nice
 
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(a.out).resolve() if a.out else Path(tmp)

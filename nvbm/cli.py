@@ -4,7 +4,10 @@ Each command is a plain typed function returning an exit code, callable from tes
 lives in :func:`main`. ``-v``/``-q`` map to logging levels; the library itself installs no handlers.
 Imports of the heavy packages happen inside the commands so that ``nvbm --help`` stays fast.
 
-Every command that writes a folder (``sim``, ``run``, ``demo``, ``convert``) follows one rule
+The node commands and ``nvbm up`` (:mod:`nvbm.nodes`, :mod:`nvbm.up`) are registered by
+:func:`add_node_commands`, which ``python -m nvbm.distributed`` shares.
+
+Every command that writes a folder (``sim``, ``run``, ``demo``, ``convert``, ``up``) follows one rule
 (:mod:`messages.outdir`): a non-empty ``--out`` is refused unless ``--force``, and ``--force``
 replaces only a folder nvbm wrote; the output is built beside its final name and renamed into place
 when complete; an output that is, holds or lies inside an input is refused.
@@ -165,10 +168,10 @@ def _summary(res) -> str:
 def cmd_compile(rig: Path | None = None) -> int:
     """``nvbm compile``: compile the front end's numba kernels into numba's cache (beside the sources,
     ``__pycache__``), by its warm-up (:func:`frontend.node.warm_up`) on ``rig`` (default: the
-    paper-square scenario's; the kernels do not depend on the rig). About a minute on 2 cores the
-    first time and after the sources change, a second or two otherwise. ``make install`` runs it,
-    so that the first ``nvbm up`` or ``nvbm frontend`` does not spend that minute before announcing
-    itself; every command compiles what it needs anyway."""
+    paper-square scenario's; the kernels do not depend on the rig). A compile takes about a minute
+    (the first time, and after the sources change); loading from the cache, seconds. ``make
+    install`` runs it, so that the first ``nvbm up`` or ``nvbm frontend`` does not spend that
+    minute before announcing itself; every command compiles what it needs anyway."""
     import time
 
     from nvbm.frontend.node import warm_up
@@ -194,6 +197,114 @@ def cmd_compile(rig: Path | None = None) -> int:
 
 FORCE_HELP = ("replace an earlier nvbm output there (without it a non-empty output folder is refused; a folder "
               "nvbm did not write, always)")
+
+
+def _link_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--zenoh", type=Path, default=None,
+                   help="zenoh JSON5 config (deploy/*.json5; `nvbm deploy-dir` prints the installed folder)")
+    p.add_argument("--mode", choices=("router", "peer", "client"), default=None, help="override the config's mode")
+    p.add_argument("--listen", default=None, help="override: comma list of endpoints to listen on")
+    p.add_argument("--connect", default=None, help="override: comma list of endpoints to connect to")
+    p.add_argument("--no-shm", action="store_true", help="no shared memory (behave like separate hosts)")
+    p.add_argument("--prefix", default="nvbm", help="key prefix (default nvbm)")
+    p.add_argument("--uav", default="uav", help="UAV name in the keys")
+    p.add_argument("--rover", default="rover", help="rover name in the keys")
+    p.add_argument("--nice", type=int, default=0,
+                   help="niceness increment of this node's process (e.g. 5: below the filter's path; "
+                        "negative needs root)")
+    p.add_argument("--realtime", type=int, default=0, metavar="PRIO",
+                   help="run this node's threads SCHED_RR at PRIO 1-99 (the filter's path under load; needs root, "
+                        "CAP_SYS_NICE or RLIMIT_RTPRIO; a warning where not permitted); 0: off (default)")
+
+
+def _link_kw(a: argparse.Namespace) -> dict:
+    return dict(zenoh=a.zenoh, mode=a.mode, listen=a.listen, connect=a.connect, no_shm=a.no_shm, prefix=a.prefix,
+                uav=a.uav, rover=a.rover)
+
+
+def add_node_commands(sub) -> None:
+    """Register ``play``, ``frontend``, ``backend``, ``station`` and ``up`` on an argparse subparsers object
+    (``nvbm`` and ``python -m nvbm.distributed`` share them)."""
+    from .nodes import DEFAULT_LOCAL, cmd_backend, cmd_frontend, cmd_play, cmd_station
+    from .scheduling import UP_REALTIME, UP_SMOOTHER_BELOW, prioritised
+    from .up import cmd_up, parse_nice
+
+    p = sub.add_parser("play", help="replay a recording over Zenoh at real time x rate (UAV sensor source)")
+    p.add_argument("recording", type=Path)
+    p.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
+    p.add_argument("--rig", type=Path, default=None, help="rig.toml (default: the recording's)")
+    p.add_argument("--local", default=DEFAULT_LOCAL, help=f"the front end's local bus endpoint ({DEFAULT_LOCAL})")
+    p.add_argument("--wait-for", default="frontend", help="roles to wait for before starting (comma list)")
+    p.add_argument("--wait-s", type=float, default=180.0,
+                   help="seconds to wait for them, then start anyway (default 180: a front end's first start "
+                        "compiles its kernels, about a minute; `nvbm compile` does it beforehand)")
+    p.add_argument("--events-topic", default=None, help="ROS bags: the dvs_msgs/EventArray topic (default: by type)")
+    p.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic (default: by type)")
+    p.add_argument("--loop", action="store_true",
+                   help="replay the recording again and again with continuous time (each pass shifted by the "
+                        "recording's span plus one IMU interval: no node sees a restart), until stopped")
+    p.add_argument("--loop-s", type=float, default=None, metavar="S",
+                   help="loop for S seconds of replayed time, then stop (implies --loop)")
+    _link_args(p)
+    p.set_defaults(func=prioritised(lambda a: cmd_play(a.recording, rate=a.rate, local=a.local, rig=a.rig,
+                                                  wait_for=a.wait_for, wait_s=a.wait_s, events_topic=a.events_topic,
+                                                  imu_topic=a.imu_topic, loop=a.loop, loop_s=a.loop_s,
+                                                  **_link_kw(a))))
+
+    p = sub.add_parser("frontend", help="UAV front end: events -> NVBMs and LTKF tracks, to the rover")
+    p.add_argument("--rig", type=Path, required=True)
+    p.add_argument("--local", default=DEFAULT_LOCAL, help=f"local bus endpoint to listen on ({DEFAULT_LOCAL})")
+    p.add_argument("--stale-s", type=float, default=0.25,
+                   help="back-end estimates older than this are not used: gyro-only LTKF (default 0.25 s)")
+    p.add_argument("--sync-s", type=float, default=0.01,
+                   help="wait this long for the back end's answer to the previous IMU sample (default 0.01 s)")
+    _link_args(p)
+    p.set_defaults(func=prioritised(lambda a: cmd_frontend(rig=a.rig, local=a.local, stale_s=a.stale_s,
+                                                            sync_s=a.sync_s, **_link_kw(a))))
+
+    p = sub.add_parser("backend", help="rover back end: PnP/Madgwick/TDKF and the fixed-lag smoother")
+    p.add_argument("--rig", type=Path, required=True)
+    p.add_argument("--estimators", default="tdkf,smoother", help="comma list (default tdkf,smoother)")
+    p.add_argument("--name", default=None, help="node name in its liveliness token (default: the rover's)")
+    _link_args(p)
+    p.set_defaults(func=prioritised(lambda a: cmd_backend(rig=a.rig, estimators=a.estimators, name=a.name,
+                                                           **_link_kw(a))))
+
+    p = sub.add_parser("station", help="ground station: live view, MCAP recording, TUM files and report")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--view", choices=("auto", "tty", "log", "none"), default="auto")
+    p.add_argument("--no-record", action="store_true", help="no MCAP recording")
+    p.add_argument("--rig", type=Path, default=None, help="accepted for symmetry; the station needs no rig")
+    _link_args(p)
+    p.set_defaults(func=prioritised(lambda a: cmd_station(a.out, view=a.view, record=not a.no_record,
+                                                           **_link_kw(a))))
+
+    p = sub.add_parser("up", help="play + frontend + backend + station as processes on localhost; compare")
+    p.add_argument("recording", help="recording folder or scenario name")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--rate", type=float, default=1.0)
+    p.add_argument("--seed", type=int, default=0, help="scenario seed")
+    p.add_argument("--duration", type=float, default=None, help="scenario seconds")
+    p.add_argument("--estimators", default="tdkf,smoother")
+    p.add_argument("--no-offline", action="store_true", help="skip the offline run used for the comparison")
+    p.add_argument("--live", action="store_true", help="show the station's live view")
+    p.add_argument("--realtime", type=int, default=UP_REALTIME, metavar="PRIO",
+                   help=f"SCHED_RR priority of the front end, back end and station where permitted, the "
+                        f"smoother's {UP_SMOOTHER_BELOW} lower (default {UP_REALTIME}; 0: off)")
+    p.add_argument("--smoother-realtime", type=int, default=None, metavar="PRIO",
+                   help=f"the smoother's SCHED_RR priority with --realtime (default {UP_SMOOTHER_BELOW} below it; "
+                        f"0: the normal class); above --realtime it comes first, at the filter's expense")
+    p.add_argument("--nice", default=None, metavar="NODE=N,...",
+                   help="niceness increments, e.g. smoother=5 (default: none, or smoother=5 without --realtime)")
+    p.add_argument("--loop-s", type=float, default=None, metavar="S",
+                   help="the player replays the recording in a loop for S seconds (nvbm play --loop-s): a long "
+                        "run from a short recording (bench/soak.py)")
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
+    p.set_defaults(func=lambda a: cmd_up(a.recording, a.out, rate=a.rate, seed=a.seed, duration_s=a.duration,
+                                         estimators=a.estimators, offline=not a.no_offline, live=a.live,
+                                         realtime=a.realtime, smoother_realtime=a.smoother_realtime,
+                                         nice=parse_nice(a.nice), loop_s=a.loop_s,
+                                         force=a.force))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -236,9 +347,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--force", "--overwrite", dest="force", action="store_true",
                    help=FORCE_HELP + "; --overwrite is an alias. An input is never written over")
 
-    from .distributed import add_commands  # play, frontend, backend, station, up (Zenoh nodes)
+    add_node_commands(sub)  # play, frontend, backend, station, up (Zenoh nodes)
 
-    add_commands(sub)
+    sub.add_parser("deploy-dir", help="print the folder of the packaged Zenoh configs, systemd units and netns "
+                   "script (deploy/ of a checkout, nvbm/deploy of an install)")
 
     k = sub.add_parser("compile", help="compile the front end's kernels into numba's cache (make install runs it)")
     k.add_argument("--rig", type=Path, default=None, help="rig.toml (default: the paper-square scenario's)")
@@ -270,10 +382,15 @@ def main(argv: list[str] | None = None) -> int:
                                imu_topic=args.imu_topic, overwrite=args.force, progress=progress)
         if args.command == "compile":
             return cmd_compile(args.rig)
+        if args.command == "deploy-dir":
+            from .nodes import DEPLOY
+
+            print(DEPLOY)
+            return 0
         if args.command == "demo":
             return cmd_demo(args.out, seed=args.seed, duration_s=args.duration, progress=progress, force=args.force)
         if getattr(args, "func", None) is not None:
-            from .distributed import run_command
+            from .nodes import run_command
 
             return run_command(args, argv)
         parser.print_help()

@@ -36,7 +36,7 @@ def square_long(tmp_path_factory) -> Path:
 
 
 def free_port() -> int:
-    from nvbm.distributed import free_port as fp
+    from nvbm.up import free_port as fp
 
     return fp()
 
@@ -119,7 +119,7 @@ def cluster(tmp_path):
 
 
 def wait_port(endpoint: str, timeout_s: float = 30.0) -> None:
-    from nvbm.distributed import wait_port as wp
+    from nvbm.up import wait_port as wp
 
     wp(endpoint, timeout_s)
 

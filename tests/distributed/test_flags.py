@@ -8,7 +8,9 @@ import sys
 
 import pytest
 
-import nvbm.distributed as d
+import nvbm.flags as f
+import nvbm.nodes
+import nvbm.up
 from nvbm.cli import main
 
 REC = "rec-that-is-never-read"
@@ -45,10 +47,11 @@ def nothing_may_start(monkeypatch):
 
     monkeypatch.setattr(nvbm.messages.formats, "open_any", forbidden)
     monkeypatch.setattr(nvbm.messages.transport, "open_session", forbidden)
-    monkeypatch.setattr(d, "_load_rig", forbidden)
-    monkeypatch.setattr(d, "resolve_recording", forbidden)
-    monkeypatch.setattr(d, "realtime_permitted", forbidden)
-    monkeypatch.setattr(d.subprocess, "Popen", forbidden)
+    monkeypatch.setattr(nvbm.nodes, "_load_rig", forbidden)
+    monkeypatch.setattr(nvbm.up, "resolve_recording", forbidden)
+    monkeypatch.setattr(nvbm.up, "realtime_permitted", forbidden)
+    monkeypatch.setattr(nvbm.up, "prepare_dir", forbidden)
+    monkeypatch.setattr(nvbm.up.subprocess, "Popen", forbidden)
 
 
 @pytest.mark.parametrize("argv,flag", CASES, ids=[" ".join(a[:1] + a[-2:]) for a, _f in CASES])
@@ -73,17 +76,17 @@ def test_the_entry_points_print_the_one_line(tmp_path):
 
 
 def test_the_checks_accept_the_edges():
-    d.check_seconds("--sync-s", 0.0, zero=True)  # 0: do not wait
-    d.check_seconds("--duration", None)  # the default
-    d.check_realtime("--realtime", 0)
-    d.check_realtime("--realtime", 99)
-    assert d.parse_estimators(" tdkf , smoother") == ("tdkf", "smoother")
-    assert d.parse_roles("") == () and d.parse_roles("frontend,station") == ("frontend", "station")
+    f.check_seconds("--sync-s", 0.0, zero=True)  # 0: do not wait
+    f.check_seconds("--duration", None)  # the default
+    f.check_realtime("--realtime", 0)
+    f.check_realtime("--realtime", 99)
+    assert f.parse_estimators(" tdkf , smoother") == ("tdkf", "smoother")
+    assert f.parse_roles("") == () and f.parse_roles("frontend,station") == ("frontend", "station")
 
 
 def test_up_fails_when_an_estimator_delivered_nothing():
     """nvbm up's exit status: an estimator with no estimate at the station is a failed run."""
     rep = {"estimates": {"tdkf": {"received": 76, "expected": 76}, "smoother": {"received": 0, "expected": 0}}}
-    assert d.silent_estimators(rep, ["tdkf", "smoother"]) == ["smoother"]
-    assert d.silent_estimators({"estimates": {}}, ["tdkf"]) == ["tdkf"]  # the cold start's report
-    assert d.silent_estimators(rep, ["tdkf"]) == []
+    assert nvbm.up.silent_estimators(rep, ["tdkf", "smoother"]) == ["smoother"]
+    assert nvbm.up.silent_estimators({"estimates": {}}, ["tdkf"]) == ["tdkf"]  # the cold start's report
+    assert nvbm.up.silent_estimators(rep, ["tdkf"]) == []

@@ -146,7 +146,7 @@ import json, os, threading, time
 ev = threading.Event()
 t = threading.Thread(target=ev.wait, daemon=True); t.start()
 time.sleep(0.05)
-from nvbm.distributed import renice
+from nvbm.scheduling import renice
 base = os.getpriority(os.PRIO_PROCESS, 0)
 new = renice(3)
 late = []
@@ -220,7 +220,7 @@ def test_front_end_warm_up_compiles_every_kernel(square3):
 
 
 def test_set_realtime_puts_every_thread_in_sched_rr():
-    from nvbm.distributed import realtime_permitted
+    from nvbm.scheduling import realtime_permitted
 
     if not realtime_permitted(5):
         pytest.skip("SCHED_RR not permitted here (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO)")
@@ -229,7 +229,7 @@ import json, os, threading, time
 ev = threading.Event()
 t = threading.Thread(target=ev.wait, daemon=True); t.start()
 time.sleep(0.05)
-from nvbm.distributed import set_realtime
+from nvbm.scheduling import set_realtime
 ok = set_realtime(5)
 late = []
 t2 = threading.Thread(target=lambda: late.append(os.sched_getscheduler(threading.get_native_id())))
@@ -246,7 +246,8 @@ ev.set()
 
 
 def test_up_nice_spec():
-    from nvbm.distributed import UpError, parse_nice
+    from nvbm.flags import UpError
+    from nvbm.up import parse_nice
 
     assert parse_nice(None) is None
     assert parse_nice("smoother=5, play=-2") == {"smoother": 5, "play": -2}
@@ -303,7 +304,7 @@ def test_a_hanging_close_ends_only_a_node_process():
     """The close guard: in a node's own process a close that hangs past the timeout ends the process
     with status 0 after the summary is out; in a caller's process (here) it only logs."""
     code = (
-        "import sys, time, nvbm.distributed as d\n"
+        "import sys, time, nvbm.nodes as d\n"
         "d._OWN_PROCESS = sys.argv[1] == 'own'\n"
         "print('{\"summary\": 1}', flush=True)\n"
         "d._exit_if_closing_hangs(0.2)\n"
@@ -324,7 +325,7 @@ def test_player_with_a_link_waits_for_the_front_end_across_it():
     connected), not only on the UAV's own bus; a player waiting for no front end is left as it is."""
     import threading
 
-    from nvbm.distributed import VIA_LINK, link_waits
+    from nvbm.nodes import VIA_LINK, link_waits
     from nvbm.play import PlayOptions, wait_for_roles
 
     opts = link_waits(PlayOptions(wait_for=("frontend", "backend")))
@@ -337,7 +338,8 @@ def test_player_with_a_link_waits_for_the_front_end_across_it():
 
 
 def test_up_priorities_put_the_smoother_where_asked():
-    from nvbm.distributed import UP_SMOOTHER_BELOW, UpError, up_priorities
+    from nvbm.flags import UpError
+    from nvbm.scheduling import UP_SMOOTHER_BELOW, up_priorities
 
     path = {"frontend": 10, "backend": 10, "station": 10}
     assert up_priorities(10) == {**path, "smoother": 10 - UP_SMOOTHER_BELOW}

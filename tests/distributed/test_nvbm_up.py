@@ -7,7 +7,7 @@ import subprocess
 
 import numpy as np
 
-from nvbm.distributed import cmd_up
+from nvbm.up import cmd_up
 
 
 def _tum_rows(path) -> int:

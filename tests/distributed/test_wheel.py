@@ -111,7 +111,7 @@ def test_the_wheel_holds_only_the_nvbm_package_built_from_the_sources(wheel_env)
     for n in (n for n in names if n.endswith(".py")):
         assert (w.src / n).is_file() or (w.src / n.removeprefix("nvbm/")).is_file(), f"{n}: not a source file"
     assert any(n.startswith("nvbm/deploy/") and n.endswith(".json5") for n in names)  # the Zenoh configs
-    r = subprocess.run([str(w.python), "-c", "import nvbm, nvbm.distributed as d; print(nvbm.__file__); print(d.DEPLOY)"],
+    r = subprocess.run([str(w.python), "-c", "import nvbm, nvbm.nodes as d; print(nvbm.__file__); print(d.DEPLOY)"],
                        capture_output=True, text=True, cwd=w.run, env=_env(), check=True)
     mod, deploy = r.stdout.split()
     assert Path(mod).is_relative_to(w.site) and Path(deploy).is_relative_to(w.site)  # the installed copy
