@@ -257,7 +257,8 @@ def main() -> int:
         t_run = time.perf_counter()
         with Sampler() as sampler:
             rc = cmd_up(str(rec_dir), out, rate=a.rate, estimators=a.estimators, offline=False,
-                        loop_s=60.0 * a.minutes, nice=parse_nice(a.nice))
+                        loop_s=60.0 * a.minutes, nice=parse_nice(a.nice),
+                        force=True)  # its own folder of an earlier soak (--out)
         wall = time.perf_counter() - t_run
         logs = out / "logs"
         t0 = play_start(logs)

@@ -170,10 +170,10 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     bad = sorted(set(nice or {}) - {"play", "frontend", "backend", "smoother", "station"})
     if bad:
         raise UpError(f"--nice names {', '.join(bad)}: expected play, frontend, backend, smoother or station")
-    out = Path(out).resolve()  # absolute before it crosses a process boundary
     if Path(recording).is_dir():  # --force clears out: it must not hold the recording
         check_disjoint([recording], [out])
-    check_out_dir(out, force=force)
+    check_out_dir(out, force=force)  # the messages name out as given
+    out = Path(out).resolve()  # absolute before it crosses a process boundary
     rt = realtime if realtime and realtime_permitted(realtime) else 0
     if realtime and not rt:
         log.warning("up: SCHED_RR not permitted here; the filter's path runs at the normal priority")

@@ -7,6 +7,7 @@ import subprocess
 
 import numpy as np
 
+from nvbm.messages.outdir import nvbm_kind
 from nvbm.up import cmd_up
 
 
@@ -44,6 +45,7 @@ def test_up_matches_the_offline_run(square3, tmp_path):
     for f in ("tdkf.tum", "smoother.tum", "report.json", "recording.mcap"):
         assert (out / "live" / f).is_file(), f
     assert (out / "comparison.md").read_text().count("|") > 10
+    assert nvbm_kind(out) == "up"  # a later `nvbm up --force` may replace it
 
 
 def test_station_mcap_has_json_schemas(square3, tmp_path):
