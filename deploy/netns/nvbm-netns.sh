@@ -14,6 +14,7 @@
 #   nvbm-netns.sh exec ROLE CMD...        run CMD inside uav|rover|ground
 #   nvbm-netns.sh link-down | link-up     cut / restore the uav-rover link (on both ends)
 #   nvbm-netns.sh loss PCT | loss-clear   drop PCT % of packets on the uav-rover link (nft numgen)
+#   nvbm-netns.sh where                   the Zenoh configs' folder and the Python the nodes run with
 #   nvbm-netns.sh demo RECORDING OUT [RATE]
 #                                         up, run backend + smoother (rover), station (ground), frontend
 #                                         and play (uav), wait for the player, stop all, down
@@ -23,8 +24,30 @@ set -euo pipefail
 
 P="${NVBM_NS_PREFIX:-nvbm-}"
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
-REPO="$(cd "$HERE/../.." && pwd)"
-PY="${NVBM_PYTHON:-$REPO/.venv/bin/python}"
+# the Zenoh configs beside this script's folder: deploy/ of a checkout, nvbm/deploy of an install
+# (`nvbm deploy-dir` prints it; run the script as `bash "$(nvbm deploy-dir)/netns/nvbm-netns.sh" ...`)
+DEPLOY="$(cd "$HERE/.." && pwd)"
+# the Python whose nvbm is this one: NVBM_PYTHON, else the first of a checkout's .venv, the venv this
+# folder is installed in (site-packages/nvbm/deploy), the interpreter of `nvbm` on PATH (its #! line)
+# and python3 that imports this very nvbm.deploy
+find_python() {
+  if [[ -n "${NVBM_PYTHON:-}" ]]; then echo "$NVBM_PYTHON"; return; fi
+  local cands=("$DEPLOY/../.venv/bin/python" "$DEPLOY/../../../../../bin/python") nvbm py
+  nvbm="$(command -v nvbm || true)"
+  if [[ -n "$nvbm" ]] && [[ "$(head -c 2 "$nvbm")" == '#!' ]]; then
+    cands+=("$(head -n 1 "$nvbm" | sed 's/^#![[:space:]]*//; s/[[:space:]].*$//')")
+  fi
+  cands+=("$(command -v python3 || true)")
+  for py in "${cands[@]}"; do
+    [[ -n "$py" && -x "$py" ]] || continue
+    if "$py" -c 'import pathlib, sys, nvbm.deploy as d
+sys.exit(pathlib.Path(d.__file__).resolve().parent != pathlib.Path(sys.argv[1]).resolve())' "$DEPLOY" 2>/dev/null; then
+      echo "$py"; return
+    fi
+  done
+  echo python3  # none imports it: the nodes will say "No module named nvbm"
+}
+PY="$(find_python)"
 UAV_IP=10.77.1.2
 ROVER_UAV_IP=10.77.1.1
 ROVER_GROUND_IP=10.77.2.1
@@ -94,23 +117,23 @@ demo() {
   # `ip netns exec` execs the node, so $! is the node itself; SIGTERM (background jobs of a
   # script ignore SIGINT) makes each close its session and exit
   trap 'kill -TERM "${pids[@]}" 2>/dev/null || true; sleep 3; kill -KILL "${pids[@]}" 2>/dev/null || true; down' EXIT
-  ip netns exec "$(ns rover)" "${node[@]}" backend --zenoh "$REPO/deploy/rover.json5" --rig "$rig" --estimators tdkf \
+  ip netns exec "$(ns rover)" "${node[@]}" backend --zenoh "$DEPLOY/rover.json5" --rig "$rig" --estimators tdkf \
     --realtime "$RT" >"$out/logs/backend.log" 2>&1 &
   pids+=($!)
   sleep 3
   # the smoother in its own process (a GTSAM update holds the GIL), a client of the rover's hub,
   # real-time below the filter's path (as `nvbm up` runs it)
-  ip netns exec "$(ns rover)" "${node[@]}" backend --zenoh "$REPO/deploy/rover.json5" --mode client --listen "" \
+  ip netns exec "$(ns rover)" "${node[@]}" backend --zenoh "$DEPLOY/rover.json5" --mode client --listen "" \
     --connect "tcp/127.0.0.1:$PORT" --rig "$rig" --estimators smoother --name rover-smoother \
     --realtime "$RT_SMOOTHER" >"$out/logs/smoother.log" 2>&1 &
   pids+=($!)
-  ip netns exec "$(ns ground)" "${node[@]}" station --zenoh "$REPO/deploy/ground.json5" \
+  ip netns exec "$(ns ground)" "${node[@]}" station --zenoh "$DEPLOY/ground.json5" \
     --connect "tcp/$ROVER_GROUND_IP:$PORT" --out "$out/station" --view none --realtime "$RT" >"$out/logs/station.log" 2>&1 &
   pids+=($!)
-  ip netns exec "$(ns uav)" "${node[@]}" frontend --zenoh "$REPO/deploy/uav.json5" --connect "tcp/$ROVER_UAV_IP:$PORT" \
+  ip netns exec "$(ns uav)" "${node[@]}" frontend --zenoh "$DEPLOY/uav.json5" --connect "tcp/$ROVER_UAV_IP:$PORT" \
     --rig "$rig" --realtime "$RT" >"$out/logs/frontend.log" 2>&1 &
   pids+=($!)
-  ip netns exec "$(ns uav)" "${node[@]}" play "$rec" --rate "$rate" --zenoh "$REPO/deploy/uav.json5" \
+  ip netns exec "$(ns uav)" "${node[@]}" play "$rec" --rate "$rate" --zenoh "$DEPLOY/uav.json5" \
     --connect "tcp/$ROVER_UAV_IP:$PORT" --wait-for frontend,backend,station >"$out/logs/play.log" 2>&1
   sleep 1
   for i in 3 0 1 2; do  # frontend, backend, smoother, then the station (it writes its report on the way out)
@@ -132,7 +155,8 @@ case "$cmd" in
   link-up) link up ;;
   loss) PCT="$1"; loss ;;
   loss-clear) loss_clear ;;
+  where) echo "deploy=$DEPLOY python=$PY" ;;
   addresses) echo "uav=$UAV_IP rover_uav=$ROVER_UAV_IP rover_ground=$ROVER_GROUND_IP ground=$GROUND_IP port=$PORT" ;;
   demo) demo "$@" ;;
-  *) sed -n '2,21p' "$0"; exit 2 ;;
+  *) sed -n '2,22p' "$0"; exit 2 ;;
 esac

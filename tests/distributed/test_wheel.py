@@ -115,6 +115,16 @@ def test_the_wheel_holds_only_the_nvbm_package_built_from_the_sources(wheel_env)
                        capture_output=True, text=True, cwd=w.run, env=_env(), check=True)
     mod, deploy = r.stdout.split()
     assert Path(mod).is_relative_to(w.site) and Path(deploy).is_relative_to(w.site)  # the installed copy
+    # the deployment files from the install: `nvbm deploy-dir`, the netns script's configs and Python
+    r = subprocess.run([str(w.bin / "nvbm"), "deploy-dir"], capture_output=True, text=True, cwd=w.run, env=_env(),
+                       check=True)
+    assert Path(r.stdout.strip()) == Path(deploy)
+    env = {k: v for k, v in _env().items() if k != "NVBM_PYTHON"}
+    r = subprocess.run(["bash", str(Path(deploy) / "netns" / "nvbm-netns.sh"), "where"], capture_output=True,
+                       text=True, cwd=w.run, env=env, check=True)
+    where = dict(item.split("=", 1) for item in r.stdout.split())
+    assert Path(where["deploy"]).resolve() == Path(deploy), where
+    assert os.path.realpath(os.path.dirname(where["python"])) == os.path.realpath(w.bin), where  # the venv's
 
 
 def _snapshot(folder: Path) -> dict:
