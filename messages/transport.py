@@ -1,10 +1,10 @@
 """Zenoh sessions for the nvbm nodes: config from JSON5, typed publishers, counted decoding.
 
 The only module besides ``*/node.py`` that imports zenoh (lazily: importing this module does not
-load zenoh until a config is built). Facts this follows (DESIGN.md, "Measured on this machine"):
-a Python session in ``router`` mode is the hub (the rover); TCP links; a 2 s lease so that a dead
-link is noticed in ~1.5 s; every session is closed (``with open_session(...)``) or the interpreter
-can hang at exit; never ``fork`` after opening one.
+load zenoh until a config is built). The rules it follows (DESIGN.md): a Python session in
+``router`` mode is the hub (the rover); TCP links; a 2 s lease so that a dead link is noticed
+within seconds; every session is closed (``with open_session(...)``) or the interpreter can hang
+at exit; never ``fork`` after opening one.
 
 :class:`NodeIO` is what a node holds: its liveliness token, a heartbeat publisher, encoding
 publishers, and subscribers that decode payloads into an inbox queue or hand them to a callback
@@ -38,9 +38,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_LEASE_MS = 2000
 #: How long a DROP publisher waits for room in a full link queue before dropping (us; zenoh's
-#: default is 1 ms). Measured in tests/distributed/test_netns_faults.py: with 1 ms, 20 % packet
-#: loss on a TCP link dropped a third of the IMU samples; 50 ms keeps >= 95 % and still never
-#: stalls a node for long during an outage.
+#: default is 1 ms): long enough that a lossy TCP link keeps its IMU samples, short enough that an
+#: outage never stalls a node for long (tests/distributed/test_netns_faults.py).
 DROP_WAIT_US = 50_000
 #: Zenoh's priorities, highest first (``Publisher`` ``priority=``). The nodes use
 #: ``interactive_high`` for the filter's path (imu, tracks, estimate/tdkf), ``data_high`` for the
@@ -121,9 +120,8 @@ def make_config(path: str | Path | None = None, options: SessionOptions = Sessio
 def open_session(config):
     """Open a session: ``with open_session(cfg) as session:``, so that it is always closed.
 
-    A close that fails -- Zenoh's "close operation timed out", seen about once in ten runs on a
-    link losing 20 % of its packets, after the node's outputs were written -- is logged, not
-    raised: the session is being dropped either way, and a node that did its work must not exit
+    A close that fails -- Zenoh's "close operation timed out", on a link losing packets, after the
+    node's outputs were written -- is logged, not raised: the session is being dropped either way, and a node that did its work must not exit
     with an error for it (an error raised inside the block still propagates)."""
     import zenoh
 

@@ -39,7 +39,7 @@ def up_priorities(rt: int, smoother_rt: int | None = None) -> dict[str, int]:
     """``{node: SCHED_RR priority}`` of ``nvbm up``'s real-time nodes (``{}`` when ``rt`` is 0): the
     filter's path at ``rt``, the smoother at ``smoother_rt`` (``None``: :data:`UP_SMOOTHER_BELOW`
     below ``rt``, at least 1; 0: the normal class). Below, because a smoother above the filter's
-    path delays the TDKF's estimates (bench/latency.py ``--smoother-realtime``)."""
+    path delays the TDKF's estimates (compare ``nvbm up --smoother-realtime 15`` with the default)."""
     if smoother_rt is not None and not 0 <= smoother_rt <= 99:
         raise UpError(f"--smoother-realtime {smoother_rt}: expected a SCHED_RR priority 1..99 (0: off)")
     if not rt:
