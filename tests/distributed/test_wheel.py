@@ -111,10 +111,20 @@ def test_the_wheel_holds_only_the_nvbm_package_built_from_the_sources(wheel_env)
     for n in (n for n in names if n.endswith(".py")):
         assert (w.src / n).is_file() or (w.src / n.removeprefix("nvbm/")).is_file(), f"{n}: not a source file"
     assert any(n.startswith("nvbm/deploy/") and n.endswith(".json5") for n in names)  # the Zenoh configs
-    r = subprocess.run([str(w.python), "-c", "import nvbm, nvbm.distributed as d; print(nvbm.__file__); print(d.DEPLOY)"],
+    r = subprocess.run([str(w.python), "-c", "import nvbm, nvbm.nodes as d; print(nvbm.__file__); print(d.DEPLOY)"],
                        capture_output=True, text=True, cwd=w.run, env=_env(), check=True)
     mod, deploy = r.stdout.split()
     assert Path(mod).is_relative_to(w.site) and Path(deploy).is_relative_to(w.site)  # the installed copy
+    # the deployment files from the install: `nvbm deploy-dir`, the netns script's configs and Python
+    r = subprocess.run([str(w.bin / "nvbm"), "deploy-dir"], capture_output=True, text=True, cwd=w.run, env=_env(),
+                       check=True)
+    assert Path(r.stdout.strip()) == Path(deploy)
+    env = {k: v for k, v in _env().items() if k != "NVBM_PYTHON"}
+    r = subprocess.run(["bash", str(Path(deploy) / "netns" / "nvbm-netns.sh"), "where"], capture_output=True,
+                       text=True, cwd=w.run, env=env, check=True)
+    where = dict(item.split("=", 1) for item in r.stdout.split())
+    assert Path(where["deploy"]).resolve() == Path(deploy), where
+    assert os.path.realpath(os.path.dirname(where["python"])) == os.path.realpath(w.bin), where  # the venv's
 
 
 def _snapshot(folder: Path) -> dict:
