@@ -9,6 +9,9 @@ without a byte-order mark. When the rig has no ``[camera]`` table, an ECD ``cali
 supplies the camera (``fx fy cx cy k1 k2 p1 p2 k3``).
 
 Conventions: ``p_C = R_CB @ p_B + t_CB``; ``t_camera = t_imu + time_offset_s``.
+
+One module (a little over 500 lines): the schema's dataclasses, their validation and the lookup of
+a key's line are one contract, read and changed together.
 """
 
 from __future__ import annotations
