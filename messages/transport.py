@@ -24,10 +24,11 @@ import logging
 import queue
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
 
 from .errors import NvbmError
 from .keys import Keys
@@ -307,7 +308,8 @@ class HopLog:
 
     ``stamps`` names the stamps of one record in path order; ``hops`` maps a hop's name to its
     (from, to) stamps. One record per message (the newest ``max_n`` of each stream kept); all
-    stamps of a record are taken on this host's clock, or on hosts whose clocks agree. E.g.
+    stamps of a record are taken on this host's clock, or on hosts whose clocks agree. The records
+    of a stream live in a numpy ring (:class:`_Ring`): bounded, 8 bytes a stamp. E.g.
     ``HopLog(("origin", "recv"), {"link": ("origin", "recv")})``, ``add("tdkf", t0_ns, t1_ns)``,
     ``summary()["tdkf"]["link"]["p99"]``.
     """
@@ -320,25 +322,22 @@ class HopLog:
             raise ValueError(f"HopLog: hops {bad} name stamps outside {self.stamps}")
         self.hops = {h: (idx[a], idx[b]) for h, (a, b) in hops.items()}
         self.max_n = max_n
-        self._rows: dict[str, deque] = {}
+        self._rings: dict[str, _Ring] = {}
 
     def add(self, stream: str, *stamps_ns: int) -> None:
         """One record: ``len(stamps)`` integer ns stamps in the order of ``stamps``."""
-        q = self._rows.get(stream)
-        if q is None:
-            q = self._rows.setdefault(stream, deque(maxlen=self.max_n))
-        q.append(stamps_ns)
+        r = self._rings.get(stream)
+        if r is None:
+            r = self._rings.setdefault(stream, _Ring(len(self.stamps), self.max_n))
+        r.add(stamps_ns)
 
     def summary(self) -> dict[str, dict]:
-        """``{stream: {"n": records, hop: {"p50", "p99", "max"} in ms}}``."""
-        import numpy as np
-
+        """``{stream: {"n": records, hop: {"p50", "p99", "max"} in ms}}`` over the newest ``max_n`` records."""
         out: dict = {}
-        for stream, q in list(self._rows.items()):
-            rows = list(q)
-            if not rows:
+        for stream, r in list(self._rings.items()):
+            a = r.rows()
+            if not a.shape[0]:
                 continue
-            a = np.asarray(rows, dtype=np.int64)
             d: dict = {"n": int(a.shape[0])}
             for hop, (i, j) in self.hops.items():
                 ms = (a[:, j] - a[:, i]) * 1e-6
@@ -346,6 +345,37 @@ class HopLog:
                           "max": float(ms.max())}
             out[stream] = d
         return out
+
+
+class _Ring:
+    """The newest ``max_n`` records of ``width`` int64 stamps: a numpy ring, 8 bytes a stamp.
+
+    The array doubles from 1024 rows up to ``max_n`` (a short stream never holds the bound's
+    memory), then the oldest row is overwritten."""
+
+    def __init__(self, width: int, max_n: int):
+        self.max_n = max(int(max_n), 1)
+        self._a = np.empty((min(1024, self.max_n), width), np.int64)
+        self.n = 0  # records kept (<= max_n)
+        self._i = 0  # the next row to write
+
+    def add(self, stamps) -> None:
+        a = self._a
+        if self._i == a.shape[0]:
+            if a.shape[0] < self.max_n:
+                b = np.empty((min(2 * a.shape[0], self.max_n), a.shape[1]), np.int64)
+                b[: a.shape[0]] = a
+                self._a = a = b
+            else:
+                self._i = 0
+        a[self._i] = stamps
+        self._i += 1
+        if self.n < a.shape[0]:
+            self.n += 1
+
+    def rows(self) -> np.ndarray:
+        """A copy of the records kept (in ring order: the percentiles do not depend on it)."""
+        return self._a[: self.n].copy()
 
 
 def drain(inbox: "queue.Queue[Received]", timeout_s: float, max_items: int = 1000) -> Iterator[Received]:
