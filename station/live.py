@@ -33,21 +33,39 @@ RATE_WINDOW_S = 2.0
 GAP_S = 0.5  # an estimate stream silent this long is an outage
 
 
+# per received estimate, beside its ESTIMATE_DTYPE row: the station's receive time and the latencies of the
+# report (float64: the report's percentiles are those of the values computed per message)
+_RX_DTYPE = np.dtype([("recv_ns", np.int64), ("latency_ms", np.float64), ("to_publish_ms", np.float64),
+                      ("compute_ms", np.float64)])
+LIVE_ROWS = 400  # the live view's latency percentiles: over the newest this many estimates of a source
+
+
 class _Rows:
-    """A growing structured array (amortised O(1) append)."""
+    """A growing structured array (amortised O(1) append; the capacity doubles, and pages not yet
+    written take no memory). The station keeps every estimate for its TUM files and report: a row
+    costs its dtype's bytes, where per-message Python objects and lists cost several times that."""
 
     def __init__(self, dtype: np.dtype):
         self._a = np.empty(1024, dtype)
         self.n = 0
 
-    def extend(self, rows: np.ndarray) -> None:
-        need = self.n + rows.shape[0]
+    def _reserve(self, need: int) -> None:
         if need > self._a.shape[0]:
             a = np.empty(max(need, 2 * self._a.shape[0]), self._a.dtype)
             a[: self.n] = self._a[: self.n]
             self._a = a
+
+    def extend(self, rows: np.ndarray) -> None:
+        need = self.n + rows.shape[0]
+        self._reserve(need)
         self._a[self.n:need] = rows
         self.n = need
+
+    def append(self, row: tuple) -> None:
+        """One row from a tuple of its fields."""
+        self._reserve(self.n + 1)
+        self._a[self.n] = row
+        self.n += 1
 
     @property
     def view(self) -> np.ndarray:
@@ -61,13 +79,23 @@ class _Stream:
     recent: deque = field(default_factory=deque)  # (recv_ns, size) in the rate window, oldest first
 
 
+def _since(rows: np.ndarray, t_cut: float) -> np.ndarray:
+    """``rows[rows["t"] >= t_cut]``, looking only at the newest rows (a window doubled until it starts
+    before ``t_cut``): the live view's cost does not grow with the run. The series are in time order
+    up to their clock's tolerance."""
+    w = 256
+    while w < rows.shape[0] and rows["t"][-w] >= t_cut:
+        w *= 2
+    tail = rows[-w:]
+    return tail[tail["t"] >= t_cut]
+
+
 @dataclass
 class _Source:
     rows: _Rows = field(default_factory=lambda: _Rows(ESTIMATE_DTYPE))
-    latency_ms: list = field(default_factory=list)
-    to_publish_ms: list = field(default_factory=list)  # origin -> the estimator's publish (UAV + rover)
-    compute_ms: list = field(default_factory=list)
-    recv_ns: list = field(default_factory=list)
+    # recv_ns, latency_ms (origin -> here), to_publish_ms (origin -> the estimator's publish: UAV + rover),
+    # compute_ms: one _RX_DTYPE row per row of ``rows``
+    rx: _Rows = field(default_factory=lambda: _Rows(_RX_DTYPE))
     runs: list = field(default_factory=list)  # last seq of each publisher run (a restart starts at 1)
     seq_base: int = 0  # seqs before the series started afresh (a restart of its source), not expected of it
 
@@ -138,10 +166,8 @@ class StationState:
         else:
             src.runs[-1] = msg.seq
         src.rows.extend(msg.row())
-        src.latency_ms.append((recv_ns - msg.origin_stamp_ns) * 1e-6)
-        src.to_publish_ms.append((msg.stamp_ns - msg.origin_stamp_ns) * 1e-6)
-        src.compute_ms.append(msg.compute_ms)
-        src.recv_ns.append(recv_ns)
+        src.rx.append((recv_ns, (recv_ns - msg.origin_stamp_ns) * 1e-6, (msg.stamp_ns - msg.origin_stamp_ns) * 1e-6,
+                       msg.compute_ms))
 
     def on_truth(self, msg: TruthBatch) -> None:
         poses = msg.poses()
@@ -184,9 +210,9 @@ class StationState:
     def gaps(self, source: str, gap_s: float = GAP_S) -> list[dict]:
         """Silences of an estimate stream longer than ``gap_s`` (wall seconds since the station started)."""
         src = self.sources.get(source)
-        if not src or len(src.recv_ns) < 2:
+        if not src or src.rx.n < 2:
             return []
-        r = np.asarray(src.recv_ns, dtype=np.int64)
+        r = src.rx.view["recv_ns"]
         d = np.diff(r) * 1e-9
         rows = src.rows.view
         return [{"from_wall_s": (r[i] - self.t0_ns) * 1e-9, "duration_s": float(d[i]), "from_t_s": float(rows["t"][i]),
@@ -202,9 +228,9 @@ class StationState:
                              "errors": self.rx_errors.get(name, 0)}
         sources = {}
         for name, src in sorted(self.sources.items()):
-            rows = src.rows.view
-            lat = np.asarray(src.latency_ms[-400:])
-            tail = rows[rows["t"] >= rows["t"][-1] - 2.0] if rows.shape[0] else rows
+            rows, rx = src.rows.view, src.rx.view
+            lat = rx["latency_ms"][-LIVE_ROWS:]
+            tail = _since(rows, rows["t"][-1] - 2.0) if rows.shape[0] else rows
             err = self.position_errors(tail)
             sources[name] = {
                 "n": int(rows.shape[0]),
@@ -212,7 +238,7 @@ class StationState:
                 "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
                 "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
                 "err_rms_2s_mm": float(1e3 * np.sqrt(np.nanmean(err**2))) if np.isfinite(err).any() else None,
-                "silent_s": (now_ns - src.recv_ns[-1]) * 1e-9 if src.recv_ns else None,
+                "silent_s": (now_ns - int(rx["recv_ns"][-1])) * 1e-9 if rx.shape[0] else None,
             }
         return {"uptime_s": (now_ns - self.t0_ns) * 1e-9, "streams": streams, "sources": sources,
                 "alive": sorted(f"{r}/{n}" for (r, n), a in self.alive.items() if a),
@@ -227,8 +253,8 @@ class StationState:
             rep["streams"][name] = {"rx": s.rx, "bytes": s.bytes, "mean_bytes": s.bytes / s.rx if s.rx else 0.0}
         gt = self.truth.view
         for name, src in sorted(self.sources.items()):
-            rows = src.rows.view
-            lat = np.asarray(src.latency_ms)
+            rows, rx = src.rows.view, src.rx.view
+            lat = rx["latency_ms"]
             expected = int(sum(src.runs)) - src.seq_base
             clock = self._clock(name)
             rep["estimates"][name] = {"received": int(rows.shape[0]), "expected": expected,
@@ -240,12 +266,12 @@ class StationState:
             if lat.size:
                 rep["latency_ms"][name] = {"n": int(lat.size), "p50": float(np.percentile(lat, 50)),
                                            "p99": float(np.percentile(lat, 99)), "max": float(lat.max()),
-                                           "to_publish_p50": float(np.percentile(src.to_publish_ms, 50)),
-                                           "to_publish_p99": float(np.percentile(src.to_publish_ms, 99)),
-                                           "compute_p50": float(np.percentile(src.compute_ms, 50)),
-                                           "compute_p99": float(np.percentile(src.compute_ms, 99))}
+                                           "to_publish_p50": float(np.percentile(rx["to_publish_ms"], 50)),
+                                           "to_publish_p99": float(np.percentile(rx["to_publish_ms"], 99)),
+                                           "compute_p50": float(np.percentile(rx["compute_ms"], 50)),
+                                           "compute_p99": float(np.percentile(rx["compute_ms"], 99))}
                 # the last hop: the estimator's publish -> here (rover -> ground link and this node)
-                transit = lat - np.asarray(src.to_publish_ms)
+                transit = lat - rx["to_publish_ms"]
                 rep["latency_ms"][name].update(transit_p50=float(np.percentile(transit, 50)),
                                                transit_p99=float(np.percentile(transit, 99)),
                                                transit_max=float(transit.max()))
