@@ -58,9 +58,10 @@ def _rig_where(rig: Rig, key: str) -> str:
     return where(rig.source, line, key)
 
 
-def _events_where(source, index: int) -> str:
-    """Where event ``index`` (0-based over the stream) is: ``events.txt:line`` for text."""
-    path = getattr(source, "events_path", None)
+def _row_where(source, path_attr: str, index: int, what: str) -> str:
+    """Where row ``index`` (0-based over the stream) of the table in ``source.<path_attr>`` is:
+    ``file.txt:line`` for an ECD text table, else ``file [what index]``."""
+    path = getattr(source, path_attr, None)
     if isinstance(source, Recording) and path is not None and path.suffix.lower() == ".txt":
         try:
             line = text_row_line(path, index)
@@ -68,20 +69,15 @@ def _events_where(source, index: int) -> str:
             line = None
         if line is not None:
             return where(path, line)
-    return where(path if path is not None else source.path, key=f"event {index}")
+    return where(path if path is not None else source.path, key=f"{what} {index}")
+
+
+def _events_where(source, index: int) -> str:
+    return _row_where(source, "events_path", index, "event")
 
 
 def _imu_where(source, index: int) -> str:
-    """Where IMU sample ``index`` is: ``imu.txt:line`` for an ECD folder."""
-    path = getattr(source, "imu_path", None)
-    if isinstance(source, Recording) and path is not None:
-        try:
-            line = text_row_line(path, index)
-        except RecordingError:
-            line = None
-        if line is not None:
-            return where(path, line)
-    return where(path if path is not None else source.path, key=f"imu sample {index}")
+    return _row_where(source, "imu_path", index, "imu sample")
 
 
 def _check_span(what: str, t0: float, t1: float, at: str) -> None:

@@ -251,19 +251,17 @@ def run_offline(
     Raises:
         KeyboardInterrupt: after the interrupted run's folder is in place (its message says where).
     """
-    for name in estimators:
-        if name not in ESTIMATORS:
-            raise RunError(f"unknown estimator {name!r} (available: {', '.join(ESTIMATORS)})")
+    estimators = _check_estimators(estimators)
     from nvbm.messages.validate import check_for_run
 
-    rec = check_for_run(rec, tuple(estimators), allow_gaps=allow_gaps)  # IMU, landmarks, span, gaps: before any output
+    rec = check_for_run(rec, estimators, allow_gaps=allow_gaps)  # IMU, landmarks, span, gaps: before any output
     out_dir = Path(out_dir)
     rig_file = Path(rec.rig.source)
     check_disjoint([rec.path, rig_file if rig_file.is_file() else None], [out_dir])
     sofar = RunSoFar()
     with StagedDir(out_dir, kind="run", force=overwrite) as stage:
         try:
-            res = _run(rec, stage.path, sofar, estimators=tuple(estimators), frontend_config=frontend_config,
+            res = _run(rec, stage.path, sofar, estimators=estimators, frontend_config=frontend_config,
                        backend_config=backend_config, smoother_config=smoother_config, progress=progress,
                        batch_events=batch_events, plots=plots)
         except KeyboardInterrupt:
