@@ -225,22 +225,17 @@ def _proc_counts(pid: int) -> tuple[int, int]:
     return ticks, invol
 
 
-class NodeLoad:
-    """Samples every node's CPU time and involuntary context switches (a thread preempted while
-    runnable: by a higher-priority thread, or at the end of its slice) every ``every_s`` while
-    ``nvbm up`` runs; :meth:`figures` gives each node's CPU share (% of one core) and preemptions
-    per second over the replay's steady part -- from ``skip_s`` after the player appears to the
-    last sample with every node alive."""
+class Periodic:
+    """A background thread that calls :meth:`_sample` every ``every_s`` inside a ``with`` block."""
 
-    def __init__(self, every_s: float = 0.5, skip_s: float = 3.0):
+    def __init__(self, every_s: float):
         import threading
 
-        self.every_s, self.skip_s = every_s, skip_s
-        self.samples: list[tuple[float, dict]] = []
+        self.every_s = every_s
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
 
-    def __enter__(self) -> "NodeLoad":
+    def __enter__(self):
         self._t.start()
         return self
 
@@ -249,18 +244,39 @@ class NodeLoad:
         self._t.join()
 
     def _run(self) -> None:
-        t_play = None
         while not self._stop.wait(self.every_s):
-            pids = node_pids()
-            now = time.monotonic()
-            if "play" in pids and t_play is None:
-                t_play = now
-            if t_play is None or now - t_play < self.skip_s or len(pids) < len(ROLES):
-                continue
-            try:
-                self.samples.append((now, {r: _proc_counts(p) for r, p in pids.items()}))
-            except OSError:  # a node ended: the steady part is over
+            if self._sample() is False:  # the sampler says there is nothing more to sample
                 return
+
+    def _sample(self) -> bool | None:
+        raise NotImplementedError
+
+
+class NodeLoad(Periodic):
+    """Samples every node's CPU time and involuntary context switches (a thread preempted while
+    runnable: by a higher-priority thread, or at the end of its slice) every ``every_s`` while
+    ``nvbm up`` runs; :meth:`figures` gives each node's CPU share (% of one core) and preemptions
+    per second over the replay's steady part -- from ``skip_s`` after the player appears to the
+    last sample with every node alive."""
+
+    def __init__(self, every_s: float = 0.5, skip_s: float = 3.0):
+        super().__init__(every_s)
+        self.skip_s = skip_s
+        self.samples: list[tuple[float, dict]] = []
+        self._t_play: float | None = None
+
+    def _sample(self) -> bool | None:
+        pids = node_pids()
+        now = time.monotonic()
+        if "play" in pids and self._t_play is None:
+            self._t_play = now
+        if self._t_play is None or now - self._t_play < self.skip_s or len(pids) < len(ROLES):
+            return None
+        try:
+            self.samples.append((now, {r: _proc_counts(p) for r, p in pids.items()}))
+        except OSError:  # a node ended: the steady part is over
+            return False
+        return None
 
     def figures(self) -> dict[str, tuple[float, float]]:
         if len(self.samples) < 2:

@@ -29,7 +29,6 @@ import json
 import os
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -37,7 +36,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from latency import ROLES, estimate_rows, node_pids, rss_kb  # noqa: E402  (bench/latency.py)
+from latency import ROLES, Periodic, estimate_rows, node_pids, rss_kb  # noqa: E402  (bench/latency.py)
 
 FLAT = 0.10  # the verdicts' tolerance: (max - min) / min over the minutes after the first
 
@@ -79,28 +78,17 @@ def cut_recording(rec, t_a: float, t_b: float, out: Path) -> Path:
                                 gt[(gt["t"] >= t_a) & (gt["t"] <= t_b)], fmt="npz"))
 
 
-class Sampler:
+class Sampler(Periodic):
     """Every ``every_s``: each node's RSS (kB) and the load average, stamped with the wall time."""
 
     def __init__(self, every_s: float = 2.0):
-        self.every_s = every_s
+        super().__init__(every_s)
         self.samples: list[tuple[float, float, dict[str, int]]] = []
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
 
-    def __enter__(self) -> "Sampler":
-        self._t.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._t.join()
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.every_s):
-            rss = {role: kb for role, pid in node_pids().items() if (kb := rss_kb(pid)) is not None}
-            if rss:
-                self.samples.append((time.time(), os.getloadavg()[0], rss))
+    def _sample(self) -> None:
+        rss = {role: kb for role, pid in node_pids().items() if (kb := rss_kb(pid)) is not None}
+        if rss:
+            self.samples.append((time.time(), os.getloadavg()[0], rss))
 
 
 def play_start(logs: Path) -> float | None:
