@@ -99,9 +99,15 @@ class CameraImu:
         return T
 
 
+#: Gravity's direction in L for a level rover (L's z up).
+DOWN_L = (0.0, 0.0, -1.0)
+
+
 @dataclass(frozen=True)
 class ImuNoise:
-    """IMU rate and noise (continuous-time densities), and the local gravity magnitude."""
+    """IMU rate and noise (continuous-time densities), the local gravity magnitude and gravity's
+    direction in L (a unit vector; straight down, ``[0, 0, -1]``, unless the rover stands on a
+    slope)."""
 
     rate_hz: float
     gyro_noise_density: float  # rad/s/sqrt(Hz)
@@ -109,11 +115,93 @@ class ImuNoise:
     gyro_random_walk: float  # rad/s^2/sqrt(Hz)
     accel_random_walk: float  # m/s^3/sqrt(Hz)
     gravity: float = 9.81  # m/s^2
+    gravity_direction_L: tuple[float, float, float] = DOWN_L
 
     @property
     def gravity_L(self) -> np.ndarray:
-        """Gravity in L, ``[0, 0, -g]``."""
-        return np.array([0.0, 0.0, -self.gravity])
+        """Gravity in L, ``g * gravity_direction_L`` (``[0, 0, -g]`` exactly for a level rover)."""
+        if self.gravity_direction_L == DOWN_L:
+            return np.array([0.0, 0.0, -self.gravity])
+        return self.gravity * np.asarray(self.gravity_direction_L, dtype=np.float64)
+
+    @property
+    def level(self) -> bool:
+        """Gravity along L's -z exactly."""
+        return self.gravity_direction_L == DOWN_L
+
+    @property
+    def tilt_deg(self) -> float:
+        """Angle between gravity and L's -z, degrees."""
+        return math.degrees(math.acos(max(-1.0, min(1.0, -float(self.gravity_direction_L[2])))))
+
+
+def _sigma3(v) -> np.ndarray | None:
+    return None if v is None else np.broadcast_to(np.asarray(v, dtype=np.float64), (3,)).copy()
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """The rig's declared 1-sigma calibration uncertainty (``[uncertainty]``; DESIGN "Calibration").
+
+    ``None`` means trusted exactly. A rig without the table has every field ``None`` and behaves as
+    before, bit for bit. Landmark positions keep their own ``position_sigma_m`` (not here).
+
+    Attributes:
+        focal_rel: fx and fy, relative (0.003 = 0.3 %).
+        principal_px: cx and cy, pixels.
+        distortion: (5,) per coefficient ``k1 k2 p1 p2 k3`` (0 keeps one fixed).
+        R_CB_deg: (3,) camera mount, about each axis of C, degrees (a scalar in the file is all three).
+        t_CB_m: (3,) lever arm, each axis, metres.
+        time_offset_s: camera-IMU clock offset, seconds.
+        gravity_tilt_deg: gravity's direction in L may be this far from ``gravity_direction_L``.
+    """
+
+    focal_rel: float | None = None
+    principal_px: float | None = None
+    distortion: tuple[float, float, float, float, float] | None = None
+    R_CB_deg: np.ndarray | None = None
+    t_CB_m: np.ndarray | None = None
+    time_offset_s: float | None = None
+    gravity_tilt_deg: float | None = None
+
+    FIELDS = ("focal_rel", "principal_px", "distortion", "R_CB_deg", "t_CB_m", "time_offset_s", "gravity_tilt_deg")
+
+    def __post_init__(self) -> None:
+        for name in ("R_CB_deg", "t_CB_m"):
+            object.__setattr__(self, name, _sigma3(getattr(self, name)))
+        if self.distortion is not None:
+            object.__setattr__(self, "distortion", tuple(float(d) for d in self.distortion))
+
+    @property
+    def declared(self) -> bool:
+        """The rig declares an ``[uncertainty]`` table (any field set)."""
+        return any(getattr(self, n) is not None for n in self.FIELDS)
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, Uncertainty):
+            return NotImplemented
+        for n in self.FIELDS:
+            a, b = getattr(self, n), getattr(other, n)
+            if (a is None) != (b is None) or (a is not None and not np.array_equal(a, b)):
+                return False
+        return True
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def toml_lines(self) -> list[str]:
+        """The ``[uncertainty]`` table's lines (none when nothing is declared)."""
+        if not self.declared:
+            return []
+        out = ["[uncertainty]"]
+        for n in self.FIELDS:
+            v = getattr(self, n)
+            if v is None:
+                continue
+            if isinstance(v, (tuple, np.ndarray)):
+                out.append(f"{n} = [" + ", ".join(repr(float(x)) for x in v) + "]")
+            else:
+                out.append(f"{n} = {float(v)!r}")
+        return out
 
 
 @dataclass(frozen=True)
@@ -133,6 +221,7 @@ class Rig:
     imu: ImuNoise
     landmarks: tuple[Landmark, ...]
     source: str = field(default="<memory>", compare=False)
+    uncertainty: Uncertainty = field(default_factory=Uncertainty)
 
     @property
     def landmark_ids(self) -> np.ndarray:
@@ -189,6 +278,10 @@ class Rig:
             f"accel_random_walk = {num(m.accel_random_walk)}",
             f"gravity = {num(m.gravity)}",
         ]
+        if not m.level:
+            lines.append(f"gravity_direction_L = {vec(m.gravity_direction_L)}   # unit vector")
+        if self.uncertainty.declared:
+            lines += ["", *self.uncertainty.toml_lines()]
         for lm in self.landmarks:
             lines += [
                 "",
@@ -219,11 +312,13 @@ _IMU_KEYS = {
     "gyro_random_walk",
     "accel_random_walk",
     "gravity",
+    "gravity_direction_L",
 }
-_IMU_REQUIRED = _IMU_KEYS - {"gravity"}
+_IMU_REQUIRED = _IMU_KEYS - {"gravity", "gravity_direction_L"}
+_UNCERTAINTY_KEYS = set(Uncertainty.FIELDS)
 _LANDMARK_KEYS = {"id", "frequency_hz", "position", "position_sigma_m"}
 _LANDMARK_REQUIRED = {"id", "frequency_hz", "position"}
-_TOP_KEYS = {"camera", "camera_imu", "imu", "landmark"}
+_TOP_KEYS = {"camera", "camera_imu", "imu", "landmark", "uncertainty"}
 
 
 _HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z0-9_.\-\s]+?)\s*\]\]?\s*(#.*)?$")
@@ -507,7 +602,9 @@ def rig_from_dict(
         gyro_random_walk=ck.number(t, "imu", "gyro_random_walk", positive=True),
         accel_random_walk=ck.number(t, "imu", "accel_random_walk", positive=True),
         gravity=ck.number(t, "imu", "gravity", positive=True) if "gravity" in t else 9.81,
+        gravity_direction_L=_gravity_direction(ck, t),
     )
+    uncertainty = _uncertainty_from_table(ck, data["uncertainty"]) if "uncertainty" in data else Uncertainty()
 
     lms = data["landmark"]
     if not isinstance(lms, list) or not lms:
@@ -539,4 +636,54 @@ def rig_from_dict(
             )
         seen_ids[lid], seen_f[f] = i, i
         landmarks.append(Landmark(lid, f, pos, sigma))
-    return Rig(camera, camera_imu, imu, tuple(landmarks), source=source)
+    return Rig(camera, camera_imu, imu, tuple(landmarks), source=source, uncertainty=uncertainty)
+
+
+#: How far a declared gravity direction may be from unit length (it is normalised).
+_UNIT_TOL = 1e-3
+
+
+def _gravity_direction(ck: _Checker, t: dict) -> tuple[float, float, float]:
+    if "gravity_direction_L" not in t:
+        return DOWN_L
+    g = ck.array(t, "imu", "gravity_direction_L", (3,))
+    n = float(np.linalg.norm(g))
+    if abs(n - 1.0) > _UNIT_TOL:
+        raise ck.fail("imu.gravity_direction_L", f"expected a unit vector, got length {n:.6f}")
+    if g[2] / n > -0.5:
+        raise ck.fail(
+            "imu.gravity_direction_L",
+            f"gravity {g.tolist()} is more than 60 deg from L's -z: L's z must point up (is the sign flipped?)",
+        )
+    g = g / n
+    return (float(g[0]), float(g[1]), float(g[2]))
+
+
+def _uncertainty_from_table(ck: _Checker, t: dict) -> Uncertainty:
+    ck.keys(t, "uncertainty", _UNCERTAINTY_KEYS, set())
+    vals: dict[str, Any] = {}
+    for key in ("focal_rel", "principal_px", "time_offset_s", "gravity_tilt_deg"):
+        if key in t:
+            vals[key] = ck.number(t, "uncertainty", key, nonneg=True)
+    for key in ("R_CB_deg", "t_CB_m"):
+        if key in t:
+            v = t[key]
+            a = ck.array(t, "uncertainty", key, (3,)) if isinstance(v, list) else \
+                np.full(3, ck.number(t, "uncertainty", key, nonneg=True))
+            if np.any(a < 0):
+                raise ck.fail(f"uncertainty.{key}", f"expected sigmas >= 0, got {v!r}")
+            vals[key] = a
+    if "distortion" in t:
+        d = ck.array(t, "uncertainty", "distortion", (5,))
+        if np.any(d < 0):
+            raise ck.fail("uncertainty.distortion", f"expected sigmas >= 0, got {t['distortion']!r}")
+        vals["distortion"] = tuple(float(x) for x in d)
+    limits = {"focal_rel": 0.2, "principal_px": 50.0, "time_offset_s": 0.1, "gravity_tilt_deg": 45.0}
+    for key, hi in limits.items():
+        if key in vals and vals[key] > hi:
+            raise ck.fail(f"uncertainty.{key}", f"sigma {vals[key]} is implausibly large (at most {hi})")
+    if "R_CB_deg" in vals and vals["R_CB_deg"].max() > 20.0:
+        raise ck.fail("uncertainty.R_CB_deg", "sigma above 20 deg: calibrate the mount roughly first")
+    if "t_CB_m" in vals and vals["t_CB_m"].max() > 0.5:
+        raise ck.fail("uncertainty.t_CB_m", "sigma above 0.5 m: measure the lever arm roughly first")
+    return Uncertainty(**vals)
