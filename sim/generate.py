@@ -7,12 +7,15 @@ each call regenerates the identical stream. :func:`run_sim` writes a recording f
 
 ```
 DIR/events.txt|npz, imu.txt, groundtruth.txt, rig.toml   (messages.recording.write_recording)
+DIR/rig_true.toml           the rig the simulation ran on, written only when it differs from
+                            rig.toml (a tilted rover: its gravity_direction_L; calibration errors)
 DIR/truth_projections.npz   t (T,) camera clock s; landmark_ids (N,); u, v (T, N) raw (distorted)
                             pixels, NaN when behind/outside the visible cone; u_ideal, v_ideal
                             (T, N) undistorted pixels; depth_m (T, N) z in C; visible (T, N) bool
                             (in front, centre inside the sensor, not occluded)
 DIR/scenario.json           name, seed, duration, description, physics switches, trajectory spec,
-                            occlusions, true LED frequencies/phases, IMU initial biases, sensor
+                            occlusions, gravity (rover tilt, true and written directions in L),
+                            true LED frequencies/phases, IMU initial biases, sensor
                             nuisances (hot pixels, lamp, mains), event counts per source
 ```
 
@@ -57,6 +60,9 @@ from .scenarios import Scenario, get_scenario, list_scenarios
 from .trajectory import Trajectory, build_trajectory
 
 Progress = Callable[[float], None]
+
+#: The truth beside ``rig.toml`` when the two differ.
+RIG_TRUE_TOML = "rig_true.toml"
 
 
 @dataclass(frozen=True)
@@ -110,6 +116,12 @@ class SimResult:
 
     @property
     def rig(self):
+        """The true rig: what the simulation ran on (``Scenario.true_rig``)."""
+        return self.scenario.true_rig
+
+    @property
+    def written_rig(self):
+        """The rig the recording's ``rig.toml`` says (``Scenario.rig``), before any calibration errors."""
         return self.scenario.rig
 
     def chunks(self) -> Iterator[EventChunk]:
@@ -134,7 +146,7 @@ class SimResult:
 
 
 def _truth(scn: Scenario, traj: Trajectory, stream: EventStream, duration_s: float) -> TruthProjections:
-    rig = scn.rig
+    rig = scn.true_rig
     n = int(math.floor(duration_s * scn.truth_rate_hz + 1e-9)) + 1
     t = np.arange(n) / scn.truth_rate_hz
     P = rig.landmark_positions
@@ -159,7 +171,7 @@ MIN_WINDOW_S = 0.01
 def min_duration_s(scenario: Scenario) -> float:
     """The shortest duration (camera seconds) with one 10 ms NVBM window, two IMU samples and two
     ground-truth poses: anything shorter gives a recording the pipeline can make nothing of."""
-    rig = scenario.rig
+    rig = scenario.true_rig
     rate, off = rig.imu.rate_hz, rig.camera_imu.time_offset_s
     k0 = max(int(np.ceil(-off * rate - 1e-9)), 0)  # the first IMU sample at camera time >= 0 (imu_times)
     second_imu = (k0 + 1) / rate + off
@@ -197,8 +209,8 @@ def simulate(
     scn = get_scenario(scenario) if isinstance(scenario, str) else scenario
     duration = _check_run_args(scn, seed, duration_s)
     seed = int(seed)
-    rig = scn.rig
-    traj = build_trajectory(scn.trajectory, scn.physics, rig.imu.gravity, duration, seed)
+    rig = scn.true_rig  # everything physical runs on the truth
+    traj = build_trajectory(scn.trajectory, scn.physics, rig.imu.gravity_L, duration, seed)
     imu, bias = simulate_imu(traj, rig, scn.physics, duration, seed)
     n_gt = int(math.floor(duration * scn.groundtruth_rate_hz + 1e-9)) + 1
     gt = traj.poses(np.arange(n_gt) / scn.groundtruth_rate_hz)
@@ -277,11 +289,15 @@ def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | 
             yield ch.events
 
     try:
-        path = Path(write_recording(out, res.rig, counted(), res.imu, res.groundtruth, fmt=fmt))
+        path = Path(write_recording(out, res.written_rig, counted(), res.imu, res.groundtruth, fmt=fmt))
     finally:
         if bar is not None:
             bar.close()
     res.truth.save(path / "truth_projections.npz")
+    true_toml = res.rig.to_toml()
+    if true_toml != res.written_rig.to_toml():
+        with atomic_write(path / RIG_TRUE_TOML) as fh:
+            fh.write(true_toml)
     total = sum(counts.values())
     scn = res.scenario
     meta = {
@@ -301,6 +317,12 @@ def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | 
             "nominal_hz": res.rig.frequencies_hz,
             "true_hz": res.leds.freq_hz,
             "phase_cycles": res.leds.phase,
+        },
+        "gravity": {
+            "rover_tilt_deg": list(scn.physics.rover_tilt_deg),
+            "true_direction_L": list(res.rig.imu.gravity_direction_L),
+            "written_direction_L": list(res.written_rig.imu.gravity_direction_L),
+            "true_tilt_deg": res.rig.imu.tilt_deg,
         },
         "imu_initial_bias": {"accel_mps2": res.imu_bias[0, :3], "gyro_rad_s": res.imu_bias[0, 3:]},
         "sensor": {

@@ -4,7 +4,9 @@ Clock: IMU sample k carries ``t_imu_k = k / rate_hz`` (IMU clock) and is taken a
 ``t_imu_k + time_offset_s`` (DESIGN: ``t_camera = t_imu + time_offset_s``). Samples cover
 camera times [0, duration].
 
-Before noise: ``f_B = R_LB^T (a_L - g_L)`` (reads +g up at rest; ``g_L = [0, 0, -g]``) and
+Before noise: ``f_B = R_LB^T (a_L - g_L)`` (reads +g up at rest) with ``g_L`` the true rig's
+gravity in L (``[0, 0, -g]`` for a level rover; tilted when the rover stands on a slope, so pass
+:attr:`sim.scenarios.Scenario.true_rig`, not the written rig) and
 ``omega_B`` (body rates) from :class:`sim.trajectory.Trajectory`, exact to ~1e-9. Then
 ``f = f_B + b_a + n_a``, ``omega = omega_B + b_g + n_g`` with discrete white noise
 ``sigma = density * sqrt(rate_hz)`` and biases ``b_{k+1} = b_k + rw * sqrt(dt) * N(0, 1)`` from
@@ -37,7 +39,8 @@ def imu_times(rig: Rig, duration_s: float) -> np.ndarray:
 
 
 def true_imu(traj: Trajectory, rig: Rig, t_imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Noise-free (specific force (N, 3) m/s^2, body rate (N, 3) rad/s) at IMU-clock times."""
+    """Noise-free (specific force (N, 3) m/s^2, body rate (N, 3) rad/s) at IMU-clock times (``rig``:
+    the true rig; its gravity and clock offset are the physics)."""
     t_cam = np.asarray(t_imu, dtype=np.float64) + rig.camera_imu.time_offset_s
     R = traj.rotation(t_cam)
     a = traj.acceleration(t_cam) - rig.imu.gravity_L[None]

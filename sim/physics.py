@@ -42,6 +42,13 @@ What the front end faces with the defaults (paper scenarios, 1300 mcd LEDs at 4-
 - IMU (MTi-670 class, values from the rig): white noise density -> discrete sigma = density *
   sqrt(rate); initial constant bias per axis N(0, 0.1 deg/s) gyro and N(0, 3 mg) accelerometer,
   plus the rig's bias random walk. Point samples (no anti-alias filter, no scale-factor errors).
+- Rover tilt (``rover_tilt_deg = (roll, pitch)``, default level): the rover stands on a slope, so
+  true gravity in L is ``g * Rx(roll) Ry(pitch) [0, 0, -1]`` (active rotations about L's x, then
+  L's y; :func:`gravity_direction`), not along L's -z. The UAV's thrust and attitude and the IMU's
+  specific force follow that true gravity; the rig written to the recording keeps what the
+  scenario's rig says (level unless it declares ``gravity_direction_L``), and ``rig_true.toml``
+  beside it then holds the truth. Way-points, the ground idle and the vertical take-off stay in L's
+  coordinates (the UAV flies relative to the sloped rover, "up" being L's z).
 
 Not modelled (each is a known gap): events from the moving background texture, motion of the
 spot between edges, LED emission pattern (the LEDs radiate isotropically), ON/OFF threshold
@@ -50,12 +57,33 @@ asymmetry, IMU scale factor/misalignment/saturation, readout bandwidth limits.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
+
+from nvbm.messages.rig import DOWN_L
 
 from .errors import SimError
 
 #: Mean threshold used to calibrate ``contrast_gain`` (documented in the module docstring).
 _NOMINAL_C = 0.2
+
+#: Largest rover roll or pitch accepted, degrees: no rover parks on a steeper slope, and beyond it
+#: the trajectory's heading (horizontal in L) could come close to the thrust axis.
+MAX_TILT_DEG = 45.0
+
+#: Fields that may be negative (signed angles).
+_SIGNED = ("rover_tilt_deg",)
+
+
+def gravity_direction(roll_deg: float, pitch_deg: float) -> tuple[float, float, float]:
+    """Unit direction of gravity in L for a rover rolled by ``roll_deg`` about L's x and pitched by
+    ``pitch_deg`` about L's y: ``Rx(roll) Ry(pitch) [0, 0, -1]`` (exactly ``(0, 0, -1)`` when level)."""
+    if roll_deg == 0.0 and pitch_deg == 0.0:
+        return DOWN_L
+    r, p = math.radians(roll_deg), math.radians(pitch_deg)
+    # Ry(p) [0,0,-1] = [-sin p, 0, -cos p]; then Rx(r)
+    x, y, z = -math.sin(p), 0.0, -math.cos(p)
+    return (x, math.cos(r) * y - math.sin(r) * z, math.sin(r) * y + math.cos(r) * z)
 
 
 @dataclass(frozen=True)
@@ -119,10 +147,13 @@ class Physics:
     gyro_bias_sigma_rad_s: float = 1.75e-3  # std of the initial gyro bias per axis (0.1 deg/s)
     accel_bias_sigma_mps2: float = 0.03  # std of the initial accelerometer bias per axis (3 mg)
 
+    # --- rover -------------------------------------------------------------------------------
+    rover_tilt_deg: tuple[float, float] = (0.0, 0.0)  # (roll about L's x, pitch about L's y), degrees
+
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, bool):
+            if isinstance(v, bool) or f.name in _SIGNED:
                 continue
             vals = v if isinstance(v, tuple) else (v,)
             for x in vals:
@@ -138,6 +169,15 @@ class Physics:
             raise SimError(f"Physics.psf_sigma_px: expected > 0, got {self.psf_sigma_px!r}")
         if self.lamp_modulation >= 1.0:
             raise SimError(f"Physics.lamp_modulation: expected a fraction in [0, 1), got {self.lamp_modulation!r}")
+        tilt = self.rover_tilt_deg
+        if isinstance(tilt, list):
+            tilt = tuple(tilt)
+            object.__setattr__(self, "rover_tilt_deg", tilt)
+        if (not isinstance(tilt, tuple) or len(tilt) != 2
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                           and abs(x) < MAX_TILT_DEG for x in tilt)):
+            raise SimError(f"Physics.rover_tilt_deg: expected (roll, pitch) in degrees, each finite and within "
+                           f"+-{MAX_TILT_DEG:g}, got {tilt!r}")
         for name in ("hot_rate_hz", "vibration_hz", "vibration_accel_hz"):
             lo, hi = getattr(self, name)
             if lo > hi or lo <= 0.0:
@@ -168,6 +208,11 @@ class Physics:
             imu_bias=False,
             imu_bias_walk=False,
         )
+
+    @property
+    def gravity_direction_L(self) -> tuple[float, float, float]:
+        """True gravity's unit direction in L (:func:`gravity_direction` of ``rover_tilt_deg``)."""
+        return gravity_direction(*self.rover_tilt_deg)
 
     def switches(self) -> dict:
         """All fields as a JSON-friendly dict (tuples become lists)."""

@@ -1,6 +1,7 @@
-"""Built-in scenarios: the paper's experiment (hover, square) and the Mars long-range conjecture.
+"""Built-in scenarios: the paper's experiment (hover, square), a tilted rover, the Mars long-range conjecture.
 
-Frames: L is the rover frame, z up, gravity ``[0, 0, -g]``, rover body centred on the z axis
+Frames: L is the rover frame, z up, gravity ``[0, 0, -g]`` (a level rover; on a slope,
+``Physics.rover_tilt_deg``, true gravity is tilted in L), rover body centred on the z axis
 (3 x 3 x 3 m, x in [-1.5, 1.5], y in [-1.5, 1.5], z in [0, 3]); the UAV flies on the -x side
 and yaws to face the rover. B: x forward (toward the rover), y left, z up along the thrust.
 Camera (DVXplorer, 640 x 480, 45 deg horizontal FOV, fx = fy = 320 / tan(22.5 deg) = 772.5,
@@ -18,6 +19,14 @@ cx = 320, cy = 240) looks along body +x: ``R_CB = [[0,-1,0],[0,0,-1],[1,0,0]]``;
   (-4,-1.5) -> (-6.5,-1.5) -> (-6.5,1.5) -> (-4,1.5) at 1.5 m, 0.8 m/s^2 peak, 1.1-1.2 m/s peak, 1 s holds
   at the corners (legs 4.9-5.3 s, back at the start at ~28 s, then it repeats); range
   4.0-6.7 m; LED 500 Hz occluded 12.0-13.5 s. 30 s.
+- ``paper-slope``: paper-square's rover and flight, the rover parked on a slope of 8 deg roll
+  (about L's x) and 5 deg pitch (about L's y): true gravity in L is 9.42 deg off L's -z
+  (``g [-0.0872, 0.1386, -0.9865]``). The loop is a little wider, (-4,-2) -> (-7.5,-2) -> (-7.5,2)
+  -> (-4,2), and 1.8 m above the slope (in L; the thrust follows true gravity, so the camera looks
+  ~5 deg lower than on a level rover and at 1.5 m the top LEDs would leave the image near 4 m),
+  for a range of 4.0-7.8 m to the rover's centre (0, 0, 1.5); the written rig is level
+  (what today's rigs say) and declares ``[uncertainty] gravity_tilt_deg = 10``; ``rig_true.toml``
+  holds the true gravity direction. LED 500 Hz occluded 12.0-13.5 s. 30 s.
 - ``mars-far``: Mars gravity 3.71; 7 LEDs on the rover's corners/faces 2-3 m apart
   (z 0.3..2.8 m, none aligned along the view direction), 10,600 mcd (inverse square: the 1300 mcd
   seen at 7 m gives the same irradiance at 20 m); a loop at 10-21 m range, 2.5-4 m altitude,
@@ -35,7 +44,7 @@ from typing import Callable
 
 import numpy as np
 
-from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
+from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig, Uncertainty
 
 from .errors import SimError
 from .physics import Physics
@@ -54,7 +63,8 @@ class Scenario:
 
     Attributes:
         name, description: as listed by ``nvbm sim --list``.
-        rig: the rig written to the recording (nominal LED frequencies).
+        rig: the rig written to the recording (nominal LED frequencies); the simulation itself runs
+            on :attr:`true_rig`.
         trajectory: what the UAV flies.
         physics: the effects and their magnitudes.
         duration_s: default duration, seconds.
@@ -76,6 +86,15 @@ class Scenario:
     truth_rate_hz: float = 1000.0
     groundtruth_rate_hz: float = 200.0
     chunk_s: float = 0.25
+
+    @property
+    def true_rig(self) -> Rig:
+        """The rig the simulation runs on: :attr:`rig` with gravity's direction in L from the physics
+        (``Physics.rover_tilt_deg``; the physics is the truth, whatever the written rig declares)."""
+        g_dir = self.physics.gravity_direction_L
+        if g_dir == self.rig.imu.gravity_direction_L:
+            return self.rig
+        return replace(self.rig, imu=replace(self.rig.imu, gravity_direction_L=g_dir))
 
     def with_physics(self, **changes) -> "Scenario":
         """A copy with some physics fields changed (``SimError`` on an unknown field)."""
@@ -158,6 +177,28 @@ def paper_square() -> Scenario:
     )
 
 
+#: paper-slope's slope: (roll about L's x, pitch about L's y), degrees.
+SLOPE_TILT_DEG = (8.0, 5.0)
+
+
+def paper_slope() -> Scenario:
+    loop = ((-7.5, -2.0, 1.8), (-7.5, 2.0, 1.8), (-4.0, 2.0, 1.8), (-4.0, -2.0, 1.8))
+    rig = replace(_rig(PAPER_LED_POSITIONS), uncertainty=Uncertainty(gravity_tilt_deg=10.0))
+    return Scenario(
+        name="paper-slope",
+        description="paper-square's rover on an 8 deg roll / 5 deg pitch slope (level rig, gravity_tilt_deg "
+        "declared), a 3.5 x 4 m loop at 4-7.8 m (30 s)",
+        rig=rig,
+        trajectory=TrajectorySpec(
+            start_xy=(-4.0, -2.0), takeoff_alt_m=1.8, loop=loop, max_accel_mps2=0.8, hold_s=1.0,
+            look_at=(0.0, 0.0, 1.5),
+        ),
+        physics=Physics(rover_tilt_deg=SLOPE_TILT_DEG),
+        duration_s=30.0,
+        occlusions=((6, 12.0, 13.5),),
+    )
+
+
 def mars_far() -> Scenario:
     loop = ((-21.0, -3.0, 3.5), (-21.0, 3.0, 4.0), (-12.0, 3.0, 2.5), (-10.0, -2.0, 2.5))
     return Scenario(
@@ -193,6 +234,7 @@ SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "paper-hover": paper_hover,
     "paper-square": paper_square,
     "mars-far": mars_far,
+    "paper-slope": paper_slope,
     "tiny": tiny,
 }
 

@@ -7,14 +7,17 @@ both ends, so the attitude and the angular rate are continuous; C3), plus a slow
 differentiated analytically, so velocity and acceleration are exact.
 
 Attitude (frame B: x forward toward the rover, y left, z up along the thrust):
-``z_B = (a_nom + g e_z) / |.|`` with ``a_nom`` the flight acceleration (without the vibration,
-which shakes the frame, not the thrust vector); the heading ``x_c`` is the horizontal direction
-to the look-at point, turned by a small yaw wander; ``y_B = z_B x x_c / |.|``,
+``z_B = (a_nom - g_L) / |.|`` with ``a_nom`` the flight acceleration (without the vibration,
+which shakes the frame, not the thrust vector) and ``g_L`` true gravity in L (``[0, 0, -g]`` for a
+level rover, tilted on a slope: ``Physics.rover_tilt_deg``); the heading ``x_c`` is the direction
+to the look-at point in L's x-y plane, turned by a small yaw wander; ``y_B = z_B x x_c / |.|``,
 ``x_B = y_B x z_B``; then the motor wobble ``R_LB = R_nom Exp(w(t))`` with ``w`` sines in B.
 The body rate ``omega_B`` (``R^T dR/dt = [omega_B]x``) is the 5-point, 4th-order central
 difference of ``Log(R(t)^T R(t + j h))`` at h = 0.1 ms, exact to ~1e-9 rad/s.
 
-All times are the camera clock, seconds; positions in L, metres.
+All times are the camera clock, seconds; positions in L, metres. Way-points, the ground idle and
+the vertical take-off are in L's coordinates also when the rover is tilted (the UAV flies relative
+to the sloped rover; only the thrust direction follows true gravity).
 """
 
 from __future__ import annotations
@@ -144,7 +147,7 @@ class Trajectory:
     takeoff_t0: float
     takeoff_s: float
     look_at: np.ndarray
-    gravity: float
+    gravity_L: np.ndarray  # (3,) true gravity in L, m/s^2
     wander: _Sines
     yaw_wander: _Sines  # only column 0 used, radians
     vib_lin: _Sines  # position amplitude, metres
@@ -205,7 +208,7 @@ class Trajectory:
         """(N, 3, 3) ``R_LB``: columns are B's axes in L."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         p, _, a = self._nominal(t)
-        z = a + np.array([0.0, 0.0, self.gravity])
+        z = a - self.gravity_L[None]
         z /= np.linalg.norm(z, axis=1, keepdims=True)
         d = self.look_at[None, :2] - p[:, :2]
         psi = np.arctan2(d[:, 1], d[:, 0])
@@ -273,13 +276,20 @@ def _schedule(spec: TrajectorySpec, end_s: float):
     return t0, T, p0, dp
 
 
-def build_trajectory(spec: TrajectorySpec, physics: Physics, gravity: float, end_s: float, seed: int) -> Trajectory:
+def build_trajectory(spec: TrajectorySpec, physics: Physics, gravity, end_s: float, seed: int) -> Trajectory:
     """The exact trajectory for a spec, the physics' vibration and wander, drawn from ``seed``.
 
     Args:
         end_s: the schedule covers at least [0, end_s] (camera clock, seconds).
-        gravity: local gravity magnitude, m/s^2 (sets the tilt for a given acceleration).
+        gravity: true gravity in L, a (3,) vector in m/s^2 (the true rig's ``imu.gravity_L``); a
+            scalar ``g`` means a level rover, ``[0, 0, -g]``. Sets the thrust direction, hence the
+            tilt for a given acceleration.
     """
+    g = np.asarray(gravity, dtype=np.float64)
+    g_L = np.array([0.0, 0.0, -float(g)]) if g.ndim == 0 else g.reshape(-1)
+    if g_L.shape != (3,) or not np.all(np.isfinite(g_L)) or g_L[2] >= 0.0:
+        raise SimError(f"build_trajectory: gravity: expected g > 0 or a finite (3,) vector pointing down "
+                       f"(z < 0) in L, got {gravity!r}")
     if spec.takeoff_s <= 0 or spec.max_accel_mps2 <= 0:
         raise SimError(
             f"TrajectorySpec: takeoff_s and max_accel_mps2 must be > 0, got {spec.takeoff_s}, {spec.max_accel_mps2}"
@@ -314,7 +324,7 @@ def build_trajectory(spec: TrajectorySpec, physics: Physics, gravity: float, end
         takeoff_t0=float(t0[1]),
         takeoff_s=spec.takeoff_s,
         look_at=np.asarray(spec.look_at, dtype=np.float64),
-        gravity=float(gravity),
+        gravity_L=g_L.copy(),
         wander=wander,
         yaw_wander=yaw,
         vib_lin=vib_lin,

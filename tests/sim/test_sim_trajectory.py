@@ -14,7 +14,7 @@ from nvbm.sim.trajectory import build_trajectory
 
 def _traj(name, physics=None, end_s=40.0, seed=0):
     scn = get_scenario(name)
-    return build_trajectory(scn.trajectory, physics or scn.physics, scn.rig.imu.gravity, end_s, seed), scn
+    return build_trajectory(scn.trajectory, physics or scn.physics, scn.true_rig.imu.gravity_L, end_s, seed), scn
 
 
 def test_velocity_and_acceleration_are_the_derivatives_of_position():
