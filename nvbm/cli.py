@@ -45,9 +45,16 @@ def _progress_bar(desc: str, enabled: bool = True):
 
 
 def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s: float | None = None,
-            fmt: str = "txt", list_only: bool = False, overwrite: bool = False, progress: bool = True) -> int:
-    """``nvbm sim``: write a simulated recording (or list the scenarios); ``overwrite`` is ``--force``."""
+            fmt: str = "txt", list_only: bool = False, overwrite: bool = False, progress: bool = True,
+            miscalibrate: bool = False, calibration_seed: int | None = None,
+            calibration_scale: float | None = None) -> int:
+    """``nvbm sim``: write a simulated recording (or list the scenarios); ``overwrite`` is ``--force``;
+    ``miscalibrate`` writes rig.toml with seeded calibration errors and the truth as rig_true.toml."""
     from nvbm.sim import list_scenarios, run_sim
+
+    from .flags import check_calibration_flags
+
+    check_calibration_flags(miscalibrate, calibration_seed, calibration_scale)
 
     if list_only or scenario is None:
         for name, desc in list_scenarios():
@@ -59,7 +66,9 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
     update, close = _progress_bar(f"sim {scenario}", progress)
     try:
         path = run_sim(scenario, out, seed=seed, duration_s=duration_s, fmt=fmt,
-                       progress=(lambda f: update(f, 1.0)) if update else False, overwrite=overwrite)
+                       progress=(lambda f: update(f, 1.0)) if update else False, overwrite=overwrite,
+                       miscalibrate=miscalibrate, calibration_seed=calibration_seed,
+                       calibration_scale=calibration_scale)
     finally:
         close()
     files = sorted(p.name for p in Path(path).iterdir() if not p.name.startswith("."))
@@ -321,6 +330,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's)")
     s.add_argument("--format", choices=("txt", "npz"), default="txt", help="events file format (default txt)")
     s.add_argument("--list", action="store_true", help="list the scenarios")
+    s.add_argument("--miscalibrate", action="store_true",
+                   help="write rig.toml with seeded calibration errors drawn from the declared [uncertainty] (or a "
+                        "real calibration's: focal 0.3 %%, principal point 0.5 px, mount 0.15 deg, lever arm 3 mm, "
+                        "clock 1 ms, LEDs 3 mm) and the truth as rig_true.toml; the errors go into scenario.json")
+    s.add_argument("--calibration-seed", type=int, default=None, metavar="N",
+                   help="seed of the calibration errors (default: --seed)")
+    s.add_argument("--calibration-scale", type=float, default=None, metavar="S",
+                   help="multiply every calibration error by S (default 1; 0: the exact rig with [uncertainty])")
     s.add_argument("--force", action="store_true", help=FORCE_HELP)
 
     r = sub.add_parser("run", help="run the pipeline offline over a recording")
@@ -372,7 +389,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "sim":
             return cmd_sim(args.scenario, args.out, seed=args.seed, duration_s=args.duration, fmt=args.format,
-                           list_only=args.list, overwrite=args.force, progress=progress)
+                           list_only=args.list, overwrite=args.force, progress=progress,
+                           miscalibrate=args.miscalibrate, calibration_seed=args.calibration_seed,
+                           calibration_scale=args.calibration_scale)
         if args.command == "run":
             return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators,
                            plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,

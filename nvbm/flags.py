@@ -66,3 +66,16 @@ def parse_roles(spec: str, flag: str = "--wait-for") -> tuple[str, ...]:
         raise FlagError(f"{flag} {spec!r}: unknown role {', '.join(bad)}; expected a comma list of "
                         f"{', '.join(ROLES)} (empty: wait for none)")
     return names
+
+def check_calibration_flags(miscalibrate: bool, seed: int | None, scale: float | None) -> None:
+    """``nvbm sim``'s ``--calibration-seed N`` (an integer >= 0) and ``--calibration-scale S`` (finite,
+    >= 0) need ``--miscalibrate``."""
+    for flag, v in (("--calibration-seed", seed), ("--calibration-scale", scale)):
+        if v is not None and not miscalibrate:
+            raise FlagError(f"{flag} {v:g}: expected only with --miscalibrate (it shapes the calibration "
+                            "errors that --miscalibrate draws)")
+    if seed is not None and seed < 0:
+        raise FlagError(f"--calibration-seed {seed}: expected an integer >= 0")
+    if scale is not None and (not math.isfinite(scale) or scale < 0):
+        raise FlagError(f"--calibration-scale {scale:g}: expected a finite factor >= 0 "
+                        "(1: the declared sigmas, 0: the exact rig)")

@@ -8,7 +8,8 @@ each call regenerates the identical stream. :func:`run_sim` writes a recording f
 ```
 DIR/events.txt|npz, imu.txt, groundtruth.txt, rig.toml   (messages.recording.write_recording)
 DIR/rig_true.toml           the rig the simulation ran on, written only when it differs from
-                            rig.toml (a tilted rover: its gravity_direction_L; calibration errors)
+                            rig.toml (a tilted rover: its gravity_direction_L; calibration errors:
+                            the true values with rig.toml's [uncertainty] and landmark sigmas)
 DIR/truth_projections.npz   t (T,) camera clock s; landmark_ids (N,); u, v (T, N) raw (distorted)
                             pixels, NaN when behind/outside the visible cone; u_ideal, v_ideal
                             (T, N) undistorted pixels; depth_m (T, N) z in C; visible (T, N) bool
@@ -16,7 +17,8 @@ DIR/truth_projections.npz   t (T,) camera clock s; landmark_ids (N,); u, v (T, N
 DIR/scenario.json           name, seed, duration, description, physics switches, trajectory spec,
                             occlusions, gravity (rover tilt, true and written directions in L),
                             true LED frequencies/phases, IMU initial biases, sensor
-                            nuisances (hot pixels, lamp, mains), event counts per source
+                            nuisances (hot pixels, lamp, mains), event counts per source,
+                            calibration_errors (rig.toml minus rig_true.toml, or null)
 ```
 
 Clocks: events, ground truth and projections are on the camera clock; ``imu`` is on the IMU
@@ -32,7 +34,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -230,6 +232,9 @@ def run_sim(
     fmt: str = "txt",
     progress: bool | Progress = True,
     overwrite: bool = False,
+    miscalibrate: bool = False,
+    calibration_seed: int | None = None,
+    calibration_scale: float | None = None,
 ) -> Path:
     """Simulate and write a recording folder (see the module docstring); returns its path.
 
@@ -238,6 +243,12 @@ def run_sim(
         progress: True shows a tqdm bar on stderr, a callable gets the fraction done, False none.
         overwrite: replace an earlier nvbm output in ``out`` (``nvbm sim --force``); without it a
             non-empty ``out`` is an :class:`~messages.outdir.OutputError`, as is one nvbm did not write.
+        miscalibrate: write ``rig.toml`` with seeded calibration errors drawn from the declared
+            uncertainty (:func:`sim.calibration_errors.miscalibrate`; its gravity direction stays
+            the scenario rig's) and the truth as ``rig_true.toml``; the errors go into
+            ``scenario.json``'s ``calibration_errors``. The simulation runs on the truth either way.
+        calibration_seed: the errors' seed (default ``seed``).
+        calibration_scale: multiplies every drawn error (default 1; 0: the exact values, table declared).
     """
     if fmt not in ("txt", "npz"):
         raise SimError(f"fmt: expected 'txt' or 'npz', got {fmt!r}")
@@ -245,13 +256,40 @@ def run_sim(
 
     scn = get_scenario(scenario) if isinstance(scenario, str) else scenario
     _check_run_args(scn, seed, duration_s)  # before any folder is made
+    rigs = written_rigs(scn, seed=seed, miscalibrate=miscalibrate, calibration_seed=calibration_seed,
+                        calibration_scale=calibration_scale)  # bad errors too
     with StagedDir(out, kind="recording", force=overwrite) as stage:
-        _write_sim(scn, stage.path, seed=seed, duration_s=duration_s, fmt=fmt, progress=progress)
+        _write_sim(scn, stage.path, seed=seed, duration_s=duration_s, fmt=fmt, progress=progress, rigs=rigs)
         return stage.commit()
 
 
+def written_rigs(scenario: Scenario, *, seed: int = 0, miscalibrate: bool = False, calibration_seed: int | None = None,
+                 calibration_scale: float | None = None) -> tuple:
+    """``(rig.toml's rig, rig_true.toml's rig, calibration errors or None)`` of a recording.
+
+    Without ``miscalibrate``: the scenario's rig and the truth it runs on (the same unless the
+    rover is tilted). With it: the drawn rig (gravity direction as the scenario's rig says), the
+    truth declaring the same ``[uncertainty]`` and landmark sigmas, and the errors (written minus
+    true, :func:`sim.calibration_errors.calibration_errors`).
+    """
+    from .calibration_errors import calibration_errors, declared_truth
+    from .calibration_errors import miscalibrate as draw
+
+    truth = scenario.true_rig
+    if not miscalibrate:
+        if calibration_seed is not None or calibration_scale is not None:
+            raise SimError("calibration_seed and calibration_scale apply only with miscalibrate=True")
+        return scenario.rig, truth, None
+    c_seed = seed if calibration_seed is None else calibration_seed
+    scale = 1.0 if calibration_scale is None else calibration_scale
+    written, _ = draw(truth, c_seed, scale=scale)
+    written = replace(written, imu=replace(written.imu, gravity_direction_L=scenario.rig.imu.gravity_direction_L))
+    truth = declared_truth(truth)
+    return written, truth, calibration_errors(written, truth, seed=int(c_seed), scale=float(scale))
+
+
 def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | None, fmt: str,
-               progress: bool | Progress) -> Path:
+               progress: bool | Progress, rigs: tuple) -> Path:
     """:func:`run_sim`'s work, into the (temporary) folder ``out``."""
     from nvbm.messages.outdir import atomic_write
     from nvbm.messages.recording import write_recording  # the contract layer's writer
@@ -274,6 +312,7 @@ def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | 
     else:
         cb = None
     res = simulate(scenario, seed=seed, duration_s=duration_s, progress=cb)
+    written, truth, cal_errors = rigs
     counts: dict[str, int] = {}
     ids = res.rig.landmark_ids
 
@@ -289,13 +328,13 @@ def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | 
             yield ch.events
 
     try:
-        path = Path(write_recording(out, res.written_rig, counted(), res.imu, res.groundtruth, fmt=fmt))
+        path = Path(write_recording(out, written, counted(), res.imu, res.groundtruth, fmt=fmt))
     finally:
         if bar is not None:
             bar.close()
     res.truth.save(path / "truth_projections.npz")
-    true_toml = res.rig.to_toml()
-    if true_toml != res.written_rig.to_toml():
+    true_toml = truth.to_toml()
+    if true_toml != written.to_toml():
         with atomic_write(path / RIG_TRUE_TOML) as fh:
             fh.write(true_toml)
     total = sum(counts.values())
@@ -321,7 +360,7 @@ def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | 
         "gravity": {
             "rover_tilt_deg": list(scn.physics.rover_tilt_deg),
             "true_direction_L": list(res.rig.imu.gravity_direction_L),
-            "written_direction_L": list(res.written_rig.imu.gravity_direction_L),
+            "written_direction_L": list(written.imu.gravity_direction_L),
             "true_tilt_deg": res.rig.imu.tilt_deg,
         },
         "imu_initial_bias": {"accel_mps2": res.imu_bias[0, :3], "gyro_rad_s": res.imu_bias[0, 3:]},
@@ -332,10 +371,11 @@ def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | 
             "mains_hz": res.maps.mains_hz,
         },
         "events": {"total": total, "rate_hz": total / res.duration_s, "by_source": counts},
+        "calibration_errors": cal_errors,
     }
     with atomic_write(path / "scenario.json") as fh:
         fh.write(json.dumps(meta, indent=2, default=json_default) + "\n")
     return path
 
 
-__all__ = ["SimResult", "TruthProjections", "simulate", "run_sim", "list_scenarios"]
+__all__ = ["SimResult", "TruthProjections", "simulate", "run_sim", "written_rigs", "list_scenarios"]
