@@ -73,9 +73,17 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
 
 
 def _log_so3(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+    """Rotation vector of R (the calibration errors are small; near pi scipy's robust form)."""
+    c = max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))
+    th = math.acos(c)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-12:
+        return 0.5 * v
+    if th > 3.0:
+        from scipy.spatial.transform import Rotation
 
-    return Rotation.from_matrix(R).as_rotvec()
+        return Rotation.from_matrix(R).as_rotvec()
+    return th / (2.0 * math.sin(th)) * v
 
 
 def _normals(seed: int, stream: str, shape) -> np.ndarray:
@@ -91,13 +99,14 @@ def _priors(rig: Rig, uncertainty: Uncertainty | None, landmark_sigma_m: float |
             unc = REAL_CALIBRATION if rig.camera.has_distortion else replace(REAL_CALIBRATION, distortion=None)
             lm = np.full(len(rig.landmarks), REAL_LANDMARK_SIGMA_M)
     elif isinstance(uncertainty, Uncertainty):
+        _check_uncertainty(uncertainty)
         unc, lm = uncertainty, np.array([l.position_sigma_m for l in rig.landmarks], dtype=np.float64)
     else:
         raise SimError(f"miscalibrate: uncertainty: expected an Uncertainty or None, got {type(uncertainty).__name__}")
     if landmark_sigma_m is not None:
         v = landmark_sigma_m
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-            raise SimError(f"miscalibrate: landmark_sigma_m: expected a finite number of metres >= 0, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise SimError(f"miscalibrate: landmark_sigma_m: expected a finite number of metres > 0, got {v!r}")
         lm = np.full(len(rig.landmarks), float(v))
     return unc, lm
 
@@ -110,19 +119,34 @@ def _check(seed, scale) -> None:
 
 
 def _check_valid(written: Rig, scale: float) -> None:
-    """The drawn rig must be one ``load_rig`` accepts (a huge ``scale`` can push the principal point
-    off the sensor or the clock offset past 1 s): SimError saying which value and why."""
+    """The drawn values must be ones ``load_rig`` accepts (a huge ``scale`` can make a focal length
+    negative, push the principal point off the sensor or the clock offset past 1 s): SimError
+    saying which and why. The draw changes nothing else a rig file validates."""
+    c, off = written.camera, written.camera_imu.time_offset_s
+    bad = None
+    if not (c.fx > 0 and c.fy > 0):
+        bad = f"focal length fx = {c.fx:.6g}, fy = {c.fy:.6g} px (expected > 0)"
+    elif not (0.0 <= c.cx <= c.width and 0.0 <= c.cy <= c.height):
+        bad = f"principal point ({c.cx:.6g}, {c.cy:.6g}) outside the {c.width}x{c.height} sensor"
+    elif not abs(off) <= 1.0:
+        bad = f"time_offset_s = {off:.6g} (expected |offset| <= 1 s)"
+    if bad is not None:
+        raise SimError(f"miscalibrate: the drawn rig is not a valid rig ({bad}); scale {scale:g} times the "
+                       "declared sigmas is too large")
+
+
+def _check_uncertainty(unc: Uncertainty) -> None:
+    """An explicit :class:`Uncertainty` must be one a rig file may declare (the loader's own rules)."""
     import tomllib
 
     from nvbm.messages.errors import RigError
-    from nvbm.messages.rig import rig_from_dict
+    from nvbm.messages.rig import _Checker, _uncertainty_from_table  # the same rules as rig.toml's table
 
-    text = written.to_toml()
+    text = "\n".join(unc.toml_lines())
     try:
-        rig_from_dict(tomllib.loads(text), source="<miscalibrated rig>", text=text)
+        _uncertainty_from_table(_Checker("<uncertainty>", text), tomllib.loads(text).get("uncertainty", {}))
     except RigError as exc:
-        raise SimError(f"miscalibrate: the drawn rig is not a valid rig ({exc}); scale {scale:g} times the "
-                       "declared sigmas is too large") from None
+        raise SimError(f"miscalibrate: uncertainty: {exc}") from None
 
 
 def declared_truth(rig: Rig, *, uncertainty: Uncertainty | None = None, landmark_sigma_m: float | None = None) -> Rig:

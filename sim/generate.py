@@ -7,9 +7,9 @@ each call regenerates the identical stream. :func:`run_sim` writes a recording f
 
 ```
 DIR/events.txt|npz, imu.txt, groundtruth.txt, rig.toml   (messages.recording.write_recording)
-DIR/rig_true.toml           the rig the simulation ran on, written only when it differs from
-                            rig.toml (a tilted rover: its gravity_direction_L; calibration errors:
-                            the true values with rig.toml's [uncertainty] and landmark sigmas)
+DIR/rig_true.toml           the rig the simulation ran on, written when it differs from rig.toml
+                            (a tilted rover: its gravity_direction_L) and always with calibration
+                            errors (the true values with rig.toml's [uncertainty] and landmark sigmas)
 DIR/truth_projections.npz   t (T,) camera clock s; landmark_ids (N,); u, v (T, N) raw (distorted)
                             pixels, NaN when behind/outside the visible cone; u_ideal, v_ideal
                             (T, N) undistorted pixels; depth_m (T, N) z in C; visible (T, N) bool
@@ -334,7 +334,7 @@ def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | 
             bar.close()
     res.truth.save(path / "truth_projections.npz")
     true_toml = truth.to_toml()
-    if true_toml != written.to_toml():
+    if cal_errors is not None or true_toml != written.to_toml():  # a miscalibrated recording always has it
         with atomic_write(path / RIG_TRUE_TOML) as fh:
             fh.write(true_toml)
     total = sum(counts.values())
