@@ -24,7 +24,8 @@ cx = 320, cy = 240) looks along body +x: ``R_CB = [[0,-1,0],[0,0,-1],[1,0,0]]``;
   (``g [-0.0872, 0.1386, -0.9865]``). The loop is a little wider, (-4,-2) -> (-7.5,-2) -> (-7.5,2)
   -> (-4,2), and 1.8 m above the slope (in L; the thrust follows true gravity, so the camera looks
   ~5 deg lower than on a level rover and at 1.5 m the top LEDs would leave the image near 4 m),
-  for a range of 4.0-7.8 m to the rover's centre (0, 0, 1.5); the written rig is level
+  for a range of 4.0-7.8 m to the rover's centre (0, 0, 1.5), 4.4-8.0 m to L's origin (what
+  ``report.json``'s ``range_m`` measures); the written rig is level
   (what today's rigs say) and declares ``[uncertainty] gravity_tilt_deg = 10``; ``rig_true.toml``
   holds the true gravity direction. LED 500 Hz occluded 12.0-13.5 s. 30 s.
 - ``mars-far``: Mars gravity 3.71; 7 LEDs on the rover's corners/faces 2-3 m apart
@@ -187,7 +188,7 @@ def paper_slope() -> Scenario:
     return Scenario(
         name="paper-slope",
         description="paper-square's rover on an 8 deg roll / 5 deg pitch slope (level rig, gravity_tilt_deg "
-        "declared), a 3.5 x 4 m loop at 4-7.8 m (30 s)",
+        "declared), a 3.5 x 4 m loop at 4.4-8 m (30 s)",
         rig=rig,
         trajectory=TrajectorySpec(
             start_xy=(-4.0, -2.0), takeoff_alt_m=1.8, loop=loop, max_accel_mps2=0.8, hold_s=1.0,
