@@ -76,6 +76,14 @@ class Madgwick:
         q0_xyzw: initial ``R_LB``; ``None`` aligns roll and pitch to the first accelerometer
             sample (yaw 0) at the first :meth:`predict`.
         gyro_bias0_B: initial gyro bias (3,) rad/s in B.
+        gravity_direction_L: (3,) unit direction of gravity in L (``rig.imu.gravity_direction_L``;
+            a rover on a slope is not level). The gradient step drives ``R_LB^T (-d)`` toward the
+            measured specific force, the start-up alignment and :meth:`accel_L` use it too. The
+            default straight down ``(0, 0, -1)`` runs the level form (Madgwick's eq. (25)-(26)),
+            bit for bit; another direction runs his general form (eq. (19)-(20) with the
+            reference ``-d``). The PnP yaw stays a rotation about L's z (:meth:`update_yaw`): on a
+            slope of a few degrees its small share about the horizontal is the gravity
+            gradient's to undo, and with the back end's full-attitude correction it is negligible.
     """
 
     def __init__(
@@ -88,6 +96,7 @@ class Madgwick:
         yaw_bias_window_rad: float = 0.1,
         q0_xyzw: np.ndarray | None = None,
         gyro_bias0_B: np.ndarray | None = None,
+        gravity_direction_L=(0.0, 0.0, -1.0),
     ):
         for name, v in (("beta", beta), ("gyro_bias_gain", gyro_bias_gain), ("yaw_bias_gain", yaw_bias_gain)):
             if not (math.isfinite(v) and v >= 0.0):
@@ -100,6 +109,7 @@ class Madgwick:
         self.gyro_bias_gain = float(gyro_bias_gain)
         self.yaw_bias_gain = float(yaw_bias_gain)
         self.yaw_bias_window_rad = float(yaw_bias_window_rad)
+        self.set_gravity_direction(gravity_direction_L)
         self._yaw_set = False  # the first yaw update after a (re)start sets the heading
         self._q = (1.0, 0.0, 0.0, 0.0)  # w, x, y, z of R_LB (a new tuple at every change)
         self._R_of: tuple | None = None  # the _q that _R was built from (R_LB's cache)
@@ -110,6 +120,16 @@ class Madgwick:
             self.reset(q0_xyzw, gyro_bias0_B)
         elif gyro_bias0_B is not None:
             self._b = _vec3(gyro_bias0_B, "gyro_bias0_B")
+
+    def set_gravity_direction(self, gravity_direction_L) -> None:
+        """The (3,) unit direction of gravity in L that the gradient step pulls toward (the state is kept)."""
+        d = np.asarray(gravity_direction_L, dtype=np.float64).reshape(-1)
+        if d.shape != (3,) or not np.all(np.isfinite(d)) or abs(float(np.linalg.norm(d)) - 1.0) > 1e-6:
+            raise ValueError(f"Madgwick: gravity_direction_L must be a finite unit (3,) vector, got {gravity_direction_L!r}")
+        self._level = tuple(d.tolist()) == (0.0, 0.0, -1.0)
+        self._up = tuple((-d / np.linalg.norm(d)).tolist())  # the reference direction: specific force at rest
+        # scalar-first rotation taking L's z to the up direction (start-up alignment on a slope)
+        self._q_up = None if self._level else _q_between((0.0, 0.0, 1.0), self._up)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -170,7 +190,7 @@ class Madgwick:
         if g.shape[0] == 0 or a.shape[0] == 0 or not (np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
             raise ValueError("Madgwick.align_at_rest: expected non-empty finite (N, 3) gyro and accel")
         self._b = tuple(g.mean(axis=0).tolist())
-        self._q = _q_from_accel_yaw(*a.mean(axis=0).tolist(), yaw_rad)
+        self._q = self._aligned_q(*a.mean(axis=0).tolist(), yaw_rad)
         self._aligned = True
         self._yaw_set = False
 
@@ -197,7 +217,7 @@ class Madgwick:
         if not self._aligned:
             if accel_B is None:
                 return  # nothing to align to yet
-            self._q = _q_from_accel_yaw(ax, ay, az, 0.0)
+            self._q = self._aligned_q(ax, ay, az, 0.0)
             self._aligned = True
         bx, by, bz = self._b
         gx, gy, gz = gx - bx, gy - by, gz - bz
@@ -221,14 +241,29 @@ class Madgwick:
 
         if accel_B is not None:
             ax, ay, az = ax / an, ay / an, az / an
-            # f = R(q)^T e_z - a  (Madgwick eq. (25) with d = e_z), J^T f (eq. (26)-(27))
-            f1 = 2.0 * (x * z - w * y) - ax
-            f2 = 2.0 * (w * x + y * z) - ay
-            f3 = 1.0 - 2.0 * (x * x + y * y) - az
-            s0 = -2.0 * y * f1 + 2.0 * x * f2
-            s1 = 2.0 * z * f1 + 2.0 * w * f2 - 4.0 * x * f3
-            s2 = -2.0 * w * f1 + 2.0 * z * f2 - 4.0 * y * f3
-            s3 = 2.0 * x * f1 + 2.0 * y * f2
+            if self._level:
+                # f = R(q)^T e_z - a  (Madgwick eq. (25) with d = e_z), J^T f (eq. (26)-(27))
+                f1 = 2.0 * (x * z - w * y) - ax
+                f2 = 2.0 * (w * x + y * z) - ay
+                f3 = 1.0 - 2.0 * (x * x + y * y) - az
+                s0 = -2.0 * y * f1 + 2.0 * x * f2
+                s1 = 2.0 * z * f1 + 2.0 * w * f2 - 4.0 * x * f3
+                s2 = -2.0 * w * f1 + 2.0 * z * f2 - 4.0 * y * f3
+                s3 = 2.0 * x * f1 + 2.0 * y * f2
+            else:
+                # f = R(q)^T d - a with the up direction d (eq. (19)), J^T f (eq. (20))
+                dx, dy, dz = self._up
+                f1 = 2.0 * (dx * (0.5 - y * y - z * z) + dy * (w * z + x * y) + dz * (x * z - w * y)) - ax
+                f2 = 2.0 * (dx * (x * y - w * z) + dy * (0.5 - x * x - z * z) + dz * (w * x + y * z)) - ay
+                f3 = 2.0 * (dx * (w * y + x * z) + dy * (y * z - w * x) + dz * (0.5 - x * x - y * y)) - az
+                s0 = (2.0 * dy * z - 2.0 * dz * y) * f1 + (-2.0 * dx * z + 2.0 * dz * x) * f2 \
+                    + (2.0 * dx * y - 2.0 * dy * x) * f3
+                s1 = (2.0 * dy * y + 2.0 * dz * z) * f1 + (2.0 * dx * y - 4.0 * dy * x + 2.0 * dz * w) * f2 \
+                    + (2.0 * dx * z - 2.0 * dy * w - 4.0 * dz * x) * f3
+                s2 = (-4.0 * dx * y + 2.0 * dy * x - 2.0 * dz * w) * f1 + (2.0 * dx * x + 2.0 * dz * z) * f2 \
+                    + (2.0 * dx * w + 2.0 * dy * z - 4.0 * dz * y) * f3
+                s3 = (-4.0 * dx * z + 2.0 * dy * w + 2.0 * dz * x) * f1 + (-2.0 * dx * w - 4.0 * dy * z + 2.0 * dz * y) * f2 \
+                    + (2.0 * dx * x + 2.0 * dy * y) * f3
             sn = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3)
             if sn > 1e-12:
                 s0, s1, s2, s3 = s0 / sn, s1 / sn, s2 / sn, s3 / sn
@@ -322,16 +357,34 @@ class Madgwick:
         self._q = (nw * n, nx * n, ny * n, nz * n)
         self._yaw_set = True
 
-    def accel_L(self, accel_B, gravity: float) -> np.ndarray:
-        """Kinematic acceleration in L, m/s²: ``R_LB f_B + g_L`` with ``g_L = [0, 0, -gravity]``.
+    def accel_L(self, accel_B, gravity) -> np.ndarray:
+        """Kinematic acceleration in L, m/s²: ``R_LB f_B + g_L``.
 
         Args:
             accel_B: (3,) specific force in B, m/s² (reads +g up at rest).
-            gravity: local gravity magnitude, m/s² (``rig.imu.gravity``).
+            gravity: ``g_L``, the (3,) gravity vector in L (``rig.imu.gravity_L``), or its
+                magnitude (a float: ``g_L = [0, 0, -gravity]``, a level rover).
         """
         a = self.R_LB @ np.asarray(accel_B, dtype=np.float64)
-        a[2] -= gravity
+        if isinstance(gravity, (int, float)):
+            a[2] -= gravity
+        else:
+            gx, gy, gz = (float(v) for v in np.asarray(gravity, dtype=np.float64).reshape(3))
+            if gx == 0.0 and gy == 0.0:
+                a[2] += gz  # level: the same operation as the scalar form
+            else:
+                a[0] += gx
+                a[1] += gy
+                a[2] += gz
         return a
+
+    def _aligned_q(self, ax: float, ay: float, az: float, yaw: float) -> tuple[float, float, float, float]:
+        """Scalar-first ``R_LB`` whose up direction matches the specific force ``a`` (at rest), yaw
+        ``yaw`` about the up direction (about L's z on a level rover)."""
+        q = _q_from_accel_yaw(ax, ay, az, yaw)
+        if self._q_up is None:
+            return q
+        return _q_mul(self._q_up, q)
 
 
 def _vec3(v, name: str) -> tuple[float, float, float]:
@@ -339,6 +392,26 @@ def _vec3(v, name: str) -> tuple[float, float, float]:
     if a.shape != (3,) or not np.all(np.isfinite(a)):
         raise ValueError(f"Madgwick: {name} must be a finite (3,) vector, got {v!r}")
     return tuple(a.tolist())
+
+
+def _q_mul(a, b) -> tuple[float, float, float, float]:
+    """Hamilton product of scalar-first quaternions."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+def _q_between(u, v) -> tuple[float, float, float, float]:
+    """Scalar-first shortest-arc rotation taking unit ``u`` to unit ``v`` (not antiparallel)."""
+    ux, uy, uz = u
+    vx, vy, vz = v
+    cx, cy, cz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    w = 1.0 + ux * vx + uy * vy + uz * vz
+    if w < 1e-9:
+        raise ValueError(f"Madgwick: gravity direction {tuple(-c for c in v)} points up: expected it within 90 deg of -z")
+    n = math.sqrt(w * w + cx * cx + cy * cy + cz * cz)
+    return (w / n, cx / n, cy / n, cz / n)
 
 
 def _q_from_accel_yaw(ax: float, ay: float, az: float, yaw: float) -> tuple[float, float, float, float]:

@@ -16,6 +16,17 @@ Status: ``ok`` while PnP fixes arrive, ``degraded`` while coasting on the IMU (f
 landmarks, PnP refused, fix gated out) for up to ``lost_after_s``, then ``lost``; the first fix
 after that re-initialises. :meth:`BackEnd.feedback` is what the front end's LTKF needs.
 
+Gravity: ``g_L`` is the rig's vector (``rig.imu.gravity_L``): a rover on a slope has gravity
+off L's -z, and Madgwick's gravity reference and the TDKF's kinematic acceleration use it (a level
+rig runs today's level form bit for bit).
+
+Calibration: :meth:`BackEnd.set_calibration` takes a newer
+:class:`~nvbm.messages.calibration.Calibration` (the smoother's online estimate): PnP is rebuilt
+on ``cal.apply(rig)`` (camera, extrinsic and lever arm, landmark map), and the gravity vector
+of Madgwick and the TDKF follows it; the filters' states carry on. The clock offset stays the
+rig file's (shifting the data clock of a running filter would reorder its samples).
+:attr:`BackEnd.calibration_version` says which one is in use (0: the rig file).
+
 Orientation correction: the paper feeds Madgwick the PnP yaw only (``orientation="yaw"``). A
 quadrotor's specific force follows its thrust, so during manoeuvres the gravity gradient pulls
 the tilt off by degrees; with ``orientation="full"`` (default) a small complementary gain on
@@ -26,7 +37,7 @@ scenarios (README).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -84,7 +95,10 @@ class BackEnd:
         self._profile = profiler or no_profile
         c = self.config
         self.pnp = PnpSolver(rig, method=c.pnp_method, sigma_px=c.sigma_px, min_points=c.min_landmarks)
-        self.madgwick = Madgwick(beta=c.madgwick_beta, yaw_gain=c.yaw_gain, gyro_bias_gain=c.madgwick_gyro_bias_gain)
+        self.madgwick = Madgwick(beta=c.madgwick_beta, yaw_gain=c.yaw_gain, gyro_bias_gain=c.madgwick_gyro_bias_gain,
+                                 gravity_direction_L=rig.imu.gravity_direction_L)
+        self._g_L = _gravity_input(rig)
+        self.calibration_version = 0
         self.tdkf = Tdkf(accel_noise_density=c.accel_noise_density, accel_bias_random_walk=c.accel_bias_random_walk)
         self.initialised = False
         self.t_s: float | None = None
@@ -103,7 +117,7 @@ class BackEnd:
         """Predict with ``IMU_DTYPE`` samples (IMU clock); one estimate row per sample (empty before the first fix)."""
         rows = []
         offset = self.rig.camera_imu.time_offset_s
-        g = self.rig.imu.gravity
+        g = self._g_L
         imu = np.atleast_1d(imu)
         # the samples as Python floats, (t, ax, ay, az, gx, gy, gz) (one tolist, not 7 field reads a sample)
         samples = imu.tolist() if imu.dtype == IMU_DTYPE else zip(*(imu[k].tolist() for k in IMU_DTYPE.names))
@@ -190,6 +204,24 @@ class BackEnd:
             self.stats["fixes_rejected"] += 1
         return self._row()
 
+    def set_calibration(self, cal) -> bool:
+        """Use calibration ``cal`` (a :class:`~nvbm.messages.calibration.Calibration`) if its version
+        is newer than the one in use: PnP rebuilt on ``cal.apply(rig)``, gravity from its direction.
+        Returns whether it was taken. The filter states carry on; the clock offset stays the rig's."""
+        if int(cal.version) <= self.calibration_version:
+            return False
+        rig = cal.apply(self.rig, with_sigmas=False)
+        rig = replace(rig, camera_imu=replace(rig.camera_imu, time_offset_s=self.rig.camera_imu.time_offset_s))
+        c = self.config
+        self.pnp = PnpSolver(rig, method=c.pnp_method, sigma_px=c.sigma_px, min_points=c.min_landmarks)
+        if rig.imu.gravity_direction_L != self.rig.imu.gravity_direction_L:
+            self.madgwick.set_gravity_direction(rig.imu.gravity_direction_L)
+        self.rig = rig
+        self._g_L = _gravity_input(rig)
+        self._last_pnp = None  # a prior from the old camera would rank the candidates of the new one
+        self.calibration_version = int(cal.version)
+        return True
+
     # ------------------------------------------------------------------ outputs
 
     def _is_lost(self, t: float) -> bool:
@@ -221,3 +253,9 @@ class BackEnd:
             return None
         return BackendFeedback(self.t_s, self.madgwick.R_LB, self.tdkf.position.copy(), self.tdkf.velocity.copy(),
                                self.madgwick.gyro_bias_B.copy())
+
+
+def _gravity_input(rig: Rig):
+    """What :meth:`Madgwick.accel_L` takes: the magnitude for a level rig (today's operation, bit for
+    bit), else the rig's gravity vector in L."""
+    return rig.imu.gravity if rig.imu.level else rig.imu.gravity_L
