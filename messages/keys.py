@@ -7,10 +7,15 @@
 <prefix>/<uav>/tracks                 LTKF tracks at the IMU rate
 <prefix>/<rover>/estimate/tdkf        filter estimates
 <prefix>/<rover>/estimate/smoother    smoother estimates
+<prefix>/<rover>/calibration          the back end's current calibration (low rate; version changes)
 <prefix>/truth/<uav>                  ground truth (a player of a recording that has it)
 <prefix>/status/<role>/<name>         heartbeats
 <prefix>/alive/<role>/<name>          liveliness tokens
 ```
+
+Who puts and who takes the calibration (:data:`CALIBRATION_ROLES`): the back end (its TDKF
+host and its smoother client) puts it; the UAV's front end (the LTKF's undistortion), the back
+end's TDKF (when the smoother runs in another process) and the station take it.
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ from dataclasses import dataclass
 from .errors import NvbmError
 
 ROLES = ("play", "frontend", "backend", "station")
+#: The calibration key's publishers and subscribers, by role.
+CALIBRATION_ROLES = {"put": ("backend",), "take": ("frontend", "backend", "station")}
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 
@@ -73,6 +80,11 @@ class Keys:
         return f"{self.prefix}/{self.rover}/estimate/*"
 
     @property
+    def calibration(self) -> str:
+        """The current calibration (:class:`~nvbm.messages.wire.CalibrationMsg`), put by the back end."""
+        return f"{self.prefix}/{self.rover}/calibration"
+
+    @property
     def truth(self) -> str:
         return f"{self.prefix}/truth/{self.uav}"
 
@@ -93,7 +105,7 @@ class Keys:
     def link_streams(self) -> dict[str, str]:
         """The streams that cross vehicle links (name -> key): never ``events``."""
         return {"imu": self.imu, "nvbm": self.nvbm, "tracks": self.tracks, "tdkf": self.estimate("tdkf"),
-                "smoother": self.estimate("smoother"), "truth": self.truth}
+                "smoother": self.estimate("smoother"), "calibration": self.calibration, "truth": self.truth}
 
     def parse_alive(self, key: str) -> tuple[str, str] | None:
         """``(role, name)`` of a liveliness key, or ``None``."""

@@ -35,6 +35,7 @@ the node's question, not the codec's (``messages/streamclock.py``).
 
 from __future__ import annotations
 
+import json as _json
 import math
 from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar
@@ -48,7 +49,7 @@ from .rotations import R_from_quat_xyzw
 
 __all__ = [
     "WireError", "Message", "EventPacket", "ImuBatch", "NvbmBatch", "TrackSet", "Estimate", "TruthBatch",
-    "Status", "encode", "decode", "SCHEMAS", "imu_batch", "event_packet", "nvbm_batch", "track_set",
+    "Status", "CalibrationMsg", "calibration_msg", "encode", "decode", "SCHEMAS", "imu_batch", "event_packet", "nvbm_batch", "track_set",
     "truth_batch", "estimate_from_row", "ESTIMATE_SOURCES", "WireLimits", "MAX_EVENTS",
 ]
 
@@ -154,6 +155,7 @@ class NvbmBatch(Message, frozen=True):
     u_px: list[float]
     v_px: list[float]
     n_transitions: list[Int32]
+    calibration_version: Int64 = 0  # the front end's calibration when the window closed (0: the rig file)
 
     def rows(self) -> np.ndarray:
         """The ``NVBM_DTYPE`` rows."""
@@ -177,6 +179,7 @@ class TrackSet(Message, frozen=True):
     v_px: list[float]
     var_px2: list[float]
     window_closed: bool = False  # True when an NVBM window closed at this sample (latency origin)
+    calibration_version: Int64 = 0  # the calibration that undistorted these pixels (0: the rig file)
 
     def rows(self) -> np.ndarray:
         """The ``TRACK_DTYPE`` rows."""
@@ -274,8 +277,31 @@ class Status(Message, frozen=True):
     counters: dict[str, float]
 
 
+class CalibrationMsg(Message, frozen=True):
+    """The back end's current calibration (``nvbm/<rover>/calibration``, ~1 Hz and at each new version).
+
+    ``data`` is the JSON form of :class:`~nvbm.messages.calibration.Calibration` (``to_dict``,
+    schema ``nvbm.calibration/1``): a low-rate message of a few kB, where a readable, versioned
+    body matters more than bytes. :func:`decode` validates it with ``Calibration.from_dict`` (a
+    bad one is a malformed body, counted and dropped like any other); ``version`` repeats the
+    calibration's version so that a receiver skips an old one without parsing it.
+    """
+
+    SCHEMA: ClassVar[str] = "nvbm.Calibration"
+    seq: Int64
+    stamp_ns: Int64
+    version: Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+    data: str
+
+    def calibration(self):
+        """The :class:`~nvbm.messages.calibration.Calibration` (parsed and validated again)."""
+        from .calibration import Calibration
+
+        return Calibration.from_dict(_json.loads(self.data), where=f"{self.SCHEMA} data")
+
+
 SCHEMAS: dict[str, type[Message]] = {
-    c.SCHEMA: c for c in (EventPacket, ImuBatch, NvbmBatch, TrackSet, Estimate, TruthBatch, Status)
+    c.SCHEMA: c for c in (EventPacket, ImuBatch, NvbmBatch, TrackSet, Estimate, TruthBatch, Status, CalibrationMsg)
 }
 
 _encoder = msgspec.msgpack.Encoder()
@@ -357,6 +383,18 @@ def _validate(msg: Message, limits: WireLimits) -> None:
     elif isinstance(msg, Status):
         if len(msg.counters) > limits.rows:
             raise ValueError(f"{len(msg.counters)} counters: over the limit of {limits.rows}")
+    elif isinstance(msg, CalibrationMsg):
+        from .calibration import Calibration
+
+        try:
+            d = _json.loads(msg.data)
+        except ValueError as exc:
+            raise ValueError(f"data: not JSON ({exc}): expected the JSON form of a calibration") from None
+        cal = Calibration.from_dict(d, where="data")  # an NvbmError names the field (caught by decode)
+        if cal.version != msg.version:
+            raise ValueError(f"version {msg.version} but data [version] {cal.version}: expected the same")
+        if cal.landmark_ids.shape[0] > limits.rows:
+            raise ValueError(f"{cal.landmark_ids.shape[0]} landmarks: over the limit of {limits.rows}")
 
 
 def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None = None,
@@ -388,7 +426,7 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None
         _validate(msg, limits)
     except (msgspec.DecodeError, msgspec.ValidationError) as exc:
         raise WireError(f"{schema} v{version}: malformed body ({exc})") from None
-    except ValueError as exc:
+    except (ValueError, NvbmError) as exc:
         raise WireError(f"{schema} v{version}: {exc}") from None
     return msg
 
@@ -420,17 +458,23 @@ def imu_batch(imu: np.ndarray, seq: int, stamp_ns: int, events_seq: int = 0) -> 
     return ImuBatch(seq, stamp_ns, imu["t"].tolist(), [tuple(r) for r in a], [tuple(r) for r in w], int(events_seq))
 
 
-def nvbm_batch(rows: np.ndarray, seq: int, stamp_ns: int) -> NvbmBatch:
+def nvbm_batch(rows: np.ndarray, seq: int, stamp_ns: int, calibration_version: int = 0) -> NvbmBatch:
     """An :class:`NvbmBatch` of ``NVBM_DTYPE`` rows of one window (same ``t``)."""
     return NvbmBatch(seq, stamp_ns, float(rows["t"][0]), float(rows["window_s"][0]), rows["landmark_id"].tolist(),
                      rows["freq_hz"].tolist(), rows["u_px"].tolist(), rows["v_px"].tolist(),
-                     rows["n_transitions"].tolist())
+                     rows["n_transitions"].tolist(), int(calibration_version))
 
 
-def track_set(rows: np.ndarray, t_s: float, seq: int, stamp_ns: int, window_closed: bool = False) -> TrackSet:
+def track_set(rows: np.ndarray, t_s: float, seq: int, stamp_ns: int, window_closed: bool = False,
+              calibration_version: int = 0) -> TrackSet:
     """A :class:`TrackSet` of ``TRACK_DTYPE`` rows at ``t_s`` (camera clock)."""
     return TrackSet(seq, stamp_ns, float(t_s), rows["landmark_id"].tolist(), rows["u_px"].tolist(),
-                    rows["v_px"].tolist(), rows["var_px2"].tolist(), window_closed)
+                    rows["v_px"].tolist(), rows["var_px2"].tolist(), window_closed, int(calibration_version))
+
+
+def calibration_msg(cal, seq: int, stamp_ns: int) -> CalibrationMsg:
+    """A :class:`CalibrationMsg` of a :class:`~nvbm.messages.calibration.Calibration`."""
+    return CalibrationMsg(seq, stamp_ns, int(cal.version), _json.dumps(cal.to_dict(), allow_nan=False))
 
 
 def truth_batch(poses: np.ndarray, seq: int, stamp_ns: int) -> TruthBatch:

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from nvbm.messages import wire
+from nvbm.messages.calibration import Calibration
 from nvbm.messages.events import ESTIMATE_DTYPE, EVENT_DTYPE, NVBM_DTYPE, POSE_DTYPE, TRACK_DTYPE, make_events, make_imu
+from nvbm.sim.scenarios import get_scenario
 
 
 def _rng():
@@ -37,6 +39,7 @@ def test_every_message_round_trips_with_schema_and_version():
                                gyro_bias_B=np.array([1e-3, 2e-3, 3e-3])),
         wire.truth_batch(gt, 6, 15),
         wire.Status(7, 16, "backend", "rover", "running", 1.0, {"imu": 3.0}),
+        wire.calibration_msg(Calibration.from_rig(get_scenario("tiny").rig, version=2), 8, 17),
     ]
     assert {type(m) for m in msgs} == set(wire.SCHEMAS.values())
     for m in msgs:
