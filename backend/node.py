@@ -33,6 +33,18 @@ prediction (also when that sample's tracks never arrive). An IMU gap longer than
 (link outage, front-end restart) starts a fresh :class:`BackEnd`: re-initialised from the next
 PnP fix instead of coasting seconds on a stale velocity. The smoother resets itself after its
 ``max_keyframe_gap_s``.
+
+Calibration (``options.calibration``): ``"fixed"`` runs on the rig file (version 0, nothing
+published). ``"online"``: the node that runs the smoother polls its ``calibration()`` (a
+:class:`~nvbm.messages.calibration.Calibration` whose version increases when it changes; a
+smoother without it, or a ``calibration_source`` given to the node, is asked instead) and puts it
+on ``nvbm/<rover>/calibration`` at each new version and every ``calibration_period_s``; the
+TDKF takes every newer version, from its own smoother or from that key (the smoother in another
+process), and rebuilds what depends on the rig (:meth:`BackEnd.set_calibration`: PnP's camera,
+extrinsic, lever arm and map; gravity), also after a restart or a gap reset. Tracks undistorted
+with another version than the TDKF's (the front end switches at its own pace) are carried to the
+TDKF's camera through their raw pixels (``tracks_recalibrated``; an unknown version is used as
+it is and counted in ``tracks_calibration_unknown``).
 """
 
 from __future__ import annotations
@@ -45,20 +57,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nvbm.messages.camera import undistort_pixels
+from nvbm.messages.calibration import Calibration
+from nvbm.messages.camera import distort_pixels, undistort_pixels
 from nvbm.messages.events import ESTIMATE_DTYPE, STATUS_OK
 from nvbm.messages.keys import Keys
 from nvbm.messages.ratelimit import RateLimitedLog
 from nvbm.messages.rig import Rig
 from nvbm.messages.streamclock import JUMP, RESTART, ClockConfig, StreamClock
 from nvbm.messages.transport import HopLog, NodeIO, Received
-from nvbm.messages.wire import ImuBatch, NvbmBatch, TrackSet, WireLimits, estimate_from_row
+from nvbm.messages.wire import (CalibrationMsg, ImuBatch, NvbmBatch, TrackSet, WireLimits, calibration_msg,
+                                estimate_from_row)
 
 from .pipeline import BackEnd, BackEndConfig
 
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("tdkf", "smoother")
+CALIBRATION_MODES = ("fixed", "online")
 _WAKE = Received("wake", None, 0, 0)  # wakes the node's loop (an awaited input came in by a callback)
 _WHAT = {"imu": "an IMU sample", "tracks": "a track set", "nvbm": "an NVBM window"}
 
@@ -70,12 +85,30 @@ class BackendNodeOptions:
     hold_s: float = 0.02  # how long a message waits for the one that must precede it
     max_backlog_s: float = 0.1  # the smoother drops NVBM windows this much older than the newest (stays real time)
     clock: ClockConfig = ClockConfig()  # the input boundary (messages/streamclock.py)
+    calibration: str = "fixed"  # "online": publish and use the smoother's calibration (module docstring)
+    calibration_period_s: float = 1.0  # the calibration is re-published this often (and at each new version)
 
     def __post_init__(self) -> None:
         bad = [e for e in self.estimators if e not in ESTIMATORS]
         if bad or not self.estimators:
             raise ValueError(f"BackendNodeOptions.estimators: expected a non-empty subset of {ESTIMATORS}, got "
                              f"{self.estimators!r}")
+        if self.calibration not in CALIBRATION_MODES:
+            raise ValueError(f"BackendNodeOptions.calibration: expected one of {CALIBRATION_MODES}, got "
+                             f"{self.calibration!r}")
+        if not (self.calibration_period_s > 0):
+            raise ValueError(f"BackendNodeOptions.calibration_period_s: expected > 0, got {self.calibration_period_s!r}")
+
+
+class RigCalibration:
+    """A calibration source that never changes: the rig file's (version 0), for a smoother without
+    ``calibration()`` and for the fixed case."""
+
+    def __init__(self, rig: Rig):
+        self._cal = Calibration.from_rig(rig)
+
+    def calibration(self) -> Calibration:
+        return self._cal
 
 
 def smoother_row(est) -> np.ndarray:
@@ -88,10 +121,17 @@ def smoother_row(est) -> np.ndarray:
 
 class BackendNode:
     def __init__(self, rig: Rig, keys: Keys, io: NodeIO, options: BackendNodeOptions = BackendNodeOptions(),
-                 config: BackEndConfig | None = None, smoother_config=None):
+                 config: BackEndConfig | None = None, smoother_config=None, calibration_source=None):
         self.rig, self.keys, self.io, self.options = rig, keys, io, options
         self._config = config
         self._smoother_config = smoother_config
+        self.online = options.calibration == "online"
+        self._cal_source = calibration_source  # None: the smoother's calibration() (online, smoother here)
+        self.calibration: Calibration | None = None  # the newest calibration the TDKF takes (None: the rig's)
+        self._cameras = {0: rig.camera}  # calibration version -> camera, to carry tracks of another version
+        self._cal_seq = 0
+        self._cal_last_put = -np.inf  # monotonic time of the last put
+        self._cal_last_version = -1
         self.be = BackEnd(rig, config) if "tdkf" in options.estimators else None
         self.smoother = self._new_smoother() if "smoother" in options.estimators else None
         # the smoother lives in the loop's thread only: a restart (in a callback thread) raises _sm_gen, and
@@ -120,7 +160,9 @@ class BackendNode:
         self.counters: dict[str, float] = {"imu": 0, "tracks": 0, "tracks_late": 0, "tracks_missing": 0,
                                            "nvbm": 0, "smoother_dropped": 0, "gap_resets": 0, "tdkf_ms_max": 0.0,
                                            "smoother_ms_max": 0.0, "errors": 0, "time_dropped.imu": 0,
-                                           "time_dropped.tracks": 0, "time_dropped.nvbm": 0}
+                                           "time_dropped.tracks": 0, "time_dropped.nvbm": 0,
+                                           "calibration_published": 0, "calibration_rx": 0, "calibration_changes": 0,
+                                           "tracks_recalibrated": 0, "tracks_calibration_unknown": 0}
         self.clock = StreamClock(options.clock)  # the UAV's data clock (camera clock), all three inputs
         self._log = RateLimitedLog(log)
         self._filter_lock = threading.Lock()  # the filter's state and the clock
@@ -134,11 +176,97 @@ class BackendNode:
             io.subscribe("imu", keys.imu, ImuBatch, callback=self._on_smoother_imu, limits=limits)
         if self.smoother is not None:
             io.subscribe("nvbm", keys.nvbm, NvbmBatch, limits=limits)
+        self.put_calibration = None
+        if self.online and (self.smoother is not None or calibration_source is not None):
+            self.put_calibration = io.publisher("calibration", keys.calibration, priority="data_low")
+        if self.online and self.be is not None:
+            io.subscribe("calibration", keys.calibration, CalibrationMsg, callback=self._on_calibration, limits=limits)
 
     def _new_smoother(self):
+        from dataclasses import fields, replace
+
         from .smoother import FixedLagSmoother, SmootherConfig
 
-        return FixedLagSmoother(self.rig, self._smoother_config or SmootherConfig())
+        cfg = self._smoother_config or SmootherConfig()
+        if "calibration" in {f.name for f in fields(cfg)} and self._smoother_config is None:
+            cfg = replace(cfg, calibration=self.options.calibration)  # the node's mode unless configured
+        return FixedLagSmoother(self.rig, cfg)
+
+    def _new_backend(self) -> BackEnd:
+        """A fresh filter on the rig, then the newest calibration (restart, gap reset)."""
+        be = BackEnd(self.rig, self._config)
+        if self.calibration is not None:
+            be.set_calibration(self.calibration)
+        return be
+
+    # ------------------------------------------------------------------ calibration
+    def calibration_source(self):
+        """What ``calibration()`` is asked (module docstring), or ``None`` when nothing is published."""
+        if self._cal_source is not None:
+            return self._cal_source
+        if self.smoother is not None and callable(getattr(self.smoother, "calibration", None)):
+            return self.smoother
+        if self.smoother is not None:
+            self._cal_source = RigCalibration(self.rig)
+            return self._cal_source
+        return None
+
+    def step_calibration(self, now_s: float) -> None:
+        """Online: ask the source; put the calibration at a new version or once ``calibration_period_s``
+        has passed (``now_s``: monotonic seconds), and hand a new version to this node's TDKF."""
+        if self.put_calibration is None:
+            return
+        src = self.calibration_source()
+        cal = src.calibration()
+        new = cal.version != self._cal_last_version
+        if not new and now_s - self._cal_last_put < self.options.calibration_period_s:
+            return
+        self._cal_seq += 1
+        self.put_calibration(calibration_msg(cal, self._cal_seq, time.time_ns()))
+        self.counters["calibration_published"] += 1
+        self._cal_last_put, self._cal_last_version = now_s, cal.version
+        if new and self.be is not None:
+            with self._filter_lock:
+                self._take_calibration(cal)
+
+    def _on_calibration(self, r: Received) -> None:
+        """A calibration message (Zenoh's thread): a newer version goes to the TDKF."""
+        self.counters["calibration_rx"] += 1
+        if self.calibration is not None and r.msg.version <= self.calibration.version:
+            return
+        cal = r.msg.calibration()
+        with self._filter_lock:
+            self._take_calibration(cal)
+
+    def _take_calibration(self, cal: Calibration) -> None:
+        """The TDKF takes ``cal`` if newer (the caller holds ``_filter_lock``)."""
+        if cal.version <= (0 if self.calibration is None else self.calibration.version):
+            return
+        self.calibration = cal
+        self._cameras[int(cal.version)] = cal.apply(self.rig, with_sigmas=False).camera
+        while len(self._cameras) > 8:  # the rig's and the newest few
+            del self._cameras[min(v for v in self._cameras if v != 0)]
+        if self.be is not None and self.be.set_calibration(cal):
+            self.counters["calibration_changes"] += 1
+            log.info("backend: TDKF and PnP on calibration version %d", cal.version)
+
+    def _track_rows(self, ts: TrackSet) -> np.ndarray:
+        """The tracks' rows in the TDKF's calibration (carried through their raw pixels when the front end
+        undistorted them with another version)."""
+        rows = ts.rows()
+        v, mine = int(ts.calibration_version), self.be.calibration_version
+        if v == mine or rows.shape[0] == 0:
+            return rows
+        old, new = self._cameras.get(v), self._cameras.get(mine)
+        if old is None or new is None:
+            self.counters["tracks_calibration_unknown"] += 1
+            return rows
+        uv = np.stack([rows["u_px"], rows["v_px"]], axis=-1)
+        raw = distort_pixels(old, uv) if old.has_distortion else uv
+        uv = undistort_pixels(new, raw) if new.has_distortion else raw
+        rows["u_px"], rows["v_px"] = uv[:, 0], uv[:, 1]
+        self.counters["tracks_recalibrated"] += 1
+        return rows
 
     def _on_smoother_imu(self, r: Received) -> None:
         """An IMU sample for the smoother alone (Zenoh's callback thread): queued; if an NVBM waits
@@ -207,7 +335,7 @@ class BackendNode:
                     " and ".join(x for x, on in (("TDKF, Madgwick and PnP", self.be is not None),
                                                  ("smoother", self.smoother is not None)) if on))
         if self.be is not None:
-            self.be = BackEnd(self.rig, self._config)
+            self.be = self._new_backend()
         self.imu_q.clear()
         self.tracks_by_t.clear()
         self._pending = None
@@ -260,7 +388,7 @@ class BackendNode:
                     self._pending = None
                     start_ns = time.time_ns()
                     t0 = time.perf_counter()
-                    corr = self.be.process_tracks(ts.rows())
+                    corr = self.be.process_tracks(self._track_rows(ts))
                     ms += (time.perf_counter() - t0) * 1e3
                     # the later of the two inputs is what the estimate waited for
                     hops = (max(i_recv, t_recv), max(i_picked, t_picked), start_ns)
@@ -279,7 +407,7 @@ class BackendNode:
                 continue  # a repeated or older sample
             if self._last_imu_t is not None and t - self._last_imu_t > self.options.gap_reset_s:
                 log.info("backend: %.2f s without IMU; the filter re-initialises from the next fix", t - self._last_imu_t)
-                self.be = BackEnd(self.rig, self._config)
+                self.be = self._new_backend()
                 self.counters["gap_resets"] += 1
             self._last_imu_t = t
             t0 = time.perf_counter()
@@ -380,7 +508,7 @@ class BackendNode:
         import queue
 
         inbox = self.io.inbox
-        last_hb = 0.0
+        last_hb = last_cal = 0.0
         hold_poll = max(self.options.hold_s / 4, 0.001)
         while not stop.is_set():
             # the smoother's waits are short; the filter's loop part is only its hold_s timeout
@@ -400,6 +528,9 @@ class BackendNode:
             if self.smoother is not None and inbox.empty():
                 self._safely(self.step_smoother, time.time_ns())
             now = time.monotonic()
+            if self.put_calibration is not None and now - last_cal >= 0.1:  # polled at 10 Hz, put at 1 Hz or new
+                last_cal = now
+                self._safely(self.step_calibration, now)
             if now - last_hb >= 1.0:
                 last_hb = now
                 with self._filter_lock:

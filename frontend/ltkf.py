@@ -54,7 +54,7 @@ from typing import Callable
 import numpy as np
 from numba import njit
 
-from nvbm.messages.camera import distort_pixels, in_image
+from nvbm.messages.camera import distort_pixels, in_image, undistort_pixels
 from nvbm.messages.checks import require_positive
 from nvbm.messages.rig import Camera
 
@@ -371,6 +371,20 @@ class Ltkf:
         for i in gone:
             del self.tracks[i]
         return gone
+
+    def set_camera(self, camera: Camera) -> None:
+        """Switch to new intrinsics/distortion (a new calibration): each track's state and anchor are
+        carried to the new undistorted pixels of the same raw sensor pixel (distorted with the old
+        camera, undistorted with the new one), so a track goes on where the sensor sees the spot."""
+        old = self.camera
+        if camera == old:
+            return
+        for tr in self.tracks.values():
+            X = np.array([tr.x, tr.x_anchor], dtype=np.float64)
+            raw = distort_pixels(old, X) if old.has_distortion else X
+            new = undistort_pixels(camera, raw) if camera.has_distortion else raw
+            tr.x, tr.x_anchor = new[0].copy(), new[1].copy()
+        self.camera = camera
 
     def reset(self) -> None:
         self.tracks.clear()

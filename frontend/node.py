@@ -33,6 +33,12 @@ samples more than a second behind is the source starting again (a recording repl
 once, and a fresh :class:`FrontEnd` (LTKF, windows) takes over. The back end's estimates answer this
 node's own samples: one more than a second from the clock is dropped (``time_dropped.tdkf``).
 Payloads over the rig's limits (an IMU batch of more than 1 s) are rejected by the codec.
+
+Calibration: the back end's current calibration (``nvbm/<rover>/calibration``, when it runs
+online) is taken in Zenoh's thread and handed to the :class:`FrontEnd` before the next IMU sample
+(:meth:`FrontEnd.set_calibration`: the LTKF's camera, extrinsic and map switch at a new version;
+an older or repeated version is ignored, a restarted front end starts from the newest one). The
+tracks and NVBMs say which version they were made with (``calibration_version``; 0: the rig file).
 """
 
 from __future__ import annotations
@@ -52,7 +58,8 @@ from nvbm.messages.ratelimit import RateLimitedLog
 from nvbm.messages.rig import Rig
 from nvbm.messages.streamclock import RESTART, ClockConfig, StreamClock
 from nvbm.messages.transport import HopLog, NodeIO, Received, drain
-from nvbm.messages.wire import Estimate, EventPacket, ImuBatch, WireLimits, imu_batch, nvbm_batch, track_set
+from nvbm.messages.wire import (CalibrationMsg, Estimate, EventPacket, ImuBatch, WireLimits, imu_batch, nvbm_batch,
+                                track_set)
 
 from .pipeline import FrontEnd, FrontEndConfig
 
@@ -143,6 +150,8 @@ class FrontendStats:
     sync_behind: int = 0  # samples processed without waiting for that answer: the loop was behind
     unordered: int = 0  # messages processed without their predecessor (lost or later than hold)
     errors: int = 0
+    calibration_rx: int = 0  # calibration messages taken in (any version)
+    calibration_changes: int = 0  # ... that switched the front end to a newer version
     time_dropped: dict = field(default_factory=lambda: {"events": 0, "imu": 0, "tdkf": 0})  # far from the clock
 
 
@@ -152,6 +161,7 @@ class FrontendNode:
     def __init__(self, rig: Rig, keys: Keys, local: NodeIO, link: NodeIO, config: FrontEndConfig | None = None,
                  sync_s: float = 0.01, sync_max_lag_s: float = 0.05, clock: ClockConfig = ClockConfig()):
         self.config = config
+        self.rig = rig  # the rig file (a restarted front end starts from it, then the newest calibration)
         self.fe = FrontEnd(rig, config)
         self.clock = StreamClock(clock)  # the sensor's data clock (camera clock): events and IMU
         self._log = RateLimitedLog(log)
@@ -182,6 +192,8 @@ class FrontendNode:
         local.subscribe("events", keys.events, EventPacket, limits=limits)
         local.subscribe("imu", keys.imu, ImuBatch, limits=limits)
         link.subscribe("tdkf", keys.estimate("tdkf"), Estimate, callback=self._on_estimate, limits=limits)
+        link.subscribe("calibration", keys.calibration, CalibrationMsg, callback=self._on_calibration, limits=limits)
+        self._calibration = None  # the newest calibration received (applied by the loop before the next sample)
         link.watch_alive(self._on_alive)
 
     def warm_up(self) -> int:
@@ -201,6 +213,25 @@ class FrontendNode:
             self._answered_wall = time.monotonic()
             self._fb_cond.notify_all()
         self.stats.feedback_rx += 1
+
+    def _on_calibration(self, r: Received) -> None:
+        """A calibration message (Zenoh's thread): kept if newer than the one kept."""
+        self.stats.calibration_rx += 1
+        with self._fb_lock:
+            if self._calibration is not None and r.msg.version <= self._calibration.version:
+                return
+        cal = r.msg.calibration()
+        with self._fb_lock:
+            if self._calibration is None or cal.version > self._calibration.version:
+                self._calibration = cal
+
+    def _take_calibration(self) -> None:
+        with self._fb_lock:
+            cal = self._calibration
+        if cal is not None and self.fe.set_calibration(cal):
+            self.stats.calibration_changes += 1
+            log.info("frontend: calibration version %d (fx %.2f, fy %.2f, cx %.2f, cy %.2f)", cal.version,
+                     cal.camera.fx, cal.camera.fy, cal.camera.cx, cal.camera.cy)
 
     def _wait_answer(self, t_prev: float, sync_s: float) -> None:
         """Wait (at most ``sync_s``) for the back end's answer to the sample at ``t_prev``, as the offline
@@ -267,7 +298,7 @@ class FrontendNode:
         answers and the player's order start again too."""
         log.warning("frontend: the sensor's data clock went back %.2f s (%d consistent samples): its source "
                     "started again; the front end (LTKF, windows) starts afresh", -gap_s, len(run))
-        self.fe = FrontEnd(self.fe.rig, self.config)
+        self.fe = FrontEnd(self.rig, self.config)
         self._last_t = None
         with self._fb_cond:
             self._feedback = None
@@ -291,6 +322,7 @@ class FrontendNode:
                 self.stats.sync_behind += 1
         with self._fb_lock:
             fb = self._feedback
+        self._take_calibration()
         self.fe.set_estimate(fb)
         self._last_t = float(s["t"][0]) + offset
         out = self.fe.process_imu(s)
@@ -299,7 +331,8 @@ class FrontendNode:
         if self.fe.ltkf.mode != "full":
             self.stats.gyro_only_imu += 1
         self.put_tracks(track_set(out.tracks, float(s["t"][0]) + offset, self._next("tracks"), stamp,
-                                  window_closed=bool(out.nvbms.shape[0])))
+                                  window_closed=bool(out.nvbms.shape[0]),
+                                  calibration_version=self.fe.calibration_version))
         self.stats.tracks += 1
         self.hops.add("imu", r.msg.stamp_ns, r.recv_ns, picked, stamp)
         self._publish_nvbms(out.nvbms, stamp)
@@ -309,7 +342,7 @@ class FrontendNode:
             return
         stamp = stamp or time.time_ns()
         for t in np.unique(nv["t"]):
-            self.put_nvbm(nvbm_batch(nv[nv["t"] == t], self._next("nvbm"), stamp))
+            self.put_nvbm(nvbm_batch(nv[nv["t"] == t], self._next("nvbm"), stamp, self.fe.calibration_version))
             self.stats.nvbm_windows += 1
 
     def counters(self) -> dict[str, float]:
@@ -318,6 +351,8 @@ class FrontendNode:
                 "feedback_rx": s.feedback_rx, "gyro_only_imu": s.gyro_only_imu, "process_ms_max": s.process_ms_max,
                 "unordered": s.unordered, "sync_timeouts": s.sync_timeouts, "sync_behind": s.sync_behind,
                 "errors": s.errors, "ltkf_full": float(self.fe.ltkf.mode == "full"),
+                "calibration_rx": s.calibration_rx, "calibration_changes": s.calibration_changes,
+                "calibration_version": float(self.fe.calibration_version),
                 **{f"time_dropped.{k}": v for k, v in s.time_dropped.items()}, **self.clock.counters()}
 
     def run(self, stop: threading.Event, hold_s: float = 0.05) -> None:

@@ -58,7 +58,7 @@ ones). Tracks persist over occlusions, so a landmark coming back is not held aga
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -156,14 +156,10 @@ class FrontEnd:
             clustering=self.config.clustering,
         )
         self.ltkf = Ltkf(cam, self.config.ltkf)
-        self._cam_distorted = cam.has_distortion  # the camera is frozen: decide the (un)distortion once
-        self._R_CB = rig.camera_imu.R_CB
-        self._t_CB = rig.camera_imu.t_CB
-        self._t_BC = -self._R_CB.T @ self._t_CB  # camera centre in B
-        self._lever_C = self._R_CB @ self._t_BC  # ... relative to B's origin, in C (= -t_CB)
+        self.calibration_version = 0  # the calibration in use (0: the rig file; see set_calibration)
+        self._use_rig(rig)
         self._theta: GyroIntegral | None = None  # the LTKF's rate integral, rebuilt per sample
         self._carry_u: tuple | None = None  # (v_cam_C, depths) for the centroid carry (see _carry_to)
-        self._positions = {lm.id: lm.position for lm in rig.landmarks}
         self._pending: list[np.ndarray] = []
         self._window_start: float | None = None
         self._feedback: BackendFeedback | None = None
@@ -174,6 +170,32 @@ class FrontEnd:
         self.last_window_freqs: np.ndarray | None = None  # ... and its transition frequencies
         self.stats = {"windows": 0, "windows_with_nvbm": 0, "nvbms": 0, "unconfirmed": 0, "transitions": 0, "events": 0,
                       "imu": 0, "gyro_only_imu": 0}
+
+    def _use_rig(self, rig: Rig) -> None:
+        """The camera, extrinsic and map the LTKF and the centroids use."""
+        self.rig = rig
+        self._cam_distorted = rig.camera.has_distortion  # one camera per calibration: decide the (un)distortion once
+        self._R_CB = rig.camera_imu.R_CB
+        self._t_CB = rig.camera_imu.t_CB
+        self._t_BC = -self._R_CB.T @ self._t_CB  # camera centre in B
+        self._lever_C = self._R_CB @ self._t_BC  # ... relative to B's origin, in C (= -t_CB)
+        self._positions = {lm.id: lm.position for lm in rig.landmarks}
+
+    def set_calibration(self, cal) -> bool:
+        """Use calibration ``cal`` (:class:`~nvbm.messages.calibration.Calibration`, the back end's
+        online estimate) if its version is newer than the one in use: the LTKF's undistortion and
+        pinhole model switch to its camera (live tracks carried over, :meth:`Ltkf.set_camera`), the
+        depths and lever arm to its extrinsic and map. The clock offset stays the rig file's (a
+        shifted data clock would reorder the samples). Returns whether it was taken; the tracks
+        and NVBMs made from then on carry ``calibration_version``."""
+        if int(cal.version) <= self.calibration_version:
+            return False
+        rig = cal.apply(self.rig, with_sigmas=False)
+        rig = replace(rig, camera_imu=replace(rig.camera_imu, time_offset_s=self.rig.camera_imu.time_offset_s))
+        self.ltkf.set_camera(rig.camera)
+        self._use_rig(rig)
+        self.calibration_version = int(cal.version)
+        return True
 
     # ------------------------------------------------------------------ inputs
 

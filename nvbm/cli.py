@@ -69,22 +69,25 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
 
 def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: str | None = None,
             plots: bool = True, events_topic: str | None = None, imu_topic: str | None = None,
-            progress: bool = True, force: bool = False, allow_gaps: bool = False) -> int:
+            progress: bool = True, force: bool = False, allow_gaps: bool = False, calibration: str | None = None) -> int:
     """``nvbm run``: the offline pipeline over a recording (any readable format); ``force`` replaces
-    an earlier nvbm output in ``out``."""
+    an earlier nvbm output in ``out``; ``calibration``: ``fixed``, ``online`` or ``None`` (online when
+    the rig declares ``[uncertainty]``)."""
     from nvbm.messages.formats import open_any
     from nvbm.messages.outdir import check_disjoint, check_out_dir
 
+    from .flags import calibration_mode, check_calibration
     from .runner import parse_estimators, run_offline
 
     est = parse_estimators(estimators)
+    check_calibration(calibration)
     check_disjoint([recording, rig], [out])
     check_out_dir(out, force=force)  # before the recording is opened; run_offline checks again
     rec = open_any(recording, rig, events_topic=events_topic, imu_topic=imu_topic)
     update, close = _progress_bar(f"run {Path(recording).name}", progress)
     try:
         res = run_offline(rec, out, estimators=est, progress=update, plots=plots, overwrite=force,
-                          allow_gaps=allow_gaps)
+                          allow_gaps=allow_gaps, calibration=calibration_mode(calibration, rec.rig))
     finally:
         close()
     print(_summary(res))
@@ -199,6 +202,10 @@ FORCE_HELP = ("replace an earlier nvbm output there (without it a non-empty outp
               "nvbm did not write, always)")
 
 
+CALIBRATION_HELP = ("fixed: the rig file as it is; online: the smoother estimates the calibration, the filters and "
+                    "the front end use it (default: online when the rig declares [uncertainty], fixed otherwise)")
+
+
 def _link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh", type=Path, default=None,
                    help="zenoh JSON5 config (deploy/*.json5; `nvbm deploy-dir` prints the installed folder)")
@@ -265,10 +272,11 @@ def add_node_commands(sub) -> None:
     p = sub.add_parser("backend", help="rover back end: PnP/Madgwick/TDKF and the fixed-lag smoother")
     p.add_argument("--rig", type=Path, required=True)
     p.add_argument("--estimators", default="tdkf,smoother", help="comma list (default tdkf,smoother)")
+    p.add_argument("--calibration", default=None, metavar="fixed|online", help=CALIBRATION_HELP)
     p.add_argument("--name", default=None, help="node name in its liveliness token (default: the rover's)")
     _link_args(p)
     p.set_defaults(func=prioritised(lambda a: cmd_backend(rig=a.rig, estimators=a.estimators, name=a.name,
-                                                           **_link_kw(a))))
+                                                           calibration=a.calibration, **_link_kw(a))))
 
     p = sub.add_parser("station", help="ground station: live view, MCAP recording, TUM files and report")
     p.add_argument("--out", type=Path, required=True)
@@ -286,6 +294,7 @@ def add_node_commands(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="scenario seed")
     p.add_argument("--duration", type=float, default=None, help="scenario seconds")
     p.add_argument("--estimators", default="tdkf,smoother")
+    p.add_argument("--calibration", default=None, metavar="fixed|online", help=CALIBRATION_HELP)
     p.add_argument("--no-offline", action="store_true", help="skip the offline run used for the comparison")
     p.add_argument("--live", action="store_true", help="show the station's live view")
     p.add_argument("--realtime", type=int, default=UP_REALTIME, metavar="PRIO",
@@ -304,7 +313,7 @@ def add_node_commands(sub) -> None:
                                          estimators=a.estimators, offline=not a.no_offline, live=a.live,
                                          realtime=a.realtime, smoother_realtime=a.smoother_realtime,
                                          nice=parse_nice(a.nice), loop_s=a.loop_s,
-                                         force=a.force))
+                                         calibration=a.calibration, force=a.force))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -333,6 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic (default: found by type)")
     r.add_argument("--estimators", default=None,
                    help="comma list of estimators, or 'none' for the front end alone (default: all available)")
+    r.add_argument("--calibration", default=None, metavar="fixed|online", help=CALIBRATION_HELP)
     r.add_argument("--force", action="store_true", help=FORCE_HELP)
     r.add_argument("--allow-gaps", action="store_true",
                    help="accept gaps over 60 s between events or IMU samples (default: an error saying where)")
@@ -376,7 +386,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators,
                            plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,
-                           progress=progress, force=args.force, allow_gaps=args.allow_gaps)
+                           progress=progress, force=args.force, allow_gaps=args.allow_gaps,
+                           calibration=args.calibration)
         if args.command == "convert":
             return cmd_convert(args.input, args.output, fmt=args.format, rig=args.rig, events_topic=args.events_topic,
                                imu_topic=args.imu_topic, overwrite=args.force, progress=progress)

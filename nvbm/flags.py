@@ -66,3 +66,22 @@ def parse_roles(spec: str, flag: str = "--wait-for") -> tuple[str, ...]:
         raise FlagError(f"{flag} {spec!r}: unknown role {', '.join(bad)}; expected a comma list of "
                         f"{', '.join(ROLES)} (empty: wait for none)")
     return names
+
+#: ``--calibration``: the rig file as it is, or the smoother's online estimate (issue 16).
+CALIBRATION_MODES = ("fixed", "online")
+
+
+def check_calibration(value: str | None, flag: str = "--calibration") -> None:
+    """``--calibration fixed|online`` (``None``: the default, chosen from the rig by :func:`calibration_mode`)."""
+    if value is not None and value not in CALIBRATION_MODES:
+        raise FlagError(f"{flag} {value!r}: expected fixed or online (default: online when the rig declares "
+                        "[uncertainty], fixed otherwise)")
+
+
+def calibration_mode(value: str | None, rig) -> str:
+    """The mode ``--calibration value`` means for ``rig``: as given, else ``online`` when the rig
+    declares an ``[uncertainty]`` table and ``fixed`` otherwise."""
+    check_calibration(value)
+    if value is not None:
+        return value
+    return "online" if rig.uncertainty.declared else "fixed"

@@ -30,7 +30,7 @@ from pathlib import Path
 
 from nvbm.messages.errors import NvbmError
 
-from .flags import FlagError, check_rate, check_seconds, parse_estimators, parse_roles
+from .flags import FlagError, calibration_mode, check_calibration, check_rate, check_seconds, parse_estimators, parse_roles
 from .scheduling import settle
 
 log = logging.getLogger(__name__)
@@ -209,16 +209,18 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
 
 
 def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str = "tdkf,smoother",
-                name: str | None = None, mode: str | None = None, connect: str | None = None, listen: str | None = None, no_shm: bool = False,
+                calibration: str | None = None, name: str | None = None, mode: str | None = None, connect: str | None = None, listen: str | None = None, no_shm: bool = False,
                 prefix: str = "nvbm", uav: str = "uav", rover: str = "rover") -> int:
     """``nvbm backend``: the rover's estimators (TDKF and/or fixed-lag smoother); the Zenoh hub."""
     from nvbm.backend.node import BackendNode, BackendNodeOptions
     from nvbm.messages.transport import NodeIO, make_config, open_session
 
     est = parse_estimators(estimators)
+    check_calibration(calibration)
     r = _load_rig(rig)
     keys = _keys(prefix, uav, rover)
-    opts = BackendNodeOptions(estimators=est)
+    opts = BackendNodeOptions(estimators=est, calibration=calibration_mode(calibration, r))
+    log.info("backend: calibration %s", opts.calibration)
     stop = _stop_event()
     with open_session(make_config(zenoh, _options(mode, listen, connect, no_shm))) as s:
         io = NodeIO(s, keys, "backend", name or rover)

@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Callable
 
@@ -131,10 +131,14 @@ def _smoother_rows(estimates) -> np.ndarray:
 class _Estimators:
     """The selected back ends, fed per IMU sample in the order given in the module docstring."""
 
-    def __init__(self, rig, names: tuple[str, ...], timer: BlockTimer, backend_config=None, smoother_config=None):
+    def __init__(self, rig, names: tuple[str, ...], timer: BlockTimer, backend_config=None, smoother_config=None,
+                 calibration: str = "fixed"):
         self.rig = rig
         self.names = names
         self.timer = timer
+        self.calibration_mode = calibration
+        self.calibration_versions: list[int] = []  # the versions the TDKF and front end switched to, in order
+        self._cal_poll_t = -np.inf
         self.tdkf = self.smoother = self.batch = None
         if "tdkf" in names:
             from nvbm.backend.pipeline import BackEnd
@@ -144,6 +148,8 @@ class _Estimators:
             from nvbm.backend.smoother import BatchSmoother, FixedLagSmoother, SmootherConfig
 
             cfg = smoother_config or SmootherConfig()
+            if smoother_config is None and "calibration" in {f.name for f in fields(cfg)}:
+                cfg = replace(cfg, calibration=calibration)  # the run's mode unless configured
             if "smoother" in names:
                 self.smoother = FixedLagSmoother(rig, cfg)
             if "batch" in names:
@@ -193,6 +199,43 @@ class _Estimators:
                 return BackendFeedback(e.t_s, e.R_LB, e.p_LB, e.v_L, e.bias_gyro)
         return None
 
+    def new_calibration(self, t_cam: float):
+        """Online: the fixed-lag smoother's calibration once a second of data, when its version is newer
+        than the last one taken (the TDKF takes it here; the caller hands it to the front end); else ``None``."""
+        if self.calibration_mode != "online" or t_cam - self._cal_poll_t < 1.0:
+            return None
+        self._cal_poll_t = t_cam
+        get = getattr(self.smoother, "calibration", None)
+        if not callable(get):
+            return None
+        cal = get()
+        last = self.calibration_versions[-1] if self.calibration_versions else 0
+        if cal.version <= last:
+            return None
+        self.calibration_versions.append(int(cal.version))
+        if self.tdkf is not None:
+            self.tdkf.set_calibration(cal)
+        return cal
+
+    def final_calibration(self) -> dict:
+        """``report.json``'s ``calibration``: the mode, which estimator's, and the final values with sigmas."""
+        from nvbm.messages.calibration import Calibration
+
+        cal, source = None, "rig"
+        if self.calibration_mode == "online":
+            for name, sm in (("batch", self.batch), ("smoother", self.smoother)):
+                get = getattr(sm, "calibration", None)
+                if callable(get):
+                    try:
+                        cal, source = get(), name
+                        break
+                    except NvbmError as exc:  # e.g. a batch that did not solve
+                        log.warning("%s calibration unavailable: %s", name, exc)
+        if cal is None:
+            cal = Calibration.from_rig(self.rig)
+        return {"mode": self.calibration_mode, "source": source, "versions_used": list(self.calibration_versions),
+                "final": cal.to_dict()}
+
     def estimates(self, name: str) -> np.ndarray:
         rows = self.rows.get(name, [])
         return np.concatenate(rows) if rows else np.empty(0, ESTIMATE_DTYPE)
@@ -231,6 +274,7 @@ def run_offline(
     plots: bool = False,
     overwrite: bool = False,
     allow_gaps: bool = False,
+    calibration: str | None = None,
 ) -> RunResult:
     """Run the front end (and the selected estimators) over a recording and write the results:
     :func:`compute_run`, its front-end outputs streamed into the folder's files (:class:`RunFiles`),
@@ -244,6 +288,8 @@ def run_offline(
         progress: called as ``progress(t_done_s, t_total_s)`` after each event batch.
         plots: also write the PNG plots (needs matplotlib).
         allow_gaps: accept gaps over a minute in the events or the IMU (:mod:`nvbm.messages.validate`).
+        calibration: ``"fixed"``, ``"online"`` or ``None`` (online when the rig declares
+            ``[uncertainty]``), see :func:`compute_run`.
         overwrite: replace an earlier nvbm output in ``out_dir`` (``nvbm run --force``); without
             it a non-empty ``out_dir`` is an :class:`~messages.outdir.OutputError`, as is one nvbm
             did not write.
@@ -263,7 +309,7 @@ def run_offline(
         try:
             res = _run(rec, stage.path, sofar, estimators=estimators, frontend_config=frontend_config,
                        backend_config=backend_config, smoother_config=smoother_config, progress=progress,
-                       batch_events=batch_events, plots=plots)
+                       batch_events=batch_events, plots=plots, calibration=calibration)
         except KeyboardInterrupt:
             _write_interrupted(stage.path, rec, sofar)
             final = stage.commit()
@@ -315,7 +361,8 @@ def _write_interrupted(out_dir: Path, rec: Recording, sofar: RunSoFar) -> None:
 
 
 def _run(rec: Recording, out_dir: Path, sofar: RunSoFar, *, estimators: tuple[str, ...], frontend_config,
-         backend_config, smoother_config, progress, batch_events: int, plots: bool) -> RunResult:
+         backend_config, smoother_config, progress, batch_events: int, plots: bool,
+         calibration: str | None = None) -> RunResult:
     """:func:`run_offline`'s work, into the (temporary) folder ``out_dir``; ``sofar`` follows it.
 
     The front end's outputs stream into the folder's files as they come (:class:`RunFiles`); the
@@ -324,6 +371,7 @@ def _run(rec: Recording, out_dir: Path, sofar: RunSoFar, *, estimators: tuple[st
     with RunFiles(out_dir) as sink:
         run = compute_run(rec, estimators=estimators, frontend_config=frontend_config, backend_config=backend_config,
                           smoother_config=smoother_config, progress=progress, batch_events=batch_events, sink=sink,
+                          calibration=calibration,
                           sofar=sofar)
         files = write_run(run, out_dir, plots=plots)
     return RunResult(out_dir, files, run.n_events, run.n_nvbm, run.n_track_rows, run.recording_s, run.wall_s,
@@ -348,6 +396,7 @@ def compute_run(
     batch_events: int = 200_000,
     sink: FrontEndSink | None = None,
     sofar: RunSoFar | None = None,
+    calibration: str | None = None,
 ) -> OfflineRun:
     """Run the front end (and the selected estimators) over a recording and score the results
     against its ground truth (when it has some); writes no file.
@@ -363,6 +412,10 @@ def compute_run(
             MCAP files, written as the rows come). The metrics score what the sink gives back:
             the rows as written to the CSV files (1 us, 1e-4 px) or, in memory, unrounded.
         sofar: kept up to date as the run goes (what an interrupted run's report says).
+        calibration: ``"fixed"`` (the rig file), ``"online"`` (the smoothers estimate it; once a
+            second of data the fixed-lag smoother's newer version goes to the TDKF and the front
+            end) or ``None``: online when the rig declares ``[uncertainty]``. ``report.json``'s
+            ``calibration`` holds the final one with its sigmas (the batch smoother's when it ran).
 
     Returns:
         the estimates, the front end's outputs (in ``sink``) and the report dict (``report.json``).
@@ -372,7 +425,10 @@ def compute_run(
     sofar = RunSoFar() if sofar is None else sofar
     timer = BlockTimer()
     fe = FrontEnd(rec.rig, frontend_config, profiler=timer.block)
-    est = _Estimators(rec.rig, estimators, timer, backend_config, smoother_config)
+    from .flags import calibration_mode
+
+    mode = calibration_mode(calibration, rec.rig)
+    est = _Estimators(rec.rig, estimators, timer, backend_config, smoother_config, calibration=mode)
     sofar.frontend, sofar.estimators = fe, est
     imu = rec.imu()
     t_imu_cam = imu["t"] + rec.rig.camera_imu.time_offset_s
@@ -400,6 +456,9 @@ def compute_run(
         hist.look(fe, o)
         if estimators:
             fe.set_estimate(est.step(sample, o))
+            cal = est.new_calibration(float(sample["t"][0]) + rec.rig.camera_imu.time_offset_s)
+            if cal is not None:
+                fe.set_calibration(cal)
 
     # Events are fed ahead in big batches (transitions are vectorised per batch); the IMU
     # samples, in order, then close the windows and drive the LTKF and the back ends.
@@ -459,6 +518,8 @@ def compute_run(
     if est.smoother is not None:
         st = dict(est.smoother.stats)
         report["smoother"] = {k: v for k, v in st.items() if isinstance(v, (int, float, str))}
+    if estimators:
+        report["calibration"] = est.final_calibration()
     gt = rec.groundtruth()
     if gt is not None and gt.shape[0] >= 2:
         from nvbm.evaluation.metrics import PixelTruth, frontend_metrics, pose_metrics

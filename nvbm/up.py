@@ -26,7 +26,8 @@ from pathlib import Path
 
 from nvbm.messages.outdir import check_disjoint, check_out_dir, prepare_dir
 
-from .flags import FlagError, UpError, check_rate, check_realtime, check_seconds, parse_estimators
+from .flags import (FlagError, UpError, calibration_mode, check_calibration, check_rate, check_realtime, check_seconds,
+                    parse_estimators)
 from .scheduling import UP_NICE, UP_NICE_NO_REALTIME, UP_REALTIME, realtime_permitted, up_priorities
 
 log = logging.getLogger(__name__)
@@ -142,7 +143,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
            estimators: str = "tdkf,smoother", offline: bool = True, live: bool = False,
            timeout_s: float | None = None, nice: dict[str, int] | None = None,
            realtime: int = UP_REALTIME, smoother_realtime: int | None = None, loop_s: float | None = None,
-           force: bool = False) -> int:
+           force: bool = False, calibration: str | None = None) -> int:
     """``nvbm up``: play, front end, back end and station as separate processes on localhost.
 
     ``realtime``: ``SCHED_RR`` priority of :data:`~nvbm.scheduling.UP_REALTIME_NODES` where this
@@ -152,7 +153,9 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     ``frontend``, ``backend``, ``smoother``, ``station``); default :data:`~nvbm.scheduling.UP_NICE`,
     or :data:`~nvbm.scheduling.UP_NICE_NO_REALTIME` when the filter's path is not real-time.
     ``loop_s``: the player replays the recording in a loop (``nvbm play --loop-s``) for that many
-    seconds of replayed time. ``force`` (``--force``): replace an earlier ``nvbm up`` folder ``out``;
+    seconds of replayed time. ``calibration``: ``fixed``, ``online`` or ``None`` (online when the
+    recording's rig declares ``[uncertainty]``), for the back end, the smoother and the offline
+    run. ``force`` (``--force``): replace an earlier ``nvbm up`` folder ``out``;
     without it a non-empty ``out`` is refused (:func:`~nvbm.messages.outdir.check_out_dir`). Every
     argument, ``out`` included, is checked before anything is simulated or started.
     """
@@ -160,6 +163,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     check_seconds("--duration", duration_s)
     check_seconds("--loop-s", loop_s)
     check_seconds("timeout_s", timeout_s)
+    check_calibration(calibration)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise FlagError(f"--seed {seed}: expected an integer >= 0")
     est = list(parse_estimators(estimators))
@@ -185,6 +189,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     rec = open_recording(rec_dir)
     t0, t1 = rec.duration_s()
     rig = str(rec_dir / "rig.toml")
+    cal_mode = calibration_mode(calibration, rec.rig)
     _compile_front_end(rec.rig)
     hub = f"tcp/127.0.0.1:{free_port()}"
     local = f"tcp/127.0.0.1:{free_port()}"
@@ -192,10 +197,11 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     logs.mkdir(exist_ok=True)
     live_dir = out / "live"
     common = ["--no-shm", "--prefix", "nvbm"]
-    specs = [("backend", ["--rig", rig, "--mode", "router", "--listen", hub, "--estimators", "tdkf", *common])]
+    cal = ["--calibration", cal_mode]
+    specs = [("backend", ["--rig", rig, "--mode", "router", "--listen", hub, "--estimators", "tdkf", *cal, *common])]
     if "smoother" in est:  # its own process: a GTSAM update holds the GIL and would delay the filter
         specs.append(("smoother", ["--rig", rig, "--mode", "client", "--connect", hub, "--estimators", "smoother",
-                                   "--name", "rover-smoother", *common]))
+                                   "--name", "rover-smoother", *cal, *common]))
     specs += [
         ("station", ["--out", str(live_dir), "--mode", "client", "--connect", hub,
                      "--view", "tty" if live else "none", *common]),
@@ -249,7 +255,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
         from .runner import ESTIMATORS, run_offline
 
         res = run_offline(rec, out / "offline", estimators=tuple(e for e in ESTIMATORS),
-                          overwrite=True)  # an earlier up's offline run is replaced
+                          overwrite=True, calibration=cal_mode)  # an earlier up's offline run is replaced
         off = res.report
     prio = "no real-time class"
     if rt:

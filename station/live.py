@@ -114,6 +114,11 @@ class StationState:
         self.link_events: list[dict] = []
         self.nodes: dict[str, dict] = {}
         self.rx_errors: dict[str, int] = {}
+        # the calibration series: one row per new version received (recv wall s, version, t_s, fx, fy, cx,
+        # cy, time offset s, tilt deg), and the newest calibration's JSON form
+        self.calibration_rows: list[dict] = []
+        self.calibration_last: dict | None = None
+        self.calibration_rx = 0
 
     # ------------------------------------------------------------------ inputs
     def on_stream(self, stream: str, size: int, recv_ns: int) -> None:
@@ -186,6 +191,20 @@ class StationState:
 
     def on_status(self, msg: Status) -> None:
         self.nodes[f"{msg.role}/{msg.name}"] = {"state": msg.state, "t_s": msg.t_s, **msg.counters}
+
+    def on_calibration(self, msg, recv_ns: int) -> None:
+        """A calibration message: a new version is one more row of the series."""
+        self.calibration_rx += 1
+        if self.calibration_rows and msg.version <= self.calibration_rows[-1]["version"]:
+            return
+        cal = msg.calibration()
+        c = cal.camera
+        g = cal.gravity_direction_L
+        self.calibration_rows.append({
+            "recv_s": (recv_ns - self.t0_ns) * 1e-9, "version": int(cal.version), "t_s": cal.t_s,
+            "fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy, "time_offset_s": float(cal.time_offset_s),
+            "tilt_deg": float(np.degrees(np.arccos(np.clip(-float(g[2]), -1.0, 1.0))))})
+        self.calibration_last = cal.to_dict()
 
     def on_rx_error(self, stream: str, total: int) -> None:
         self.rx_errors[stream] = total
@@ -286,6 +305,9 @@ class StationState:
         spans = [v.view["t"] for v in [self.truth] + [s.rows for s in self.sources.values()] if v.n]
         rep["duration_s"] = float(max(t[-1] for t in spans) - min(t[0] for t in spans)) if spans else 0.0
         rep["estimators"] = sorted(self.sources)
+        if self.calibration_rx:
+            rep["calibration"] = {"received": self.calibration_rx, "series": self.calibration_rows,
+                                  "last": self.calibration_last}
         return rep
 
 

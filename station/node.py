@@ -1,7 +1,7 @@
 """The ground-station node: subscribes to every stream that reaches it, records, compares, reports.
 
-Subscribes to ``imu``, ``nvbm``, ``tracks``, both estimators, the ground truth, heartbeats and
-liveliness (never ``events``: they do not leave the UAV). Each message is handled in Zenoh's
+Subscribes to ``imu``, ``nvbm``, ``tracks``, both estimators, the back end's calibration (a
+series of its versions in ``report.json``), the ground truth, heartbeats and liveliness (never ``events``: they do not leave the UAV). Each message is handled in Zenoh's
 callback thread as it arrives (stamped first: the arrival time of the latency figures; no
 hand-over to the loop); everything is recorded into ``recording.mcap`` (``recording.mcap.partial``
 until the end, its chunks completed once a second: a killed station leaves what it had); the loop
@@ -26,7 +26,7 @@ from nvbm.messages.keys import Keys
 from nvbm.messages.outdir import atomic_path, atomic_write, ensure_dir
 from nvbm.messages.outputs import json_default, write_tum
 from nvbm.messages.transport import NodeIO, Received
-from nvbm.messages.wire import Estimate, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch
+from nvbm.messages.wire import CalibrationMsg, Estimate, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch
 
 from .live import StationState, render
 from .recorder import McapRecorder
@@ -48,6 +48,7 @@ class StationNode:
         for stream, key, cls in (("imu", keys.imu, ImuBatch), ("nvbm", keys.nvbm, NvbmBatch),
                                  ("tracks", keys.tracks, TrackSet), ("tdkf", keys.estimate("tdkf"), Estimate),
                                  ("smoother", keys.estimate("smoother"), Estimate), ("truth", keys.truth, TruthBatch),
+                                 ("calibration", keys.calibration, CalibrationMsg),
                                  ("status", keys.all_status, Status)):
             self._topics[stream] = key
             io.subscribe(stream, key, cls, callback=self._on_message)
@@ -79,6 +80,8 @@ class StationNode:
                 st.on_truth(r.msg)
             elif isinstance(r.msg, Status):
                 st.on_status(r.msg)
+            elif isinstance(r.msg, CalibrationMsg):
+                st.on_calibration(r.msg, r.recv_ns)
             if self.recorder is not None:
                 topic = self._topics.get(r.stream, r.stream)
                 if r.stream == "status":
