@@ -201,7 +201,8 @@ class StationState:
         c = cal.camera
         g = cal.gravity_direction_L
         self.calibration_rows.append({
-            "recv_s": (recv_ns - self.t0_ns) * 1e-9, "version": int(cal.version), "t_s": cal.t_s,
+            "recv_s": (recv_ns - self.t0_ns) * 1e-9, "version": int(cal.version),
+            "t_s": float(cal.t_s) if np.isfinite(cal.t_s) else None,  # None: the rig file's
             "fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy, "time_offset_s": float(cal.time_offset_s),
             "tilt_deg": float(np.degrees(np.arccos(np.clip(-float(g[2]), -1.0, 1.0))))})
         self.calibration_last = cal.to_dict()
