@@ -178,7 +178,9 @@ class BackendNode:
             io.subscribe("nvbm", keys.nvbm, NvbmBatch, limits=limits)
         self.put_calibration = None
         if self.online and (self.smoother is not None or calibration_source is not None):
-            self.put_calibration = io.publisher("calibration", keys.calibration, priority="data_low")
+            # DROP: a blocked put during a link outage would stall the smoother's loop; a lost one is re-sent
+            # within calibration_period_s
+            self.put_calibration = io.publisher("calibration", keys.calibration, drop=True, priority="data_low")
         if self.online and self.be is not None:
             io.subscribe("calibration", keys.calibration, CalibrationMsg, callback=self._on_calibration, limits=limits)
 
