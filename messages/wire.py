@@ -30,7 +30,10 @@ lists disagree in length (2 times, 1 acceleration), a data time is NaN or infini
 packet's times go backwards, a fixed-size field has the wrong size, an integer does not fit its
 numpy field, or a batch is larger than the receiver's :class:`WireLimits` (a 140,000-sample IMU
 batch once kept a back end busy for 45 minutes). Whether a time is plausible for its stream is
-the node's question, not the codec's (``messages/streamclock.py``).
+the node's question, not the codec's (``messages/streamclock.py``). A calibration message's JSON
+body is validated field by field (``Calibration.from_dict``: schema, shapes, a rotation, a unit
+gravity direction, sigmas >= 0), its version must match the header's, and its landmarks count as
+rows.
 """
 
 from __future__ import annotations
