@@ -79,3 +79,23 @@ def check_calibration_flags(miscalibrate: bool, seed: int | None, scale: float |
     if scale is not None and (not math.isfinite(scale) or scale < 0):
         raise FlagError(f"--calibration-scale {scale:g}: expected a finite factor >= 0 "
                         "(1: the declared sigmas, 0: the exact rig)")
+
+
+#: ``--calibration``: the rig file as it is, or the smoother's online estimate (issue 16).
+CALIBRATION_MODES = ("fixed", "online")
+
+
+def check_calibration(value: str | None, flag: str = "--calibration") -> None:
+    """``--calibration fixed|online`` (``None``: the default, chosen from the rig by :func:`calibration_mode`)."""
+    if value is not None and value not in CALIBRATION_MODES:
+        raise FlagError(f"{flag} {value!r}: expected fixed or online (default: online when the rig declares "
+                        "[uncertainty], fixed otherwise)")
+
+
+def calibration_mode(value: str | None, rig) -> str:
+    """The mode ``--calibration value`` means for ``rig``: as given, else ``online`` when the rig
+    declares an ``[uncertainty]`` table and ``fixed`` otherwise."""
+    check_calibration(value)
+    if value is not None:
+        return value
+    return "online" if rig.uncertainty.declared else "fixed"
