@@ -12,9 +12,11 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
+from nvbm.messages.calibration import Calibration
 from nvbm.messages.profiling import Profiler, no_profile
 from nvbm.messages.rig import Rig
 
+from .calibration import calibration_variables
 from .config import SmootherConfig, SmootherError, SmootherEstimate
 from .factors import GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, check_imu, check_nvbm, common_parts, insert_state, to_estimate
 from .timing import Timed
@@ -26,11 +28,18 @@ class BatchSmoother:
     :meth:`add_imu` / :meth:`add_nvbm` take the same inputs as :class:`FixedLagSmoother` and only
     accumulate (they return ``None``); :meth:`solve` builds and optimises the graph. ``profiler``:
     as for :class:`FixedLagSmoother` (block ``smoother_batch``).
+
+    With calibration variables (``config.calibration``, ``backend/smoother/calibration.py``) the
+    graph also holds the declared intrinsics, camera-IMU pose and clock offset and one persistent
+    landmark map, all solved with the trajectory; :meth:`calibration` reads their posterior.
     """
 
     def __init__(self, rig: Rig, config: SmootherConfig = SmootherConfig(), *, profiler: Profiler | None = None):
         self.rig, self.config, self._f, self._pnp = common_parts("BatchSmoother", rig, config)
         self._profile = profiler or no_profile
+        self._cal = calibration_variables(self.rig, self.config.calibration, clock_variable=False)
+        self._clock: tuple[float, float] | None = None  # (delta, sigma) of the clock profile
+        self._posterior: tuple | None = None  # (graph, values) of the last solve, for calibration()
         self._imu: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._nvbm: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.stats: dict = {"keyframes": 0, "rows_rejected": 0, "imu_rejected": 0, "iterations": 0,
@@ -114,56 +123,126 @@ class BatchSmoother:
         else:
             imu_t = None
 
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        mem = cfg.landmark_memory_s
-        segments: set[int] = set()  # landmark-memory segments with their own landmark variables
-        graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(gtsam.Rot3(R0[0]), p0[0]), f.init_pose_noise))
-        graph.add(gtsam.PriorFactorVector(V(0), v0[0], f.init_vel_noise))
-        graph.add(gtsam.PriorFactorConstantBias(B(0), f.zero_bias, f.init_bias_noise))
-        for k, (t, ids, uv) in enumerate(kf):
-            insert_state(values, k, gtsam.Pose3(gtsam.Rot3(R0[k]), p0[k]), v0[k], f.zero_bias)
-            seg = int((t - kf[0][0]) // mem) if mem > 0 else 0
-            if seg not in segments:
-                segments.add(seg)
-                f.landmark_priors(graph, values, seg)
-            f.projections(graph, k, ids, uv, seg)
-            if k == 0:
-                continue
-            pim = f.new_pim(f.zero_bias)
-            t_prev = kf[k - 1][0]
-            if imu_t is None:
-                a, w = f.hover_sample(R0[k - 1])
-                f.integrate(pim, [t_prev], [a], [w], t_prev, t)
-            else:
-                lo = max(bisect.bisect_right(imu_t, t_prev) - 1, 0)
-                hi = bisect.bisect_left(imu_t, t) + 1
-                f.integrate(pim, imu_t[lo:hi], imu_a[lo:hi], imu_w[lo:hi], t_prev, t)
-            f.imu(graph, k - 1, k, pim)
+        cal = self._cal
+        zs = [cal.measurement(uv) for _, _, uv in kf] if cal is not None else None
 
+        def build(delta: float, start: gtsam.Values | None):
+            """The graph (and initial values, ``start``'s when given) with the IMU on the rig's
+            clock shifted by ``delta`` s (the clock-offset correction)."""
+            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            shifted = imu_t if imu_t is None or delta == 0.0 else [x + delta for x in imu_t]
+            mem = cfg.landmark_memory_s
+            segments: set[int] = set()  # landmark-memory segments with their own landmark variables
+            if cal is not None:
+                cal.add_priors(graph, values)
+            graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(gtsam.Rot3(R0[0]), p0[0]), f.init_pose_noise))
+            graph.add(gtsam.PriorFactorVector(V(0), v0[0], f.init_vel_noise))
+            graph.add(gtsam.PriorFactorConstantBias(B(0), f.zero_bias, f.init_bias_noise))
+            for k, (t, ids, uv) in enumerate(kf):
+                insert_state(values, k, gtsam.Pose3(gtsam.Rot3(R0[k]), p0[k]), v0[k], f.zero_bias)
+                seg = int((t - kf[0][0]) // mem) if mem > 0 else 0
+                if cal is not None:
+                    seg = cal.landmark_segment(seg)
+                if seg not in segments:
+                    segments.add(seg)
+                    f.landmark_priors(graph, values, seg)
+                if cal is None:
+                    f.projections(graph, k, ids, uv, seg)
+                else:
+                    for i, z in zip(ids.tolist(), zs[k]):
+                        graph.add(cal.projection(z, f.px_noise, X(k), f.lm_key(i, seg)))
+                if k == 0:
+                    continue
+                pim = f.new_pim(f.zero_bias)
+                t_prev = kf[k - 1][0]
+                if shifted is None:
+                    a, w = f.hover_sample(R0[k - 1])
+                    f.integrate(pim, [t_prev], [a], [w], t_prev, t)
+                else:
+                    lo = max(bisect.bisect_right(shifted, t_prev) - 1, 0)
+                    hi = bisect.bisect_left(shifted, t) + 1
+                    f.integrate(pim, shifted[lo:hi], imu_a[lo:hi], imu_w[lo:hi], t_prev, t)
+                f.imu(graph, k - 1, k, pim)
+            return graph, (values if start is None else start)
+
+        try:
+            graph, values = build(0.0, None)
+            result, err, it = self._optimise(graph, values, progress)
+            self.stats["error_initial"] = self._error_initial
+            self._clock = None
+            if cal is not None and cal.clock:
+                graph, result, err, it = self._clock_profile(build, graph, result, err, progress)
+            marg = gtsam.Marginals(graph, result) if cfg.batch_covariance else None
+        except GTSAM_ERRORS as exc:
+            raise SmootherError(f"BatchSmoother.solve: optimisation failed over {n} keyframes: {exc}") from None
+        self._posterior = (graph, result, marg, kf[-1][0])
+        self.stats.update(keyframes=n, iterations=it, error_final=err)
+        return kf, result, marg
+
+    def _optimise(self, graph, values, progress) -> tuple[gtsam.Values, float, int]:
+        """Levenberg-Marquardt to convergence: (values, final error, iterations)."""
+        cfg = self.config
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(cfg.batch_max_iterations)
         params.setRelativeErrorTol(cfg.batch_relative_tol)
         params.setAbsoluteErrorTol(0.0)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        err = opt.error()
+        self._error_initial = err
+        it = 0
+        for it in range(1, cfg.batch_max_iterations + 1):
+            opt.iterate()
+            new_err = opt.error()
+            if progress is not None:
+                progress(it, cfg.batch_max_iterations, new_err)
+            done = gtsam.checkConvergence(cfg.batch_relative_tol, 0.0, 0.0, err, new_err)
+            err = new_err
+            if done:
+                break
+        return opt.values(), err, it
+
+    def _clock_profile(self, build, graph, result, err, progress):
+        """The clock offset by its profile likelihood: the graph re-solved with the IMU clock
+        shifted by ``±σ`` (the declared sigma), a parabola through the three minima plus the
+        prior ``(δ/σ)²/2`` gives ``δ`` (within ``±3σ``) and its posterior sigma (the curvature),
+        and the graph is solved once more at ``δ``. Each solve starts from the previous one."""
+        s0 = float(self.rig.uncertainty.time_offset_s)
+        errs = {0.0: err}
+        for d in (-s0, s0):
+            g, v = build(d, result)
+            errs[d] = self._optimise(g, v, progress)[1]
+        x = np.array(sorted(errs))
+        y = np.array([errs[d] for d in x]) + 0.5 * (x / s0) ** 2
+        a, b, _ = np.polyfit(x, y, 2)
+        if a > 0:
+            delta, sigma = float(np.clip(-b / (2.0 * a), -3.0 * s0, 3.0 * s0)), float(1.0 / math.sqrt(2.0 * a))
+        else:  # flat or concave: the data say nothing, keep the prior
+            delta, sigma = 0.0, s0
+        self._clock = (delta, min(sigma, s0))
+        if delta == 0.0:
+            return graph, result, err, 0
+        graph, v = build(delta, result)
+        result, err, it = self._optimise(graph, v, progress)
+        return graph, result, err, it
+
+    def calibration(self) -> Calibration:
+        """The calibration after :meth:`solve`: the posterior values and marginal sigmas of the
+        calibration variables and the landmark map (version 1, at the last keyframe's time), or
+        the rig's own (:meth:`Calibration.from_rig`) when calibration is fixed.
+
+        Raises:
+            SmootherError: calibration is online and :meth:`solve` has not run.
+        """
+        if self._cal is None:
+            return Calibration.from_rig(self.rig)
+        if self._posterior is None:
+            raise SmootherError("BatchSmoother.calibration: call solve() first")
+        graph, result, marg, t_last = self._posterior
         try:
-            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-            err = opt.error()
-            self.stats["error_initial"] = err
-            it = 0
-            for it in range(1, cfg.batch_max_iterations + 1):
-                opt.iterate()
-                new_err = opt.error()
-                if progress is not None:
-                    progress(it, cfg.batch_max_iterations, new_err)
-                done = gtsam.checkConvergence(cfg.batch_relative_tol, 0.0, 0.0, err, new_err)
-                err = new_err
-                if done:
-                    break
-            result = opt.values()
-            marg = gtsam.Marginals(graph, result) if cfg.batch_covariance else None
+            marg = marg or gtsam.Marginals(graph, result)
         except GTSAM_ERRORS as exc:
-            raise SmootherError(f"BatchSmoother.solve: optimisation failed over {n} keyframes: {exc}") from None
-        self.stats.update(keyframes=n, iterations=it, error_final=err)
-        return kf, result, marg
+            raise SmootherError(f"BatchSmoother.calibration: marginals failed: {exc}") from None
+        return self._cal.calibration(result, marg, self._f.lm_keys(0), version=1, t_s=t_last, clock=self._clock)
 
     # ------------------------------------------------------------------------------------------
     def _keyframes(self) -> list[tuple[float, np.ndarray, np.ndarray]]:

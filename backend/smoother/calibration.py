@@ -18,13 +18,18 @@ L are the states and landmarks):
   about C's axes and a translation along them, which is how the rig states the sigmas of ``R_CB``
   (``p_C = R_CB p_B + t_CB``) and of ``t_CB`` (``δt_CB = -ν_C`` to first order).
 * ``D(0)`` -- the clock-offset correction ``δ`` (s, a 1-vector), when ``time_offset_s`` is
-  declared: the true offset is the rig's plus ``δ``. The caller puts IMU samples on the camera
-  clock with the rig's offset, so the IMU-propagated state at keyframe time ``t`` is the body at
-  true camera time ``t + δ``, where the landmark is seen at ``z(t + δ) ≈ z(t) + δ ż(t)``. The
-  clock factor (:func:`clock_factor`) is the projection factor with that shift, ``ż`` the
-  landmark's pixel velocity from the neighbouring windows' centroids; it is a Python
-  ``CustomFactor`` (~16x a C++ factor), so only every :data:`CLOCK_EVERY`-th keyframe's
-  projections use it (the others the stock factor): the offset needs few views, each sees it.
+  declared and the form asks for it (``clock_variable``): the true offset is the rig's plus
+  ``δ``. The caller puts IMU samples on the camera clock with the rig's offset, so the
+  IMU-propagated state at keyframe time ``t`` is the body at true camera time ``t + δ``, where the
+  landmark is seen at ``z(t + δ) ≈ z(t) + δ ż(t)``. The clock factor (:func:`clock_factor`) is
+  the projection factor with that shift, ``ż`` the landmark's pixel velocity from the
+  neighbouring windows' centroids (:func:`pixel_velocities`). It is a Python ``CustomFactor``
+  (hundreds of µs per linearisation here), and it must carry *every* projection: on a subset the
+  unshifted projections of the other keyframes pin the trajectory to the camera clock and ``δ``
+  is pulled to its prior (a 5 s flight with a 1 ms error: -0.13 ms found with every 5th
+  keyframe's projections shifted). The batch form therefore estimates the offset by its profile
+  likelihood instead (``BatchSmoother``: the stock graph solved at a few offsets, the IMU
+  re-integrated on each clock) and passes ``clock_variable=False``.
 * The landmark map ``L(i)``: online, one persistent variable per landmark (segment 0's keys)
   held by its survey prior ``position_sigma_m`` -- see :data:`MAP_NOISE_INFLATION`.
 
@@ -55,8 +60,6 @@ from nvbm.messages.rig import Camera, Rig, Uncertainty
 
 from .config import CALIBRATION_MODES
 
-#: Every this-many-th keyframe's projections carry the clock offset (Python CustomFactor).
-CLOCK_EVERY = 5
 #: Centroids more than this apart in time do not give a pixel velocity (s).
 CLOCK_MAX_DT_S = 0.035
 #: A parameter is "observed" when its posterior sigma is below this times its prior sigma.
@@ -81,9 +84,9 @@ def calibration_online(rig: Rig, mode: str) -> bool:
     return rig.uncertainty.declared
 
 
-def calibration_variables(rig: Rig, mode: str) -> "CalibrationVariables | None":
+def calibration_variables(rig: Rig, mode: str, *, clock_variable: bool = True) -> "CalibrationVariables | None":
     """The calibration variables of ``rig`` under ``mode``, or ``None`` (today's factors)."""
-    return CalibrationVariables(rig) if calibration_online(rig, mode) else None
+    return CalibrationVariables(rig, clock_variable=clock_variable) if calibration_online(rig, mode) else None
 
 
 def _held(v) -> np.ndarray:
@@ -100,12 +103,13 @@ class CalibrationVariables:
     """The calibration variables of one rig (see the module docstring), their priors and factors.
 
     Attributes:
-        intrinsics, extrinsic, clock: which variables exist.
+        intrinsics, extrinsic: which variables exist.
+        clock: the clock offset is declared; clock_variable: it is the variable ``D(0)``.
         distorted: the intrinsics are a ``Cal3DS2`` on raw pixels (else ``Cal3_S2`` on undistorted).
         persistent_map: the landmarks are one variable each for the whole run (always, online).
     """
 
-    def __init__(self, rig: Rig):
+    def __init__(self, rig: Rig, *, clock_variable: bool = True):
         u = rig.uncertainty
         cam = rig.camera
         self.rig = rig
@@ -114,6 +118,7 @@ class CalibrationVariables:
         # no extrinsic declared it exists, held (HELD_SIGMA).
         self.extrinsic = u.R_CB_deg is not None or u.t_CB_m is not None or self.intrinsics
         self.clock = u.time_offset_s is not None
+        self.clock_variable = self.clock and clock_variable
         self.persistent_map = True
         self.distorted = self.intrinsics and (cam.has_distortion or u.distortion is not None) and cam.distortion[4] == 0.0
         self.K0 = gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
@@ -136,7 +141,7 @@ class CalibrationVariables:
         if self.extrinsic:
             rot = np.radians(u.R_CB_deg) if u.R_CB_deg is not None else None
             self.priors.append(_Prior(E(0), np.r_[_held(rot), _held(u.t_CB_m)]))
-        if self.clock:
+        if self.clock_variable:
             self.priors.append(_Prior(D(0), np.array([u.time_offset_s])))
 
     # ------------------------------------------------------------------------------------------
@@ -185,14 +190,15 @@ class CalibrationVariables:
         return clock_factor(z, zdot, noise, pose_key, point_key,
                             E(0) if self.extrinsic else self.T_BC0,
                             K(0) if self.intrinsics else self.K0,
-                            D(0) if self.clock else None, self._camera_cls)
+                            D(0) if self.clock_variable else None, self._camera_cls)
 
     # ------------------------------------------------------------------------------------------
     def calibration(self, values: gtsam.Values, marginals: gtsam.Marginals | None, landmark_keys: list[int],
-                    *, version: int = 1, t_s: float = math.nan) -> Calibration:
+                    *, version: int = 1, t_s: float = math.nan, clock: tuple[float, float] | None = None) -> Calibration:
         """The posterior as a :class:`Calibration`: values from ``values``, sigmas from
         ``marginals`` (``None``: the prior sigmas), landmarks ``landmark_keys`` in the rig's id
-        order (sorted ids)."""
+        order (sorted ids). ``clock``: ``(δ, sigma)`` of the offset correction when it is not the
+        variable ``D(0)`` (the batch form's profile)."""
         rig, u = self.rig, self.rig.uncertainty
         cam = rig.camera
         sig: dict = {}
@@ -238,11 +244,15 @@ class CalibrationVariables:
             if u.t_CB_m is not None:
                 note("t_CB_m", s[3:].copy(), u.t_CB_m)
         offset = float(rig.camera_imu.time_offset_s)
-        if self.clock:
+        if self.clock_variable:
             offset += float(values.atVector(D(0))[0])
             c = cov(D(0), 1)
             note("time_offset_s", float(math.sqrt(c[0, 0])) if c is not None else float(u.time_offset_s),
                  u.time_offset_s)
+        elif self.clock:
+            delta, sd = clock if clock is not None else (0.0, float(u.time_offset_s))
+            offset += float(delta)
+            note("time_offset_s", float(sd), u.time_offset_s)
         if u.gravity_tilt_deg is not None:
             sig["gravity_tilt_deg"] = u.gravity_tilt_deg  # estimated by the IMU side, not here
         order = np.argsort(rig.landmark_ids)
