@@ -14,7 +14,7 @@ L are the states and landmarks):
   undistortion to ~1e-12). ``k3`` stays at the rig's value, which must then be 0 (Cal3DS2 has no
   k3); with ``k3 != 0`` the intrinsics are estimated on the undistorted pixels instead.
 * ``E(0)`` -- the camera pose in B, ``T_BC`` (GTSAM's ``body_P_sensor``), when ``R_CB_deg`` or
-  ``t_CB_m`` is declared. Its tangent is right-multiplied, ``T_BC Exp([θ_C, ν_C])``: a rotation
+  ``t_CB_m`` is declared (the lever arm itself held: :data:`ESTIMATE_LEVER_ARM`). Its tangent is right-multiplied, ``T_BC Exp([θ_C, ν_C])``: a rotation
   about C's axes and a translation along them, which is how the rig states the sigmas of ``R_CB``
   (``p_C = R_CB p_B + t_CB``) and of ``t_CB`` (``δt_CB = -ν_C`` to first order).
 * ``D(0)`` -- the clock-offset correction ``δ`` (s, a 1-vector), when ``time_offset_s`` is
@@ -62,6 +62,12 @@ from .config import CALIBRATION_MODES
 
 #: Centroids more than this apart in time do not give a pixel velocity (s).
 CLOCK_MAX_DT_S = 0.035
+#: The lever arm ``t_CB`` is a variable only when this is True: a flight of seconds hardly excites
+#: millimetres of it, and free it trades with range (along the optical axis) and with the map --
+#: on a simulated 12 s paper-square run it moved 2 mm away from an exact rig and 3 mm -> 4.9 mm
+#: on a miscalibrated one, the position error growing with it. Held, it stays at its prior and
+#: the posterior says so (sigma = the declared one, not ``observed``).
+ESTIMATE_LEVER_ARM = False
 #: A parameter is "observed" when its posterior sigma is below this times its prior sigma.
 OBSERVED_RATIO = 0.7
 #: Prior sigma of a component of a calibration variable the rig does not declare (px, rad, m, s;
@@ -140,7 +146,8 @@ class CalibrationVariables:
             self.priors.append(_Prior(K(0), np.asarray(sig, dtype=np.float64)))
         if self.extrinsic:
             rot = np.radians(u.R_CB_deg) if u.R_CB_deg is not None else None
-            self.priors.append(_Prior(E(0), np.r_[_held(rot), _held(u.t_CB_m)]))
+            lever = u.t_CB_m if ESTIMATE_LEVER_ARM else None
+            self.priors.append(_Prior(E(0), np.r_[_held(rot), _held(lever)]))
         if self.clock_variable:
             self.priors.append(_Prior(D(0), np.array([u.time_offset_s])))
 
@@ -242,7 +249,7 @@ class CalibrationVariables:
             if u.R_CB_deg is not None:
                 note("R_CB_deg", np.degrees(s[:3]), u.R_CB_deg)
             if u.t_CB_m is not None:
-                note("t_CB_m", s[3:].copy(), u.t_CB_m)
+                note("t_CB_m", s[3:].copy() if ESTIMATE_LEVER_ARM else np.asarray(u.t_CB_m, dtype=np.float64), u.t_CB_m)
         offset = float(rig.camera_imu.time_offset_s)
         if self.clock_variable:
             offset += float(values.atVector(D(0))[0])
