@@ -7,7 +7,8 @@ that declares nothing, or ``SmootherConfig.calibration = "fixed"``, gets today's
 bit (:func:`calibration_variables` returns ``None``). Variables (``gtsam.symbol_shorthand``; X V B
 L are the states and landmarks):
 
-* ``K(0)`` -- intrinsics, when ``focal_rel``, ``principal_px`` or ``distortion`` is declared:
+* ``K(0)`` -- intrinsics, when ``principal_px`` or ``distortion`` is declared (``focal_rel``
+  too with :data:`ESTIMATE_FOCAL`; by default a declared focal length stays at its prior):
   ``Cal3_S2`` on undistorted pixels for a pinhole lens, ``Cal3DS2`` (fx fy s u0 v0 k1 k2 p1 p2) on
   raw pixels for a distorted one -- the raw centroid is the front end's undistorted one distorted
   back with the rig's coefficients (:func:`nvbm.messages.camera.distort_pixels`, the inverse of its
@@ -68,6 +69,12 @@ CLOCK_MAX_DT_S = 0.035
 #: on a miscalibrated one, the position error growing with it. Held, it stays at its prior and
 #: the posterior says so (sigma = the declared one, not ``observed``).
 ESTIMATE_LEVER_ARM = False
+#: The focal length is a variable only when this is True. At these ranges it trades with range
+#: (``r ∝ f`` for a given image) and the map's scale; only perspective across the LEDs' depth
+#: spread and the IMU's metric motion separate them, and on simulated 12 s flights the data pulled
+#: a free focal length confidently wrong (+0.1 % at 4-7 m, +0.4 % at 10-14 m from an exact rig,
+#: the position error 3x and 15x the fixed rig's), so a declared ``focal_rel`` stays at its prior.
+ESTIMATE_FOCAL = False
 #: A parameter is "observed" when its posterior sigma is below this times its prior sigma.
 OBSERVED_RATIO = 0.7
 #: Prior sigma of a component of a calibration variable the rig does not declare (px, rad, m, s;
@@ -119,7 +126,8 @@ class CalibrationVariables:
         u = rig.uncertainty
         cam = rig.camera
         self.rig = rig
-        self.intrinsics = any(v is not None for v in (u.focal_rel, u.principal_px, u.distortion))
+        focal = u.focal_rel if ESTIMATE_FOCAL else None
+        self.intrinsics = any(v is not None for v in (focal, u.principal_px, u.distortion))
         # The intrinsics' stock factor (ProjectionFactorPPPC) takes T_BC as a variable too: with
         # no extrinsic declared it exists, held (HELD_SIGMA).
         self.extrinsic = u.R_CB_deg is not None or u.t_CB_m is not None or self.intrinsics
@@ -137,7 +145,7 @@ class CalibrationVariables:
         self._camera_cls = gtsam.PinholeCameraCal3DS2 if self.distorted else gtsam.PinholeCameraCal3_S2
         self.priors: list[_Prior] = []
         if self.intrinsics:
-            f = u.focal_rel if u.focal_rel is not None else HELD_SIGMA
+            f = focal if focal is not None else HELD_SIGMA
             c = u.principal_px if u.principal_px is not None else HELD_SIGMA
             sig = [f * cam.fx, f * cam.fy, HELD_SIGMA, c, c]
             if self.distorted:
@@ -230,13 +238,15 @@ class CalibrationVariables:
             camera = Camera(cam.width, cam.height, float(vec[0]), float(vec[1]), float(vec[3]), float(vec[4]), dist)
             c = cov(K(0), vec.size)
             s = np.sqrt(np.diag(c)) if c is not None else self.priors[0].sigmas
-            if u.focal_rel is not None:
+            if u.focal_rel is not None and ESTIMATE_FOCAL:
                 note("focal_rel", float(0.5 * (s[0] / vec[0] + s[1] / vec[1])), u.focal_rel)
             if u.principal_px is not None:
                 note("principal_px", float(0.5 * (s[3] + s[4])), u.principal_px)
             if u.distortion is not None and self.distorted:
                 post = tuple(float(x) if p > 0 else 0.0 for x, p in zip(s[5:9], u.distortion[:4])) + (0.0,)
                 note("distortion", post, tuple(p if p > 0 else math.inf for p in u.distortion[:4]) + (math.inf,))
+        if u.focal_rel is not None and not (self.intrinsics and ESTIMATE_FOCAL):
+            sig["focal_rel"] = float(u.focal_rel)  # held: stays at its prior
         R_CB = np.array(rig.camera_imu.R_CB, dtype=np.float64)
         t_CB = np.array(rig.camera_imu.t_CB, dtype=np.float64)
         if self.extrinsic:
