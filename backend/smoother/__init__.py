@@ -5,7 +5,10 @@ States per keyframe ``k`` (one keyframe per NVBM window by default, 100 Hz):
 (accelerometer m/s², gyro rad/s). Landmark variables ``L(id)`` (Point3, metres in L) are held by
 priors from the rig's survey; each ``landmark_memory_s`` segment of time has its own (see
 :class:`SmootherConfig`: what the projections teach them is bounded in time). The factors
-(preintegrated IMU, robust projections, landmark priors) are built in ``factors.py``.
+(preintegrated IMU, robust projections, landmark priors) are built in ``factors.py``. With
+``SmootherConfig.calibration`` online (default when the rig declares ``[uncertainty]``) the
+declared calibration parameters and a persistent landmark map are variables too
+(``calibration.py``).
 
 Two forms:
 

@@ -15,9 +15,10 @@ L are the states and landmarks):
   undistortion to ~1e-12). ``k3`` stays at the rig's value, which must then be 0 (Cal3DS2 has no
   k3); with ``k3 != 0`` the intrinsics are estimated on the undistorted pixels instead.
 * ``E(0)`` -- the camera pose in B, ``T_BC`` (GTSAM's ``body_P_sensor``), when ``R_CB_deg`` or
-  ``t_CB_m`` is declared (the lever arm itself held: :data:`ESTIMATE_LEVER_ARM`). Its tangent is right-multiplied, ``T_BC Exp([θ_C, ν_C])``: a rotation
-  about C's axes and a translation along them, which is how the rig states the sigmas of ``R_CB``
-  (``p_C = R_CB p_B + t_CB``) and of ``t_CB`` (``δt_CB = -ν_C`` to first order).
+  ``t_CB_m`` is declared (the lever arm itself held: :data:`ESTIMATE_LEVER_ARM`). Its tangent
+  is right-multiplied, ``T_BC Exp([θ_C, ν_C])``: a rotation about C's axes and a translation
+  along them, which is how the rig states the sigmas of ``R_CB`` (``p_C = R_CB p_B + t_CB``) and
+  of ``t_CB`` (``δt_CB = -ν_C`` to first order).
 * ``D(0)`` -- the clock-offset correction ``δ`` (s, a 1-vector), when ``time_offset_s`` is
   declared and the form asks for it (``clock_variable``): the true offset is the rig's plus
   ``δ``. The caller puts IMU samples on the camera clock with the rig's offset, so the
@@ -25,16 +26,20 @@ L are the states and landmarks):
   landmark is seen at ``z(t + δ) ≈ z(t) + δ ż(t)``. The clock factor (:func:`clock_factor`) is
   the projection factor with that shift, ``ż`` the landmark's pixel velocity from the
   neighbouring windows' centroids (:func:`pixel_velocities`). It is a Python ``CustomFactor``
-  (hundreds of µs per linearisation here), and it must carry *every* projection: on a subset the
+  (hundreds of µs per linearisation), and it must carry *every* projection: on a subset, the
   unshifted projections of the other keyframes pin the trajectory to the camera clock and ``δ``
-  is pulled to its prior (a 5 s flight with a 1 ms error: -0.13 ms found with every 5th
-  keyframe's projections shifted). The batch form therefore estimates the offset by its profile
-  likelihood instead (``BatchSmoother``: the stock graph solved at a few offsets, the IMU
-  re-integrated on each clock) and passes ``clock_variable=False``.
-* The landmark map ``L(i)``: online, one persistent variable per landmark (segment 0's keys)
-  held by its survey prior ``position_sigma_m`` -- see :data:`MAP_NOISE_INFLATION`.
+  is pulled to its prior (a 1 ms error on a 5 s flight, every 5th keyframe shifted: -0.13 ms
+  found). The batch form therefore estimates the offset by its profile likelihood instead
+  (``BatchSmoother``: the stock graph solved at a few offsets, the IMU re-integrated on each
+  clock) and passes ``clock_variable=False``.
+* The landmark map ``L(i)``: online, one persistent variable per landmark for the whole run
+  (segment 0's keys), held by its survey prior ``position_sigma_m``; all views of a landmark
+  then inform one position, so the survey's errors in the map's shape are corrected (its gauge
+  is not). The price: on an exact survey the map learns a shape from the data that is not
+  better than the survey, and the pose error grows (``landmark_memory_s``'s segments do not
+  learn the map and leave it unchanged).
 
-A component the rig does not declare (say ``principal_px`` when only ``focal_rel`` is, or the
+A component the rig does not declare (say the focal length when only ``principal_px`` is, or the
 lever arm when only the mount is) is held by a prior of :data:`HELD_SIGMA` of its unit: the
 variable exists, the component does not move.
 
@@ -53,7 +58,7 @@ from dataclasses import dataclass
 import gtsam
 import gtsam_unstable
 import numpy as np
-from gtsam.symbol_shorthand import D, E, K, L
+from gtsam.symbol_shorthand import D, E, K
 
 from nvbm.messages.calibration import Calibration
 from nvbm.messages.camera import distort_pixels
@@ -64,26 +69,22 @@ from .config import CALIBRATION_MODES
 #: Centroids more than this apart in time do not give a pixel velocity (s).
 CLOCK_MAX_DT_S = 0.035
 #: The lever arm ``t_CB`` is a variable only when this is True: a flight of seconds hardly excites
-#: millimetres of it, and free it trades with range (along the optical axis) and with the map --
-#: on a simulated 12 s paper-square run it moved 2 mm away from an exact rig and 3 mm -> 4.9 mm
-#: on a miscalibrated one, the position error growing with it. Held, it stays at its prior and
-#: the posterior says so (sigma = the declared one, not ``observed``).
+#: millimetres of it, and free it trades with range (along the optical axis) and with the map
+#: (simulated 12 s runs moved it 2 mm off an exact rig and further from the truth on a
+#: miscalibrated one, the position error growing with it). Held, it stays at its prior and the
+#: posterior says so (sigma = the declared one, not ``observed``).
 ESTIMATE_LEVER_ARM = False
 #: The focal length is a variable only when this is True. At these ranges it trades with range
 #: (``r ∝ f`` for a given image) and the map's scale; only perspective across the LEDs' depth
 #: spread and the IMU's metric motion separate them, and on simulated 12 s flights the data pulled
-#: a free focal length confidently wrong (+0.1 % at 4-7 m, +0.4 % at 10-14 m from an exact rig,
-#: the position error 3x and 15x the fixed rig's), so a declared ``focal_rel`` stays at its prior.
+#: a free focal length confidently wrong (0.1 % at 4-7 m, 0.4 % at 10-14 m off an exact rig, the
+#: position error 3x and 15x the fixed rig's), so a declared ``focal_rel`` stays at its prior.
 ESTIMATE_FOCAL = False
 #: A parameter is "observed" when its posterior sigma is below this times its prior sigma.
 OBSERVED_RATIO = 0.7
 #: Prior sigma of a component of a calibration variable the rig does not declare (px, rad, m, s;
 #: relative for the focal length): held where it is.
 HELD_SIGMA = 1e-7
-#: Online, the persistent map's projections use ``sigma_px`` times this: 100 windows a second of
-#: centroids whose errors are correlated over seconds carry far fewer independent looks at a
-#: landmark than their number, so the map is not allowed to believe them as white.
-MAP_NOISE_INFLATION = 1.0
 
 
 def calibration_online(rig: Rig, mode: str) -> bool:
@@ -134,7 +135,8 @@ class CalibrationVariables:
         self.clock = u.time_offset_s is not None
         self.clock_variable = self.clock and clock_variable
         self.persistent_map = True
-        self.distorted = self.intrinsics and (cam.has_distortion or u.distortion is not None) and cam.distortion[4] == 0.0
+        self.distorted = (self.intrinsics and (cam.has_distortion or u.distortion is not None)
+                          and cam.distortion[4] == 0.0)
         self.K0 = gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
         if self.distorted:
             k1, k2, p1, p2, _ = cam.distortion
@@ -194,7 +196,8 @@ class CalibrationVariables:
     def projection(self, z: np.ndarray, noise, pose_key: int, point_key: int):
         """The stock C++ projection factor of one centroid ``z`` (from :meth:`measurement`)."""
         if self.intrinsics:
-            cls = gtsam_unstable.ProjectionFactorPPPCCal3DS2 if self.distorted else gtsam_unstable.ProjectionFactorPPPCCal3_S2
+            pu = gtsam_unstable
+            cls = pu.ProjectionFactorPPPCCal3DS2 if self.distorted else pu.ProjectionFactorPPPCCal3_S2
             return cls(z, noise, pose_key, E(0), point_key, K(0))
         if self.extrinsic:
             return gtsam_unstable.ProjectionFactorPPPCal3_S2(z, noise, pose_key, E(0), point_key, self.K0)
@@ -209,7 +212,8 @@ class CalibrationVariables:
 
     # ------------------------------------------------------------------------------------------
     def calibration(self, values: gtsam.Values, marginals: gtsam.Marginals | None, landmark_keys: list[int],
-                    *, version: int = 1, t_s: float = math.nan, clock: tuple[float, float] | None = None) -> Calibration:
+                    *, version: int = 1, t_s: float = math.nan,
+                    clock: tuple[float, float] | None = None) -> Calibration:
         """The posterior as a :class:`Calibration`: values from ``values``, sigmas from
         ``marginals`` (``None``: the prior sigmas), landmarks ``landmark_keys`` in the rig's id
         order (sorted ids). ``clock``: ``(δ, sigma)`` of the offset correction when it is not the

@@ -25,7 +25,7 @@ from nvbm.backend.smoother.calibration import (
     CalibrationVariables, calibration_online, clock_factor, pixel_velocities,
 )
 from nvbm.messages.calibration import Calibration
-from nvbm.messages.camera import distort_pixels, undistort_pixels
+from nvbm.messages.camera import undistort_pixels
 from nvbm.messages.rig import CameraImu, Landmark, Uncertainty
 
 import test_smoother  # noqa: E402 (tests/backend is on sys.path: rootdir-relative import)
@@ -221,32 +221,55 @@ def _calibration_errors(cal, truth):
     return focal, mount, clock
 
 
-def test_exact_rig_with_declared_uncertainty_stays_near_the_truth(calibration_flight):
-    """An exact rig with the table declared: the calibration stays well within its priors of the
-    truth. The position error does grow (free focal length: it trades with range and a 5 s flight
-    pins it to ~0.15 %), but boundedly."""
+def test_exact_rig_with_declared_uncertainty_is_no_worse(calibration_flight):
+    """An exact rig with the table declared: the calibration stays near the truth (the declared
+    focal length and lever arm at their priors). The position error grows, though boundedly: the
+    persistent map learns a shape from the data where the survey was exact (issue 16's 5 % target
+    is not met by the batch form; the 0.5 s landmark segments meet it but do not learn the map)."""
     flight, (exact, _) = calibration_flight
     ests, sm = run(flight, replace(flight.rig, uncertainty=DECLARED))
-    focal, mount, clock = _calibration_errors(sm.calibration(), flight.rig)
-    assert focal < 0.5 * DECLARED.focal_rel and mount < 0.5 * 0.15 and clock < 0.5 * DECLARED.time_offset_s
+    cal = sm.calibration()
+    focal, mount, clock = _calibration_errors(cal, flight.rig)
+    assert focal < 1e-8 and cal.sigma.focal_rel == DECLARED.focal_rel and "focal_rel" not in cal.observed
+    assert mount < 0.5 * 0.15 and clock < 0.5 * DECLARED.time_offset_s
     e0, e1 = errors(flight, exact)[0].mean(), errors(flight, ests)[0].mean()
-    assert e1 < 3.0 * e0, (e0, e1)
+    assert e1 < 2.0 * e0, (e0, e1)
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_recovers_a_miscalibrated_rig(calibration_flight, seed):
-    """Focal length, mount and clock all move toward the truth; the position error drops."""
+    """Mount and clock move toward the truth (the focal length and the lever arm stay at their
+    priors: held), and the position error does not grow."""
     flight, _ = calibration_flight
     rig, dt = miscalibrate(flight.rig, seed)
     fixed, _ = run(flight, rig, clock_error_s=dt, calibration="fixed")
     online, sm = run(flight, rig, clock_error_s=dt)
     e_fixed, e_online = errors(flight, fixed)[0].mean(), errors(flight, online)[0].mean()
-    assert e_online < 0.9 * e_fixed, (e_fixed, e_online)
+    assert e_online < e_fixed, (e_fixed, e_online)
     cal = sm.calibration()
     focal, mount, clock = _calibration_errors(cal, flight.rig)
-    assert focal < 0.9 * DECLARED.focal_rel, focal  # the prior's error is the full sigma
+    assert abs(focal - 0.003) < 1e-8  # held at the rig's (wrong) value
     assert mount < 0.8 * 0.15, mount
     assert clock < 0.8 * DECLARED.time_offset_s, clock
+    assert set(cal.observed) <= {"principal_px", "R_CB_deg", "time_offset_s", "landmarks"}
     assert cal.sigma.time_offset_s < DECLARED.time_offset_s
     assert np.array_equal(cal.sigma.t_CB_m, DECLARED.t_CB_m) and "t_CB_m" not in cal.observed  # held
     Calibration.from_dict(cal.to_dict())  # a valid message
+
+
+def test_focal_length_variable_when_enabled(calibration_flight, monkeypatch):
+    """With ESTIMATE_FOCAL the focal length is a variable (Cal3_S2 in ProjectionFactorPPPC): on
+    white centroid noise it moves toward the truth, and its posterior sigma is below the prior."""
+    import nvbm.backend.smoother.calibration as C
+
+    monkeypatch.setattr(C, "ESTIMATE_FOCAL", True)
+    flight, _ = calibration_flight
+    truth = flight.rig
+    rig = replace(truth, camera=replace(truth.camera, fx=truth.camera.fx * 1.003, fy=truth.camera.fy * 1.003),
+                  uncertainty=Uncertainty(focal_rel=0.003))
+    fixed, _ = run(flight, rig, calibration="fixed")
+    online, sm = run(flight, rig)
+    cal = sm.calibration()
+    assert abs(cal.camera.fx / truth.camera.fx - 1.0) < 0.9 * 0.003
+    assert cal.sigma.focal_rel < 0.003
+    assert errors(flight, online)[0].mean() < errors(flight, fixed)[0].mean()
