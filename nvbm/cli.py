@@ -7,7 +7,7 @@ Imports of the heavy packages happen inside the commands so that ``nvbm --help``
 The node commands and ``nvbm up`` (:mod:`nvbm.nodes`, :mod:`nvbm.up`) are registered by
 :func:`add_node_commands`, which ``python -m nvbm.distributed`` shares.
 
-Every command that writes a folder (``sim``, ``run``, ``demo``, ``convert``, ``up``) follows one rule
+Every command that writes a folder (``sim``, ``run``, ``calibrate``, ``demo``, ``convert``, ``up``) follows one rule
 (:mod:`messages.outdir`): a non-empty ``--out`` is refused unless ``--force``, and ``--force``
 replaces only a folder nvbm wrote; the output is built beside its final name and renamed into place
 when complete; an output that is, holds or lies inside an input is refused.
@@ -135,6 +135,64 @@ def cmd_convert(inp: Path, out: Path, *, fmt: str = "ecd", rig: Path | None = No
         close()
     print(f"wrote {path}")
     return 0
+
+
+def cmd_calibrate(recording: Path, out: Path, *, rig: Path, start_s: float | None = None,
+                  duration_s: float | None = None, plots: bool = True, events_topic: str | None = None,
+                  imu_topic: str | None = None, progress: bool = True, force: bool = False,
+                  allow_gaps: bool = False) -> int:
+    """``nvbm calibrate``: batch self-calibration over a recording (or a part of it) into ``out``
+    (:mod:`nvbm.calibrate`): the refined ``rig.toml``, ``report.json``/``report.md`` and a plot."""
+    from nvbm.messages.formats import open_any
+    from nvbm.messages.outdir import check_disjoint, check_out_dir
+
+    from .calibrate import calibrate
+    from .flags import check_seconds
+
+    check_seconds("--start-s", start_s, zero=True)
+    check_seconds("--duration-s", duration_s)
+    check_disjoint([recording, rig], [out])
+    check_out_dir(out, force=force)  # before the recording is opened; calibrate checks again
+    rec = open_any(recording, rig, events_topic=events_topic, imu_topic=imu_topic)
+    update, close = _progress_bar(f"calibrate {Path(recording).name}: front end", progress)
+    solve = {"update": None, "close": lambda: None}
+
+    def solve_progress(it: float, n: float) -> None:
+        if solve["update"] is None:
+            close()
+            solve["update"], solve["close"] = _progress_bar("calibrate: solve", progress)
+        if solve["update"] is not None:
+            solve["update"](it, n)
+
+    try:
+        final, rep = calibrate(rec, out, start_s=start_s, duration_s=duration_s, allow_gaps=allow_gaps,
+                               overwrite=force, plots=plots, progress=update,
+                               solve_progress=solve_progress if progress else None)
+    finally:
+        close()
+        solve["close"]()
+    print(_calibration_summary(final, rep))
+    return 0
+
+
+def _calibration_summary(final: Path, rep: dict) -> str:
+    b, a = rep["residuals"]["before"], rep["residuals"]["after"]
+    rms = lambda r: "n/a" if r["rms_px"] is None else f"{r['rms_px']:.3f} px"  # noqa: E731
+    lines = [f"calibrated over {rep['t_span_s'][1] - rep['t_span_s'][0]:.2f} s ({rep['keyframes']} keyframes) "
+             f"in {rep['wall_s']:.1f} s" + ("" if rep["estimated"] else
+                                            "; this smoother estimates no calibration: the rig is unchanged"),
+             f"reprojection RMS: input rig {rms(b)}, refined rig {rms(a)}"]
+    for p in rep["parameters"]:
+        s = p["sigma_posterior"]
+        lines.append(f"  {p['name']:18s} {p['correction']:+.4g} {p['unit']}"
+                     f"  (posterior sigma {'n/a' if s is None else f'{s:.3g}'}, prior {p['sigma_prior']:.3g})")
+    n_warn = len(rep["warnings"]) + len(rep["unobserved"])
+    if n_warn:
+        lines.append(f"{n_warn} warning{'s' if n_warn != 1 else ''} (report.md): "
+                     + "; ".join(w["message"].split(":")[0] for w in rep["warnings"])
+                     + ("; unobserved: " + ", ".join(rep["unobserved"]) if rep["unobserved"] else ""))
+    lines.append(f"wrote {final}: rig.toml, report.json, report.md" + (", calibration.png" if rep.get("plot") else ""))
+    return "\n".join(lines)
 
 
 def _summary(res) -> str:
@@ -337,6 +395,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--allow-gaps", action="store_true",
                    help="accept gaps over 60 s between events or IMU samples (default: an error saying where)")
 
+    cb = sub.add_parser("calibrate", help="estimate the rig's calibration over a short flight; write the refined "
+                        "rig.toml and a report")
+    cb.add_argument("recording", type=Path, help="recording (any format `nvbm run` reads)")
+    cb.add_argument("--rig", type=Path, required=True,
+                    help="the rig.toml to refine; its [uncertainty] table says what to estimate and how far")
+    cb.add_argument("--out", type=Path, required=True,
+                    help="output folder: rig.toml (refined), report.json, report.md, calibration.png")
+    cb.add_argument("--start-s", type=float, default=None, help="start this many seconds after the first event")
+    cb.add_argument("--duration-s", type=float, default=None, help="use this many seconds (default: to the end)")
+    cb.add_argument("--no-plots", action="store_true", help="skip calibration.png")
+    cb.add_argument("--events-topic", default=None, help="ROS bags: the dvs_msgs/EventArray topic")
+    cb.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic")
+    cb.add_argument("--force", action="store_true", help=FORCE_HELP)
+    cb.add_argument("--allow-gaps", action="store_true", help="accept gaps over 60 s between events or IMU samples")
+
     c = sub.add_parser("convert", help="convert a recording to an ECD folder, events.npz folder or HDF5 file")
     c.add_argument("input", type=Path, help="any readable recording (see `nvbm run --help`)")
     c.add_argument("output", type=Path, help="output folder (ecd, npz) or .h5 file")
@@ -377,6 +450,11 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators,
                            plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,
                            progress=progress, force=args.force, allow_gaps=args.allow_gaps)
+        if args.command == "calibrate":
+            return cmd_calibrate(args.recording, args.out, rig=args.rig, start_s=args.start_s,
+                                 duration_s=args.duration_s, plots=not args.no_plots, events_topic=args.events_topic,
+                                 imu_topic=args.imu_topic, progress=progress, force=args.force,
+                                 allow_gaps=args.allow_gaps)
         if args.command == "convert":
             return cmd_convert(args.input, args.output, fmt=args.format, rig=args.rig, events_topic=args.events_topic,
                                imu_topic=args.imu_topic, overwrite=args.force, progress=progress)
