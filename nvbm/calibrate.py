@@ -438,11 +438,12 @@ def excitation(rig: Rig, keyframes, windows, imu: np.ndarray, *, sigma_px: float
     if prior.time_offset_s:
         need = sigma_px / (prior.time_offset_s * root_n)  # px/s
         if speed_rms < need:
+            rr = stats["rotation_rate_deg_s"]
             warn("time_offset_s",
-                 f"clock offset: the flight has no rotation faster than {stats['rotation_rate_deg_s']['max']:.0f} deg/s "
-                 f"({stats['rotation_rate_deg_s']['rms']:.0f} deg/s RMS; the landmarks moved {speed_rms:.0f} px/s RMS "
-                 f"in the image); needs ~{need:.0f} px/s RMS, about {math.degrees(need / f):.0f} deg/s of rotation, "
-                 f"for a {1e3 * prior.time_offset_s:g} ms prior sigma", speed_rms, need)
+                 f"clock offset: the landmarks moved only {speed_rms:.0f} px/s RMS in the image (rotation "
+                 f"{rr['rms']:.0f} deg/s RMS, max {rr['max']:.0f}); needs ~{need:.0f} px/s RMS, about "
+                 f"{math.degrees(need / f):.0f} deg/s RMS of rotation, for a {1e3 * prior.time_offset_s:g} ms prior "
+                 "sigma", speed_rms, need)
     if prior.t_CB_m is not None and np.max(prior.t_CB_m) > 0:
         s_t = float(np.max(prior.t_CB_m))
         sig = (stats["angular_acceleration_rad_s2"]["rms"] + np.sqrt(np.mean(rate ** 4))) * s_t
