@@ -177,7 +177,7 @@ def compute_calibration(source, *, smoother_overrides: dict | None = None,
     ``progress(t_done_s, t_total_s)`` after each event batch; ``solve_progress(iteration,
     max_iterations)`` after each Levenberg-Marquardt iteration.
     """
-    from nvbm.backend.smoother import BatchSmoother
+    from nvbm.backend.smoother import BatchSmoother, SmootherError
 
     from .runner import compute_run
 
@@ -215,11 +215,17 @@ def compute_calibration(source, *, smoother_overrides: dict | None = None,
             solve_progress(it, n)
 
     wall_solve = time.perf_counter()
-    keyframes = batch.solve(progress=it_progress)
+    try:
+        keyframes = batch.solve(progress=it_progress)
+    except SmootherError as exc:
+        raise CalibrateError(f"{source.path} (t = {t0:.3f}..{t1:.3f} s): {exc}") from None
     wall_solve = time.perf_counter() - wall_solve
     get = getattr(batch, "calibration", None)
     estimated = online and callable(get)
-    cal = get() if estimated else Calibration.from_rig(rig)
+    try:
+        cal = get() if estimated else Calibration.from_rig(rig)
+    except SmootherError as exc:
+        raise CalibrateError(f"{source.path} (t = {t0:.3f}..{t1:.3f} s): {exc}") from None
     refined = cal.apply(rig)
     out = CalibrationRun(rig, refined, cal, estimated, keyframes, windows, imu, (t0, t1))
     out.report = _report(out, run, batch, cfg, wall_solve, time.perf_counter() - sofar.wall0)
@@ -521,7 +527,7 @@ def _report(c: CalibrationRun, run, batch, cfg, wall_solve: float, wall: float) 
     after = reprojection_residuals(c.refined, c.keyframes, c.windows)
     stats, warnings = excitation(rig, c.keyframes, c.windows, c.imu, sigma_px=cfg.sigma_px,
                                  imu_noise_scale=cfg.imu_noise_scale, bias_rw_scale=cfg.bias_rw_scale)
-    declared = [n for n in rig.uncertainty.FIELDS if _declared(rig.uncertainty, n)]
+    declared = [n for n in rig.uncertainty.FIELDS if _declared(rig.uncertainty, n)] + ["landmarks"]
     unobserved = [n for n in declared if n not in cal.observed]
     return {
         "status": "complete",

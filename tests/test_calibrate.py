@@ -60,6 +60,7 @@ def hover(tmp_path_factory):
     return root, rec, out, code
 
 
+@pytest.mark.slow  # simulates and calibrates (the module fixture)
 def test_calibrate_writes_a_marked_folder_with_the_refined_rig_and_reports(hover):
     root, rec, out, code = hover
     assert code == 0
@@ -86,8 +87,8 @@ def test_calibrate_writes_a_marked_folder_with_the_refined_rig_and_reports(hover
     t0, t1 = rep["t_span_s"]
     assert t0 == pytest.approx(HOVER_S[0], abs=0.01) and t1 - t0 == pytest.approx(HOVER_S[1], abs=1e-3)
     assert rep["excitation"]["duration_s"] <= HOVER_S[1]
-    assert set(rep["declared"]) == set(SIGMAS)
-    assert set(rep["unobserved"]) == set(SIGMAS) - set(rep["observed"])
+    assert set(rep["declared"]) == set(SIGMAS) | {"landmarks"}  # every rig's map has its position_sigma_m
+    assert set(rep["unobserved"]) == set(rep["declared"]) - set(rep["observed"])
     Calibration.from_dict(rep["calibration"])  # the validated JSON form
     md = (out / "report.md").read_text()
     assert "## Reprojection residuals" in md and "calibration.png" in md
@@ -96,6 +97,7 @@ def test_calibrate_writes_a_marked_folder_with_the_refined_rig_and_reports(hover
         assert "does not estimate calibration" in md
 
 
+@pytest.mark.slow  # simulates and calibrates (the module fixture)
 def test_the_refined_rig_runs(hover, tmp_path):
     _, rec, out, _ = hover
     assert main(["-q", "run", str(rec), "--rig", str(out / "rig.toml"), "--out", str(tmp_path / "run"),
@@ -104,6 +106,7 @@ def test_the_refined_rig_runs(hover, tmp_path):
     assert rep["status"] == "complete" and rep["tdkf_metrics"]["n"] > 0
 
 
+@pytest.mark.slow  # simulates and calibrates (the module fixture)
 def test_a_hover_flight_warns_about_focal_length_and_the_clock(hover):
     _, _, out, _ = hover
     rep = json.loads((out / "report.json").read_text())
@@ -116,6 +119,7 @@ def test_a_hover_flight_warns_about_focal_length_and_the_clock(hover):
     assert "focal length vs map scale: range varied only" in md
 
 
+@pytest.mark.slow  # simulates and calibrates (the module fixture)
 def test_refusals_are_one_line(hover, tmp_path, capsys):
     root, rec, out, _ = hover
 
@@ -141,6 +145,7 @@ def test_refusals_are_one_line(hover, tmp_path, capsys):
     assert (out / "rig.toml").is_file()  # the earlier output untouched
 
 
+@pytest.mark.slow  # simulates and calibrates (the module fixture)
 def test_interrupted_calibration_leaves_no_rig(hover, tmp_path):
     root, rec, _, _ = hover
 
