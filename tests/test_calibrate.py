@@ -22,7 +22,7 @@ from nvbm.cli import main
 from nvbm.messages.calibration import Calibration
 from nvbm.messages.camera import project_camera_points
 from nvbm.messages.formats import open_any
-from nvbm.messages.outdir import read_marker
+from nvbm.messages.outdir import OutputError, read_marker
 from nvbm.messages.rig import CameraImu, Uncertainty, load_rig
 from nvbm.sim.generate import run_sim
 
@@ -158,6 +158,13 @@ def test_interrupted_calibration_leaves_no_rig(hover, tmp_path):
     assert names == {".nvbm", "report.json"}
     rep = json.loads((tmp_path / "c" / "report.json").read_text())
     assert rep["status"] == "interrupted" and rep["stage"] == "frontend"
+    # an earlier calibration folder: refused without --force, replaced with it
+    with pytest.raises(OutputError, match="earlier nvbm calibration: pass --force"):
+        calibrate(open_any(rec, root / "mis.toml"), tmp_path / "c", progress=stop)
+    (tmp_path / "c" / "report.json").write_text("{}")
+    with pytest.raises(KeyboardInterrupt):
+        calibrate(open_any(rec, root / "mis.toml"), tmp_path / "c", progress=stop, overwrite=True)
+    assert json.loads((tmp_path / "c" / "report.json").read_text())["status"] == "interrupted"
 
 
 # ----------------------------------------------------------------------------- the pieces
