@@ -131,6 +131,11 @@ def smoother_config_online(**overrides):
         return SmootherConfig(**overrides), False
 
 
+def cfg_has_clock(rig: Rig, online: bool) -> bool:
+    """Whether the online smoother estimates the clock offset (the rig declares its sigma)."""
+    return online and bool(rig.uncertainty.time_offset_s)
+
+
 def _windows(rig: Rig, nvbms: np.ndarray):
     """NVBM rows -> ``(t, ids, uv_raw, uv_undist)`` per window, as the runner feeds the smoothers."""
     out = []
@@ -174,8 +179,8 @@ def compute_calibration(source, *, smoother_overrides: dict | None = None,
     """Front end over ``source`` (a checked recording or a part of one), then the batch smoother with
     calibration online; no file written.
 
-    ``progress(t_done_s, t_total_s)`` after each event batch; ``solve_progress(iteration,
-    max_iterations)`` after each Levenberg-Marquardt iteration.
+    ``progress(t_done_s, t_total_s)`` after each event batch; ``solve_progress(done, total)``
+    after each Levenberg-Marquardt iteration (in solver runs: one, four with the clock offset).
     """
     from nvbm.backend.smoother import BatchSmoother, SmootherError
 
@@ -209,10 +214,18 @@ def compute_calibration(source, *, smoother_overrides: dict | None = None,
         batch.add_nvbm(t, ids, uv)
     sofar.stage = "solve"
 
+    # The solve is one Levenberg-Marquardt run, or four with the clock offset's profile likelihood
+    # (the smoother re-solves at -sigma, +sigma and the optimum): the bar covers them all.
+    runs = 4 if cfg_has_clock(rig, online) else 1
+    run_no = {"k": 0, "last": 0}
+
     def it_progress(it: int, n: int, err: float) -> None:
-        sofar.iterations = it
+        if it <= run_no["last"]:
+            run_no["k"] = min(run_no["k"] + 1, runs - 1)
+        run_no["last"] = it
+        sofar.iterations += 1
         if solve_progress is not None:
-            solve_progress(it, n)
+            solve_progress(run_no["k"] + it / n, runs)
 
     wall_solve = time.perf_counter()
     try:

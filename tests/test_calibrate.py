@@ -275,3 +275,35 @@ def test_a_rig_without_uncertainty_is_refused_before_any_output(tmp_path):
     with pytest.raises(CalibrateError, match=r"declares no \[uncertainty\]"):
         calibrate(open_any(rec), tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+# ----------------------------------------------------------------------------- with the calibrating smoother
+
+
+def _rotation_error_deg(R_a, R_b) -> float:
+    return float(np.degrees(np.linalg.norm(Rotation.from_matrix(np.asarray(R_a) @ np.asarray(R_b).T).as_rotvec())))
+
+
+@pytest.mark.slow  # 7 s of paper-square, simulated and calibrated
+def test_a_miscalibrated_square_flight_is_refined(tmp_path):
+    """7 s of paper-square (take-off and the first leg, 4.0-4.7 m) with focal +0.3 %, cx +0.5 px,
+    the mount 0.15 deg, the lever arm 3 mm and the clock 1 ms off. What the batch smoother reaches
+    there (README): the centroids fit the refined rig four times better and the mount error
+    shrinks, while focal length and clock, which this flight hardly excites, get their warnings."""
+    rec = run_sim("paper-square", tmp_path / "rec", seed=0, duration_s=7.0, fmt="npz", progress=False)
+    true = load_rig(rec / "rig.toml")
+    mis = miscalibrated(true)
+    (tmp_path / "mis.toml").write_text(mis.to_toml())
+    final, rep = calibrate(open_any(rec, tmp_path / "mis.toml"), tmp_path / "cal", plots=False)
+    assert rep["estimated"] and {"focal_rel", "time_offset_s"} <= set(rep["declared"])
+    refined = load_rig(final / "rig.toml")
+    by = {p["name"]: p for p in rep["parameters"]}
+    assert refined.camera.fx == pytest.approx(by["fx"]["refined"]) and refined.camera.fx != mis.camera.fx
+    for p in rep["parameters"]:
+        assert p["sigma_posterior"] <= p["sigma_prior"] * (1 + 1e-9)
+    b, a = rep["residuals"]["before"]["rms_px"], rep["residuals"]["after"]["rms_px"]
+    assert a < 0.5 * b
+    assert _rotation_error_deg(refined.camera_imu.R_CB, true.camera_imu.R_CB) < \
+        0.8 * _rotation_error_deg(mis.camera_imu.R_CB, true.camera_imu.R_CB)
+    warned = {w["parameter"] for w in rep["warnings"]}
+    assert {"focal_rel", "time_offset_s"} <= warned  # 4.0-4.7 m, ~6 deg/s of rotation
