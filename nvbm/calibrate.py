@@ -31,9 +31,7 @@ got, and no ``rig.toml``, ``report.md`` or plot.
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -49,7 +47,6 @@ from nvbm.messages.outdir import StagedDir, atomic_write, check_disjoint
 from nvbm.messages.outputs import json_default
 from nvbm.messages.rig import Rig
 
-log = logging.getLogger(__name__)
 
 #: Kind of the output folder's ``.nvbm`` marker.
 KIND = "calibration"
@@ -730,10 +727,3 @@ def _write_interrupted(out_dir: Path, source, sofar: Progress) -> None:
               "iterations": sofar.iterations, "wall_s": time.perf_counter() - sofar.wall0}
     with atomic_write(out_dir / "report.json") as fh:
         fh.write(json.dumps(report, indent=2, default=json_default) + "\n")
-
-
-def with_uncertainty(rig: Rig, **sigmas) -> Rig:
-    """``rig`` with an ``[uncertainty]`` table of ``sigmas`` (tests, examples)."""
-    from nvbm.messages.rig import Uncertainty
-
-    return dataclasses.replace(rig, uncertainty=Uncertainty(**sigmas))
