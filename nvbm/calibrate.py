@@ -14,7 +14,8 @@ overlapping an input) gets:
 - ``report.json`` / ``report.md``: each calibrated parameter's correction, posterior and prior
   sigma; the reprojection residuals of the NVBM centroids at the smoother's poses with the input
   rig and with the refined one; a warning for each parameter the flight did not excite
-  (:func:`excitation`) and for each the smoother reports as unobserved (``Calibration.observed``).
+  (:func:`excitation`), for each the smoother reports as unobserved (``Calibration.observed``),
+  and for each it reports observed although the flight did not excite it (``doubtful``).
 - ``calibration.png``: the residual histograms and the corrections / sigmas, in prior sigmas.
 
 A rig without ``[uncertainty]`` is refused (:class:`CalibrateError`): nothing would be estimated
@@ -539,6 +540,9 @@ def _report(c: CalibrationRun, run, batch, cfg, wall_solve: float, wall: float) 
                                  imu_noise_scale=cfg.imu_noise_scale, bias_rw_scale=cfg.bias_rw_scale)
     declared = [n for n in rig.uncertainty.FIELDS if _declared(rig.uncertainty, n)] + ["landmarks"]
     unobserved = [n for n in declared if n not in cal.observed]
+    # the smoother's posterior says "observed" where the motion says "not excited": a sigma the
+    # flight cannot have earned (correlated centroid errors, a prior-dominated profile) -- say so
+    doubtful = sorted({w["parameter"] for w in warnings} & set(cal.observed))
     return {
         "status": "complete",
         "recording": str(run.report.get("recording")),
@@ -561,6 +565,7 @@ def _report(c: CalibrationRun, run, batch, cfg, wall_solve: float, wall: float) 
         "declared": declared,
         "observed": list(cal.observed),
         "unobserved": unobserved,
+        "doubtful": doubtful,
         "calibration": cal.to_dict(),
         "_residuals_px": {"before": before, "after": after},  # for the plot; dropped from report.json
     }
@@ -603,6 +608,8 @@ def report_md(rep: dict) -> str:
     ws = [w["message"] for w in rep["warnings"]]
     ws += [f"{_GROUP_NAMES.get(n, n)}: the smoother reports it unobserved (it stayed at its prior)"
            for n in rep["unobserved"]]
+    ws += [f"{_GROUP_NAMES.get(n, n)}: the smoother reports it observed, but the flight did not excite it (above): "
+           "its posterior sigma is likely optimistic; calibrate on a flight that does" for n in rep["doubtful"]]
     lines += [f"- {w}" for w in ws] if ws else ["none"]
     e = rep["excitation"]
     lines += ["", "## The flight", "",

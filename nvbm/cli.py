@@ -186,11 +186,12 @@ def _calibration_summary(final: Path, rep: dict) -> str:
         s = p["sigma_posterior"]
         lines.append(f"  {p['name']:18s} {p['correction']:+.4g} {p['unit']}"
                      f"  (posterior sigma {'n/a' if s is None else f'{s:.3g}'}, prior {p['sigma_prior']:.3g})")
-    n_warn = len(rep["warnings"]) + len(rep["unobserved"])
+    n_warn = len(rep["warnings"]) + len(rep["unobserved"]) + len(rep["doubtful"])
     if n_warn:
         lines.append(f"{n_warn} warning{'s' if n_warn != 1 else ''} (report.md): "
                      + "; ".join(w["message"].split(":")[0] for w in rep["warnings"])
-                     + ("; unobserved: " + ", ".join(rep["unobserved"]) if rep["unobserved"] else ""))
+                     + ("; unobserved: " + ", ".join(rep["unobserved"]) if rep["unobserved"] else "")
+                     + ("; observed but not excited: " + ", ".join(rep["doubtful"]) if rep["doubtful"] else ""))
     lines.append(f"wrote {final}: rig.toml, report.json, report.md" + (", calibration.png" if rep.get("plot") else ""))
     return "\n".join(lines)
 

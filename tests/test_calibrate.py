@@ -307,3 +307,6 @@ def test_a_miscalibrated_square_flight_is_refined(tmp_path):
         0.8 * _rotation_error_deg(mis.camera_imu.R_CB, true.camera_imu.R_CB)
     warned = {w["parameter"] for w in rep["warnings"]}
     assert {"focal_rel", "time_offset_s"} <= warned  # 4.0-4.7 m, ~6 deg/s of rotation
+    assert set(rep["doubtful"]) == warned & set(rep["observed"])
+    md = (final / "report.md").read_text()
+    assert md.count("reports it observed, but the flight did not excite it") == len(rep["doubtful"])
