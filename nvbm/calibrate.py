@@ -21,11 +21,6 @@ overlapping an input) gets:
 A rig without ``[uncertainty]`` is refused (:class:`CalibrateError`): nothing would be estimated
 but the landmark map, and a refined rig identical to the input would look like a calibration.
 
-Until the smoother estimates calibration (``SmootherConfig`` without ``calibration``, or a
-``BatchSmoother`` without ``calibration()``), the command still runs: the calibration is
-``Calibration.from_rig(rig)`` (nothing corrected, every declared parameter unobserved) and the
-report says ``"estimated": false``.
-
 Ctrl-C leaves the folder with ``report.json`` saying ``"status": "interrupted"`` and how far it
 got, and no ``rig.toml``, ``report.md`` or plot.
 """
@@ -119,21 +114,6 @@ def pick_window(source, start_s: float | None, duration_s: float | None):
 # ----------------------------------------------------------------------------- the solve
 
 
-def smoother_config_online(**overrides):
-    """``SmootherConfig(calibration="online")``; ``None`` for the field when this smoother has none."""
-    from nvbm.backend.smoother import SmootherConfig
-
-    try:
-        return SmootherConfig(calibration="online", **overrides), True
-    except TypeError:  # a smoother without calibration variables
-        return SmootherConfig(**overrides), False
-
-
-def cfg_has_clock(rig: Rig, online: bool) -> bool:
-    """Whether the online smoother estimates the clock offset (the rig declares its sigma)."""
-    return online and bool(rig.uncertainty.time_offset_s)
-
-
 def _windows(rig: Rig, nvbms: np.ndarray):
     """NVBM rows -> ``(t, ids, uv_raw, uv_undist)`` per window, as the runner feeds the smoothers."""
     out = []
@@ -151,7 +131,6 @@ class CalibrationRun:
     rig: Rig  # the input rig
     refined: Rig  # cal.apply(rig)
     calibration: Calibration
-    estimated: bool  # False: this smoother does not estimate calibration (the rig's values kept)
     keyframes: list  # SmootherEstimate per keyframe (the smoother's poses)
     windows: list  # (t, ids, uv_raw, uv_undist) per NVBM window
     imu: np.ndarray  # IMU_DTYPE rows of the part used (IMU clock)
@@ -180,7 +159,7 @@ def compute_calibration(source, *, smoother_overrides: dict | None = None,
     ``progress(t_done_s, t_total_s)`` after each event batch; ``solve_progress(done, total)``
     after each Levenberg-Marquardt iteration (in solver runs: one, four with the clock offset).
     """
-    from nvbm.backend.smoother import BatchSmoother, SmootherError
+    from nvbm.backend.smoother import BatchSmoother, SmootherConfig, SmootherError
 
     from .runner import compute_run
 
@@ -200,7 +179,7 @@ def compute_calibration(source, *, smoother_overrides: dict | None = None,
     if not windows:
         raise CalibrateError(f"{source.path}: the front end identified no landmark in t = {t0:.3f}..{t1:.3f} s; "
                              "nothing to calibrate on")
-    cfg, online = smoother_config_online(**(smoother_overrides or {}))
+    cfg = SmootherConfig(calibration="online", **(smoother_overrides or {}))
     batch = BatchSmoother(rig, cfg)
     imu = source.imu()
     off = rig.camera_imu.time_offset_s
@@ -214,7 +193,7 @@ def compute_calibration(source, *, smoother_overrides: dict | None = None,
 
     # The solve is one Levenberg-Marquardt run, or four with the clock offset's profile likelihood
     # (the smoother re-solves at -sigma, +sigma and the optimum): the bar covers them all.
-    runs = 4 if cfg_has_clock(rig, online) else 1
+    runs = 4 if rig.uncertainty.time_offset_s else 1
     run_no = {"k": 0, "last": 0}
 
     def it_progress(it: int, n: int, err: float) -> None:
@@ -231,14 +210,12 @@ def compute_calibration(source, *, smoother_overrides: dict | None = None,
     except SmootherError as exc:
         raise CalibrateError(f"{source.path} (t = {t0:.3f}..{t1:.3f} s): {exc}") from None
     wall_solve = time.perf_counter() - wall_solve
-    get = getattr(batch, "calibration", None)
-    estimated = online and callable(get)
     try:
-        cal = get() if estimated else Calibration.from_rig(rig)
+        cal = batch.calibration()
     except SmootherError as exc:
         raise CalibrateError(f"{source.path} (t = {t0:.3f}..{t1:.3f} s): {exc}") from None
     refined = cal.apply(rig)
-    out = CalibrationRun(rig, refined, cal, estimated, keyframes, windows, imu, (t0, t1))
+    out = CalibrationRun(rig, refined, cal, keyframes, windows, imu, (t0, t1))
     out.report = _report(out, run, batch, cfg, wall_solve, time.perf_counter() - sofar.wall0)
     return out
 
@@ -548,7 +525,6 @@ def _report(c: CalibrationRun, run, batch, cfg, wall_solve: float, wall: float) 
         "recording": str(run.report.get("recording")),
         "rig": rig.source,
         "t_span_s": list(c.t_span),
-        "estimated": c.estimated,
         "keyframes": len(c.keyframes),
         "nvbm_windows": len(c.windows),
         "smoother": {k: v for k, v in batch.stats.items() if isinstance(v, (int, float, str))},
@@ -586,8 +562,6 @@ def report_md(rep: dict) -> str:
              f"rig: `{rep['rig']}`, t = {rep['t_span_s'][0]:.3f}..{rep['t_span_s'][1]:.3f} s, "
              f"{rep['keyframes']} keyframes, {rep['smoother'].get('iterations', 0)} iterations, "
              f"{rep['wall_s']:.1f} s", ""]
-    if not rep["estimated"]:
-        lines += ["**This smoother does not estimate calibration: the refined rig is the input rig.**", ""]
     lines += ["## Parameters", "", "| parameter | unit | input | refined | correction | posterior σ | prior σ |",
               "|---|---|---|---|---|---|---|"]
     for p in rep["parameters"]:

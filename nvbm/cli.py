@@ -179,8 +179,7 @@ def _calibration_summary(final: Path, rep: dict) -> str:
     b, a = rep["residuals"]["before"], rep["residuals"]["after"]
     rms = lambda r: "n/a" if r["rms_px"] is None else f"{r['rms_px']:.3f} px"  # noqa: E731
     lines = [f"calibrated over {rep['t_span_s'][1] - rep['t_span_s'][0]:.2f} s ({rep['keyframes']} keyframes) "
-             f"in {rep['wall_s']:.1f} s" + ("" if rep["estimated"] else
-                                            "; this smoother estimates no calibration: the rig is unchanged"),
+             f"in {rep['wall_s']:.1f} s",
              f"reprojection RMS: input rig {rms(b)}, refined rig {rms(a)}"]
     for p in rep["parameters"]:
         s = p["sigma_posterior"]

@@ -16,8 +16,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from nvbm.backend.smoother import SmootherEstimate
-from nvbm.calibrate import (CalibrateError, calibrate, excitation, parameters, reprojection_residuals,
-                            smoother_config_online)
+from nvbm.calibrate import CalibrateError, calibrate, excitation, parameters, reprojection_residuals
 from nvbm.cli import main
 from nvbm.messages.calibration import Calibration
 from nvbm.messages.camera import project_camera_points
@@ -92,9 +91,6 @@ def test_calibrate_writes_a_marked_folder_with_the_refined_rig_and_reports(hover
     Calibration.from_dict(rep["calibration"])  # the validated JSON form
     md = (out / "report.md").read_text()
     assert "## Reprojection residuals" in md and "calibration.png" in md
-    if not rep["estimated"]:  # a smoother without calibration variables keeps the rig's values
-        assert refined.camera == load_rig(root / "mis.toml").camera
-        assert "does not estimate calibration" in md
 
 
 @pytest.mark.slow  # simulates and calibrates (the module fixture)
@@ -263,13 +259,6 @@ def test_excitation_warns_on_a_hover_and_not_on_a_rich_flight():
     assert stats["range_m"]["max"] - stats["range_m"]["min"] > 1.5
 
 
-def test_the_online_config_falls_back_when_the_smoother_has_no_calibration():
-    cfg, online = smoother_config_online()
-    assert online == hasattr(cfg, "calibration")
-    if online:
-        assert cfg.calibration == "online"
-
-
 def test_a_rig_without_uncertainty_is_refused_before_any_output(tmp_path):
     rec = run_sim("tiny", tmp_path / "rec", seed=1, duration_s=0.3, fmt="npz", progress=False)
     with pytest.raises(CalibrateError, match=r"declares no \[uncertainty\]"):
@@ -295,7 +284,7 @@ def test_a_miscalibrated_square_flight_is_refined(tmp_path):
     mis = miscalibrated(true)
     (tmp_path / "mis.toml").write_text(mis.to_toml())
     final, rep = calibrate(open_any(rec, tmp_path / "mis.toml"), tmp_path / "cal", plots=False)
-    assert rep["estimated"] and {"focal_rel", "time_offset_s"} <= set(rep["declared"])
+    assert {"focal_rel", "time_offset_s"} <= set(rep["declared"])
     refined = load_rig(final / "rig.toml")
     by = {p["name"]: p for p in rep["parameters"]}
     assert refined.camera.fx == pytest.approx(by["fx"]["refined"]) and refined.camera.fx != mis.camera.fx
