@@ -287,7 +287,8 @@ def test_a_miscalibrated_square_flight_is_refined(tmp_path):
     assert {"focal_rel", "time_offset_s"} <= set(rep["declared"])
     refined = load_rig(final / "rig.toml")
     by = {p["name"]: p for p in rep["parameters"]}
-    assert refined.camera.fx == pytest.approx(by["fx"]["refined"]) and refined.camera.fx != mis.camera.fx
+    assert refined.camera.fx == pytest.approx(by["fx"]["refined"])
+    assert refined.camera.cx == pytest.approx(by["cx"]["refined"]) and refined.camera.cx != mis.camera.cx
     for p in rep["parameters"]:
         assert p["sigma_posterior"] <= p["sigma_prior"] * (1 + 1e-9)
     b, a = rep["residuals"]["before"]["rms_px"], rep["residuals"]["after"]["rms_px"]
