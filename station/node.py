@@ -29,6 +29,7 @@ from nvbm.messages.transport import NodeIO, Received
 from nvbm.messages.wire import Estimate, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch
 
 from .live import StationState, render
+from .memtrace import MemTrace
 from .recorder import McapRecorder
 
 log = logging.getLogger(__name__)
@@ -44,6 +45,7 @@ class StationNode:
         self.view = view
         self._lock = threading.Lock()
         self._finished = False
+        self._memtrace = MemTrace.from_env()  # NVBM_STATION_MEMTRACE: a debugging aid (station/memtrace.py)
         self._topics: dict[str, str] = {}
         for stream, key, cls in (("imu", keys.imu, ImuBatch), ("nvbm", keys.nvbm, NvbmBatch),
                                  ("tracks", keys.tracks, TrackSet), ("tdkf", keys.estimate("tdkf"), Estimate),
@@ -102,6 +104,8 @@ class StationNode:
                 snap = self.state.snapshot() if self.view is not None else None
             if snap is not None:
                 self.view(render(snap))
+            if self._memtrace is not None:
+                self._memtrace.tick()
 
     def finish(self) -> dict:
         """Write the TUM files, the MCAP and the report; returns the report (what arrives later is ignored)."""
