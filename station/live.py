@@ -6,6 +6,12 @@ end-to-end latencies (station receive time minus the ``origin_stamp_ns`` of the 
 estimate answers -- the window close on the UAV for the filter's tracks and the smoother's
 NVBMs), liveliness changes and gaps. :func:`render` formats a snapshot as a text block.
 
+Its memory does not grow with the run: each series (a source's estimates, their receive times and
+latencies, its outages; the ground truth) keeps its newest rows in a fixed ring for the live view
+(:data:`KEEP_ROWS`) and writes every row to an unlinked temporary file in the station's folder,
+mapped back once for the report and the TUM files (:class:`_Kept`); the outages are noted as the
+estimates arrive. The report's figures are those of every row, as if all were kept in memory.
+
 Each series (the estimates of each source, the ground truth) passes through its own
 :class:`~nvbm.messages.streamclock.StreamClock`: a sample far from its series' clock is left out of
 the series and counted (the report's ``time_dropped``); a run of consistent samples more than a
@@ -16,9 +22,12 @@ starts afresh (``restarts``), so the TUM files and errors describe the latest ru
 from __future__ import annotations
 
 import logging
+import mmap
+import tempfile
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -40,36 +49,114 @@ _RX_DTYPE = np.dtype([("recv_ns", np.int64), ("latency_ms", np.float64), ("to_pu
 LIVE_ROWS = 400  # the live view's latency percentiles: over the newest this many estimates of a source
 
 
-class _Rows:
-    """A growing structured array (amortised O(1) append; the capacity doubles, and pages not yet
-    written take no memory). The station keeps every estimate for its TUM files and report: a row
-    costs its dtype's bytes, where per-message Python objects and lists cost several times that."""
+KEEP_ROWS = 16384  # rows of each series held in memory for the live view (~80 s of a 200 Hz filter)
+_GAP_DTYPE = np.dtype([("from_wall_s", np.float64), ("duration_s", np.float64), ("from_t_s", np.float64),
+                       ("to_t_s", np.float64)])
 
-    def __init__(self, dtype: np.dtype):
-        self._a = np.empty(1024, dtype)
-        self.n = 0
 
-    def _reserve(self, need: int) -> None:
-        if need > self._a.shape[0]:
-            a = np.empty(max(need, 2 * self._a.shape[0]), self._a.dtype)
-            a[: self.n] = self._a[: self.n]
-            self._a = a
+class _Kept:
+    """A series of rows that costs the same memory however long it grows: the newest ``keep`` rows
+    in a ring (allocated and written once, so its pages are resident from the start), and every
+    row appended, in blocks, to an unlinked temporary file in ``spill_dir`` (the system's
+    temporary folder when None) that :meth:`all` maps back for the report and the TUM files at
+    the end. The file goes with the process however it ends; the recording holds the data too."""
 
-    def extend(self, rows: np.ndarray) -> None:
-        need = self.n + rows.shape[0]
-        self._reserve(need)
-        self._a[self.n:need] = rows
-        self.n = need
+    def __init__(self, dtype: np.dtype, keep: int = KEEP_ROWS, spill_dir: str | Path | None = None):
+        self.dtype = np.dtype(dtype)
+        self.keep = max(int(keep), 2)
+        self._block = min(1024, self.keep // 2)  # rows written to the file at a time
+        self._ring = np.zeros(self.keep, self.dtype)
+        self._ring.view(np.uint8)[:] = 0  # touch every page now: the memory does not move with the run
+        self._dir = spill_dir
+        self._f = None
+        self.n = 0  # rows appended since the start (or the last reset)
+        self._spilled = 0  # of which written to the file
+        self._first = None
+
+    def reset(self) -> None:
+        """Empty the series (its source started again)."""
+        self.n = self._spilled = 0
+        self._first = None
+        if self._f is not None:
+            self._f.seek(0)
+            self._f.truncate()
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
 
     def append(self, row: tuple) -> None:
         """One row from a tuple of its fields."""
-        self._reserve(self.n + 1)
-        self._a[self.n] = row
-        self.n += 1
+        self._ring[self.n % self.keep] = row
+        self._added(1)
+
+    def extend(self, rows: np.ndarray) -> None:
+        i, k = 0, rows.shape[0]
+        while i < k:
+            j = self.n % self.keep
+            m = min(k - i, self.keep - j, self.keep - (self.n - self._spilled))  # never over rows not yet written
+            self._ring[j : j + m] = rows[i : i + m]
+            i += m
+            self._added(m)
+
+    def _added(self, m: int) -> None:
+        if self.n == 0:
+            self._first = self._ring[0].copy()
+        self.n += m
+        if self.n - self._spilled >= self._block:
+            self._spill()
+
+    def _spill(self) -> None:
+        if self._f is None:
+            self._f = tempfile.TemporaryFile(dir=self._dir, prefix=".nvbm-station-")
+        while self._spilled < self.n:
+            j = self._spilled % self.keep
+            m = min(self.n - self._spilled, self.keep - j)
+            self._f.write(self._ring[j : j + m].data)
+            self._spilled += m
+
+    def first(self):
+        """The oldest row (None when empty)."""
+        return self._first
+
+    def last(self):
+        """The newest row (None when empty)."""
+        return self._ring[(self.n - 1) % self.keep] if self.n else None
+
+    def newest(self, k: int | None = None) -> np.ndarray:
+        """A copy of the newest ``k`` rows (all those in memory by default), oldest first."""
+        k = min(self.n, self.keep, self.keep if k is None else max(int(k), 0))
+        end = self.n % self.keep or (self.keep if self.n else 0)
+        if k <= end:
+            return self._ring[end - k : end].copy()
+        return np.concatenate([self._ring[self.keep - (k - end):], self._ring[:end]])
+
+    def since(self, t_cut: float) -> np.ndarray:
+        """The rows in memory with ``t >= t_cut``, looking only at the newest ones (a window doubled
+        until it starts before ``t_cut``, as :func:`_since`): the live view's cost does not grow
+        with the run."""
+        have = min(self.n, self.keep)
+        w = 256
+        while w < have and self._ring["t"][(self.n - w) % self.keep] >= t_cut:
+            w *= 2
+        tail = self.newest(w)
+        return tail[tail["t"] >= t_cut]
+
+    def all(self) -> np.ndarray:
+        """Every row appended, oldest first: a read-only array over the file mapped back (its pages
+        are the file's, which the system may drop and read again)."""
+        if self.n == 0:
+            return np.empty(0, self.dtype)
+        self._spill()
+        self._f.flush()
+        mm = mmap.mmap(self._f.fileno(), self.n * self.dtype.itemsize, access=mmap.ACCESS_READ)
+        return np.frombuffer(mm, self.dtype, count=self.n)
 
     @property
     def view(self) -> np.ndarray:
-        return self._a[: self.n]
+        """:meth:`all` (what the growing array of earlier releases held)."""
+        return self.all()
 
 
 @dataclass
@@ -90,26 +177,48 @@ def _since(rows: np.ndarray, t_cut: float) -> np.ndarray:
     return tail[tail["t"] >= t_cut]
 
 
-@dataclass
 class _Source:
-    rows: _Rows = field(default_factory=lambda: _Rows(ESTIMATE_DTYPE))
-    # recv_ns, latency_ms (origin -> here), to_publish_ms (origin -> the estimator's publish: UAV + rover),
-    # compute_ms: one _RX_DTYPE row per row of ``rows``
-    rx: _Rows = field(default_factory=lambda: _Rows(_RX_DTYPE))
-    runs: list = field(default_factory=list)  # last seq of each publisher run (a restart starts at 1)
-    seq_base: int = 0  # seqs before the series started afresh (a restart of its source), not expected of it
+    """One estimator's series: its rows and their receive rows (one each per estimate), the outages
+    seen (silences over ``GAP_S``) and what the publisher's sequence numbers promise."""
+
+    def __init__(self, spill_dir: str | Path | None = None):
+        self.rows = _Kept(ESTIMATE_DTYPE, spill_dir=spill_dir)
+        # recv_ns, latency_ms (origin -> here), to_publish_ms (origin -> the estimator's publish: UAV + rover),
+        # compute_ms: one _RX_DTYPE row per row of ``rows``
+        self.rx = _Kept(_RX_DTYPE, spill_dir=spill_dir)
+        self.outages = _Kept(_GAP_DTYPE, keep=64, spill_dir=spill_dir)
+        self.reset(0)
+
+    def reset(self, seq_base: int) -> None:
+        """Start afresh (its source started again): ``seq_base`` seqs before it are not expected of it."""
+        for k in (self.rows, self.rx, self.outages):
+            k.reset()
+        self.seq_base = seq_base
+        self.n_runs = 0  # publisher runs seen (a restart starts at seq 1)
+        self.runs_seq = 0  # the last seqs of the runs before the current one, summed
+        self.last_seq = 0
+        self.last_recv_ns: int | None = None
+        self.last_t = 0.0
+
+    def close(self) -> None:
+        for k in (self.rows, self.rx, self.outages):
+            k.close()
 
 
 class StationState:
-    def __init__(self, clock: ClockConfig = ClockConfig()):
+    """``spill_dir``: where the series' files go (the station's output folder; the system's temporary
+    folder when None)."""
+
+    def __init__(self, clock: ClockConfig = ClockConfig(), spill_dir: str | Path | None = None):
         self.t0_ns = time.time_ns()
+        self._spill_dir = spill_dir
         self._clock_config = clock
         self.clocks: dict[str, StreamClock] = {}  # per series: each source's estimates, "truth"
         self.time_dropped: dict[str, int] = {}
         self._log = RateLimitedLog(log)
         self.streams: dict[str, _Stream] = {}
         self.sources: dict[str, _Source] = {}
-        self.truth = _Rows(POSE_DTYPE)
+        self.truth = _Kept(POSE_DTYPE, spill_dir=spill_dir)
         self.alive: dict[tuple[str, str], bool] = {}
         self.link_events: list[dict] = []
         self.nodes: dict[str, dict] = {}
@@ -155,16 +264,26 @@ class StationState:
     def on_estimate(self, msg: Estimate, recv_ns: int) -> None:
         a = self._admit(msg.source, msg.t_s, (msg, recv_ns))
         if a.event == RESTART:
-            self.sources[msg.source] = _Source(seq_base=a.accepted[0][0].seq - 1)
+            self._source(msg.source).reset(seq_base=a.accepted[0][0].seq - 1)
         for m, r_ns in a.accepted:
             self._add_estimate(m, r_ns)
 
+    def _source(self, name: str) -> _Source:
+        src = self.sources.get(name)
+        if src is None:
+            src = self.sources[name] = _Source(self._spill_dir)
+        return src
+
     def _add_estimate(self, msg: Estimate, recv_ns: int) -> None:
-        src = self.sources.setdefault(msg.source, _Source())
-        if not src.runs or msg.seq <= src.runs[-1]:
-            src.runs.append(msg.seq)
-        else:
-            src.runs[-1] = msg.seq
+        src = self._source(msg.source)
+        if src.n_runs == 0 or msg.seq <= src.last_seq:  # a publisher run starts
+            src.runs_seq += src.last_seq
+            src.n_runs += 1
+        src.last_seq = msg.seq
+        if src.last_recv_ns is not None and (recv_ns - src.last_recv_ns) * 1e-9 > GAP_S:
+            src.outages.append(((src.last_recv_ns - self.t0_ns) * 1e-9, (recv_ns - src.last_recv_ns) * 1e-9,
+                                src.last_t, msg.t_s))
+        src.last_recv_ns, src.last_t = recv_ns, msg.t_s
         src.rows.extend(msg.row())
         src.rx.append((recv_ns, (recv_ns - msg.origin_stamp_ns) * 1e-6, (msg.stamp_ns - msg.origin_stamp_ns) * 1e-6,
                        msg.compute_ms))
@@ -174,9 +293,9 @@ class StationState:
         for j, t in enumerate(poses["t"].tolist()):
             a = self._admit("truth", t, poses[j : j + 1])
             if a.event == RESTART:
-                self.truth = _Rows(POSE_DTYPE)
+                self.truth.reset()
             for row in a.accepted:
-                if self.truth.n == 0 or row["t"][0] > self.truth.view["t"][-1]:
+                if self.truth.n == 0 or row["t"][0] > self.truth.last()["t"]:
                     self.truth.extend(row)
 
     def on_alive(self, role: str, name: str, alive: bool, recv_ns: int) -> None:
@@ -192,14 +311,19 @@ class StationState:
 
     # ------------------------------------------------------------------ outputs
     def estimates(self, source: str) -> np.ndarray:
+        """Every estimate of ``source``'s series (a copy, read back from its file)."""
         src = self.sources.get(source)
-        return src.rows.view.copy() if src else np.empty(0, ESTIMATE_DTYPE)
+        return np.array(src.rows.all()) if src else np.empty(0, ESTIMATE_DTYPE)
 
-    def position_errors(self, est: np.ndarray) -> np.ndarray:
-        """|p_est - p_truth| (m) at the estimates' times (NaN outside the truth received)."""
-        gt = self.truth.view
+    def position_errors(self, est: np.ndarray, gt: np.ndarray | None = None) -> np.ndarray:
+        """|p_est - p_truth| (m) at the estimates' times, against ``gt`` (default: the ground truth held in
+        memory from a second before the estimates on); NaN outside it."""
         out = np.full(est.shape[0], np.nan)
-        if gt.shape[0] < 2 or est.shape[0] == 0:
+        if est.shape[0] == 0:
+            return out
+        if gt is None:
+            gt = self.truth.since(float(est["t"].min()) - 1.0)
+        if gt.shape[0] < 2:
             return out
         inside = (est["t"] >= gt["t"][0]) & (est["t"] <= gt["t"][-1])
         p_gt = np.stack([np.interp(est["t"][inside], gt["t"], gt[k]) for k in ("px", "py", "pz")], -1)
@@ -207,16 +331,19 @@ class StationState:
         out[inside] = np.linalg.norm(p - p_gt, axis=1)
         return out
 
-    def gaps(self, source: str, gap_s: float = GAP_S) -> list[dict]:
-        """Silences of an estimate stream longer than ``gap_s`` (wall seconds since the station started)."""
+    def gaps(self, source: str) -> list[dict]:
+        """Silences of an estimate stream longer than ``GAP_S`` (wall seconds since the station started),
+        noted as the estimates arrive."""
         src = self.sources.get(source)
-        if not src or src.rx.n < 2:
+        if not src:
             return []
-        r = src.rx.view["recv_ns"]
-        d = np.diff(r) * 1e-9
-        rows = src.rows.view
-        return [{"from_wall_s": (r[i] - self.t0_ns) * 1e-9, "duration_s": float(d[i]), "from_t_s": float(rows["t"][i]),
-                 "to_t_s": float(rows["t"][i + 1])} for i in np.flatnonzero(d > gap_s)]
+        return [{k: float(g[k]) for k in _GAP_DTYPE.names} for g in src.outages.all()]
+
+    def close(self) -> None:
+        """Release the series' files (the arrays :meth:`report` and :meth:`estimates` returned stay valid)."""
+        for src in self.sources.values():
+            src.close()
+        self.truth.close()
 
     def snapshot(self, now_ns: int | None = None) -> dict:
         now_ns = now_ns or time.time_ns()
@@ -228,17 +355,17 @@ class StationState:
                              "errors": self.rx_errors.get(name, 0)}
         sources = {}
         for name, src in sorted(self.sources.items()):
-            rows, rx = src.rows.view, src.rx.view
-            lat = rx["latency_ms"][-LIVE_ROWS:]
-            tail = _since(rows, rows["t"][-1] - 2.0) if rows.shape[0] else rows
+            last = src.rows.last()
+            lat = src.rx.newest(LIVE_ROWS)["latency_ms"]
+            tail = src.rows.since(float(last["t"]) - 2.0) if last is not None else src.rows.newest(0)
             err = self.position_errors(tail)
             sources[name] = {
-                "n": int(rows.shape[0]),
-                "status": STATUS_NAMES.get(int(rows["status"][-1]), "?") if rows.shape[0] else "-",
+                "n": int(src.rows.n),
+                "status": STATUS_NAMES.get(int(last["status"]), "?") if last is not None else "-",
                 "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
                 "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
                 "err_rms_2s_mm": float(1e3 * np.sqrt(np.nanmean(err**2))) if np.isfinite(err).any() else None,
-                "silent_s": (now_ns - int(rx["recv_ns"][-1])) * 1e-9 if rx.shape[0] else None,
+                "silent_s": (now_ns - src.last_recv_ns) * 1e-9 if src.last_recv_ns is not None else None,
             }
         return {"uptime_s": (now_ns - self.t0_ns) * 1e-9, "streams": streams, "sources": sources,
                 "alive": sorted(f"{r}/{n}" for (r, n), a in self.alive.items() if a),
@@ -251,15 +378,15 @@ class StationState:
         wall = max((time.time_ns() - self.t0_ns) * 1e-9, 1e-9)
         for name, s in sorted(self.streams.items()):
             rep["streams"][name] = {"rx": s.rx, "bytes": s.bytes, "mean_bytes": s.bytes / s.rx if s.rx else 0.0}
-        gt = self.truth.view
+        gt = self.truth.all()
         for name, src in sorted(self.sources.items()):
-            rows, rx = src.rows.view, src.rx.view
+            rows, rx = src.rows.all(), src.rx.all()
             lat = rx["latency_ms"]
-            expected = int(sum(src.runs)) - src.seq_base
+            expected = int(src.runs_seq + src.last_seq) - src.seq_base
             clock = self._clock(name)
             rep["estimates"][name] = {"received": int(rows.shape[0]), "expected": expected,
                                       "ratio": rows.shape[0] / expected if expected else None,
-                                      "publisher_runs": len(src.runs),
+                                      "publisher_runs": src.n_runs,
                                       "time_dropped": self.time_dropped.get(name, 0),
                                       "restarts": clock.stats["restarts"],
                                       "status": {v: int((rows["status"] == k).sum()) for k, v in STATUS_NAMES.items()}}
@@ -283,8 +410,8 @@ class StationState:
         rep["time_dropped"] = {k: self.time_dropped.get(k, 0) for k in sorted(self.clocks)}
         rep["clock"] = {k: c.counters("") for k, c in sorted(self.clocks.items())}
         rep["wall_s"] = wall
-        spans = [v.view["t"] for v in [self.truth] + [s.rows for s in self.sources.values()] if v.n]
-        rep["duration_s"] = float(max(t[-1] for t in spans) - min(t[0] for t in spans)) if spans else 0.0
+        spans = [(v.first()["t"], v.last()["t"]) for v in [self.truth] + [s.rows for s in self.sources.values()] if v.n]
+        rep["duration_s"] = float(max(b for _a, b in spans) - min(a for a, _b in spans)) if spans else 0.0
         rep["estimators"] = sorted(self.sources)
         return rep
 

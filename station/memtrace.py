@@ -99,6 +99,11 @@ class MemTrace:
             self._next = now + self.period_s
             self.dump()
 
+    def stop(self) -> None:
+        """A last dump, then tracing off (it would slow the station's final report several times)."""
+        self.dump()
+        tracemalloc.stop()
+
     def dump(self) -> None:
         snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
         if self._first is None:

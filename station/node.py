@@ -10,6 +10,12 @@ writes ``tdkf.tum``, ``smoother.tum`` (the received estimates), ``report.json`` 
 each complete or not at all (:mod:`messages.outdir`). The folder is the station's own: created and
 marked when new, its files of an earlier session replaced (a TUM file of an estimator that sent
 nothing this time is removed, so the folder never mixes two sessions).
+
+Its memory is the same after the first minute however long it runs: the series it keeps for the
+report and the MCAP writer's chunk indexes live in unlinked temporary files in the folder
+(:class:`station.live._Kept`, :class:`station.recorder._SpilledChunkIndexes`); they go with the
+process, however it ends. ``NVBM_STATION_MEMTRACE=PATH`` logs where its memory goes
+(:mod:`station.memtrace`).
 """
 
 from __future__ import annotations
@@ -40,7 +46,7 @@ class StationNode:
                  view: Callable[[str], None] | None = None):
         self.keys, self.io = keys, io
         self.out = ensure_dir(out_dir, kind="station")
-        self.state = StationState()
+        self.state = StationState(spill_dir=self.out)
         self.recorder = McapRecorder(self.out / "recording.mcap") if record else None
         self.view = view
         self._lock = threading.Lock()
@@ -111,10 +117,12 @@ class StationNode:
         """Write the TUM files, the MCAP and the report; returns the report (what arrives later is ignored)."""
         with self._lock:
             self._finished = True
+        if self._memtrace is not None:
+            self._memtrace.stop()
         for stream, s in self.io.stats.items():
             self.state.on_rx_error(stream, s.rx_errors)
-        gt = self.state.truth.view
-        t_start = float(gt["t"][0]) if gt.shape[0] else None
+        first = self.state.truth.first()
+        t_start = float(first["t"]) if first is not None else None
         rep = self.state.report(t_start_s=t_start)
         files = {}
         for name in ("tdkf", "smoother"):
@@ -129,6 +137,7 @@ class StationNode:
             self.recorder.close()
             files["mcap"] = str(self.recorder.path)
         rep["files"] = files
+        self.state.close()
         with atomic_write(self.out / "report.json") as fh:
             fh.write(json.dumps(rep, indent=2, default=json_default) + "\n")
         try:

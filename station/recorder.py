@@ -14,11 +14,18 @@ The file is written as ``NAME.partial`` and renamed to ``NAME`` by :meth:`McapRe
 clean end): a writer killed before that leaves the ``.partial``, whose complete chunks an MCAP
 stream reader reads (:meth:`McapRecorder.flush` completes one; the station does once a second).
 A ``.partial`` already there (an earlier writer that died) is moved aside, never overwritten.
+
+The writer keeps one chunk index per chunk for the file's summary (~1.4 kB as Python objects; one a
+second at the station's checkpoints, ~5 MB an hour): :class:`_SpilledChunkIndexes` keeps them in
+an unlinked temporary file beside the recording instead, read back one at a time when the summary
+is written -- the same bytes, memory that does not grow with the run.
 """
 
 from __future__ import annotations
 
+import io
 import json
+import tempfile
 import types
 import typing
 from pathlib import Path
@@ -86,11 +93,49 @@ def pose_in_frame(t_s: float, p, q_xyzw, frame_id: str = "L") -> dict:
             "pose": {"position": dict(zip("xyz", map(float, p))), "orientation": dict(zip("xyzw", map(float, q_xyzw)))}}
 
 
+class _SpilledChunkIndexes:
+    """A stand-in for the ``list`` of ``ChunkIndex`` records that ``mcap.writer.Writer`` keeps for the
+    summary: each appended one is serialised into an unlinked temporary file in ``folder``;
+    iterating decodes them back in order (the writer only appends, and iterates once in ``finish``)."""
+
+    def __init__(self, folder: Path):
+        self._f = tempfile.TemporaryFile(dir=folder, prefix=".nvbm-mcap-index-")
+        self._n = 0
+
+    def append(self, index) -> None:
+        from mcap.data_stream import RecordBuilder
+
+        b = RecordBuilder()
+        index.write(b)
+        self._f.seek(0, io.SEEK_END)
+        self._f.write(b.end())
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __iter__(self):
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import ChunkIndex
+
+        self._f.flush()
+        self._f.seek(0)
+        stream = ReadDataStream(self._f)
+        for _ in range(self._n):
+            stream.read1()  # the opcode: CHUNK_INDEX
+            body = stream.read(stream.read8())
+            yield ChunkIndex.read(ReadDataStream(io.BytesIO(body)))
+
+    def close(self) -> None:
+        self._f.close()
+
+
 class McapRecorder:
     """Write wire messages into an MCAP file (call :meth:`close`, or use ``with``); until then the
-    file is ``path`` + ``.partial`` (:attr:`partial`)."""
+    file is ``path`` + ``.partial`` (:attr:`partial`). ``spill_indexes``: keep the chunk indexes on
+    disk until the end (:class:`_SpilledChunkIndexes`; the file is the same either way)."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, *, spill_indexes: bool = True):
         from mcap.writer import Writer
 
         self.path = Path(path)
@@ -103,6 +148,10 @@ class McapRecorder:
         except OSError as exc:
             raise OutputError(f"{self.partial}: cannot be written ({exc.strerror})") from None
         self._w = Writer(self._f)
+        self._indexes = None
+        # the writer's own list of chunk indexes (a private name: left as it is by an mcap release without it)
+        if spill_indexes and getattr(self._w, "_Writer__chunk_indices", None) == []:
+            self._indexes = self._w._Writer__chunk_indices = _SpilledChunkIndexes(self.path.parent)
         self._w.start(profile="", library="nvbm")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -166,6 +215,8 @@ class McapRecorder:
             return
         self._w.finish()
         self._f.close()
+        if self._indexes is not None:
+            self._indexes.close()
         self.partial.replace(self.path)
 
     def __enter__(self) -> "McapRecorder":

@@ -88,8 +88,8 @@ def test_since_is_the_rows_at_or_after_the_cut(n):
 
 
 def test_bytes_per_estimate_are_bounded():
-    """16384 estimates of one source (a full growth step of the rows): under 200 bytes an estimate
-    (the 114-byte ESTIMATE_DTYPE row and the 32-byte receive row, both in doubling arrays)."""
+    """16384 estimates of one source: under 200 bytes an estimate (the 114-byte ESTIMATE_DTYPE row and the
+    32-byte receive row would be 146; the rows are in fixed rings and a file: test_station_bounded.py)."""
     st = StationState()
     msgs = [Estimate(k + 1, BASE_NS + k, "tdkf", 0.005 * k, (1.0, 2.0, 3.0), Q, (0.1, 0.2, 0.3), COV, 2, 7,
                      0.25 + 1e-6 * k, BASE_NS + k - 3_000_000) for k in range(16384)]
