@@ -3,6 +3,7 @@
     python bench/soak.py                      # 10 minutes of paper-square's closed square, looped
     python bench/soak.py --minutes 3
     python bench/soak.py --recording REC      # loop this recording as it is
+    python bench/soak.py --minutes 3 --memtrace 20   # and where the station's memory goes, every 20 s
 
 The recording: paper-square simulated (30 s), cut to the stretch between two passes of the UAV at
 the square's first corner after the take-off (:func:`seamless_segment`: hovering there both times,
@@ -20,6 +21,10 @@ minutes after the first ((max - min) / min), nothing lost (every estimate publis
 station; every IMU sample the player sent reached the front end and the back end's filter; no
 malformed payload); p99 is reported (it follows the host's load). Prints figures; asserts nothing
 (the exit status is 0 either way).
+
+``--memtrace S`` runs the station with ``NVBM_STATION_MEMTRACE`` (:mod:`nvbm.station.memtrace`: its
+RSS, the C allocator's totals, the Python heap's top growths by line, every S seconds) and prints
+those per dump; tracemalloc slows the station, so its RSS figures are not the soak's verdict.
 """
 
 from __future__ import annotations
@@ -207,6 +212,24 @@ def verdicts(rows: list[dict], roles: list[str], names: list[str], report: dict,
     return out
 
 
+def print_memtrace(path: Path) -> None:
+    """The station's memory per dump of ``NVBM_STATION_MEMTRACE`` (MB), and the lines grown most by the last."""
+    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    print(f"\n## the station's memory ({path})\n")
+    print("| t s | RSS | malloc heap | malloc mmap | malloc in use | malloc free | traced (Python heap) |")
+    print("|---|---|---|---|---|---|---|")
+    for r in recs:
+        m = r.get("malloc") or {}
+        cells = [f"{r['t_s']:.0f}", f"{(r['rss_kb'] or 0) / 1024:.1f}"]
+        cells += [f"{m[k] / 1024:.1f}" if k in m else "–" for k in ("arena", "mmap", "in_use", "free")]
+        cells.append(f"{r['py_kb'] / 1024:.1f}")
+        print("| " + " | ".join(cells) + " |")
+    if recs:
+        print("\ngrown most since the first dump (kB):")
+        for where, grown, now, blocks in recs[-1]["top"][:10]:
+            print(f"  {grown:+9.1f}  ({now:.1f} kB now, {blocks} blocks)  {where}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=int, default=10, help="minutes of replay (default 10)")
@@ -219,6 +242,9 @@ def main() -> int:
                     help="nvbm up --nice, e.g. play=-10: the player (the sensor's stand-in, normal class) ahead "
                          "of the host's other processes, so that a busy host does not slow the replay itself")
     ap.add_argument("--out", type=Path, default=None, help="keep the run here (default: a temporary folder)")
+    ap.add_argument("--memtrace", type=float, default=None, metavar="S",
+                    help="trace the station's memory every S seconds (station/memtrace.py) into "
+                         "station_memtrace.jsonl beside nvbm up's folder")
     a = ap.parse_args()
     if a.minutes < 1:
         raise SystemExit("soak: --minutes must be >= 1")
@@ -242,6 +268,14 @@ def main() -> int:
         out = work / "up"
         print(f"## soak: nvbm up for {a.minutes} min at {a.rate:g}x{', --nice ' + a.nice if a.nice else ''}, {what} "
               f"(load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores before)\n", flush=True)
+        trace = None
+        if a.memtrace:
+            from nvbm.station.memtrace import ENV_PATH, ENV_PERIOD
+
+            trace = (work / "station_memtrace.jsonl").resolve()  # beside nvbm up's folder, which it prepares itself
+            trace.parent.mkdir(parents=True, exist_ok=True)
+            trace.unlink(missing_ok=True)
+            os.environ[ENV_PATH], os.environ[ENV_PERIOD] = str(trace), str(a.memtrace)  # nvbm up passes them on
         t_run = time.perf_counter()
         with Sampler() as sampler:
             rc = cmd_up(str(rec_dir), out, rate=a.rate, estimators=a.estimators, offline=False,
@@ -265,6 +299,8 @@ def main() -> int:
         print()
         for line in verdicts(table, roles, names, report, nodes):
             print(line)
+        if trace is not None and trace.is_file():
+            print_memtrace(trace)
         if a.out:
             print(f"\nkept: {out}")
     return 0
