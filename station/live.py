@@ -155,7 +155,7 @@ class _Kept:
 
     @property
     def view(self) -> np.ndarray:
-        """:meth:`all` (what the growing array of earlier releases held)."""
+        """:meth:`all`: the whole series (read from its file: for the end of a run, not the live view)."""
         return self.all()
 
 
