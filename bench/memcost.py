@@ -84,6 +84,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=131072)
     args = ap.parse_args()
     print(f"HopLog record (5 stamps): {per_record(hoplog, args.n):7.1f} B")
+    station(300, True)  # the one-time costs (imports, caches) out of the figures
     for label, truth in (("station estimate:        ", False), ("station estimate + truth:", True)):
         fixed, grown, disk = station_after_rings(args.n, truth)
         print(f"{label} {grown:7.1f} B in memory once the rings are full ({fixed / 1e6:.1f} MB fixed), "
