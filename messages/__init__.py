@@ -12,12 +12,13 @@ from .events import (
     IMU_DTYPE,
     NVBM_DTYPE,
     POSE_DTYPE,
+    ROVER_IMU_DTYPE,
     TRACK_DTYPE,
     make_events,
     make_imu,
     make_poses,
 )
-from .rig import Camera, CameraImu, ImuNoise, Landmark, Rig, load_calib_txt, load_rig
+from .rig import Camera, CameraImu, ImuNoise, Landmark, Rig, RoverImu, load_calib_txt, load_rig
 
 __all__ = [
     "NvbmError",
@@ -26,6 +27,7 @@ __all__ = [
     "EVENT_DTYPE",
     "IMU_DTYPE",
     "POSE_DTYPE",
+    "ROVER_IMU_DTYPE",
     "NVBM_DTYPE",
     "TRACK_DTYPE",
     "make_events",
@@ -36,6 +38,7 @@ __all__ = [
     "ImuNoise",
     "Landmark",
     "Rig",
+    "RoverImu",
     "load_calib_txt",
     "load_rig",
 ]

@@ -7,6 +7,8 @@ return structured arrays of these, never per-sample Python objects.
   (uint16, raw sensor pixels), ``p`` polarity 0/1 (uint8; the paper's -1/+1 is ``2p - 1``).
 - ``IMU_DTYPE``: ``t`` seconds (IMU clock), specific force ``ax ay az`` in B (m/s^2, reads +g up
   at rest) and angular rate ``gx gy gz`` in B (rad/s).
+- ``ROVER_IMU_DTYPE``: the same fields for the rover's own IMU (``rover_imu.txt``): ``t`` on the
+  rover IMU's clock, specific force and angular rate in its body frame R (rig ``[rover_imu]``).
 - ``POSE_DTYPE``: ``t`` seconds, position ``px py pz`` (m) and orientation quaternion
   ``qx qy qz qw`` (Hamilton, scalar last) of ``T_LB`` -- B expressed in L.
 """
@@ -19,6 +21,8 @@ EVENT_DTYPE = np.dtype([("t", np.float64), ("x", np.uint16), ("y", np.uint16), (
 IMU_DTYPE = np.dtype(
     [("t", np.float64)] + [(k, np.float64) for k in ("ax", "ay", "az", "gx", "gy", "gz")]
 )
+#: The rover IMU's samples: the UAV IMU's fields, read in the rover IMU's clock and frame R.
+ROVER_IMU_DTYPE = IMU_DTYPE
 POSE_DTYPE = np.dtype(
     [("t", np.float64)] + [(k, np.float64) for k in ("px", "py", "pz", "qx", "qy", "qz", "qw")]
 )

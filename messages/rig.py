@@ -8,7 +8,9 @@ tomllib gives no lines, so the key's line is looked up in the text). The file is
 without a byte-order mark. When the rig has no ``[camera]`` table, an ECD ``calib.txt`` beside it
 supplies the camera (``fx fy cx cy k1 k2 p1 p2 k3``).
 
-Conventions: ``p_C = R_CB @ p_B + t_CB``; ``t_camera = t_imu + time_offset_s``.
+Conventions: ``p_C = R_CB @ p_B + t_CB``; ``t_camera = t_imu + time_offset_s``. The optional
+``[rover_imu]`` table (:class:`RoverImu`) describes a moving rover's own IMU: ``p_L = R_LR p_R +
+t_LR``, ``t_camera = t_rover_imu + time_offset_s``; without it the rover is static.
 
 One module (a little over 500 lines): the schema's dataclasses, their validation and the lookup of
 a key's line are one contract, read and changed together.
@@ -205,6 +207,64 @@ class Uncertainty:
 
 
 @dataclass(frozen=True)
+class RoverImu:
+    """The rover's own IMU (``[rover_imu]``; DESIGN "Calibration"): mount, clock and noise.
+
+    Mount ``p_L = R_LR p_R + t_LR`` (R is the rover IMU's body frame, L the rover's landmark frame);
+    clock ``t_camera = t_rover_imu + time_offset_s``. Noise as in ``[imu]`` (continuous-time
+    densities). Its samples are ``IMU_DTYPE`` arrays (``rover_imu.txt``: ``t ax ay az gx gy gz``,
+    rover IMU clock, specific force and rate in R). A rig without the table is a static rover.
+    """
+
+    R_LR: np.ndarray
+    t_LR: np.ndarray
+    rate_hz: float
+    gyro_noise_density: float  # rad/s/sqrt(Hz)
+    accel_noise_density: float  # m/s^2/sqrt(Hz)
+    gyro_random_walk: float  # rad/s^2/sqrt(Hz)
+    accel_random_walk: float  # m/s^3/sqrt(Hz)
+    time_offset_s: float = 0.0
+
+    FIELDS = ("R_LR", "t_LR", "time_offset_s", "rate_hz", "gyro_noise_density", "accel_noise_density",
+              "gyro_random_walk", "accel_random_walk")
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "R_LR", np.array(self.R_LR, dtype=np.float64).reshape(3, 3))
+        object.__setattr__(self, "t_LR", np.array(self.t_LR, dtype=np.float64).reshape(3))
+
+    @property
+    def T_LR(self) -> np.ndarray:
+        """The rover IMU's pose in L (4x4)."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R_LR, self.t_LR
+        return T
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, RoverImu):
+            return NotImplemented
+        return all(np.array_equal(getattr(self, n), getattr(other, n)) for n in self.FIELDS)
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def toml_lines(self) -> list[str]:
+        """The ``[rover_imu]`` table's lines."""
+        def vec(v) -> str:
+            return "[" + ", ".join(repr(float(x)) for x in v) + "]"
+
+        return [
+            "[rover_imu]",
+            "R_LR = [" + ", ".join(vec(r) for r in self.R_LR) + "]",
+            f"t_LR = {vec(self.t_LR)}",
+            f"time_offset_s = {float(self.time_offset_s)!r}   # t_camera = t_rover_imu + time_offset_s",
+            f"rate_hz = {float(self.rate_hz)!r}",
+            f"gyro_noise_density = {float(self.gyro_noise_density)!r}     # rad/s/sqrt(Hz)",
+            f"accel_noise_density = {float(self.accel_noise_density)!r}    # m/s^2/sqrt(Hz)",
+            f"gyro_random_walk = {float(self.gyro_random_walk)!r}",
+            f"accel_random_walk = {float(self.accel_random_walk)!r}",
+        ]
+
+
+@dataclass(frozen=True)
 class Landmark:
     """One flickering LED: its id, frequency (Hz) and position in L (m)."""
 
@@ -222,6 +282,8 @@ class Rig:
     landmarks: tuple[Landmark, ...]
     source: str = field(default="<memory>", compare=False)
     uncertainty: Uncertainty = field(default_factory=Uncertainty)
+    #: The rover's own IMU (``[rover_imu]``), None for a static rover (the paper's assumption).
+    rover_imu: RoverImu | None = None
 
     @property
     def landmark_ids(self) -> np.ndarray:
@@ -282,6 +344,8 @@ class Rig:
             lines.append(f"gravity_direction_L = {vec(m.gravity_direction_L)}   # unit vector")
         if self.uncertainty.declared:
             lines += ["", *self.uncertainty.toml_lines()]
+        if self.rover_imu is not None:
+            lines += ["", *self.rover_imu.toml_lines()]
         for lm in self.landmarks:
             lines += [
                 "",
@@ -318,7 +382,9 @@ _IMU_REQUIRED = _IMU_KEYS - {"gravity", "gravity_direction_L"}
 _UNCERTAINTY_KEYS = set(Uncertainty.FIELDS)
 _LANDMARK_KEYS = {"id", "frequency_hz", "position", "position_sigma_m"}
 _LANDMARK_REQUIRED = {"id", "frequency_hz", "position"}
-_TOP_KEYS = {"camera", "camera_imu", "imu", "landmark", "uncertainty"}
+_ROVER_IMU_KEYS = set(RoverImu.FIELDS)
+_ROVER_IMU_REQUIRED = _ROVER_IMU_KEYS - {"time_offset_s"}
+_TOP_KEYS = {"camera", "camera_imu", "imu", "landmark", "uncertainty", "rover_imu"}
 
 
 _HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z0-9_.\-\s]+?)\s*\]\]?\s*(#.*)?$")
@@ -605,6 +671,7 @@ def rig_from_dict(
         gravity_direction_L=_gravity_direction(ck, t),
     )
     uncertainty = _uncertainty_from_table(ck, data["uncertainty"]) if "uncertainty" in data else Uncertainty()
+    rover_imu = _rover_imu_from_table(ck, data["rover_imu"]) if "rover_imu" in data else None
 
     lms = data["landmark"]
     if not isinstance(lms, list) or not lms:
@@ -636,7 +703,8 @@ def rig_from_dict(
             )
         seen_ids[lid], seen_f[f] = i, i
         landmarks.append(Landmark(lid, f, pos, sigma))
-    return Rig(camera, camera_imu, imu, tuple(landmarks), source=source, uncertainty=uncertainty)
+    return Rig(camera, camera_imu, imu, tuple(landmarks), source=source, uncertainty=uncertainty,
+               rover_imu=rover_imu)
 
 
 #: How far a declared gravity direction may be from unit length (it is normalised).
@@ -687,3 +755,34 @@ def _uncertainty_from_table(ck: _Checker, t: dict) -> Uncertainty:
     if "t_CB_m" in vals and vals["t_CB_m"].max() > 0.5:
         raise ck.fail("uncertainty.t_CB_m", "sigma above 0.5 m: measure the lever arm roughly first")
     return Uncertainty(**vals)
+
+
+def _check_rotation(ck: _Checker, key: str, R: np.ndarray) -> None:
+    err = np.abs(R @ R.T - np.eye(3)).max()
+    if err > 1e-6 or np.linalg.det(R) < 0:
+        raise ck.fail(
+            key, f"expected a rotation matrix (orthonormal, det +1); |R R^T - I| = {err:.2e}, det = {np.linalg.det(R):.6f}"
+        )
+
+
+def _rover_imu_from_table(ck: _Checker, t: dict) -> RoverImu:
+    name = "rover_imu"
+    ck.keys(t, name, _ROVER_IMU_KEYS, _ROVER_IMU_REQUIRED)
+    R_LR = ck.array(t, name, "R_LR", (3, 3))
+    _check_rotation(ck, f"{name}.R_LR", R_LR)
+    t_LR = ck.array(t, name, "t_LR", (3,))
+    if np.abs(t_LR).max() > 100.0:
+        raise ck.fail(f"{name}.t_LR", f"expected metres (|t_LR| <= 100 m on the rover), got {t_LR.tolist()}")
+    offset = ck.number(t, name, "time_offset_s") if "time_offset_s" in t else 0.0
+    if abs(offset) > 1.0:
+        raise ck.fail(f"{name}.time_offset_s", f"expected seconds (|offset| <= 1 s), got {offset}")
+    return RoverImu(
+        R_LR=R_LR,
+        t_LR=t_LR,
+        rate_hz=ck.number(t, name, "rate_hz", positive=True),
+        gyro_noise_density=ck.number(t, name, "gyro_noise_density", positive=True),
+        accel_noise_density=ck.number(t, name, "accel_noise_density", positive=True),
+        gyro_random_walk=ck.number(t, name, "gyro_random_walk", positive=True),
+        accel_random_walk=ck.number(t, name, "accel_random_walk", positive=True),
+        time_offset_s=offset,
+    )
