@@ -6,6 +6,7 @@ A recording is a folder (DESIGN.md, "Recording folder")::
       or events.npz  arrays t (float64 s), x, y (uint16), p (uint8 0/1), as np.savez writes them
     imu.txt          t ax ay az gx gy gz        IMU clock; m/s^2 specific force in B; rad/s
     groundtruth.txt  t px py pz qx qy qz qw     T_LB (B in L), camera clock; optional
+    rover_imu.txt    t ax ay az gx gy gz        optional: the rover's own IMU (its clock, frame R)
     rig.toml         the rig (calib.txt beside it supplies the camera when it has no [camera])
 
 This module holds the folder: :func:`open_recording` finds its files and rig, :class:`Recording`
@@ -35,13 +36,16 @@ from .formats.ecd import (
     EVENTS_TXT,
     GROUNDTRUTH_TXT,
     IMU_TXT,
+    ROVER_IMU_TXT,
     EventsTxtWriter,
     iter_events_txt,
     read_groundtruth,
     read_imu,
+    read_rover_imu,
     txt_time_span,
     write_groundtruth_txt,
     write_imu_txt,
+    write_rover_imu_txt,
 )
 from .formats.npz import EVENTS_NPZ, EventsNpzWriter, iter_events_npz, npz_time_span
 from .rig import Rig, load_rig
@@ -96,6 +100,7 @@ class Recording:
     events_path: Path
     imu_path: Path | None
     groundtruth_path: Path | None
+    rover_imu_path: Path | None = None
 
     def events(self, batch_events: int = 1_000_000) -> Iterator[np.ndarray]:
         """Stream the events (``EVENT_DTYPE`` batches), validated against the rig's sensor size."""
@@ -107,6 +112,13 @@ class Recording:
         if self.imu_path is None:
             return np.empty(0, dtype=IMU_DTYPE)
         return read_imu(self.imu_path)
+
+    def rover_imu(self) -> np.ndarray | None:
+        """The rover's own IMU (``ROVER_IMU_DTYPE``, rover IMU clock, frame R), or None without
+        ``rover_imu.txt`` (a static rover)."""
+        if self.rover_imu_path is None:
+            return None
+        return read_rover_imu(self.rover_imu_path)
 
     def groundtruth(self) -> np.ndarray | None:
         """Ground-truth ``T_LB`` poses (``POSE_DTYPE``, camera clock), or None without groundtruth.txt."""
@@ -137,6 +149,7 @@ def open_recording(path: str | Path, rig: Rig | str | Path | None = None) -> Rec
     Raises:
         RecordingError: the folder or its events are missing, or there is no rig (a folder with
             only a ``calib.txt`` needs a rig given: the landmarks are unknown).
+            A ``rover_imu.txt`` with a rig that has no ``[rover_imu]`` table is an error too.
         RigError: the rig fails validation.
     """
     folder = Path(path)
@@ -163,13 +176,20 @@ def open_recording(path: str | Path, rig: Rig | str | Path | None = None) -> Rec
     else:
         raise RecordingError(f"{folder}: no events; looked for {EVENTS_TXT} and {EVENTS_NPZ}")
     imu_path = folder / IMU_TXT
+    if is_file(folder / ROVER_IMU_TXT) and rig.rover_imu is None:
+        raise RecordingError(
+            f"{folder / ROVER_IMU_TXT}: the rover's IMU is recorded but the rig ({rig.source}) has no [rover_imu] "
+            "table; expected its mount R_LR/t_LR, clock offset and noise there (DESIGN.md, Calibration)"
+        )
     gt_path = folder / GROUNDTRUTH_TXT
+    rover_path = folder / ROVER_IMU_TXT
     return Recording(
         path=folder,
         rig=rig,
         events_path=events_path,
         imu_path=imu_path if is_file(imu_path) else None,
         groundtruth_path=gt_path if is_file(gt_path) else None,
+        rover_imu_path=rover_path if is_file(rover_path) else None,
     )
 
 
@@ -182,6 +202,7 @@ def write_recording(
     *,
     fmt: str = "txt",
     overwrite: bool = False,
+    rover_imu: np.ndarray | None = None,
 ) -> Path:
     """Write a recording folder: ``rig.toml``, events (``fmt`` "txt" or "npz"), ``imu.txt``, ``groundtruth.txt``.
 
@@ -192,8 +213,9 @@ def write_recording(
         imu: ``IMU_DTYPE`` array, or None for no ``imu.txt``.
         groundtruth: ``POSE_DTYPE`` array of ``T_LB``, or None for no ``groundtruth.txt``.
         fmt: "txt" (``events.txt``) or "npz" (``events.npz``).
+        rover_imu: ``ROVER_IMU_DTYPE`` array of the rover's own IMU, or None for no ``rover_imu.txt``.
         overwrite: replace an existing recording in ``path``; its recording files that are not
-            rewritten (the other events format, imu.txt, groundtruth.txt) are removed so no stale
+            rewritten (the other events format, imu.txt, groundtruth.txt, rover_imu.txt) are removed so no stale
             stream is mixed in. Without it, a folder already holding any of them is an error.
 
     Returns:
@@ -206,7 +228,7 @@ def write_recording(
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise RecordingError(f"{folder}: cannot create the recording folder ({exc.strerror})") from None
-    ours = (EVENTS_TXT, EVENTS_NPZ, IMU_TXT, GROUNDTRUTH_TXT, RIG_TOML)
+    ours = (EVENTS_TXT, EVENTS_NPZ, IMU_TXT, GROUNDTRUTH_TXT, ROVER_IMU_TXT, RIG_TOML)
     existing = [name for name in ours if (folder / name).exists()]
     if existing and not overwrite:
         raise RecordingError(
@@ -219,6 +241,8 @@ def write_recording(
         written.add(IMU_TXT)
     if groundtruth is not None:
         written.add(GROUNDTRUTH_TXT)
+    if rover_imu is not None:
+        written.add(ROVER_IMU_TXT)
     try:
         for name in existing:
             if name not in written:
@@ -237,4 +261,6 @@ def write_recording(
         write_imu_txt(folder / IMU_TXT, imu)
     if groundtruth is not None:
         write_groundtruth_txt(folder / GROUNDTRUTH_TXT, groundtruth)
+    if rover_imu is not None:
+        write_rover_imu_txt(folder / ROVER_IMU_TXT, rover_imu)
     return folder

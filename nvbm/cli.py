@@ -78,7 +78,8 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
 
 def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: str | None = None,
             plots: bool = True, events_topic: str | None = None, imu_topic: str | None = None,
-            progress: bool = True, force: bool = False, allow_gaps: bool = False, calibration: str | None = None) -> int:
+            progress: bool = True, force: bool = False, allow_gaps: bool = False, calibration: str | None = None,
+            rover_imu_topic: str | None = None) -> int:
     """``nvbm run``: the offline pipeline over a recording (any readable format); ``force`` replaces
     an earlier nvbm output in ``out``; ``calibration``: ``fixed``, ``online`` or ``None`` (online when
     the rig declares ``[uncertainty]``)."""
@@ -92,7 +93,7 @@ def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: 
     check_calibration(calibration)
     check_disjoint([recording, rig], [out])
     check_out_dir(out, force=force)  # before the recording is opened; run_offline checks again
-    rec = open_any(recording, rig, events_topic=events_topic, imu_topic=imu_topic)
+    rec = open_any(recording, rig, events_topic=events_topic, imu_topic=imu_topic, rover_imu_topic=rover_imu_topic)
     update, close = _progress_bar(f"run {Path(recording).name}", progress)
     try:
         res = run_offline(rec, out, estimators=est, progress=update, plots=plots, overwrite=force,
@@ -134,7 +135,8 @@ def cmd_demo(out: Path, *, seed: int = 0, duration_s: float | None = None, progr
 
 
 def cmd_convert(inp: Path, out: Path, *, fmt: str = "ecd", rig: Path | None = None, events_topic: str | None = None,
-                imu_topic: str | None = None, overwrite: bool = False, progress: bool = True) -> int:
+                imu_topic: str | None = None, overwrite: bool = False, progress: bool = True,
+                rover_imu_topic: str | None = None) -> int:
     """``nvbm convert``: any readable recording -> an ECD folder, ``events.npz`` folder or HDF5 file;
     ``overwrite`` is ``--force`` (alias ``--overwrite``)."""
     from .convert import convert
@@ -142,7 +144,7 @@ def cmd_convert(inp: Path, out: Path, *, fmt: str = "ecd", rig: Path | None = No
     update, close = _progress_bar(f"convert {Path(inp).name}", progress)
     try:
         path = convert(inp, out, fmt=fmt, rig=rig, events_topic=events_topic, imu_topic=imu_topic,
-                       progress=update, overwrite=overwrite)
+                       rover_imu_topic=rover_imu_topic, progress=update, overwrite=overwrite)
     finally:
         close()
     print(f"wrote {path}")
@@ -210,6 +212,9 @@ def cmd_compile(rig: Path | None = None) -> int:
 FORCE_HELP = ("replace an earlier nvbm output there (without it a non-empty output folder is refused; a folder "
               "nvbm did not write, always)")
 
+ROVER_IMU_TOPIC_HELP = ("ROS bags: the rover's own sensor_msgs/Imu topic (never found by type; needs the rig's "
+                        "[rover_imu]); HDF5: its group (default rover_imu). ECD folders read rover_imu.txt; "
+                        "AEDAT4 cannot hold it")
 
 CALIBRATION_HELP = ("fixed: the rig file as it is; online: the smoother estimates the calibration, the filters and "
                     "the front end use it (default: online when the rig declares [uncertainty], fixed otherwise)")
@@ -357,6 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--events-topic", default=None, help="ROS bags: the dvs_msgs/EventArray topic (default: found by type)")
     r.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic (default: found by type)")
+    r.add_argument("--rover-imu-topic", default=None, help=ROVER_IMU_TOPIC_HELP)
     r.add_argument("--estimators", default=None,
                    help="comma list of estimators, or 'none' for the front end alone (default: all available)")
     r.add_argument("--calibration", default=None, metavar="fixed|online", help=CALIBRATION_HELP)
@@ -371,6 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--rig", type=Path, default=None, help="rig.toml (default: beside the input)")
     c.add_argument("--events-topic", default=None)
     c.add_argument("--imu-topic", default=None)
+    c.add_argument("--rover-imu-topic", default=None, help=ROVER_IMU_TOPIC_HELP)
     c.add_argument("--force", "--overwrite", dest="force", action="store_true",
                    help=FORCE_HELP + "; --overwrite is an alias. An input is never written over")
 
@@ -406,10 +413,11 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators,
                            plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,
                            progress=progress, force=args.force, allow_gaps=args.allow_gaps,
-                           calibration=args.calibration)
+                           calibration=args.calibration, rover_imu_topic=args.rover_imu_topic)
         if args.command == "convert":
             return cmd_convert(args.input, args.output, fmt=args.format, rig=args.rig, events_topic=args.events_topic,
-                               imu_topic=args.imu_topic, overwrite=args.force, progress=progress)
+                               imu_topic=args.imu_topic, overwrite=args.force, progress=progress,
+                               rover_imu_topic=args.rover_imu_topic)
         if args.command == "compile":
             return cmd_compile(args.rig)
         if args.command == "deploy-dir":

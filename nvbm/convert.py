@@ -36,6 +36,7 @@ def convert(
     rig: Path | None = None,
     events_topic: str | None = None,
     imu_topic: str | None = None,
+    rover_imu_topic: str | None = None,
     progress: Callable[[float, float], None] | None = None,
     batch_events: int = 1_000_000,
     overwrite: bool = False,
@@ -44,12 +45,15 @@ def convert(
 
     Args:
         inp: input recording (folder or file).
-        out: for "ecd"/"npz" the output folder (gets rig.toml, events, imu.txt, groundtruth.txt);
+        out: for "ecd"/"npz" the output folder (gets rig.toml, events, imu.txt, groundtruth.txt,
+            and rover_imu.txt when the input has the rover's IMU);
             for "h5" the output file, with the rig saved as ``rig.toml`` beside it (an existing,
             different rig.toml there is an error).
         fmt: "ecd", "npz" or "h5". HDF5 stores times in integer microseconds (rounded).
         rig: rig.toml for the input (required unless one sits beside it).
         events_topic, imu_topic: passed to the reader (ROS topics, AEDAT4 stream ids, HDF5 groups).
+        rover_imu_topic: the rover's own IMU topic of a ROS bag (or HDF5 group); carried as
+            ``rover_imu.txt`` / ``rover_imu/``.
         progress: called as ``progress(t_done_s, t_total_s)`` after each batch.
         overwrite: replace an existing output (``nvbm convert --force``, alias ``--overwrite``): for
             a folder only an earlier nvbm output; for "h5" an HDF5 file and a different rig.toml
@@ -75,11 +79,12 @@ def convert(
     else:
         stage = StagedDir(out, kind="recording", force=overwrite)  # checked before the input is read
     with stage if stage is not None else nullcontext():
-        rec = open_any(inp, rig, events_topic=events_topic, imu_topic=imu_topic)
+        rec = open_any(inp, rig, events_topic=events_topic, imu_topic=imu_topic, rover_imu_topic=rover_imu_topic)
         if fmt == "h5":
             return _write_h5(rec, inp, out, overwrite=overwrite, progress=progress, batch_events=batch_events)
         batches, imu, gt = _streams(rec, progress, batch_events)
-        write_recording(stage.path, rec.rig, batches, imu, gt, fmt="txt" if fmt == "ecd" else "npz")
+        write_recording(stage.path, rec.rig, batches, imu, gt, fmt="txt" if fmt == "ecd" else "npz",
+                        rover_imu=_rover_imu(rec))
         return stage.commit()
 
 
@@ -112,6 +117,12 @@ def _streams(rec, progress, batch_events):
     return batches(), imu if imu.shape[0] else None, gt
 
 
+def _rover_imu(rec):
+    """The input's rover IMU (None when it has none; a reader without the method has none)."""
+    read = getattr(rec, "rover_imu", None)
+    return None if read is None else read()
+
+
 def _write_h5(rec, inp: Path, out: Path, *, overwrite: bool, progress, batch_events: int) -> Path:
     """``out`` (HDF5) and the rig as ``rig.toml`` beside it."""
     from nvbm.messages.formats.hdf5 import write_hdf5
@@ -128,7 +139,7 @@ def _write_h5(rec, inp: Path, out: Path, *, overwrite: bool, progress, batch_eve
                               "replace it)")
     batches, imu, gt = _streams(rec, progress, batch_events)
     with atomic_path(out) as tmp:
-        write_hdf5(tmp, batches, imu, gt)
+        write_hdf5(tmp, batches, imu, gt, rover_imu=_rover_imu(rec))
     with atomic_write(rig_path) as fh:
         fh.write(text)
     return out

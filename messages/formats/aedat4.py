@@ -13,6 +13,11 @@ accelerometer in g and the gyroscope in deg/s; they are converted to m/s^2 with
 The event stream is the first stream of type ``events`` (or the one named ``events_topic``),
 the IMU the first ``imus`` stream (or ``imu_topic``). The IMU and the time span need a pass
 over the file (no index is read); they are scanned together once and cached.
+
+An AEDAT4 file holds the streams of one DV camera (its events and its own IMU): it cannot hold a
+second vehicle's IMU, so a moving rover's IMU is never read from one (:meth:`Aedat4Recording.rover_imu`
+is None; asking for ``--rover-imu-topic`` is a RecordingError). Convert to an ECD folder or HDF5 and
+add the rover's ``rover_imu.txt`` / ``rover_imu/`` there.
 """
 
 from __future__ import annotations
@@ -136,6 +141,10 @@ class Aedat4Recording:
         """AEDAT4 files carry no ground truth here: None."""
         return None
 
+    def rover_imu(self) -> None:
+        """An AEDAT4 file cannot hold the rover's IMU: None."""
+        return None
+
     def duration_s(self) -> tuple[float, float]:
         """(first, last) event time, seconds (one pass over the file, cached)."""
         _, first, last = self._scanned()
@@ -145,14 +154,20 @@ class Aedat4Recording:
 
 
 def open_aedat4(path: str | Path, rig: Rig | str | Path | None = None, *, events_topic: str | None = None,
-                imu_topic: str | None = None) -> Aedat4Recording:
+                imu_topic: str | None = None, rover_imu_topic: str | None = None) -> Aedat4Recording:
     """Open an AEDAT4 file. ``events_topic``/``imu_topic`` select a stream by its id.
 
     Raises:
         RecordingError: not AEDAT4, no event stream, a sensor size that differs from the rig's,
-            no rig.
+            no rig; any ``rover_imu_topic`` (AEDAT4 cannot hold the rover's IMU).
     """
     path = Path(path)
+    if rover_imu_topic is not None:
+        raise RecordingError(
+            f"{path}: an AEDAT4 file holds one camera's streams and cannot hold the rover's IMU "
+            f"(--rover-imu-topic {rover_imu_topic!r}); expected an ECD folder with rover_imu.txt, an HDF5 file "
+            "with a rover_imu/ group or a ROS bag (nvbm convert the AEDAT4 file, then add the rover's IMU)"
+        )
     streams = _streams(path)
     rig = resolve_rig(path, rig, "AEDAT4 file")
     ev_id = _pick(streams, "events", events_topic, path, "event")

@@ -5,6 +5,7 @@ Whitespace-separated tables, one row a line::
     events.txt       t x y p                    seconds, pixel column, pixel row, polarity 0/1
     imu.txt          t ax ay az gx gy gz        IMU clock; m/s^2 specific force in B; rad/s
     groundtruth.txt  t px py pz qx qy qz qw     T_LB (B in L), camera clock
+    rover_imu.txt    t ax ay az gx gy gz        optional: the rover's own IMU, its clock and frame R
 
 The files may hold ``#`` comments and blank lines, and may start with a UTF-8 byte-order mark.
 Text is parsed a block of whole lines at a time with numpy's C ``loadtxt`` (millions of events
@@ -30,12 +31,14 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RecordingError, where
-from ..events import EVENT_DTYPE, IMU_DTYPE, POSE_DTYPE
+from ..events import EVENT_DTYPE, IMU_DTYPE, POSE_DTYPE, ROVER_IMU_DTYPE
 from .checks import as_structured, check_events, check_timed_rows
 from .common import EVENT_COLUMNS, EventsWriterBase
 
 EVENTS_TXT = "events.txt"
 IMU_TXT = "imu.txt"
+#: The rover's own IMU (optional; rig ``[rover_imu]``), same columns as ``imu.txt``.
+ROVER_IMU_TXT = "rover_imu.txt"
 GROUNDTRUTH_TXT = "groundtruth.txt"
 #: The ECD camera calibration (``fx fy cx cy k1 k2 p1 p2 k3``, read by :func:`messages.rig.load_calib_txt`).
 CALIB_TXT = "calib.txt"
@@ -232,6 +235,17 @@ def read_imu(path: str | Path) -> np.ndarray:
     return _read_timed_table(Path(path), IMU_COLUMNS, IMU_DTYPE, quat=False)
 
 
+def read_rover_imu(path: str | Path) -> np.ndarray:
+    """Read and validate a ``rover_imu.txt`` (``t ax ay az gx gy gz``), with ``imu.txt``'s checks.
+
+    Returns:
+        ``ROVER_IMU_DTYPE`` array (N,): t in seconds (rover IMU clock), specific force and angular
+        rate in the rover IMU's frame R. Raises RecordingError (``file:line: ...``) unless every
+        line has 7 finite numbers and t is strictly increasing.
+    """
+    return _read_timed_table(Path(path), IMU_COLUMNS, ROVER_IMU_DTYPE, quat=False)
+
+
 def read_groundtruth(path: str | Path) -> np.ndarray:
     """Read and validate a ``groundtruth.txt`` (TUM: ``t px py pz qx qy qz qw``, pose ``T_LB``).
 
@@ -405,6 +419,11 @@ def _write_timed_table(path: Path, arr, dtype: np.dtype, what: str, *, quat: boo
 def write_imu_txt(path: str | Path, imu: np.ndarray) -> None:
     """Write an ``IMU_DTYPE`` array (N,) as ``imu.txt`` (``t ax ay az gx gy gz``; t strictly increasing)."""
     _write_timed_table(Path(path), imu, IMU_DTYPE, "IMU samples", quat=False)
+
+
+def write_rover_imu_txt(path: str | Path, imu: np.ndarray) -> None:
+    """Write a ``ROVER_IMU_DTYPE`` array (N,) as ``rover_imu.txt`` (``t ax ay az gx gy gz``; t strictly increasing)."""
+    _write_timed_table(Path(path), imu, ROVER_IMU_DTYPE, "rover IMU samples", quat=False)
 
 
 def write_groundtruth_txt(path: str | Path, poses: np.ndarray) -> None:

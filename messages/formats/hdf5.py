@@ -14,6 +14,8 @@ and, optionally, nvbm's own groups (what :func:`write_hdf5` writes, so ``nvbm co
     imu/gx imu/gy imu/gz     angular rate in B, rad/s (float)
     groundtruth/t            integer microseconds, camera clock (+ t_offset)
     groundtruth/px .. /pz    position of T_LB, m;  groundtruth/qx .. /qw  quaternion, scalar last
+    rover_imu/t .. /gz       the rover's own IMU, as imu/ (rover IMU clock + t_offset, frame R;
+                             needs the rig's [rover_imu] table)
 
 Events are read a batch at a time by slicing (h5py reads only that part of the file). Times are
 ``(t + t_offset) / 1e6`` seconds (a division: the exact decimal, as a text file of the same
@@ -35,16 +37,18 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RecordingError, where
-from ..events import IMU_DTYPE, POSE_DTYPE
+from ..events import IMU_DTYPE, POSE_DTYPE, ROVER_IMU_DTYPE
 from ..rig import Rig
 from .checks import EventChecker, check_batch_events, check_imu, check_poses
 from .common import US_PER_S, make_event_batch, rebatch, resolve_rig
 
-__all__ = ["Hdf5Recording", "open_hdf5", "Hdf5Writer", "write_hdf5", "EVENTS_GROUP", "IMU_GROUP", "GROUNDTRUTH_GROUP"]
+__all__ = ["Hdf5Recording", "open_hdf5", "Hdf5Writer", "write_hdf5", "EVENTS_GROUP", "IMU_GROUP", "GROUNDTRUTH_GROUP",
+           "ROVER_IMU_GROUP"]
 
 EVENTS_GROUP = "events"
 IMU_GROUP = "imu"
 GROUNDTRUTH_GROUP = "groundtruth"
+ROVER_IMU_GROUP = "rover_imu"
 _EVENT_FIELDS = ("x", "y", "p", "t")
 
 
@@ -135,6 +139,7 @@ class Hdf5Recording:
     events_group: str = EVENTS_GROUP
     imu_group: str = IMU_GROUP
     n_events: int = field(default=0)
+    rover_imu_group: str = ROVER_IMU_GROUP
 
     def events(self, batch_events: int = 1_000_000) -> Iterator[np.ndarray]:
         """Stream ``EVENT_DTYPE`` batches of exactly ``batch_events`` (the last fewer), validated."""
@@ -164,6 +169,12 @@ class Hdf5Recording:
             imu = _read_table(f, self.path, self.imu_group, IMU_DTYPE, _t_offset_us(f, self.path))
         return np.empty(0, IMU_DTYPE) if imu is None else check_imu(imu, self.path, f"{self.imu_group} sample")
 
+    def rover_imu(self) -> np.ndarray | None:
+        """The rover's own IMU from ``rover_imu/`` (``ROVER_IMU_DTYPE``, rover IMU clock), or None."""
+        with _open_file(self.path) as f:
+            imu = _read_table(f, self.path, self.rover_imu_group, ROVER_IMU_DTYPE, _t_offset_us(f, self.path))
+        return None if imu is None else check_imu(imu, self.path, f"{self.rover_imu_group} sample")
+
     def groundtruth(self) -> np.ndarray | None:
         """``groundtruth/`` poses (``POSE_DTYPE``), or None."""
         with _open_file(self.path) as f:
@@ -182,11 +193,13 @@ class Hdf5Recording:
 
 
 def open_hdf5(path: str | Path, rig: Rig | str | Path | None = None, *, events_topic: str | None = None,
-              imu_topic: str | None = None) -> Hdf5Recording:
-    """Open an HDF5 recording; ``events_topic``/``imu_topic`` name other groups than events/imu.
+              imu_topic: str | None = None, rover_imu_topic: str | None = None) -> Hdf5Recording:
+    """Open an HDF5 recording; ``events_topic``/``imu_topic``/``rover_imu_topic`` name other groups
+    than events/imu/rover_imu.
 
     Raises:
-        RecordingError: not HDF5, truncated, no events group or a malformed one, no rig.
+        RecordingError: not HDF5, truncated, no events group or a malformed one, no rig, a
+            ``rover_imu`` group with a rig that has no ``[rover_imu]`` table.
     """
     path = Path(path)
     rig = resolve_rig(path, rig, "HDF5 file")
@@ -196,7 +209,17 @@ def open_hdf5(path: str | Path, rig: Rig | str | Path | None = None, *, events_t
         _, n = _event_datasets(f, path, events_group)
         if imu_topic is not None and imu_group not in f:
             raise RecordingError(f"{path}: no IMU group '{imu_group}'; groups are {', '.join(sorted(f.keys()))}")
-    return Hdf5Recording(path, rig, events_group, imu_group, n)
+        rover_group = rover_imu_topic or ROVER_IMU_GROUP
+        if rover_imu_topic is not None and rover_group not in f:
+            raise RecordingError(
+                f"{path}: no rover IMU group '{rover_group}'; groups are {', '.join(sorted(f.keys()))}"
+            )
+        if rover_group in f and rig.rover_imu is None:
+            raise RecordingError(
+                f"{where(path, key=rover_group)}: the rover's IMU is recorded but the rig ({rig.source}) has no "
+                "[rover_imu] table; expected its mount R_LR/t_LR, clock offset and noise there"
+            )
+    return Hdf5Recording(path, rig, events_group, imu_group, n, rover_group)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -251,6 +274,10 @@ class Hdf5Writer:
         """Write ``IMU_DTYPE`` samples as ``imu/`` (t rounded to µs)."""
         self._write_table(IMU_GROUP, imu, IMU_DTYPE)
 
+    def write_rover_imu(self, imu: np.ndarray) -> None:
+        """Write ``ROVER_IMU_DTYPE`` samples as ``rover_imu/`` (t rounded to µs)."""
+        self._write_table(ROVER_IMU_GROUP, imu, ROVER_IMU_DTYPE)
+
     def write_groundtruth(self, poses: np.ndarray) -> None:
         """Write ``POSE_DTYPE`` poses as ``groundtruth/`` (t rounded to µs)."""
         self._write_table(GROUNDTRUTH_GROUP, poses, POSE_DTYPE)
@@ -266,8 +293,9 @@ class Hdf5Writer:
         self.close()
 
 
-def write_hdf5(path: str | Path, events, imu: np.ndarray | None = None, groundtruth: np.ndarray | None = None) -> Path:
-    """Write events (one array or an iterable of chunks), IMU and ground truth to an HDF5 file."""
+def write_hdf5(path: str | Path, events, imu: np.ndarray | None = None, groundtruth: np.ndarray | None = None,
+               rover_imu: np.ndarray | None = None) -> Path:
+    """Write events (one array or an iterable of chunks), IMU, ground truth and the rover's IMU to an HDF5 file."""
     with Hdf5Writer(path) as w:
         for chunk in ([events] if isinstance(events, np.ndarray) else events):
             w.write(chunk)
@@ -275,4 +303,6 @@ def write_hdf5(path: str | Path, events, imu: np.ndarray | None = None, groundtr
             w.write_imu(imu)
         if groundtruth is not None:
             w.write_groundtruth(groundtruth)
+        if rover_imu is not None:
+            w.write_rover_imu(rover_imu)
     return Path(path)

@@ -43,13 +43,17 @@ class RecordingSource(Protocol):
     def groundtruth(self) -> np.ndarray | None:
         """``POSE_DTYPE`` ground truth ``T_LB``, or None."""
 
+    def rover_imu(self) -> np.ndarray | None:
+        """The rover's own IMU, ``ROVER_IMU_DTYPE`` (rover IMU clock, frame R), or None (static rover)."""
+
     def duration_s(self) -> tuple[float, float]:
         """(first, last) event time, seconds."""
 
 
 class Opener(Protocol):
     def __call__(
-        self, path: Path, rig: Rig | str | Path | None, *, events_topic: str | None, imu_topic: str | None
+        self, path: Path, rig: Rig | str | Path | None, *, events_topic: str | None, imu_topic: str | None,
+        rover_imu_topic: str | None = None,
     ) -> RecordingSource: ...
 
 
@@ -107,14 +111,17 @@ def check_signature(path: Path, kind: str) -> None:
 # Backends
 
 
-def _open_ecd(path: Path, rig, *, events_topic=None, imu_topic=None) -> RecordingSource:
-    """An ECD folder, or an ``events.txt``/``events.npz`` file (its folder's imu/groundtruth/rig)."""
+def _open_ecd(path: Path, rig, *, events_topic=None, imu_topic=None, rover_imu_topic=None) -> RecordingSource:
+    """An ECD folder, or an ``events.txt``/``events.npz`` file (its folder's imu/groundtruth/rover_imu/rig)."""
     # Lazy like the other backends, and because messages.recording imports this package's format
     # modules (importing it here at the top would be a cycle through formats/__init__).
     from ..recording import open_recording
 
     if events_topic is not None or imu_topic is not None:
         raise RecordingError(f"{path}: an ECD recording has no topics; expected no --events-topic/--imu-topic")
+    if rover_imu_topic is not None:
+        raise RecordingError(f"{path}: an ECD recording has no topics (the rover's IMU is its rover_imu.txt); "
+                             "expected no --rover-imu-topic")
     if path.is_dir():
         return open_recording(path, rig)
     rec = open_recording(path.parent, rig)
@@ -122,22 +129,22 @@ def _open_ecd(path: Path, rig, *, events_topic=None, imu_topic=None) -> Recordin
     return rec
 
 
-def _open_hdf5(path, rig, *, events_topic=None, imu_topic=None):
+def _open_hdf5(path, rig, *, events_topic=None, imu_topic=None, rover_imu_topic=None):
     from .hdf5 import open_hdf5
 
-    return open_hdf5(path, rig, events_topic=events_topic, imu_topic=imu_topic)
+    return open_hdf5(path, rig, events_topic=events_topic, imu_topic=imu_topic, rover_imu_topic=rover_imu_topic)
 
 
-def _open_aedat4(path, rig, *, events_topic=None, imu_topic=None):
+def _open_aedat4(path, rig, *, events_topic=None, imu_topic=None, rover_imu_topic=None):
     from .aedat4 import open_aedat4
 
-    return open_aedat4(path, rig, events_topic=events_topic, imu_topic=imu_topic)
+    return open_aedat4(path, rig, events_topic=events_topic, imu_topic=imu_topic, rover_imu_topic=rover_imu_topic)
 
 
-def _open_rosbag(path, rig, *, events_topic=None, imu_topic=None):
+def _open_rosbag(path, rig, *, events_topic=None, imu_topic=None, rover_imu_topic=None):
     from .rosbag import open_rosbag
 
-    return open_rosbag(path, rig, events_topic=events_topic, imu_topic=imu_topic)
+    return open_rosbag(path, rig, events_topic=events_topic, imu_topic=imu_topic, rover_imu_topic=rover_imu_topic)
 
 
 #: Backends keyed by what the path is (see :func:`detect`); each imports its module when called, so
@@ -201,6 +208,7 @@ def open_any(
     *,
     events_topic: str | None = None,
     imu_topic: str | None = None,
+    rover_imu_topic: str | None = None,
 ) -> RecordingSource:
     """Open any readable recording (see :func:`detect`) as a :class:`RecordingSource`.
 
@@ -210,7 +218,12 @@ def open_any(
             the file (inside the folder for folders) -- an error when there is none.
         events_topic, imu_topic: ROS topic (bags), stream name (AEDAT4) or group (HDF5) to read
             instead of the one found by type; None finds it.
+        rover_imu_topic: the rover's own IMU: a ROS topic (bags) or HDF5 group; never found by
+            type in a bag. An ECD folder's is its ``rover_imu.txt``, an HDF5 file's its
+            ``rover_imu/`` group; AEDAT4 cannot hold one (an error when given).
     """
     path = Path(path)
     kind = detect(path)
-    return FORMATS[kind](path, rig, events_topic=events_topic, imu_topic=imu_topic)
+    if rover_imu_topic is None:  # openers registered before the rover IMU take no such keyword
+        return FORMATS[kind](path, rig, events_topic=events_topic, imu_topic=imu_topic)
+    return FORMATS[kind](path, rig, events_topic=events_topic, imu_topic=imu_topic, rover_imu_topic=rover_imu_topic)

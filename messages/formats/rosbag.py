@@ -2,7 +2,9 @@
 
 Events come from ``dvs_msgs/msg/EventArray`` (the rpg_dvs_ros / ESIM driver message), IMU from
 ``sensor_msgs/msg/Imu``. Topics are found by message type (the first, by name, when several
-have it) or chosen with ``events_topic`` / ``imu_topic``. Clocks: each event's own ``ts``
+have it) or chosen with ``events_topic`` / ``imu_topic``. The rover's own IMU (also a
+``sensor_msgs/msg/Imu``) is read only from the topic ``rover_imu_topic`` names (``--rover-imu-topic``;
+never found by type: it would be mistaken for the UAV's), and needs the rig's ``[rover_imu]``. Clocks: each event's own ``ts``
 (seconds + nanoseconds, the sensor clock the driver stamped), each IMU sample's
 ``header.stamp``; the bag's receive times are not used. Times are kept as they are in the bag
 (often UNIX time: float64 seconds then resolve ~0.24 µs).
@@ -378,6 +380,7 @@ class RosbagRecording:
     imu_topic: str | None
     is_ros2: bool
     _imu: np.ndarray | None = field(default=None, repr=False)
+    rover_imu_topic: str | None = None
 
     def events(self, batch_events: int = 1_000_000) -> Iterator[np.ndarray]:
         """Stream ``EVENT_DTYPE`` batches of exactly ``batch_events`` (the last fewer), validated."""
@@ -412,23 +415,29 @@ class RosbagRecording:
         if self.imu_topic is None:
             return np.empty(0, IMU_DTYPE)
         if self._imu is None:
-            rows = []
-            with _anyreader(self.path) as reader:
-                for i, (_, raw) in enumerate(_messages(reader, self.path, self.imu_topic)):
-                    conn_type = IMU_MSG
-                    try:
-                        m = reader.deserialize(raw, conn_type)
-                    except Exception as exc:
-                        raise RecordingError(f"{where(self.path, key=f'{self.imu_topic} message {i}')}: cannot "
-                                             f"decode ({exc}); expected a {IMU_MSG}") from None
-                    a, w, st = m.linear_acceleration, m.angular_velocity, m.header.stamp
-                    rows.append((st.sec + st.nanosec / 1e9, a.x, a.y, a.z, w.x, w.y, w.z))
-            imu = np.array(rows, dtype=np.float64).reshape(-1, 7)
-            out = np.empty(imu.shape[0], IMU_DTYPE)
-            for j, k in enumerate(IMU_DTYPE.names):
-                out[k] = imu[:, j]
-            self._imu = check_imu(out, self.path, f"{self.imu_topic} message")
+            self._imu = self._read_imu_topic(self.imu_topic)
         return self._imu.copy()
+
+    def rover_imu(self) -> np.ndarray | None:
+        """The rover's own IMU from ``rover_imu_topic`` (``ROVER_IMU_DTYPE``, header stamps), or None."""
+        return None if self.rover_imu_topic is None else self._read_imu_topic(self.rover_imu_topic)
+
+    def _read_imu_topic(self, topic: str) -> np.ndarray:
+        rows = []
+        with _anyreader(self.path) as reader:
+            for i, (_, raw) in enumerate(_messages(reader, self.path, topic)):
+                try:
+                    m = reader.deserialize(raw, IMU_MSG)
+                except Exception as exc:
+                    raise RecordingError(f"{where(self.path, key=f'{topic} message {i}')}: cannot "
+                                         f"decode ({exc}); expected a {IMU_MSG}") from None
+                a, w, st = m.linear_acceleration, m.angular_velocity, m.header.stamp
+                rows.append((st.sec + st.nanosec / 1e9, a.x, a.y, a.z, w.x, w.y, w.z))
+        imu = np.array(rows, dtype=np.float64).reshape(-1, 7)
+        out = np.empty(imu.shape[0], IMU_DTYPE)
+        for j, k in enumerate(IMU_DTYPE.names):
+            out[k] = imu[:, j]
+        return check_imu(out, self.path, f"{topic} message")
 
     def groundtruth(self) -> None:
         """Ground truth is not read from bags: None."""
@@ -461,17 +470,32 @@ class RosbagRecording:
 
 
 def open_rosbag(path: str | Path, rig: Rig | str | Path | None = None, *, events_topic: str | None = None,
-                imu_topic: str | None = None) -> RosbagRecording:
+                imu_topic: str | None = None, rover_imu_topic: str | None = None) -> RosbagRecording:
     """Open a ROS 1 ``.bag`` or a ROS 2 bag folder.
+
+    ``rover_imu_topic``: the rover's own ``sensor_msgs/Imu`` topic (None: no rover IMU). The UAV's
+    IMU, when found by type, is then the first other IMU topic.
 
     Raises:
         RecordingError: unreadable bag, no EventArray topic (or ``events_topic`` missing / of
-            another type), ``imu_topic`` missing, no rig.
+            another type), ``imu_topic`` or ``rover_imu_topic`` missing or of another type, the
+            same topic given for both IMUs, a rover IMU with a rig without ``[rover_imu]``, no rig.
     """
     path = Path(path)
     with _anyreader(path, warn=True) as reader:
         ev_topic = _choose(reader, path, events_topic, EVENT_ARRAY, "events", required=True)
-        imu = _choose(reader, path, imu_topic, IMU_MSG, "IMU", required=False)
+        rover = _choose(reader, path, rover_imu_topic, IMU_MSG, "rover IMU", required=False) \
+            if rover_imu_topic is not None else None
+        if rover is not None and imu_topic is None:
+            imu = next((t for t in _topics_of(reader, IMU_MSG) if t != rover), None)
+        else:
+            imu = _choose(reader, path, imu_topic, IMU_MSG, "IMU", required=False)
         is2 = bool(reader.is2)
+    if rover is not None and rover == imu:
+        raise RecordingError(f"{path}: topic {rover!r} given for both the UAV's IMU and the rover's; "
+                             "expected two different sensor_msgs/Imu topics")
     rig = resolve_rig(path, rig, "bag")
-    return RosbagRecording(path, rig, ev_topic, imu, is2)
+    if rover is not None and rig.rover_imu is None:
+        raise RecordingError(f"{path} [{rover}]: a rover IMU topic but the rig ({rig.source}) has no [rover_imu] "
+                             "table; expected its mount R_LR/t_LR, clock offset and noise there")
+    return RosbagRecording(path, rig, ev_topic, imu, is2, rover_imu_topic=rover)
