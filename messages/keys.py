@@ -8,6 +8,7 @@
 <prefix>/<rover>/estimate/tdkf        filter estimates
 <prefix>/<rover>/estimate/smoother    smoother estimates
 <prefix>/<rover>/calibration          the back end's current calibration (low rate; version changes)
+<prefix>/<rover>/rover_imu            the rover's own IMU (rover bus; rover IMU clock, frame R)
 <prefix>/truth/<uav>                  ground truth (a player of a recording that has it)
 <prefix>/status/<role>/<name>         heartbeats
 <prefix>/alive/<role>/<name>          liveliness tokens
@@ -16,6 +17,11 @@
 Who puts and who takes the calibration (:data:`CALIBRATION_ROLES`): the back end (its TDKF
 host and its smoother client) puts it; the UAV's front end (the LTKF's undistortion), the back
 end's TDKF (when the smoother runs in another process) and the station take it.
+
+Who puts and who takes the rover's IMU (:data:`ROVER_IMU_ROLES`): a process on the rover -- its
+IMU driver, or the rover-side player of a recording (``nvbm play --role rover``) -- puts it, as
+:class:`~nvbm.messages.wire.ImuBatch` messages; never the UAV (its certificate may not put rover
+keys once the links are secured). The back end (the TDKF and the smoother) and the station take it.
 """
 
 from __future__ import annotations
@@ -28,6 +34,9 @@ from .errors import NvbmError
 ROLES = ("play", "frontend", "backend", "station")
 #: The calibration key's publishers and subscribers, by role.
 CALIBRATION_ROLES = {"put": ("backend",), "take": ("frontend", "backend", "station")}
+#: The rover IMU key's publishers and subscribers, by role: ``rover`` is a process on the rover
+#: (its IMU driver, or ``nvbm play --role rover``, whose liveliness role is ``play`` under the rover's name).
+ROVER_IMU_ROLES = {"put": ("rover",), "take": ("backend", "station")}
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 
@@ -85,6 +94,12 @@ class Keys:
         return f"{self.prefix}/{self.rover}/calibration"
 
     @property
+    def rover_imu(self) -> str:
+        """The rover's own IMU (:class:`~nvbm.messages.wire.ImuBatch`, rover IMU clock, frame R), put on
+        the rover (:data:`ROVER_IMU_ROLES`)."""
+        return f"{self.prefix}/{self.rover}/rover_imu"
+
+    @property
     def truth(self) -> str:
         return f"{self.prefix}/truth/{self.uav}"
 
@@ -122,6 +137,8 @@ class Keys:
                 return name
         if key == self.events:
             return "events"
+        if key == self.rover_imu:
+            return "rover_imu"
         if key.startswith(f"{self.prefix}/status/"):
             return "status"
         return "?"

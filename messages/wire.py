@@ -25,6 +25,10 @@ Times: ``stamp_ns`` is the publisher's wall clock (``time.time_ns()``) when the 
 made -- used only for latencies and link monitoring; ``t_s`` / ``t`` are the data clocks
 (camera clock, except ``ImuBatch.t`` which is the IMU clock, as recorded).
 
+The rover's own IMU (key ``<rover>/rover_imu``) travels as :class:`ImuBatch` too
+(:func:`rover_imu_batch`): its ``t`` is the rover IMU's clock, its vectors are in the rover IMU's
+frame R, and a receiver bounds it with :meth:`WireLimits.for_rover_imu` (1 s at the rover IMU's rate).
+
 Validation (:func:`decode`): besides the types, a body is rejected as malformed when its parallel
 lists disagree in length (2 times, 1 acceleration), a data time is NaN or infinite, an event
 packet's times go backwards, a fixed-size field has the wrong size, an integer does not fit its
@@ -53,7 +57,7 @@ from .rotations import R_from_quat_xyzw
 __all__ = [
     "WireError", "Message", "EventPacket", "ImuBatch", "NvbmBatch", "TrackSet", "Estimate", "TruthBatch",
     "Status", "CalibrationMsg", "calibration_msg", "encode", "decode", "SCHEMAS", "imu_batch", "event_packet", "nvbm_batch", "track_set",
-    "truth_batch", "estimate_from_row", "ESTIMATE_SOURCES", "WireLimits", "MAX_EVENTS",
+    "truth_batch", "estimate_from_row", "ESTIMATE_SOURCES", "WireLimits", "MAX_EVENTS", "rover_imu_batch",
 ]
 
 _EVENT_LE = EVENT_DTYPE.newbyteorder("<")
@@ -90,6 +94,14 @@ class WireLimits:
     def for_rig(cls, rig, seconds: float = 1.0) -> "WireLimits":
         """Limits for a node of this rig: IMU batches of at most ``seconds`` at the rig's IMU rate."""
         return cls(imu_samples=math.ceil(rig.imu.rate_hz * seconds) + 1)
+
+    @classmethod
+    def for_rover_imu(cls, rig, seconds: float = 1.0) -> "WireLimits":
+        """Limits for the rover IMU's key: batches of at most ``seconds`` at the rig's ``[rover_imu]``
+        rate (the default limits when the rig has no such table)."""
+        if rig.rover_imu is None:
+            return cls()
+        return cls(imu_samples=math.ceil(rig.rover_imu.rate_hz * seconds) + 1)
 
 
 DEFAULT_LIMITS = WireLimits()
@@ -459,6 +471,11 @@ def imu_batch(imu: np.ndarray, seq: int, stamp_ns: int, events_seq: int = 0) -> 
     a = np.stack([imu["ax"], imu["ay"], imu["az"]], axis=-1).tolist()
     w = np.stack([imu["gx"], imu["gy"], imu["gz"]], axis=-1).tolist()
     return ImuBatch(seq, stamp_ns, imu["t"].tolist(), [tuple(r) for r in a], [tuple(r) for r in w], int(events_seq))
+
+
+def rover_imu_batch(imu: np.ndarray, seq: int, stamp_ns: int) -> ImuBatch:
+    """An :class:`ImuBatch` of the rover's own IMU (``ROVER_IMU_DTYPE`` rows: rover IMU clock, frame R)."""
+    return imu_batch(imu, seq, stamp_ns)
 
 
 def nvbm_batch(rows: np.ndarray, seq: int, stamp_ns: int, calibration_version: int = 0) -> NvbmBatch:

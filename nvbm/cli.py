@@ -255,12 +255,17 @@ def add_node_commands(sub) -> None:
     p.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
     p.add_argument("--rig", type=Path, default=None, help="rig.toml (default: the recording's)")
     p.add_argument("--local", default=DEFAULT_LOCAL, help=f"the front end's local bus endpoint ({DEFAULT_LOCAL})")
-    p.add_argument("--wait-for", default="frontend", help="roles to wait for before starting (comma list)")
+    p.add_argument("--role", choices=("uav", "rover"), default="uav",
+                   help="uav: the UAV's sensors (events, IMU on the local bus; truth on the link); rover: only the "
+                        "rover's own IMU, on the rover's bus (run it on the rover: a UAV never publishes rover keys)")
+    p.add_argument("--wait-for", default=None,
+                   help="roles to wait for before starting (comma list; default: frontend, with --role rover backend)")
     p.add_argument("--wait-s", type=float, default=180.0,
                    help="seconds to wait for them, then start anyway (default 180: a front end's first start "
                         "compiles its kernels, about a minute; `nvbm compile` does it beforehand)")
     p.add_argument("--events-topic", default=None, help="ROS bags: the dvs_msgs/EventArray topic (default: by type)")
     p.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic (default: by type)")
+    p.add_argument("--rover-imu-topic", default=None, help="with --role rover: " + ROVER_IMU_TOPIC_HELP)
     p.add_argument("--loop", action="store_true",
                    help="replay the recording again and again with continuous time (each pass shifted by the "
                         "recording's span plus one IMU interval: no node sees a restart), until stopped")
@@ -270,7 +275,7 @@ def add_node_commands(sub) -> None:
     p.set_defaults(func=prioritised(lambda a: cmd_play(a.recording, rate=a.rate, local=a.local, rig=a.rig,
                                                   wait_for=a.wait_for, wait_s=a.wait_s, events_topic=a.events_topic,
                                                   imu_topic=a.imu_topic, loop=a.loop, loop_s=a.loop_s,
-                                                  **_link_kw(a))))
+                                                  role=a.role, rover_imu_topic=a.rover_imu_topic, **_link_kw(a))))
 
     p = sub.add_parser("frontend", help="UAV front end: events -> NVBMs and LTKF tracks, to the rover")
     p.add_argument("--rig", type=Path, required=True)

@@ -113,12 +113,26 @@ def link_waits(opts):
 def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, zenoh: Path | None = None,
              mode: str | None = None, connect: str | None = None, listen: str | None = None, no_shm: bool = False,
              rig: Path | None = None, prefix: str = "nvbm", uav: str = "uav", rover: str = "rover",
-             wait_for: str = "frontend", wait_s: float = 180.0, events_topic: str | None = None,
-             imu_topic: str | None = None, loop: bool = False, loop_s: float | None = None) -> int:
+             wait_for: str | None = None, wait_s: float = 180.0, events_topic: str | None = None,
+             imu_topic: str | None = None, loop: bool = False, loop_s: float | None = None, role: str = "uav",
+             rover_imu_topic: str | None = None) -> int:
     """``nvbm play``: replay a recording of any readable format (events + IMU on the local bus, truth on the link).
 
     ``loop``: pass after pass with continuous time (:mod:`nvbm.play`), until stopped or, with
-    ``loop_s``, that many seconds of replayed time (``loop_s`` implies ``loop``)."""
+    ``loop_s``, that many seconds of replayed time (``loop_s`` implies ``loop``). ``role``: ``uav``
+    (the UAV's sensors; never a rover key) or ``rover`` (:func:`cmd_play_rover`: only the rover's IMU,
+    on the rover's bus)."""
+    if role not in PLAY_ROLES:
+        raise FlagError(f"--role {role!r}: expected one of {', '.join(PLAY_ROLES)}")
+    if role == "rover":
+        return cmd_play_rover(recording, rate=rate, zenoh=zenoh, mode=mode, connect=connect, listen=listen,
+                              no_shm=no_shm, rig=rig, prefix=prefix, uav=uav, rover=rover,
+                              wait_for="backend" if wait_for is None else wait_for, wait_s=wait_s,
+                              rover_imu_topic=rover_imu_topic, loop=loop or loop_s is not None)
+    if rover_imu_topic is not None:
+        raise FlagError("--rover-imu-topic: only with --role rover (the UAV's player never publishes the rover's IMU)")
+    if wait_for is None:
+        wait_for = "frontend"
     from nvbm.messages.formats import open_any
     from nvbm.messages.transport import NodeIO, make_config, open_session
 
@@ -163,6 +177,53 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
     print(json.dumps({"play": {"events": res.events, "imu": res.imu, "truth": res.truth, "wall_s": round(res.wall_s, 3),
                                "late_ms_max": round(res.late_ms_max, 2), "stopped": res.stopped,
                                "passes": res.passes}}), flush=True)
+    return 0
+
+
+#: ``nvbm play --role``: whose sensors the player replays.
+PLAY_ROLES = ("uav", "rover")
+
+
+def cmd_play_rover(recording: Path, *, rate: float = 1.0, zenoh: Path | None = None, mode: str | None = None,
+                   connect: str | None = None, listen: str | None = None, no_shm: bool = False,
+                   rig: Path | None = None, prefix: str = "nvbm", uav: str = "uav", rover: str = "rover",
+                   wait_for: str = "backend", wait_s: float = 180.0, rover_imu_topic: str | None = None,
+                   loop: bool = False) -> int:
+    """``nvbm play --role rover``: the rover-side player -- the recording's rover IMU on ``<rover>/rover_imu``
+    (the rover's bus: ``--zenoh``/``--connect`` as for the back end), paced like the UAV's player
+    (:func:`nvbm.play.play_rover`); its liveliness token is ``play`` under the rover's name."""
+    from nvbm.messages.formats import open_any
+    from nvbm.messages.transport import NodeIO, make_config, open_session
+
+    from .play import PlayOptions, play_rover
+
+    check_rate(rate)
+    check_seconds("--wait-s", wait_s, zero=True)
+    if loop:
+        raise FlagError("--loop: not with --role rover (the rover player replays the recording once)")
+    roles = parse_roles(wait_for)
+    keys = _keys(prefix, uav, rover)
+    rec = open_any(recording, rig, rover_imu_topic=rover_imu_topic)
+    if rec.rover_imu() is None:
+        raise FlagError(f"--role rover: {recording} has no rover IMU; expected a rover_imu.txt (ECD folder), a "
+                        "rover_imu/ group (HDF5) or --rover-imu-topic (ROS bag), and the rig's [rover_imu]")
+    opts = PlayOptions(rate=rate, wait_for=roles, wait_s=wait_s)
+    stop = _stop_event()
+    seen: dict = {}
+
+    def started() -> None:
+        print(json.dumps({"play_start": {"role": "rover", "rate": rate, "wall_time": time.time()}}), flush=True)
+
+    with open_session(make_config(zenoh, _options(mode, listen, connect, no_shm))) as s:
+        io = NodeIO(s, keys, "play", rover)
+        io.watch_alive(lambda r, n, a: seen.__setitem__((r, n), a))
+        settle()
+        io.announce()
+        res = play_rover(rec, io, keys, opts, stop, seen, started)
+        time.sleep(0.2)  # let the last messages leave before the session closes
+        io.close()
+    print(json.dumps({"play": {"role": "rover", "rover_imu": res.rover_imu, "wall_s": round(res.wall_s, 3),
+                               "late_ms_max": round(res.late_ms_max, 2), "stopped": res.stopped}}), flush=True)
     return 0
 
 

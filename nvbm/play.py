@@ -15,6 +15,14 @@ continuous time -- pass ``k`` has every time (events, IMU, ground truth) shifted
 :func:`loop_period` (the pass's span plus one IMU sample interval), and the sequence numbers go on
 counting -- so that no node sees a restart of its source: a long run (a soak) from a short
 recording. ``loop_s`` bounds it (seconds of replayed time), else it runs until stopped.
+
+The rover-side player (:func:`play_rover`, ``nvbm play --role rover``) runs on the rover and
+publishes only the recording's rover IMU (``rover_imu.txt``) on the rover's key ``<rover>/rover_imu``,
+one :class:`~nvbm.messages.wire.ImuBatch` a sample, paced like the UAV's player: the sample at rover
+IMU time ``t`` is due at camera time ``t + [rover_imu].time_offset_s`` and published at wall time
+``t0 + (t_camera - t_first)/rate`` with the same ``t_first`` as the UAV's player (the earlier of the
+first event and the first UAV IMU sample), so two players started together replay in step. The UAV's
+player never publishes a rover key (the UAV's certificate may not, once the links are secured).
 """
 
 from __future__ import annotations
@@ -31,7 +39,7 @@ import numpy as np
 from nvbm.messages.events import EVENT_DTYPE
 from nvbm.messages.keys import Keys
 from nvbm.messages.recording import Recording
-from nvbm.messages.wire import MAX_EVENTS, event_packet, imu_batch, truth_batch
+from nvbm.messages.wire import MAX_EVENTS, event_packet, imu_batch, rover_imu_batch, truth_batch
 
 log = logging.getLogger(__name__)
 
@@ -235,4 +243,64 @@ def play(rec: Recording, local_io, link_io, keys: Keys, options: PlayOptions, st
     for io in (local_io, link_io):
         if io is not None:
             io.heartbeat("done", t_sent, counters)
+    return res
+
+
+@dataclass
+class RoverPlayResult:
+    rover_imu: int = 0
+    wall_s: float = 0.0
+    late_ms_max: float = 0.0
+    stopped: bool = False
+
+
+def play_start_time(rec: Recording) -> float:
+    """The camera time a replay of ``rec`` starts at (both players'): the earlier of the first event
+    and the first UAV IMU sample."""
+    t_first, _ = rec.duration_s()
+    imu = rec.imu()
+    return min(t_first, float(imu["t"][0]) + rec.rig.camera_imu.time_offset_s) if imu.shape[0] else t_first
+
+
+def play_rover(rec: Recording, io, keys: Keys, options: PlayOptions, stop: threading.Event, seen: dict,
+               on_start=None) -> RoverPlayResult:
+    """Replay the rover IMU of ``rec`` on ``keys.rover_imu`` (see the module docstring).
+
+    ``io``: a :class:`messages.transport.NodeIO` on the rover's bus; ``seen``: liveliness state kept by the
+    caller (``options.wait_for`` roles are waited for). Raises ValueError when the recording has no rover
+    IMU or its rig no ``[rover_imu]`` table."""
+    rover = rec.rover_imu() if hasattr(rec, "rover_imu") else None
+    if rover is None or rec.rig.rover_imu is None:
+        raise ValueError(f"play --role rover: {rec.path} has no rover IMU (rover_imu.txt and the rig's [rover_imu])")
+    res = RoverPlayResult()
+    t_cam = rover["t"] + rec.rig.rover_imu.time_offset_s
+    t_start = play_start_time(rec)
+    put = io.publisher("rover_imu", keys.rover_imu)
+    if options.wait_for and not wait_for_roles(seen, options.wait_for, options.wait_s, stop):
+        log.warning("play: %s not all alive after %.0f s; starting anyway", ",".join(options.wait_for), options.wait_s)
+    t_end = time.monotonic() + options.wait_s
+    while options.wait_for and not io.matching["rover_imu"]() and time.monotonic() < t_end and not stop.is_set():
+        stop.wait(0.02)  # the token can come before the subscriber is known here
+    if on_start is not None:
+        on_start()
+    wall0 = time.perf_counter()
+    last_hb, t_sent = 0.0, float(t_cam[0]) if t_cam.shape[0] else t_start
+    for j in range(rover.shape[0]):
+        if stop.is_set():
+            res.stopped = True
+            break
+        delay = wall0 + (float(t_cam[j]) - t_start) / options.rate - time.perf_counter()
+        if delay > 0:
+            stop.wait(delay)
+        else:
+            res.late_ms_max = max(res.late_ms_max, -delay * 1e3)
+        put(rover_imu_batch(rover[j : j + 1], j + 1, time.time_ns()))
+        res.rover_imu += 1
+        t_sent = float(t_cam[j])
+        now = time.monotonic()
+        if now - last_hb > 1.0:
+            last_hb = now
+            io.heartbeat("running", t_sent, {"rover_imu": res.rover_imu, "late_ms_max": res.late_ms_max})
+    res.wall_s = time.perf_counter() - wall0
+    io.heartbeat("done", t_sent, {"rover_imu": res.rover_imu, "late_ms_max": res.late_ms_max})
     return res
