@@ -14,15 +14,21 @@ DIR/truth_projections.npz   t (T,) camera clock s; landmark_ids (N,); u, v (T, N
                             pixels, NaN when behind/outside the visible cone; u_ideal, v_ideal
                             (T, N) undistorted pixels; depth_m (T, N) z in C; visible (T, N) bool
                             (in front, centre inside the sensor, not occluded)
+DIR/rover_imu.txt           a driving rover's own IMU (rover IMU clock, frame R; rig [rover_imu])
+DIR/rover_groundtruth.txt   a driving rover's T_WL (L in the world W, TUM, camera clock, 200 Hz)
 DIR/scenario.json           name, seed, duration, description, physics switches, trajectory spec,
                             occlusions, gravity (rover tilt, true and written directions in L),
                             true LED frequencies/phases, IMU initial biases, sensor
                             nuisances (hot pixels, lamp, mains), event counts per source,
-                            calibration_errors (rig.toml minus rig_true.toml, or null)
+                            calibration_errors (rig.toml minus rig_true.toml, or null); a
+                            driving rover's drive spec and rover IMU initial biases ("rover")
 ```
 
 Clocks: events, ground truth and projections are on the camera clock; ``imu`` is on the IMU
-clock (``t_camera = t_imu + time_offset_s``). Ground truth is ``T_LB`` at 200 Hz.
+clock (``t_camera = t_imu + time_offset_s``). Ground truth is ``T_LB`` at 200 Hz. A driving rover
+(``Scenario.rover``, :mod:`sim.rover`): both vehicles move in the world, ``T_LB = T_WL^-1 T_WB``,
+the UAV's IMU measures the UAV's world motion and the rover's IMU (its own clock,
+``t_camera = t_rover + [rover_imu].time_offset_s``) the rover's.
 
 The folder is written under a temporary name beside ``DIR`` and renamed into place when complete
 (:class:`messages.outdir.StagedDir`), so an interrupted or failed simulation leaves no partial
@@ -58,6 +64,7 @@ from .eventcam import (
     project,
 )
 from .imu import simulate_imu
+from .rover import RelativeTrajectory, RoverPath, build_follow, build_rover, simulate_rover_imu
 from .scenarios import Scenario, get_scenario, list_scenarios
 from .trajectory import Trajectory, build_trajectory
 
@@ -65,6 +72,8 @@ Progress = Callable[[float], None]
 
 #: The truth beside ``rig.toml`` when the two differ.
 RIG_TRUE_TOML = "rig_true.toml"
+#: A driving rover's true ``T_WL`` (TUM, camera clock).
+ROVER_GROUNDTRUTH_TXT = "rover_groundtruth.txt"
 
 
 @dataclass(frozen=True)
@@ -115,6 +124,10 @@ class SimResult:
     maps: SensorMaps
     stream: EventStream = field(repr=False)
     progress: Progress | None = field(default=None, repr=False)
+    rover: RoverPath | None = None  # a driving rover's T_WL(t); None: parked
+    rover_imu: np.ndarray | None = None  # ROVER_IMU_DTYPE, rover IMU clock
+    rover_imu_bias: np.ndarray | None = None  # (N, 6) its true accel then gyro bias
+    rover_groundtruth: np.ndarray | None = None  # POSE_DTYPE T_WL at groundtruth_rate_hz, camera clock
 
     @property
     def rig(self):
@@ -212,15 +225,38 @@ def simulate(
     duration = _check_run_args(scn, seed, duration_s)
     seed = int(seed)
     rig = scn.true_rig  # everything physical runs on the truth
-    traj = build_trajectory(scn.trajectory, scn.physics, rig.imu.gravity_L, duration, seed)
+    moving: dict = {}
+    if scn.rover is None:
+        traj = build_trajectory(scn.trajectory, scn.physics, rig.imu.gravity_L, duration, seed)
+    else:
+        traj, moving = _driving(scn, duration, seed)
     imu, bias = simulate_imu(traj, rig, scn.physics, duration, seed)
     n_gt = int(math.floor(duration * scn.groundtruth_rate_hz + 1e-9)) + 1
     gt = traj.poses(np.arange(n_gt) / scn.groundtruth_rate_hz)
+    if moving:
+        moving["rover_groundtruth"] = moving["rover"].poses(gt["t"])
     leds = make_leds(rig, scn.physics, scn.led_intensity_mcd, seed)
     maps = make_sensor_maps(rig, scn.physics, seed)
     stream = EventStream(traj, rig, scn.physics, leds, maps, scn.occlusions, seed)
     truth = _truth(scn, traj, stream, duration)
-    return SimResult(scn, seed, duration, traj, imu, bias, gt, truth, leds, maps, stream, progress)
+    return SimResult(scn, seed, duration, traj, imu, bias, gt, truth, leds, maps, stream, progress, **moving)
+
+
+def _driving(scn: Scenario, duration: float, seed: int) -> tuple[RelativeTrajectory, dict]:
+    """A driving rover's world trajectories (:mod:`sim.rover`), ``T_LB`` from them, and its IMU."""
+    rig = scn.true_rig
+    if rig.rover_imu is None:
+        raise SimError(f"scenario {scn.name!r}: a driving rover needs the rig's [rover_imu] (its IMU's mount and noise)")
+    if not rig.imu.level:
+        raise SimError(f"scenario {scn.name!r}: a driving rover's tilt comes from its ground; expected "
+                       f"Physics.rover_tilt_deg = (0, 0), got {scn.physics.rover_tilt_deg}")
+    spec = scn.trajectory
+    rover = build_rover(scn.rover, seed)
+    uav = build_follow(rover, scn.physics, rig.imu.gravity, seed, wander_m=spec.wander_m, wander_hz=spec.wander_hz,
+                       yaw_wander_deg=spec.yaw_wander_deg)
+    r_imu, r_bias = simulate_rover_imu(rover, rig.rover_imu, scn.physics, rig.imu.gravity, duration, seed)
+    return RelativeTrajectory(uav, rover, float(duration)), {"rover": rover, "rover_imu": r_imu,
+                                                              "rover_imu_bias": r_bias}
 
 
 def run_sim(
@@ -328,11 +364,16 @@ def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | 
             yield ch.events
 
     try:
-        path = Path(write_recording(out, written, counted(), res.imu, res.groundtruth, fmt=fmt))
+        path = Path(write_recording(out, written, counted(), res.imu, res.groundtruth, fmt=fmt,
+                                    rover_imu=res.rover_imu))
     finally:
         if bar is not None:
             bar.close()
     res.truth.save(path / "truth_projections.npz")
+    if res.rover_groundtruth is not None:
+        from nvbm.messages.formats.ecd import write_groundtruth_txt
+
+        write_groundtruth_txt(path / ROVER_GROUNDTRUTH_TXT, res.rover_groundtruth)
     true_toml = truth.to_toml()
     if cal_errors is not None or true_toml != written.to_toml():  # a miscalibrated recording always has it
         with atomic_write(path / RIG_TRUE_TOML) as fh:
@@ -373,6 +414,13 @@ def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | 
         "events": {"total": total, "rate_hz": total / res.duration_s, "by_source": counts},
         "calibration_errors": cal_errors,
     }
+    if res.rover is not None:  # (a parked rover's scenario.json is as before)
+        meta["rover"] = {
+            "drive": asdict(scn.rover),
+            "rover_imu_initial_bias": {"accel_mps2": res.rover_imu_bias[0, :3], "gyro_rad_s": res.rover_imu_bias[0, 3:]},
+            "clocks": "rover_imu: rover IMU clock (t_camera = t_rover + [rover_imu].time_offset_s); "
+                      "rover_groundtruth (T_WL): camera clock",
+        }
     with atomic_write(path / "scenario.json") as fh:
         fh.write(json.dumps(meta, indent=2, default=json_default) + "\n")
     return path

@@ -11,7 +11,9 @@ gravity in L (``[0, 0, -g]`` for a level rover; tilted when the rover stands on 
 ``f = f_B + b_a + n_a``, ``omega = omega_B + b_g + n_g`` with discrete white noise
 ``sigma = density * sqrt(rate_hz)`` and biases ``b_{k+1} = b_k + rw * sqrt(dt) * N(0, 1)`` from
 an initial constant bias drawn per axis (``Physics.gyro_bias_sigma_rad_s`` = 0.1 deg/s,
-``Physics.accel_bias_sigma_mps2`` = 3 mg). Instantaneous point samples (no anti-alias filter).
+``Physics.accel_bias_sigma_mps2`` = 3 mg). Instantaneous point samples (no anti-alias filter). Under a driving rover
+(:class:`sim.rover.RelativeTrajectory`) the IMU measures the UAV's motion in the world instead:
+``f_B = R_WB^T (a_WB - g_W)`` and B's rate in the world (:mod:`sim.rover`).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from nvbm.messages.events import make_imu
 from nvbm.messages.rig import Rig
 
 from .physics import Physics
+from .rover import RelativeTrajectory
 from .trajectory import Trajectory
 
 _STREAM_BIAS0 = 201
@@ -42,6 +45,8 @@ def true_imu(traj: Trajectory, rig: Rig, t_imu: np.ndarray) -> tuple[np.ndarray,
     """Noise-free (specific force (N, 3) m/s^2, body rate (N, 3) rad/s) at IMU-clock times (``rig``:
     the true rig; its gravity and clock offset are the physics)."""
     t_cam = np.asarray(t_imu, dtype=np.float64) + rig.camera_imu.time_offset_s
+    if isinstance(traj, RelativeTrajectory):  # a driving rover: the UAV's own motion in the world
+        return traj.uav_specific_force(t_cam), traj.uav.angular_velocity(t_cam)
     R = traj.rotation(t_cam)
     a = traj.acceleration(t_cam) - rig.imu.gravity_L[None]
     f_B = np.einsum("nji,nj->ni", R, a)  # R_LB^T (a_L - g_L)

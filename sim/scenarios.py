@@ -33,6 +33,15 @@ cx = 320, cy = 240) looks along body +x: ``R_CB = [[0,-1,0],[0,0,-1],[1,0,0]]``;
   seen at 7 m gives the same irradiance at 20 m); a loop at 10-21 m range, 2.5-4 m altitude,
   0.35 m/s^2 peak (small tilt under Mars gravity); lens distortion
   k1 = -0.12, k2 = 0.04, p1 = 2e-4, p2 = -1e-4. 70 s.
+- ``rover-drive``: a driving Jackal-class UGV carrying paper-square's LEDs, and its own IMU (200 Hz,
+  mounted 90 deg yawed at ``t_LR = (0.25, -0.1, 0.45)`` m, clock 2.1 ms behind the camera's): it
+  accelerates from 0.3 m/s to 1.2 m/s over 3 s, then drives at 1.1-1.3 m/s weaving 0.72 m at
+  0.159 Hz (up to 1.5 m/s, turns of 30-40 deg/s at the crests) over uneven ground (roll within
+  +-3 deg, pitch +-2.5 deg, heave 2 cm at 0.25-0.7 Hz); the UAV follows 3.8-6.6 m behind it at
+  1.5 m (4.1-6.8 m to L's origin), half its weave sideways, heading toward it. 30 s.
+- ``rover-creep``: the same rover at the paper's Perseverance speed, 0.043 m/s (from 0.03 m/s),
+  weaving 0.05 m at 0.01 Hz (turns under 2 deg/s), roll within +-1 deg and pitch +-0.8 deg at 0.02-0.06 Hz; the same
+  following UAV. 30 s.
 - ``tiny``: a quick test scenario: 320 x 240 sensor (DVXplorer Lite geometry), 4 LEDs, 3 m
   range, a yawing hover that takes one LED out of view; 2 s.
 """
@@ -45,10 +54,11 @@ from typing import Callable
 
 import numpy as np
 
-from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig, Uncertainty
+from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig, RoverImu, Uncertainty
 
 from .errors import SimError
 from .physics import Physics
+from .rover import RoverDriveSpec
 from .trajectory import TrajectorySpec
 
 PAPER_FREQS_HZ = (200.0, 250.0, 300.0, 350.0, 400.0, 500.0, 600.0)
@@ -74,6 +84,8 @@ class Scenario:
         truth_rate_hz: rate of the true landmark projections (``truth_projections.npz``).
         groundtruth_rate_hz: rate of ``groundtruth.txt`` (camera clock).
         chunk_s: event generation chunk, seconds.
+        rover: how the rover drives and the UAV follows it (:mod:`sim.rover`; the rig then has a
+            ``[rover_imu]``); None: the rover is parked and the UAV flies :attr:`trajectory` in L.
     """
 
     name: str
@@ -87,6 +99,7 @@ class Scenario:
     truth_rate_hz: float = 1000.0
     groundtruth_rate_hz: float = 200.0
     chunk_s: float = 0.25
+    rover: RoverDriveSpec | None = None
 
     @property
     def true_rig(self) -> Rig:
@@ -231,12 +244,57 @@ def tiny() -> Scenario:
     )
 
 
+#: The driving rover's own IMU: 200 Hz, rover-grade MEMS noise, mounted yawed 90 deg (x_R along L's y).
+ROVER_IMU = RoverImu(
+    R_LR=np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
+    t_LR=np.array([0.25, -0.1, 0.45]),
+    rate_hz=200.0,
+    gyro_noise_density=1.7e-4,
+    accel_noise_density=1.0e-3,
+    gyro_random_walk=2.0e-5,
+    accel_random_walk=2.0e-4,
+    time_offset_s=-0.0021,
+)
+
+
+def _rover_scenario(name: str, description: str, drive: RoverDriveSpec) -> Scenario:
+    return Scenario(
+        name=name,
+        description=description,
+        rig=replace(_rig(PAPER_LED_POSITIONS), rover_imu=ROVER_IMU),
+        trajectory=TrajectorySpec(look_at=(0.0, 0.0, drive.look_z)),  # wander and yaw wander of the follower
+        duration_s=30.0,
+        rover=drive,
+    )
+
+
+def rover_drive() -> Scenario:
+    return _rover_scenario(
+        "rover-drive",
+        "a Jackal-like rover driving up to 1.5 m/s, 30-40 deg/s turns, rolling +-3 / pitching +-2.5 deg; the UAV "
+        "following 4-7 m away (30 s)",
+        RoverDriveSpec(),
+    )
+
+
+def rover_creep() -> Scenario:
+    return _rover_scenario(
+        "rover-creep",
+        "the rover creeping at Perseverance's 0.043 m/s over gentle ground; the UAV following 4-7 m away (30 s)",
+        RoverDriveSpec(start_mps=0.03, cruise_mps=0.043, ramp_s=10.0, speed_var_mps=0.005, speed_var_hz=0.02,
+                       weave_m=0.05, weave_hz=0.01, roll_deg=1.0, pitch_deg=0.8, bumps_hz=(0.02, 0.06),
+                       heave_m=0.01),
+    )
+
+
 SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "paper-hover": paper_hover,
     "paper-square": paper_square,
     "mars-far": mars_far,
     "paper-slope": paper_slope,
     "tiny": tiny,
+    "rover-drive": rover_drive,
+    "rover-creep": rover_creep,
 }
 
 
