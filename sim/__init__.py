@@ -5,7 +5,9 @@ projections, lazily streamed event chunks); ``run_sim(name, out)`` writes a reco
 (``miscalibrate=True``: ``rig.toml`` with seeded calibration errors, :mod:`sim.calibration_errors`,
 and the truth beside it as ``rig_true.toml``). The simulation always runs on the true rig
 (``Scenario.true_rig``: the scenario's rig with the physics' gravity direction, e.g. a rover on a
-slope). Realism numbers the front end faces are in :mod:`sim.physics`; the scenarios in
+slope). A driving rover (``Scenario.rover``, :mod:`sim.rover`: ``rover-drive``, ``rover-creep``)
+moves in the world with the UAV following it; ``T_LB = T_WL^-1 T_WB`` and the rover's own IMU is
+recorded too. Realism numbers the front end faces are in :mod:`sim.physics`; the scenarios in
 :mod:`sim.scenarios`.
 """
 
@@ -16,6 +18,7 @@ from .calibration_errors import REAL_CALIBRATION, miscalibrate
 from .errors import SimError
 from .generate import SimResult, TruthProjections, run_sim, simulate
 from .physics import Physics
+from .rover import RelativeTrajectory, RoverDriveSpec, RoverPath
 from .scenarios import SCENARIOS, Scenario, get_scenario, list_scenarios
 from .trajectory import Trajectory, TrajectorySpec
 
@@ -28,6 +31,9 @@ __all__ = [
     "run_sim",
     "simulate",
     "Physics",
+    "RoverDriveSpec",
+    "RoverPath",
+    "RelativeTrajectory",
     "SCENARIOS",
     "Scenario",
     "get_scenario",
