@@ -149,6 +149,23 @@ class CheckedRecording:
         return getattr(self.source, name)
 
 
+def _check_rover_imu(source, t_first: float, t_last: float) -> None:
+    """The rover's own IMU, when the recording has one: read (its reader's checks), spans, one clock."""
+    read = getattr(source, "rover_imu", None)
+    rover = read() if read is not None else None
+    if rover is None or not rover.shape[0] or source.rig.rover_imu is None:
+        return
+    at = str(getattr(source, "rover_imu_path", None) or source.path)
+    t = rover["t"]
+    _check_span("rover IMU samples", float(t[0]), float(t[-1]), at)
+    off = source.rig.rover_imu.time_offset_s
+    if float(t[-1]) + off < t_first or float(t[0]) + off > t_last:
+        raise RecordingError(
+            f"{at}: the rover IMU samples (t = {float(t[0]) + off:.6f} s to {float(t[-1]) + off:.6f} s on the camera "
+            f"clock) and the events (t = {t_first:.6f} s to {t_last:.6f} s) do not overlap; expected one clock "
+            "(t_camera = t_rover + [rover_imu].time_offset_s)")
+
+
 def check_for_run(source, estimators: tuple[str, ...], *, allow_gaps: bool = False,
                   min_span_s: float = MIN_SPAN_S) -> CheckedRecording:
     """Check ``source`` (a :class:`RecordingSource`) for a run of ``estimators`` (empty: the front end alone).
@@ -161,7 +178,9 @@ def check_for_run(source, estimators: tuple[str, ...], *, allow_gaps: bool = Fal
         RecordingError: estimators selected and no IMU samples; IMU and events that do not
             overlap in time; events spanning less than ``min_span_s``; events, IMU samples or
             ground truth spanning more than a day; a gap over :data:`MAX_GAP_S` in the IMU
-            samples (here) or the events (while streaming), unless ``allow_gaps``.
+            samples (here) or the events (while streaming), unless ``allow_gaps``; a rover IMU
+            (``rover_imu.txt``, ...) that fails its reader's checks, spans more than a day or does
+            not overlap the events on the camera clock (``t_rover + [rover_imu].time_offset_s``).
     """
     rig = source.rig
     n_lm = len(rig.landmarks)
@@ -216,6 +235,7 @@ def check_for_run(source, estimators: tuple[str, ...], *, allow_gaps: bool = Fal
             if estimators:
                 raise RecordingError(msg)
             log.warning("%s: the front end alone writes the NVBMs (nvbm.csv) only", msg)
+    _check_rover_imu(source, t_first, t_last)
     gt = source.groundtruth()
     if gt is not None and gt.shape[0]:
         gt_at = str(getattr(source, "groundtruth_path", None) or source.path)

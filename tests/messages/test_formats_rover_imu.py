@@ -232,6 +232,11 @@ def test_bag_rover_imu_topic(tmp_path, rig, paper_rig, streams, kind):
         open_any(bag, tmp_path / "rig.toml", rover_imu_topic=EV_TOPIC)
     with pytest.raises(RecordingError, match=r"a rover IMU topic but the rig .*static\.toml\) has no \[rover_imu\]"):
         open_any(bag, tmp_path / "static.toml", rover_imu_topic=ROVER_TOPIC)
+    # nvbm convert carries it into rover_imu.txt
+    from nvbm.convert import convert
+
+    out = convert(bag, tmp_path / "ecd", rig=tmp_path / "rig.toml", rover_imu_topic=ROVER_TOPIC)
+    _assert_same(open_recording(out).rover_imu(), rover, atol=1e-9)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -248,3 +253,21 @@ def test_aedat4_cannot_hold_a_rover_imu(tmp_path, rig, streams):
     with pytest.raises(RecordingError, match=r"rec\.aedat4: an AEDAT4 file holds one camera's streams and cannot "
                                              r"hold the rover's IMU \(--rover-imu-topic '/r'\)"):
         open_any(path, rover_imu_topic="/r")
+
+
+def test_run_checks_read_the_rover_imu(tmp_path, rig, streams):
+    from nvbm.messages.validate import check_for_run
+
+    ev, imu, rover = streams
+    folder = write_recording(tmp_path / "rec", rig, ev, imu, None, rover_imu=rover)
+    check_for_run(open_recording(folder), ("tdkf",))  # a good one passes
+    path = folder / "rover_imu.txt"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:5] + [lines[4]] + lines[5:]) + "\n")  # a repeated time
+    with pytest.raises(RecordingError, match=rf"{path}:6: .*strictly increasing"):
+        check_for_run(open_recording(folder), ("tdkf",))
+    late = rover.copy()
+    late["t"] += 100.0
+    folder2 = write_recording(tmp_path / "rec2", rig, ev, imu, None, rover_imu=late)
+    with pytest.raises(RecordingError, match="rover_imu.txt: the rover IMU samples .* do not overlap"):
+        check_for_run(open_recording(folder2), ())
