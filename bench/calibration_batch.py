@@ -41,22 +41,79 @@ def with_sigma(rig: Rig, sigma: float = LED_SIGMA_M) -> Rig:
     return replace(rig, landmarks=tuple(replace(lm, position_sigma_m=sigma) for lm in rig.landmarks))
 
 
-def miscalibrate(rig: Rig, seed: int) -> Rig:
-    """The rig with seeded errors of issue 16's sizes and the [uncertainty] table declared."""
+#: The error components of :func:`miscalibrate`.
+COMPONENTS = ("focal", "pp", "mount", "lever", "clock", "leds")
+
+
+def miscalibrate(rig: Rig, seed: int, only: tuple[str, ...] = COMPONENTS) -> Rig:
+    """The rig with seeded errors of issue 16's sizes and the [uncertainty] table declared.
+
+    ``only``: the components (:data:`COMPONENTS`) that get their error; the others stay true. The
+    draws do not depend on ``only``: a component's error is the same alone as with all at once.
+    """
+    bad = set(only) - set(COMPONENTS)
+    if bad:
+        raise ValueError(f"miscalibrate: unknown components {sorted(bad)}, expected some of {COMPONENTS}")
     rng = np.random.default_rng(1000 + seed)
     s = lambda: rng.choice([-1.0, 1.0])  # noqa: E731
+    on = lambda name: 1.0 if name in only else 0.0  # noqa: E731
     cam = rig.camera
-    f = 1.0 + 0.003 * s()
-    cam = replace(cam, fx=cam.fx * f, fy=cam.fy * f, cx=cam.cx + 0.5 * s(), cy=cam.cy + 0.5 * s())
+    f = 1.0 + 0.003 * s() * on("focal")
+    cx, cy = 0.5 * s() * on("pp"), 0.5 * s() * on("pp")
+    cam = replace(cam, fx=cam.fx * f, fy=cam.fy * f, cx=cam.cx + cx, cy=cam.cy + cy)
     ax = rng.normal(size=3)
     ax /= np.linalg.norm(ax)
     lv = rng.normal(size=3)
-    lv *= 0.003 / np.linalg.norm(lv)
+    lv *= 0.003 / np.linalg.norm(lv) * on("lever")
     ci = rig.camera_imu
-    ci = CameraImu(_rot(math.radians(0.15) * ax) @ ci.R_CB, np.asarray(ci.t_CB) + lv, ci.time_offset_s + 0.001 * s())
-    lms = tuple(Landmark(lm.id, lm.frequency_hz, np.asarray(lm.position) + rng.normal(0.0, 0.002, 3), LED_SIGMA_M)
+    ci = CameraImu(_rot(math.radians(0.15) * on("mount") * ax) @ ci.R_CB, np.asarray(ci.t_CB) + lv,
+                   ci.time_offset_s + 0.001 * s() * on("clock"))
+    lms = tuple(Landmark(lm.id, lm.frequency_hz,
+                         np.asarray(lm.position) + rng.normal(0.0, 0.002, 3) * on("leds"), LED_SIGMA_M)
                 for lm in rig.landmarks)
     return replace(rig, camera=cam, camera_imu=ci, landmarks=lms, uncertainty=DECLARED)
+
+
+def align(src: np.ndarray, dst: np.ndarray, *, scale: bool, yaw_only: bool) -> tuple[float, np.ndarray, np.ndarray]:
+    """The transform ``x -> s R x + t`` that best maps the points ``src`` onto ``dst`` (N, 3) in
+    least squares (Umeyama; equal weights, as every LED has the same survey sigma):
+    ``(s, R, t)``. ``scale``: similarity (else rigid, s = 1); ``yaw_only``: R about z only (the
+    IMU fixes roll and pitch when gravity's direction in L is known)."""
+    a, b = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    ca, cb = a.mean(0), b.mean(0)
+    A, Bm = a - ca, b - cb
+    if yaw_only:
+        H = A[:, :2].T @ Bm[:, :2]
+        ang = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+        c, sn = math.cos(ang), math.sin(ang)
+        R = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+    else:
+        U, _, Vt = np.linalg.svd(Bm.T @ A)
+        d = np.sign(np.linalg.det(U @ Vt))
+        R = U @ np.diag([1.0, 1.0, d]) @ Vt
+    RA = A @ R.T
+    s = float(np.sum(RA * Bm) / np.sum(RA * RA)) if scale else 1.0
+    return s, R, cb - s * R @ ca
+
+
+def shape_error(points: np.ndarray, truth: np.ndarray) -> float:
+    """RMS (m, per coordinate) of ``points`` against ``truth`` after the best similarity: the
+    error of the map's shape, which a flight can learn, without its gauge, which it cannot."""
+    s, R, t = align(points, truth, scale=True, yaw_only=False)
+    return float(np.sqrt(np.mean((points @ R.T * s + t - truth) ** 2)))
+
+
+def frame_floor(data: dict, truth: Rig, survey: Rig, *, scale: bool, yaw_only: bool) -> float:
+    """Mean per-axis position error (m) that the survey's frame error alone implies: the
+    estimator with the map's shape learned perfectly places it where it best fits the survey
+    (:func:`align` of the true LEDs onto the surveyed ones), and the trajectory moves with it."""
+    o = np.argsort(truth.landmark_ids)
+    s, R, t = align(truth.landmark_positions[o], survey.landmark_positions[np.argsort(survey.landmark_ids)],
+                    scale=scale, yaw_only=yaw_only)
+    gt = data["gt"]
+    keep = gt["t"] >= gt["t"][0] + 1.0  # as position_error: after the first second
+    p = np.stack([gt["px"], gt["py"], gt["pz"]], -1)[keep]
+    return float(np.mean(np.abs(p @ R.T * s + t - p)))
 
 
 def frontend_cache(rec_dir: Path) -> dict:
@@ -123,6 +180,7 @@ def calibration_errors(cal, truth: Rig) -> dict:
         "t_CB_mm": 1e3 * float(np.linalg.norm(cal.t_CB - np.asarray(truth.camera_imu.t_CB))),
         "clock_ms": 1e3 * (cal.time_offset_s - truth.camera_imu.time_offset_s),
         "map_rms_mm": 1e3 * float(np.sqrt(np.mean((cal.landmark_positions - p_true) ** 2))),
+        "map_shape_mm": 1e3 * shape_error(cal.landmark_positions, p_true),
     }
 
 
@@ -130,13 +188,27 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("recordings", nargs="+", type=Path)
     ap.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
-    ap.add_argument("--cases", nargs="+", default=["exact", "declared", "mis-fixed", "mis"])
+    ap.add_argument("--cases", nargs="*", default=["exact", "declared", "mis-fixed", "mis"])
+    ap.add_argument("--only", nargs="+", default=list(COMPONENTS), choices=COMPONENTS,
+                    help="the error components of the mis cases (default: all at once)")
+    ap.add_argument("--floor", action="store_true",
+                    help="per seed, the survey's frame-error floor and its shape error")
     args = ap.parse_args(argv)
     from nvbm.messages.rig import load_rig
 
     for rec in args.recordings:
         data = frontend_cache(rec)
         truth = with_sigma(load_rig(rec / "rig.toml"))
+        if args.floor:
+            o = np.argsort(truth.landmark_ids)
+            for seed in args.seeds:
+                survey = miscalibrate(truth, seed, ("leds",))
+                r = np.linalg.norm(np.stack([data["gt"][k] for k in ("px", "py", "pz")], -1), axis=1)
+                rng_m = 0.5 * float(r.min() + r.max())  # as position_error: the mean of the range's ends
+                fl = {f"{'sim' if sc else 'rigid'}{'-yaw' if yo else '-6dof'}": frame_floor(data, truth, survey, scale=sc, yaw_only=yo)
+                      for sc in (False, True) for yo in (False, True)}
+                print(f"{rec.name} floor seed={seed} survey_shape={1e3 * shape_error(survey.landmark_positions[o], truth.landmark_positions[o]):.3f} mm "
+                      + " ".join(f"{k}={1e3 * v:.3f}mm/{100 * v / rng_m:.4f}%" for k, v in fl.items()), flush=True)
         for case in args.cases:
             seeds = args.seeds if case.startswith("mis") else [None]
             for seed in seeds:
@@ -145,7 +217,7 @@ def main(argv=None) -> int:
                 elif case == "declared":
                     rig, mode = replace(truth, uncertainty=DECLARED), "online"
                 else:
-                    rig, mode = miscalibrate(truth, seed), ("fixed" if case == "mis-fixed" else "online")
+                    rig, mode = miscalibrate(truth, seed, tuple(args.only)), ("fixed" if case == "mis-fixed" else "online")
                 t0 = time.perf_counter()
                 est, sm = run_batch(data, rig, calibration=mode)
                 e, pct = position_error(data, est)
