@@ -193,8 +193,17 @@ def main(argv=None) -> int:
                     help="the error components of the mis cases (default: all at once)")
     ap.add_argument("--floor", action="store_true",
                     help="per seed, the survey's frame-error floor and its shape error")
+    ap.add_argument("--single-stage", action="store_true",
+                    help="the batch form's one-graph calibration (MAP_TWO_STAGE off), for comparison")
+    ap.add_argument("--focal", choices=("on", "off"), help="override calibration.ESTIMATE_FOCAL")
     args = ap.parse_args(argv)
+    from nvbm.backend.smoother import batch, calibration
+
+    if args.focal is not None:
+        calibration.ESTIMATE_FOCAL = args.focal == "on"
     from nvbm.messages.rig import load_rig
+
+    batch.MAP_TWO_STAGE = not args.single_stage
 
     for rec in args.recordings:
         data = frontend_cache(rec)

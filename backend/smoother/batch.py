@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from dataclasses import replace
 from typing import Callable
 
 import gtsam
@@ -14,11 +15,12 @@ from gtsam.symbol_shorthand import B, V, X
 
 from nvbm.messages.calibration import Calibration
 from nvbm.messages.profiling import Profiler, no_profile
-from nvbm.messages.rig import Rig
+from nvbm.messages.camera import undistort_pixels
+from nvbm.messages.rig import Rig, Uncertainty
 
-from .calibration import calibration_variables
+from .calibration import MAP_CORRELATION_S, MAP_STRIDE_S, MAP_TWO_STAGE, calibration_variables, scaled_px_noise
 from .config import SmootherConfig, SmootherError, SmootherEstimate
-from .factors import GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, check_imu, check_nvbm, common_parts, insert_state, to_estimate
+from .factors import GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, Factors, check_imu, check_nvbm, common_parts, insert_state, to_estimate
 from .timing import Timed
 
 
@@ -126,9 +128,14 @@ class BatchSmoother:
         cal = self._cal
         zs = [cal.measurement(uv) for _, _, uv in kf] if cal is not None else None
 
-        def build(delta: float, start: gtsam.Values | None):
+        def build(delta: float, start: gtsam.Values | None, f=f, cal=cal, kf=kf, zs=zs, R0=R0, p0=p0, v0=v0,
+                  px_noise=None):
             """The graph (and initial values, ``start``'s when given) with the IMU on the rig's
-            clock shifted by ``delta`` s (the clock-offset correction)."""
+            clock shifted by ``delta`` s (the clock-offset correction); ``f``, ``cal``: the
+            factors and calibration variables (default: this smoother's), ``kf``, ``zs``, ``R0``,
+            ``p0``, ``v0``: the keyframes, their measurements and initial states, ``px_noise``:
+            the projections' noise with calibration variables (default ``f.px_noise``)."""
+            px_noise = f.px_noise if px_noise is None else px_noise
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
             shifted = imu_t if imu_t is None or delta == 0.0 else [x + delta for x in imu_t]
             mem = cfg.landmark_memory_s
@@ -150,7 +157,7 @@ class BatchSmoother:
                     f.projections(graph, k, ids, uv, seg)
                 else:
                     for i, z in zip(ids.tolist(), zs[k]):
-                        graph.add(cal.projection(z, f.px_noise, X(k), f.lm_key(i, seg)))
+                        graph.add(cal.projection(z, px_noise, X(k), f.lm_key(i, seg)))
                 if k == 0:
                     continue
                 pim = f.new_pim(f.zero_bias)
@@ -166,6 +173,8 @@ class BatchSmoother:
             return graph, (values if start is None else start)
 
         try:
+            if cal is not None and MAP_TWO_STAGE:
+                return self._solve_two_stage(build, kf, zs, R0, p0, v0, progress)
             graph, values = build(0.0, None)
             result, err, it = self._optimise(graph, values, progress)
             self.stats["error_initial"] = self._error_initial
@@ -178,6 +187,61 @@ class BatchSmoother:
         self._posterior = (graph, result, marg, kf[-1][0])
         self.stats.update(keyframes=n, iterations=it, error_final=err)
         return kf, result, marg
+
+    def _solve_two_stage(self, build, kf, zs, R0, p0, v0, progress):
+        """The calibration solve, then the pose solve (see :data:`MAP_TWO_STAGE`): (keyframes,
+        values, marginals or ``None``) of the pose solve; the calibration solve's posterior is
+        what :meth:`calibration` reads."""
+        cfg, cal = self.config, self._cal
+        # Stage 1: keyframes at least MAP_STRIDE_S apart, the projections' information divided by
+        # the centroid errors' correlation length in those keyframes.
+        ts = np.array([t for t, _, _ in kf])
+        pick = [0]
+        for k in range(1, len(kf)):
+            if ts[k] - ts[pick[-1]] >= MAP_STRIDE_S - KEYFRAME_DT_SLACK_S:
+                pick.append(k)
+        dt = float(np.median(np.diff(ts[pick]))) if len(pick) > 1 else MAP_CORRELATION_S
+        scale = math.sqrt(max(1.0, MAP_CORRELATION_S / dt))
+        noise = scaled_px_noise(cfg, scale)
+        sub = dict(kf=[kf[k] for k in pick], zs=[zs[k] for k in pick], R0=R0[pick], p0=p0[pick], v0=v0[pick],
+                   px_noise=noise)
+        build1 = lambda delta, start: build(delta, start, **sub)  # noqa: E731
+        graph, values = build1(0.0, None)
+        result, err, _ = self._optimise(graph, values, progress)
+        self.stats["error_initial"] = self._error_initial
+        self._clock = None
+        if cal.clock:
+            graph, result, err, _ = self._clock_profile(build1, graph, result, err, progress)
+        self._posterior = (graph, result, None, kf[-1][0])
+        marg1 = gtsam.Marginals(graph, result)
+        cal1 = cal.calibration(result, marg1, self._f.lm_keys(0), version=1, t_s=kf[-1][0], clock=self._clock)
+        self._posterior = (graph, result, marg1, kf[-1][0])
+        # Stage 2: today's fixed graph (landmark-memory segments) on the refined rig, the IMU on
+        # the refined clock; initial states from stage 1, interpolated.
+        rig2 = replace(cal1.apply(self.rig, with_sigmas=True), uncertainty=Uncertainty())
+        f2 = Factors(rig2, replace(cfg, calibration="fixed"))
+        if cal.distorted:
+            uv2 = [undistort_pixels(rig2.camera, z) for z in zs]
+        else:
+            uv2 = [np.asarray(uv, np.float64) for _, _, uv in kf]
+        kf2 = [(t, ids, uv) for (t, ids, _), uv in zip(kf, uv2)]
+        R1 = np.array([result.atPose3(X(j)).rotation().matrix() for j in range(len(pick))])
+        P1 = np.array([np.asarray(result.atPose3(X(j)).translation()) for j in range(len(pick))])
+        V1 = np.array([np.asarray(result.atVector(V(j))) for j in range(len(pick))])
+        from scipy.spatial.transform import Rotation, Slerp
+
+        tp = ts[pick]
+        tc = np.clip(ts, tp[0], tp[-1])
+        R2 = Slerp(tp, Rotation.from_matrix(R1))(tc).as_matrix() if len(pick) > 1 else np.repeat(R1, len(kf), 0)
+        P2 = np.stack([np.interp(ts, tp, P1[:, a]) for a in range(3)], -1)
+        V2 = np.stack([np.interp(ts, tp, V1[:, a]) for a in range(3)], -1)
+        delta = self._clock[0] if self._clock is not None else 0.0
+        graph2, values2 = build(delta, None, f=f2, cal=None, kf=kf2, zs=None, R0=R2, p0=P2, v0=V2)
+        result2, err2, it2 = self._optimise(graph2, values2, progress)
+        marg2 = gtsam.Marginals(graph2, result2) if cfg.batch_covariance else None
+        self.stats.update(keyframes=len(kf), iterations=it2, error_final=err2, calibration_error_final=err,
+                          calibration_keyframes=len(pick))
+        return kf, result2, marg2
 
     def _optimise(self, graph, values, progress) -> tuple[gtsam.Values, float, int]:
         """Levenberg-Marquardt to convergence: (values, final error, iterations)."""

@@ -80,6 +80,19 @@ ESTIMATE_LEVER_ARM = False
 #: a free focal length confidently wrong (0.1 % at 4-7 m, 0.4 % at 10-14 m off an exact rig, the
 #: position error 3x and 15x the fixed rig's), so a declared ``focal_rel`` stays at its prior.
 ESTIMATE_FOCAL = False
+#: The batch form solves in two stages when True: a calibration solve (the calibration variables
+#: and the persistent map on keyframes :data:`MAP_STRIDE_S` apart, each projection's information
+#: divided by the centroid errors' correlation length :data:`MAP_CORRELATION_S` in those
+#: keyframes), then a pose solve: the fixed form's graph (landmark-memory segments) on the rig
+#: the first stage refined. The front end's centroid errors are correlated over ~0.3-1.3 s
+#: (simulated: autocorrelation ~0.9 at 0.2 s, ~0.3 at 1 s): counted as white at 100 keyframes/s
+#: they outweigh the survey ~50x and the map learns the centroids' biases as its shape.
+MAP_TWO_STAGE = True
+#: Keyframe spacing of the calibration solve (s).
+MAP_STRIDE_S = 0.05
+#: Correlation length of the centroid errors (s): the calibration solve's projections count one
+#: independent view per this time.
+MAP_CORRELATION_S = 0.5
 #: A parameter is "observed" when its posterior sigma is below this times its prior sigma.
 OBSERVED_RATIO = 0.7
 #: Prior sigma of a component of a calibration variable the rig does not declare (px, rad, m, s;
@@ -101,6 +114,17 @@ def calibration_online(rig: Rig, mode: str) -> bool:
 def calibration_variables(rig: Rig, mode: str, *, clock_variable: bool = True) -> "CalibrationVariables | None":
     """The calibration variables of ``rig`` under ``mode``, or ``None`` (today's factors)."""
     return CalibrationVariables(rig, clock_variable=clock_variable) if calibration_online(rig, mode) else None
+
+
+def scaled_px_noise(cfg, scale: float):
+    """The projections' noise model of ``cfg`` (``sigma_px``, ``robust``) with its sigma times ``scale``."""
+    base = gtsam.noiseModel.Isotropic.Sigma(2, cfg.sigma_px * scale)
+    m = gtsam.noiseModel.mEstimator
+    if cfg.robust == "huber":
+        return gtsam.noiseModel.Robust.Create(m.Huber.Create(cfg.robust_k), base)
+    if cfg.robust == "cauchy":
+        return gtsam.noiseModel.Robust.Create(m.Cauchy.Create(cfg.robust_k), base)
+    return base
 
 
 def _held(v) -> np.ndarray:
