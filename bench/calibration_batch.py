@@ -196,6 +196,7 @@ def main(argv=None) -> int:
     ap.add_argument("--single-stage", action="store_true",
                     help="the batch form's one-graph calibration (MAP_TWO_STAGE off), for comparison")
     ap.add_argument("--focal", choices=("on", "off"), help="override calibration.ESTIMATE_FOCAL")
+    ap.add_argument("--correlation-s", type=float, help="override calibration.MAP_CORRELATION_S")
     args = ap.parse_args(argv)
     from nvbm.backend.smoother import batch, calibration
 
@@ -204,6 +205,8 @@ def main(argv=None) -> int:
     from nvbm.messages.rig import load_rig
 
     batch.MAP_TWO_STAGE = not args.single_stage
+    if args.correlation_s is not None:
+        batch.MAP_CORRELATION_S = args.correlation_s
 
     for rec in args.recordings:
         data = frontend_cache(rec)

@@ -212,7 +212,6 @@ class BatchSmoother:
         self._clock = None
         if cal.clock:
             graph, result, err, _ = self._clock_profile(build1, graph, result, err, progress)
-        self._posterior = (graph, result, None, kf[-1][0])
         marg1 = gtsam.Marginals(graph, result)
         cal1 = cal.calibration(result, marg1, self._f.lm_keys(0), version=1, t_s=kf[-1][0], clock=self._clock)
         self._posterior = (graph, result, marg1, kf[-1][0])

@@ -412,3 +412,42 @@ def clock_factor(z: np.ndarray, zdot: np.ndarray, noise, pose_key: int, point_ke
         return r
 
     return gtsam.CustomFactor(noise, keys, error)
+
+
+# ----------------------------------------------------------------------------------------------
+def align_points(src: np.ndarray, dst: np.ndarray, *, scale: bool = True,
+                 yaw_only: bool = False) -> tuple[float, np.ndarray, np.ndarray]:
+    """The transform ``x -> s R x + t`` that best maps the points ``src`` onto ``dst`` (N, 3) in
+    least squares (Umeyama; equal weights): ``(s, R, t)``. ``scale``: a similarity (else rigid,
+    ``s = 1``); ``yaw_only``: ``R`` a rotation about z only -- when gravity's direction in L is
+    known the IMU fixes the map frame's roll and pitch, and only yaw, translation (and scale)
+    come from the survey.
+
+    What it is for: the survey's frame error is the transform aligning the true LEDs with the
+    surveyed ones; an estimator that learns the map's shape perfectly still places the map (and
+    the trajectory with it) by that transform, the floor of its error."""
+    a, b = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3 or a.shape[0] < 3:
+        raise ValueError(f"align_points: expected two (N>=3, 3) arrays, got {a.shape} and {b.shape}")
+    ca, cb = a.mean(0), b.mean(0)
+    A, Bm = a - ca, b - cb
+    if yaw_only:
+        H = A[:, :2].T @ Bm[:, :2]
+        ang = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+        c, s_ = math.cos(ang), math.sin(ang)
+        R = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+    else:
+        U, _, Vt = np.linalg.svd(Bm.T @ A)
+        d = np.sign(np.linalg.det(U @ Vt))
+        R = U @ np.diag([1.0, 1.0, d]) @ Vt
+    RA = A @ R.T
+    s = float(np.sum(RA * Bm) / np.sum(RA * RA)) if scale else 1.0
+    return s, R, cb - s * R @ ca
+
+
+def map_shape_error(points: np.ndarray, truth: np.ndarray) -> float:
+    """RMS (m, per coordinate) of the map ``points`` against ``truth`` (N, 3) after the best
+    similarity (:func:`align_points`): the error of the map's shape, which a flight can learn,
+    without its gauge, which it cannot."""
+    s, R, t = align_points(points, truth, scale=True)
+    return float(np.sqrt(np.mean((np.asarray(points, np.float64) @ R.T * s + t - truth) ** 2)))

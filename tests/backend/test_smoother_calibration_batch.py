@@ -236,8 +236,18 @@ def test_exact_rig_with_declared_uncertainty_is_no_worse(calibration_flight):
     assert e1 < 2.0 * e0, (e0, e1)
 
 
+@pytest.fixture
+def white_noise(monkeypatch):
+    """The batch form's calibration solve told the truth about these flights' centroid errors:
+    white (correlated over one keyframe), every keyframe used (MAP_STRIDE_S, MAP_CORRELATION_S)."""
+    from nvbm.backend.smoother import batch
+
+    monkeypatch.setattr(batch, "MAP_STRIDE_S", 0.01)
+    monkeypatch.setattr(batch, "MAP_CORRELATION_S", 0.01)
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_recovers_a_miscalibrated_rig(calibration_flight, seed):
+def test_recovers_a_miscalibrated_rig(calibration_flight, seed, white_noise):
     """Mount and clock move toward the truth (the focal length and the lever arm stay at their
     priors: held), and the position error does not grow."""
     flight, _ = calibration_flight
@@ -257,7 +267,7 @@ def test_recovers_a_miscalibrated_rig(calibration_flight, seed):
     Calibration.from_dict(cal.to_dict())  # a valid message
 
 
-def test_focal_length_variable_when_enabled(calibration_flight, monkeypatch):
+def test_focal_length_variable_when_enabled(calibration_flight, monkeypatch, white_noise):
     """With ESTIMATE_FOCAL the focal length is a variable (Cal3_S2 in ProjectionFactorPPPC): on
     white centroid noise it moves toward the truth, and its posterior sigma is below the prior."""
     import nvbm.backend.smoother.calibration as C
