@@ -32,8 +32,13 @@ class BatchSmoother:
     as for :class:`FixedLagSmoother` (block ``smoother_batch``).
 
     With calibration variables (``config.calibration``, ``backend/smoother/calibration.py``) the
-    graph also holds the declared intrinsics, camera-IMU pose and clock offset and one persistent
-    landmark map, all solved with the trajectory; :meth:`calibration` reads their posterior.
+    solve has two stages (``MAP_TWO_STAGE``): a calibration solve -- the declared intrinsics,
+    camera-IMU pose and one persistent landmark map with a trajectory on keyframes
+    ``MAP_STRIDE_S`` apart, each projection counted as ``1 / MAP_CORRELATION_S`` independent views
+    per second (the centroid errors' correlation), the clock offset by its profile -- then the
+    pose solve, the fixed form's graph on the rig the first stage refined (its trajectory the
+    initial one). :meth:`calibration` reads the calibration solve's posterior; the estimates are
+    the pose solve's. With ``MAP_TWO_STAGE`` off, one graph holds everything at the full rate.
     """
 
     def __init__(self, rig: Rig, config: SmootherConfig = SmootherConfig(), *, profiler: Profiler | None = None):

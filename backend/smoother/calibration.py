@@ -35,9 +35,12 @@ L are the states and landmarks):
 * The landmark map ``L(i)``: online, one persistent variable per landmark for the whole run
   (segment 0's keys), held by its survey prior ``position_sigma_m``; all views of a landmark
   then inform one position, so the survey's errors in the map's shape are corrected (its gauge
-  is not). The price: on an exact survey the map learns a shape from the data that is not
-  better than the survey, and the pose error grows (``landmark_memory_s``'s segments do not
-  learn the map and leave it unchanged).
+  is not). The front end's centroid errors are correlated over ~0.5 s: weighed as white noise
+  at 100 keyframes/s the views outweigh the survey and the map learns the errors as its shape
+  (on an exact survey the pose error grows, and a free focal length goes confidently wrong with
+  it). The batch form therefore solves in two stages (:data:`MAP_TWO_STAGE`): the calibration
+  variables and the map on decimated keyframes with each projection's information divided by
+  the correlation length, then the poses with the fixed form's graph on the refined rig.
 
 A component the rig does not declare (say the focal length when only ``principal_px`` is, or the
 lever arm when only the mount is) is held by a prior of :data:`HELD_SIGMA` of its unit: the
@@ -76,9 +79,12 @@ CLOCK_MAX_DT_S = 0.035
 ESTIMATE_LEVER_ARM = False
 #: The focal length is a variable only when this is True. At these ranges it trades with range
 #: (``r ∝ f`` for a given image) and the map's scale; only perspective across the LEDs' depth
-#: spread and the IMU's metric motion separate them, and on simulated 12 s flights the data pulled
-#: a free focal length confidently wrong (0.1 % at 4-7 m, 0.4 % at 10-14 m off an exact rig, the
-#: position error 3x and 15x the fixed rig's), so a declared ``focal_rel`` stays at its prior.
+#: spread, the IMU's metric motion and rotation against the gyro separate them. Weighed as white
+#: noise, the correlated centroid errors pulled a free focal length confidently wrong (simulated
+#: 12 s flights, exact rig: +0.1 % at 4-7 m); with the two-stage solve's honest weights it stays
+#: within 0.02 % of an exact rig but a 0.3 % error hardly moves either (the flights do not
+#: observe it), and the 0.02 % it wanders at 10-14 m costs a third more position error there, so
+#: a declared ``focal_rel`` stays at its prior.
 ESTIMATE_FOCAL = False
 #: The batch form solves in two stages when True: a calibration solve (the calibration variables
 #: and the persistent map on keyframes :data:`MAP_STRIDE_S` apart, each projection's information

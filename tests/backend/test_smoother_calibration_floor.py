@@ -92,3 +92,22 @@ def test_exact_survey_declared_is_not_made_worse(base_flight, seed, monkeypatch)
     e_fixed, e_two, e_one = (tcb.errors(f, e)[0].mean() for e in (fixed, two, one))
     assert e_two <= 1.05 * e_fixed, (e_fixed, e_two)
     assert e_one > 1.05 * e_two, (e_two, e_one)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_map_shape_is_learned_under_correlated_errors(base_flight, seed):
+    """A survey 2 mm per axis off (declared 3 mm), correlated centroid errors: the two-stage
+    batch's map has a better shape (after the best similarity: its gauge stays the survey's)
+    than the survey."""
+    f = correlated(base_flight, seed)
+    rng = np.random.default_rng(50 + seed)
+    lms = tuple(replace(lm, position=np.asarray(lm.position) + rng.normal(0.0, 0.002, 3), position_sigma_m=0.003)
+                for lm in f.rig.landmarks)
+    rig = replace(f.rig, landmarks=lms, uncertainty=tcb.DECLARED)
+    _, sm = tcb.run(f, rig)
+    order = np.argsort(f.rig.landmark_ids)
+    truth = f.rig.landmark_positions[order]
+    survey = map_shape_error(rig.landmark_positions[order], truth)
+    learned = map_shape_error(sm.calibration().landmark_positions, truth)
+    assert learned < 0.9 * survey, (survey, learned)
+    assert sm.stats["calibration_keyframes"] < sm.stats["keyframes"]  # the calibration solve's stride
