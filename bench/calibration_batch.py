@@ -8,9 +8,17 @@ each LED N(0, 2 mm) per axis) with the table declared. The centroids are undisto
 given rig's camera and the IMU put on its clock, as the runner does.
 
     .venv/bin/python bench/calibration_batch.py REC [REC ...] --seeds 1 2 3 [--cases exact declared mis mis-fixed]
+        [--only focal pp mount lever clock leds] [--floor] [--single-stage] [--focal on|off] [--correlation-s S]
 
 Prints per case: mean per-axis position error (mm, % of the mean range), and the calibration
-errors (focal %, R_CB deg, clock ms, principal point px, lever arm mm, map rms mm).
+errors (focal %, R_CB deg, clock ms, principal point px, lever arm mm, map rms mm, map shape mm:
+rms after the best similarity). ``--only``: the mis cases get only these errors (an error budget,
+one at a time; the draws are the same as all at once). ``--floor``: per seed, the survey's shape
+error and the position error its frame error alone implies along the flight (the best rigid or
+similarity transform of the true LEDs onto the surveyed ones, 6-DOF or yaw-only, applied to the
+true trajectory): what an estimator that learns the map's shape perfectly still has.
+``--single-stage``, ``--focal``, ``--correlation-s``: the batch form's one-graph calibration,
+``ESTIMATE_FOCAL``, ``MAP_CORRELATION_S``, for comparison.
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nvbm.backend.smoother.calibration import align_points, map_shape_error as shape_error
 from nvbm.messages.camera import undistort_pixels
 from nvbm.messages.rig import CameraImu, Landmark, Rig, Uncertainty
 
@@ -74,42 +83,13 @@ def miscalibrate(rig: Rig, seed: int, only: tuple[str, ...] = COMPONENTS) -> Rig
     return replace(rig, camera=cam, camera_imu=ci, landmarks=lms, uncertainty=DECLARED)
 
 
-def align(src: np.ndarray, dst: np.ndarray, *, scale: bool, yaw_only: bool) -> tuple[float, np.ndarray, np.ndarray]:
-    """The transform ``x -> s R x + t`` that best maps the points ``src`` onto ``dst`` (N, 3) in
-    least squares (Umeyama; equal weights, as every LED has the same survey sigma):
-    ``(s, R, t)``. ``scale``: similarity (else rigid, s = 1); ``yaw_only``: R about z only (the
-    IMU fixes roll and pitch when gravity's direction in L is known)."""
-    a, b = np.asarray(src, np.float64), np.asarray(dst, np.float64)
-    ca, cb = a.mean(0), b.mean(0)
-    A, Bm = a - ca, b - cb
-    if yaw_only:
-        H = A[:, :2].T @ Bm[:, :2]
-        ang = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
-        c, sn = math.cos(ang), math.sin(ang)
-        R = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
-    else:
-        U, _, Vt = np.linalg.svd(Bm.T @ A)
-        d = np.sign(np.linalg.det(U @ Vt))
-        R = U @ np.diag([1.0, 1.0, d]) @ Vt
-    RA = A @ R.T
-    s = float(np.sum(RA * Bm) / np.sum(RA * RA)) if scale else 1.0
-    return s, R, cb - s * R @ ca
-
-
-def shape_error(points: np.ndarray, truth: np.ndarray) -> float:
-    """RMS (m, per coordinate) of ``points`` against ``truth`` after the best similarity: the
-    error of the map's shape, which a flight can learn, without its gauge, which it cannot."""
-    s, R, t = align(points, truth, scale=True, yaw_only=False)
-    return float(np.sqrt(np.mean((points @ R.T * s + t - truth) ** 2)))
-
-
 def frame_floor(data: dict, truth: Rig, survey: Rig, *, scale: bool, yaw_only: bool) -> float:
     """Mean per-axis position error (m) that the survey's frame error alone implies: the
     estimator with the map's shape learned perfectly places it where it best fits the survey
-    (:func:`align` of the true LEDs onto the surveyed ones), and the trajectory moves with it."""
+    (``align_points`` of the true LEDs onto the surveyed ones), and the trajectory moves with it."""
     o = np.argsort(truth.landmark_ids)
-    s, R, t = align(truth.landmark_positions[o], survey.landmark_positions[np.argsort(survey.landmark_ids)],
-                    scale=scale, yaw_only=yaw_only)
+    s, R, t = align_points(truth.landmark_positions[o], survey.landmark_positions[np.argsort(survey.landmark_ids)],
+                           scale=scale, yaw_only=yaw_only)
     gt = data["gt"]
     keep = gt["t"] >= gt["t"][0] + 1.0  # as position_error: after the first second
     p = np.stack([gt["px"], gt["py"], gt["pz"]], -1)[keep]

@@ -92,7 +92,7 @@ ESTIMATE_FOCAL = False
 #: keyframes), then a pose solve: the fixed form's graph (landmark-memory segments) on the rig
 #: the first stage refined. The front end's centroid errors are correlated over ~0.3-1.3 s
 #: (simulated: autocorrelation ~0.9 at 0.2 s, ~0.3 at 1 s): counted as white at 100 keyframes/s
-#: they outweigh the survey ~50x and the map learns the centroids' biases as its shape.
+#: they outweigh the survey and the map learns the centroids' biases as its shape.
 MAP_TWO_STAGE = True
 #: Keyframe spacing of the calibration solve (s).
 MAP_STRIDE_S = 0.05
