@@ -143,7 +143,7 @@ class BatchSmoother:
             px_noise = f.px_noise if px_noise is None else px_noise
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
             shifted = imu_t if imu_t is None or delta == 0.0 else [x + delta for x in imu_t]
-            mem = cfg.landmark_memory_s
+            mem = f.cfg.landmark_memory_s
             segments: set[int] = set()  # landmark-memory segments with their own landmark variables
             if cal is not None:
                 cal.add_priors(graph, values)
