@@ -8,9 +8,17 @@ each LED N(0, 2 mm) per axis) with the table declared. The centroids are undisto
 given rig's camera and the IMU put on its clock, as the runner does.
 
     .venv/bin/python bench/calibration_batch.py REC [REC ...] --seeds 1 2 3 [--cases exact declared mis mis-fixed]
+        [--only focal pp mount lever clock leds] [--floor] [--single-stage] [--focal on|off] [--correlation-s S]
 
 Prints per case: mean per-axis position error (mm, % of the mean range), and the calibration
-errors (focal %, R_CB deg, clock ms, principal point px, lever arm mm, map rms mm).
+errors (focal %, R_CB deg, clock ms, principal point px, lever arm mm, map rms mm, map shape mm:
+rms after the best similarity). ``--only``: the mis cases get only these errors (an error budget,
+one at a time; the draws are the same as all at once). ``--floor``: per seed, the survey's shape
+error and the position error its frame error alone implies along the flight (the best rigid or
+similarity transform of the true LEDs onto the surveyed ones, 6-DOF or yaw-only, applied to the
+true trajectory): what an estimator that learns the map's shape perfectly still has.
+``--single-stage``, ``--focal``, ``--correlation-s``: the batch form's one-graph calibration,
+``ESTIMATE_FOCAL``, ``MAP_CORRELATION_S``, for comparison.
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nvbm.backend.smoother.calibration import align_points, map_shape_error as shape_error
 from nvbm.messages.camera import undistort_pixels
 from nvbm.messages.rig import CameraImu, Landmark, Rig, Uncertainty
 
@@ -41,22 +50,50 @@ def with_sigma(rig: Rig, sigma: float = LED_SIGMA_M) -> Rig:
     return replace(rig, landmarks=tuple(replace(lm, position_sigma_m=sigma) for lm in rig.landmarks))
 
 
-def miscalibrate(rig: Rig, seed: int) -> Rig:
-    """The rig with seeded errors of issue 16's sizes and the [uncertainty] table declared."""
+#: The error components of :func:`miscalibrate`.
+COMPONENTS = ("focal", "pp", "mount", "lever", "clock", "leds")
+
+
+def miscalibrate(rig: Rig, seed: int, only: tuple[str, ...] = COMPONENTS) -> Rig:
+    """The rig with seeded errors of issue 16's sizes and the [uncertainty] table declared.
+
+    ``only``: the components (:data:`COMPONENTS`) that get their error; the others stay true. The
+    draws do not depend on ``only``: a component's error is the same alone as with all at once.
+    """
+    bad = set(only) - set(COMPONENTS)
+    if bad:
+        raise ValueError(f"miscalibrate: unknown components {sorted(bad)}, expected some of {COMPONENTS}")
     rng = np.random.default_rng(1000 + seed)
     s = lambda: rng.choice([-1.0, 1.0])  # noqa: E731
+    on = lambda name: 1.0 if name in only else 0.0  # noqa: E731
     cam = rig.camera
-    f = 1.0 + 0.003 * s()
-    cam = replace(cam, fx=cam.fx * f, fy=cam.fy * f, cx=cam.cx + 0.5 * s(), cy=cam.cy + 0.5 * s())
+    f = 1.0 + 0.003 * s() * on("focal")
+    cx, cy = 0.5 * s() * on("pp"), 0.5 * s() * on("pp")
+    cam = replace(cam, fx=cam.fx * f, fy=cam.fy * f, cx=cam.cx + cx, cy=cam.cy + cy)
     ax = rng.normal(size=3)
     ax /= np.linalg.norm(ax)
     lv = rng.normal(size=3)
-    lv *= 0.003 / np.linalg.norm(lv)
+    lv *= 0.003 / np.linalg.norm(lv) * on("lever")
     ci = rig.camera_imu
-    ci = CameraImu(_rot(math.radians(0.15) * ax) @ ci.R_CB, np.asarray(ci.t_CB) + lv, ci.time_offset_s + 0.001 * s())
-    lms = tuple(Landmark(lm.id, lm.frequency_hz, np.asarray(lm.position) + rng.normal(0.0, 0.002, 3), LED_SIGMA_M)
+    ci = CameraImu(_rot(math.radians(0.15) * on("mount") * ax) @ ci.R_CB, np.asarray(ci.t_CB) + lv,
+                   ci.time_offset_s + 0.001 * s() * on("clock"))
+    lms = tuple(Landmark(lm.id, lm.frequency_hz,
+                         np.asarray(lm.position) + rng.normal(0.0, 0.002, 3) * on("leds"), LED_SIGMA_M)
                 for lm in rig.landmarks)
     return replace(rig, camera=cam, camera_imu=ci, landmarks=lms, uncertainty=DECLARED)
+
+
+def frame_floor(data: dict, truth: Rig, survey: Rig, *, scale: bool, yaw_only: bool) -> float:
+    """Mean per-axis position error (m) that the survey's frame error alone implies: the
+    estimator with the map's shape learned perfectly places it where it best fits the survey
+    (``align_points`` of the true LEDs onto the surveyed ones), and the trajectory moves with it."""
+    o = np.argsort(truth.landmark_ids)
+    s, R, t = align_points(truth.landmark_positions[o], survey.landmark_positions[np.argsort(survey.landmark_ids)],
+                           scale=scale, yaw_only=yaw_only)
+    gt = data["gt"]
+    keep = gt["t"] >= gt["t"][0] + 1.0  # as position_error: after the first second
+    p = np.stack([gt["px"], gt["py"], gt["pz"]], -1)[keep]
+    return float(np.mean(np.abs(p @ R.T * s + t - p)))
 
 
 def frontend_cache(rec_dir: Path) -> dict:
@@ -123,6 +160,7 @@ def calibration_errors(cal, truth: Rig) -> dict:
         "t_CB_mm": 1e3 * float(np.linalg.norm(cal.t_CB - np.asarray(truth.camera_imu.t_CB))),
         "clock_ms": 1e3 * (cal.time_offset_s - truth.camera_imu.time_offset_s),
         "map_rms_mm": 1e3 * float(np.sqrt(np.mean((cal.landmark_positions - p_true) ** 2))),
+        "map_shape_mm": 1e3 * shape_error(cal.landmark_positions, p_true),
     }
 
 
@@ -130,13 +168,39 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("recordings", nargs="+", type=Path)
     ap.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
-    ap.add_argument("--cases", nargs="+", default=["exact", "declared", "mis-fixed", "mis"])
+    ap.add_argument("--cases", nargs="*", default=["exact", "declared", "mis-fixed", "mis"])
+    ap.add_argument("--only", nargs="+", default=list(COMPONENTS), choices=COMPONENTS,
+                    help="the error components of the mis cases (default: all at once)")
+    ap.add_argument("--floor", action="store_true",
+                    help="per seed, the survey's frame-error floor and its shape error")
+    ap.add_argument("--single-stage", action="store_true",
+                    help="the batch form's one-graph calibration (MAP_TWO_STAGE off), for comparison")
+    ap.add_argument("--focal", choices=("on", "off"), help="override calibration.ESTIMATE_FOCAL")
+    ap.add_argument("--correlation-s", type=float, help="override calibration.MAP_CORRELATION_S")
     args = ap.parse_args(argv)
+    from nvbm.backend.smoother import batch, calibration
+
+    if args.focal is not None:
+        calibration.ESTIMATE_FOCAL = args.focal == "on"
     from nvbm.messages.rig import load_rig
+
+    batch.MAP_TWO_STAGE = not args.single_stage
+    if args.correlation_s is not None:
+        batch.MAP_CORRELATION_S = args.correlation_s
 
     for rec in args.recordings:
         data = frontend_cache(rec)
         truth = with_sigma(load_rig(rec / "rig.toml"))
+        if args.floor:
+            o = np.argsort(truth.landmark_ids)
+            for seed in args.seeds:
+                survey = miscalibrate(truth, seed, ("leds",))
+                r = np.linalg.norm(np.stack([data["gt"][k] for k in ("px", "py", "pz")], -1), axis=1)
+                rng_m = 0.5 * float(r.min() + r.max())  # as position_error: the mean of the range's ends
+                fl = {f"{'sim' if sc else 'rigid'}{'-yaw' if yo else '-6dof'}": frame_floor(data, truth, survey, scale=sc, yaw_only=yo)
+                      for sc in (False, True) for yo in (False, True)}
+                print(f"{rec.name} floor seed={seed} survey_shape={1e3 * shape_error(survey.landmark_positions[o], truth.landmark_positions[o]):.3f} mm "
+                      + " ".join(f"{k}={1e3 * v:.3f}mm/{100 * v / rng_m:.4f}%" for k, v in fl.items()), flush=True)
         for case in args.cases:
             seeds = args.seeds if case.startswith("mis") else [None]
             for seed in seeds:
@@ -145,7 +209,7 @@ def main(argv=None) -> int:
                 elif case == "declared":
                     rig, mode = replace(truth, uncertainty=DECLARED), "online"
                 else:
-                    rig, mode = miscalibrate(truth, seed), ("fixed" if case == "mis-fixed" else "online")
+                    rig, mode = miscalibrate(truth, seed, tuple(args.only)), ("fixed" if case == "mis-fixed" else "online")
                 t0 = time.perf_counter()
                 est, sm = run_batch(data, rig, calibration=mode)
                 e, pct = position_error(data, est)

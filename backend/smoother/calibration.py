@@ -35,9 +35,12 @@ L are the states and landmarks):
 * The landmark map ``L(i)``: online, one persistent variable per landmark for the whole run
   (segment 0's keys), held by its survey prior ``position_sigma_m``; all views of a landmark
   then inform one position, so the survey's errors in the map's shape are corrected (its gauge
-  is not). The price: on an exact survey the map learns a shape from the data that is not
-  better than the survey, and the pose error grows (``landmark_memory_s``'s segments do not
-  learn the map and leave it unchanged).
+  is not). The front end's centroid errors are correlated over ~0.5 s: weighed as white noise
+  at 100 keyframes/s the views outweigh the survey and the map learns the errors as its shape
+  (on an exact survey the pose error grows, and a free focal length goes confidently wrong with
+  it). The batch form therefore solves in two stages (:data:`MAP_TWO_STAGE`): the calibration
+  variables and the map on decimated keyframes with each projection's information divided by
+  the correlation length, then the poses with the fixed form's graph on the refined rig.
 
 A component the rig does not declare (say the focal length when only ``principal_px`` is, or the
 lever arm when only the mount is) is held by a prior of :data:`HELD_SIGMA` of its unit: the
@@ -76,10 +79,26 @@ CLOCK_MAX_DT_S = 0.035
 ESTIMATE_LEVER_ARM = False
 #: The focal length is a variable only when this is True. At these ranges it trades with range
 #: (``r ∝ f`` for a given image) and the map's scale; only perspective across the LEDs' depth
-#: spread and the IMU's metric motion separate them, and on simulated 12 s flights the data pulled
-#: a free focal length confidently wrong (0.1 % at 4-7 m, 0.4 % at 10-14 m off an exact rig, the
-#: position error 3x and 15x the fixed rig's), so a declared ``focal_rel`` stays at its prior.
+#: spread, the IMU's metric motion and rotation against the gyro separate them. Weighed as white
+#: noise, the correlated centroid errors pulled a free focal length confidently wrong (simulated
+#: 12 s flights, exact rig: +0.1 % at 4-7 m); with the two-stage solve's honest weights it stays
+#: within 0.02 % of an exact rig but a 0.3 % error hardly moves either (the flights do not
+#: observe it), and the 0.02 % it wanders at 10-14 m costs a third more position error there, so
+#: a declared ``focal_rel`` stays at its prior.
 ESTIMATE_FOCAL = False
+#: The batch form solves in two stages when True: a calibration solve (the calibration variables
+#: and the persistent map on keyframes :data:`MAP_STRIDE_S` apart, each projection's information
+#: divided by the centroid errors' correlation length :data:`MAP_CORRELATION_S` in those
+#: keyframes), then a pose solve: the fixed form's graph (landmark-memory segments) on the rig
+#: the first stage refined. The front end's centroid errors are correlated over ~0.3-1.3 s
+#: (simulated: autocorrelation ~0.9 at 0.2 s, ~0.3 at 1 s): counted as white at 100 keyframes/s
+#: they outweigh the survey and the map learns the centroids' biases as its shape.
+MAP_TWO_STAGE = True
+#: Keyframe spacing of the calibration solve (s).
+MAP_STRIDE_S = 0.05
+#: Correlation length of the centroid errors (s): the calibration solve's projections count one
+#: independent view per this time.
+MAP_CORRELATION_S = 0.5
 #: A parameter is "observed" when its posterior sigma is below this times its prior sigma.
 OBSERVED_RATIO = 0.7
 #: Prior sigma of a component of a calibration variable the rig does not declare (px, rad, m, s;
@@ -101,6 +120,17 @@ def calibration_online(rig: Rig, mode: str) -> bool:
 def calibration_variables(rig: Rig, mode: str, *, clock_variable: bool = True) -> "CalibrationVariables | None":
     """The calibration variables of ``rig`` under ``mode``, or ``None`` (today's factors)."""
     return CalibrationVariables(rig, clock_variable=clock_variable) if calibration_online(rig, mode) else None
+
+
+def scaled_px_noise(cfg, scale: float):
+    """The projections' noise model of ``cfg`` (``sigma_px``, ``robust``) with its sigma times ``scale``."""
+    base = gtsam.noiseModel.Isotropic.Sigma(2, cfg.sigma_px * scale)
+    m = gtsam.noiseModel.mEstimator
+    if cfg.robust == "huber":
+        return gtsam.noiseModel.Robust.Create(m.Huber.Create(cfg.robust_k), base)
+    if cfg.robust == "cauchy":
+        return gtsam.noiseModel.Robust.Create(m.Cauchy.Create(cfg.robust_k), base)
+    return base
 
 
 def _held(v) -> np.ndarray:
@@ -388,3 +418,42 @@ def clock_factor(z: np.ndarray, zdot: np.ndarray, noise, pose_key: int, point_ke
         return r
 
     return gtsam.CustomFactor(noise, keys, error)
+
+
+# ----------------------------------------------------------------------------------------------
+def align_points(src: np.ndarray, dst: np.ndarray, *, scale: bool = True,
+                 yaw_only: bool = False) -> tuple[float, np.ndarray, np.ndarray]:
+    """The transform ``x -> s R x + t`` that best maps the points ``src`` onto ``dst`` (N, 3) in
+    least squares (Umeyama; equal weights): ``(s, R, t)``. ``scale``: a similarity (else rigid,
+    ``s = 1``); ``yaw_only``: ``R`` a rotation about z only -- when gravity's direction in L is
+    known the IMU fixes the map frame's roll and pitch, and only yaw, translation (and scale)
+    come from the survey.
+
+    What it is for: the survey's frame error is the transform aligning the true LEDs with the
+    surveyed ones; an estimator that learns the map's shape perfectly still places the map (and
+    the trajectory with it) by that transform, the floor of its error."""
+    a, b = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3 or a.shape[0] < 3:
+        raise ValueError(f"align_points: expected two (N>=3, 3) arrays, got {a.shape} and {b.shape}")
+    ca, cb = a.mean(0), b.mean(0)
+    A, Bm = a - ca, b - cb
+    if yaw_only:
+        H = A[:, :2].T @ Bm[:, :2]
+        ang = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+        c, s_ = math.cos(ang), math.sin(ang)
+        R = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+    else:
+        U, _, Vt = np.linalg.svd(Bm.T @ A)
+        d = np.sign(np.linalg.det(U @ Vt))
+        R = U @ np.diag([1.0, 1.0, d]) @ Vt
+    RA = A @ R.T
+    s = float(np.sum(RA * Bm) / np.sum(RA * RA)) if scale else 1.0
+    return s, R, cb - s * R @ ca
+
+
+def map_shape_error(points: np.ndarray, truth: np.ndarray) -> float:
+    """RMS (m, per coordinate) of the map ``points`` against ``truth`` (N, 3) after the best
+    similarity (:func:`align_points`): the error of the map's shape, which a flight can learn,
+    without its gauge, which it cannot."""
+    s, R, t = align_points(points, truth, scale=True)
+    return float(np.sqrt(np.mean((np.asarray(points, np.float64) @ R.T * s + t - truth) ** 2)))
