@@ -113,3 +113,45 @@ class Keys:
         if key.startswith(f"{self.prefix}/status/"):
             return "status"
         return "?"
+
+
+# ----------------------------------------------------------------------------- who puts and subscribes what
+#: The vehicle roles of a deployment (a certificate's common name is ``ROLE/NAME``, :mod:`nvbm.pki`)
+#: and the node roles each runs: a UAV the player (its sensor source) and the front end, a rover the
+#: back end and the smoother (both node role ``backend``), the ground the station.
+VEHICLE_ROLES: dict[str, tuple[str, ...]] = {"uav": ("play", "frontend"), "rover": ("backend",),
+                                             "ground": ("station",)}
+
+#: Per node role, the streams it puts on the vehicle link (names of :func:`link_key`). Every role
+#: also puts its own ``status`` heartbeat and liveliness token. The nodes' link publishers are checked
+#: against it (:class:`~nvbm.messages.transport.NodeIO`) and the rover's access control
+#: (:mod:`nvbm.secure`) allows exactly this, so neither can drift from the other.
+LINK_PUTS: dict[str, tuple[str, ...]] = {
+    "play": ("truth",),
+    "frontend": ("imu", "nvbm", "tracks"),
+    "backend": ("tdkf", "smoother", "calibration"),
+    "station": (),
+}
+#: Per node role, the streams it subscribes on the vehicle link; every role also watches ``alive/**``.
+LINK_SUBS: dict[str, tuple[str, ...]] = {
+    "play": (),
+    "frontend": ("tdkf", "calibration"),
+    "backend": ("imu", "tracks", "nvbm", "calibration"),
+    "station": ("imu", "nvbm", "tracks", "tdkf", "smoother", "truth", "calibration", "status"),
+}
+#: The UAV's same-host bus (never a vehicle link): the player puts, the front end subscribes.
+LOCAL_PUTS: dict[str, tuple[str, ...]] = {"play": ("events", "imu")}
+LOCAL_SUBS: dict[str, tuple[str, ...]] = {"frontend": ("events", "imu")}
+
+
+def link_key(keys: Keys, stream: str) -> str:
+    """The key expression of a stream name of :data:`LINK_PUTS` / :data:`LINK_SUBS` (``status``: every
+    node's heartbeat, a wildcard; ``calibration``: the rover's published calibration)."""
+    special = {"calibration": f"{keys.prefix}/{keys.rover}/calibration", "status": keys.all_status,
+               "events": keys.events}
+    if stream in special:
+        return special[stream]
+    streams = keys.link_streams()
+    if stream not in streams:
+        raise KeysError(f"stream {stream!r}: expected one of {', '.join([*streams, *special])}")
+    return streams[stream]

@@ -31,7 +31,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 from .errors import NvbmError
-from .keys import Keys
+from .keys import LINK_PUTS, LINK_SUBS, LOCAL_PUTS, LOCAL_SUBS, Keys, link_key
 from .ratelimit import RateLimitedLog
 from .wire import DEFAULT_LIMITS, Message, Status, WireError, WireLimits, decode, encode
 
@@ -166,10 +166,18 @@ class NodeIO:
         keys: the key expressions.
         role, name: this node (its liveliness token is ``keys.alive(role, name)``).
         inbox: the queue decoded messages go to (a new one by default).
+        bus: ``"link"`` (the vehicle link) or ``"local"`` (the UAV's same-host bus): a node role of
+            :data:`~nvbm.messages.keys.LINK_PUTS` may declare only the publishers and subscribers its
+            role's tables list for that bus (the tables the rover's access control is generated from).
     """
 
-    def __init__(self, session, keys: Keys, role: str, name: str, inbox: "queue.Queue[Received] | None" = None):
+    def __init__(self, session, keys: Keys, role: str, name: str, inbox: "queue.Queue[Received] | None" = None,
+                 bus: str = "link"):
         import zenoh
+
+        if bus not in ("link", "local"):
+            raise TransportError(f"NodeIO bus {bus!r}: expected 'link' or 'local'")
+        self.bus = bus
 
         self._zenoh = zenoh
         self.session = session
@@ -208,6 +216,7 @@ class NodeIO:
         (Zenoh's default ``data`` if ``None``); each priority has its own transmission queue on a
         link and the higher one is served first, also where the hub forwards.
         """
+        self._check_declared("put", stream, key)
         z = self._zenoh
         cc = z.CongestionControl.DROP if drop else z.CongestionControl.BLOCK
         kw = {}
@@ -245,6 +254,7 @@ class NodeIO:
                   callback: Callable[[Received], None] | None = None, limits: WireLimits = DEFAULT_LIMITS) -> None:
         """Decode every sample on ``key`` into the inbox (or hand it to ``callback``, in zenoh's thread);
         ``limits``: the largest batches accepted (a node passes its rig's, :meth:`WireLimits.for_rig`)."""
+        self._check_declared("subscribe", stream, key)
         st = self._stats(stream)
         sink = callback or self.inbox.put
 
@@ -266,6 +276,18 @@ class NodeIO:
                                         stream)
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
+
+    def _check_declared(self, what: str, stream: str, key: str) -> None:
+        """A node role's publisher or subscriber must be in its table (keys.py), on the table's key: what
+        the access control allows is then what the node declares. Roles outside the tables (tools) pass."""
+        if self.role not in LINK_PUTS:
+            return
+        tables = {("put", "link"): LINK_PUTS, ("subscribe", "link"): LINK_SUBS, ("put", "local"): LOCAL_PUTS,
+                  ("subscribe", "local"): LOCAL_SUBS}
+        allowed = tables[(what, self.bus)].get(self.role, ())
+        if stream not in allowed or key != link_key(self.keys, stream):
+            raise TransportError(f"{self.role}/{self.name}: {what} {stream!r} on {key!r} on the {self.bus} bus is not in "
+                                 f"its role's table (nvbm.messages.keys; allowed: {', '.join(allowed) or 'none'})")
 
     def watch_alive(self, callback: Callable[[str, str, bool], None]) -> None:
         """``callback(role, name, alive)`` for every liveliness token, present ones first."""

@@ -218,6 +218,9 @@ def _link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prefix", default="nvbm", help="key prefix (default nvbm)")
     p.add_argument("--uav", default="uav", help="UAV name in the keys")
     p.add_argument("--rover", default="rover", help="rover name in the keys")
+    p.add_argument("--pki", type=Path, default=None, metavar="DIR",
+                   help="secure links: TLS with mutual authentication by DIR's ca.crt and this node's ROLE/NAME.crt "
+                        "(nvbm pki; its common name must be this node's name), access control on a router")
     p.add_argument("--nice", type=int, default=0,
                    help="niceness increment of this node's process (e.g. 5: below the filter's path; "
                         "negative needs root)")
@@ -228,7 +231,7 @@ def _link_args(p: argparse.ArgumentParser) -> None:
 
 def _link_kw(a: argparse.Namespace) -> dict:
     return dict(zenoh=a.zenoh, mode=a.mode, listen=a.listen, connect=a.connect, no_shm=a.no_shm, prefix=a.prefix,
-                uav=a.uav, rover=a.rover)
+                uav=a.uav, rover=a.rover, pki=a.pki)
 
 
 def add_node_commands(sub) -> None:
@@ -284,9 +287,10 @@ def add_node_commands(sub) -> None:
     p.add_argument("--view", choices=("auto", "tty", "log", "none"), default="auto")
     p.add_argument("--no-record", action="store_true", help="no MCAP recording")
     p.add_argument("--rig", type=Path, default=None, help="accepted for symmetry; the station needs no rig")
+    p.add_argument("--name", default="ground", help="node name in its liveliness token and certificate (default ground)")
     _link_args(p)
     p.set_defaults(func=prioritised(lambda a: cmd_station(a.out, view=a.view, record=not a.no_record,
-                                                           **_link_kw(a))))
+                                                           name=a.name, **_link_kw(a))))
 
     p = sub.add_parser("up", help="play + frontend + backend + station as processes on localhost; compare")
     p.add_argument("recording", help="recording folder or scenario name")
@@ -308,12 +312,40 @@ def add_node_commands(sub) -> None:
     p.add_argument("--loop-s", type=float, default=None, metavar="S",
                    help="the player replays the recording in a loop for S seconds (nvbm play --loop-s): a long "
                         "run from a short recording (bench/soak.py)")
+    p.add_argument("--secure", action="store_true",
+                   help="TLS links with mutual authentication and the rover's access control, with a throwaway "
+                        "PKI in OUT/pki (0700; never in the recordings)")
     p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.set_defaults(func=lambda a: cmd_up(a.recording, a.out, rate=a.rate, seed=a.seed, duration_s=a.duration,
                                          estimators=a.estimators, offline=not a.no_offline, live=a.live,
                                          realtime=a.realtime, smoother_realtime=a.smoother_realtime,
                                          nice=parse_nice(a.nice), loop_s=a.loop_s,
-                                         force=a.force))
+                                         force=a.force, secure=a.secure))
+
+
+def add_pki_commands(sub) -> None:
+    """``nvbm pki init DIR | issue DIR --role R --name N [--host H ...] [--days N] | list DIR`` (:mod:`nvbm.pki`)."""
+    from . import pki
+
+    p = sub.add_parser("pki", help="a deployment's CA and per-vehicle certificates for secure links (--pki)")
+    ps = p.add_subparsers(dest="pki_command", metavar="ACTION", required=True)
+    a = ps.add_parser("init", help="make a CA in DIR (created 0700; ca.key 0600 stays there, ca.crt goes to every node)")
+    a.add_argument("dir", type=Path)
+    a.add_argument("--days", type=int, default=pki.MAX_DAYS, help=f"CA validity (default {pki.MAX_DAYS})")
+    a.set_defaults(func=lambda a: print(f"wrote {pki.init(a.dir, days=a.days)} (key: {a.dir / pki.CA_KEY}, 0600)") or 0)
+    a = ps.add_parser("issue", help="a key (0600) and a certificate with common name ROLE/NAME, signed by DIR's CA")
+    a.add_argument("dir", type=Path)
+    a.add_argument("--role", required=True, help="uav (play, frontend), rover (backend, smoother) or ground (station)")
+    a.add_argument("--name", required=True, help="the vehicle's name: --uav of a UAV's nodes, --name of a rover's "
+                   "back end (default the rover's) or a station")
+    a.add_argument("--host", action="append", default=[], metavar="DNS_OR_IP",
+                   help="a subject alternative name (repeatable): the addresses others connect to (a rover's)")
+    a.add_argument("--days", type=int, default=pki.DEFAULT_DAYS, help=f"validity (default {pki.DEFAULT_DAYS})")
+    a.set_defaults(func=lambda a: print(f"wrote {pki.issue(a.dir, a.role, a.name, hosts=a.host, days=a.days)} "
+                                        f"and its key (0600)") or 0)
+    a = ps.add_parser("list", help="the certificates in DIR: common name, expiry, hosts (never a key)")
+    a.add_argument("dir", type=Path)
+    a.set_defaults(func=lambda a: print(pki.list_text(a.dir)) or 0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -365,6 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=FORCE_HELP + "; --overwrite is an alias. An input is never written over")
 
     add_node_commands(sub)  # play, frontend, backend, station, up (Zenoh nodes)
+    add_pki_commands(sub)  # pki init | issue | list (secure links)
 
     sub.add_parser("deploy-dir", help="print the folder of the packaged Zenoh configs, systemd units and netns "
                    "script (deploy/ of a checkout, nvbm/deploy of an install)")

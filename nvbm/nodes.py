@@ -74,6 +74,20 @@ def _options(mode: str | None, listen: str | None, connect: str | None, no_shm: 
                           shared_memory=False if no_shm else None)
 
 
+def _link_config(zenoh: Path | None, opts, pki: Path | None, role: str, name: str, keys):
+    """The link session's config: ``zenoh`` with the overrides, made secure with ``--pki`` (:mod:`nvbm.secure`:
+    TLS, mutual TLS, the certificate ``ROLE/name`` -- refused when it is not this node's -- and on a
+    router the access control)."""
+    from nvbm.messages.transport import make_config
+
+    cfg = make_config(zenoh, opts)
+    if pki is not None:
+        from .secure import secure_config
+
+        secure_config(cfg, pki, role, name, keys)
+    return cfg
+
+
 def _local_config(endpoint: str, *, listen: bool):
     from nvbm.messages.transport import SessionOptions, make_config
 
@@ -114,7 +128,8 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
              mode: str | None = None, connect: str | None = None, listen: str | None = None, no_shm: bool = False,
              rig: Path | None = None, prefix: str = "nvbm", uav: str = "uav", rover: str = "rover",
              wait_for: str = "frontend", wait_s: float = 180.0, events_topic: str | None = None,
-             imu_topic: str | None = None, loop: bool = False, loop_s: float | None = None) -> int:
+             imu_topic: str | None = None, loop: bool = False, loop_s: float | None = None,
+             pki: Path | None = None) -> int:
     """``nvbm play``: replay a recording of any readable format (events + IMU on the local bus, truth on the link).
 
     ``loop``: pass after pass with continuous time (:mod:`nvbm.play`), until stopped or, with
@@ -142,9 +157,9 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
 
     link_cfg = None
     if zenoh is not None or connect is not None:
-        link_cfg = make_config(zenoh, _options(mode or "client", listen, connect, no_shm))
+        link_cfg = _link_config(zenoh, _options(mode or "client", listen, connect, no_shm), pki, "play", uav, keys)
     with open_session(_local_config(local, listen=False)) as ls:
-        lio = NodeIO(ls, keys, "play", uav)
+        lio = NodeIO(ls, keys, "play", uav, bus="local")
         lio.watch_alive(lambda r, n, a: seen.__setitem__((r, n), a))
         settle()
         lio.announce()
@@ -170,7 +185,7 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
                  sync_s: float = 0.01,
                  mode: str | None = None,
                  connect: str | None = None, listen: str | None = None, no_shm: bool = False, prefix: str = "nvbm",
-                 uav: str = "uav", rover: str = "rover") -> int:
+                 uav: str = "uav", rover: str = "rover", pki: Path | None = None) -> int:
     """``nvbm frontend``: the UAV's front end (local bus in, NVBMs / tracks / IMU to the rover)."""
     from nvbm.frontend.ltkf import LtkfConfig
     from nvbm.frontend.node import FrontendNode
@@ -182,10 +197,10 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
     r = _load_rig(rig)
     keys = _keys(prefix, uav, rover)
     stop = _stop_event()
-    link_cfg = make_config(zenoh, _options(mode, listen, connect, no_shm))
+    link_cfg = _link_config(zenoh, _options(mode, listen, connect, no_shm), pki, "frontend", uav, keys)
     with open_session(link_cfg) as ks, open_session(_local_config(local, listen=True)) as ls:
         kio = NodeIO(ks, keys, "frontend", uav)
-        lio = NodeIO(ls, keys, "frontend", uav)
+        lio = NodeIO(ls, keys, "frontend", uav, bus="local")
         node = FrontendNode(r, keys, lio, kio, FrontEndConfig(ltkf=LtkfConfig(stale_s=stale_s)),
                             sync_s=sync_s)
         try:
@@ -210,7 +225,7 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
 
 def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str = "tdkf,smoother",
                 name: str | None = None, mode: str | None = None, connect: str | None = None, listen: str | None = None, no_shm: bool = False,
-                prefix: str = "nvbm", uav: str = "uav", rover: str = "rover") -> int:
+                prefix: str = "nvbm", uav: str = "uav", rover: str = "rover", pki: Path | None = None) -> int:
     """``nvbm backend``: the rover's estimators (TDKF and/or fixed-lag smoother); the Zenoh hub."""
     from nvbm.backend.node import BackendNode, BackendNodeOptions
     from nvbm.messages.transport import NodeIO, make_config, open_session
@@ -219,8 +234,9 @@ def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str 
     r = _load_rig(rig)
     keys = _keys(prefix, uav, rover)
     opts = BackendNodeOptions(estimators=est)
+    cfg = _link_config(zenoh, _options(mode, listen, connect, no_shm), pki, "backend", name or rover, keys)
     stop = _stop_event()
-    with open_session(make_config(zenoh, _options(mode, listen, connect, no_shm))) as s:
+    with open_session(cfg) as s:
         io = NodeIO(s, keys, "backend", name or rover)
         node = BackendNode(r, keys, io, opts)
         settle()
@@ -238,7 +254,8 @@ def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str 
 
 def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None, connect: str | None = None,
                 listen: str | None = None, no_shm: bool = False, prefix: str = "nvbm", uav: str = "uav",
-                rover: str = "rover", view: str = "auto", record: bool = True, name: str = "ground") -> int:
+                rover: str = "rover", view: str = "auto", record: bool = True, name: str = "ground",
+                pki: Path | None = None) -> int:
     """``nvbm station``: the ground station (live view, MCAP recording, TUM files and report at the end)."""
     from nvbm.messages.outdir import ensure_dir
     from nvbm.messages.transport import NodeIO, make_config, open_session
@@ -246,6 +263,7 @@ def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None
 
     ensure_dir(out, kind="station")  # a bad --out fails here, before any session opens
     keys = _keys(prefix, uav, rover)
+    cfg = _link_config(zenoh, _options(mode, listen, connect, no_shm), pki, "station", name, keys)
     stop = _stop_event()
     show = None
     if view == "tty" or (view == "auto" and sys.stdout.isatty()):
@@ -255,7 +273,7 @@ def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None
     elif view == "log":
         def show(text: str) -> None:
             print(text + "\n", flush=True)
-    with open_session(make_config(zenoh, _options(mode, listen, connect, no_shm))) as s:
+    with open_session(cfg) as s:
         io = NodeIO(s, keys, "station", name)
         node = StationNode(keys, io, out, record=record, view=show)
         settle()

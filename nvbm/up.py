@@ -138,12 +138,33 @@ def _compile_front_end(rig) -> None:
         note.cancel()
 
 
+#: ``nvbm up --secure``'s PKI folder inside ``out``, and the certificates it issues (vehicle role, name):
+#: the node names ``nvbm up`` gives its processes
+PKI_DIR = "pki"
+UP_CERTS = (("rover", "rover"), ("rover", "rover-smoother"), ("uav", "uav"), ("ground", "ground"))
+
+
+def throwaway_pki(folder: Path) -> Path:
+    """A fresh CA and the :data:`UP_CERTS` in ``folder`` (0700, keys 0600) for one ``nvbm up --secure``
+    run on localhost (the rover's certificate names ``127.0.0.1`` and ``localhost``)."""
+    from . import pki
+
+    pki.init(folder, days=1)
+    for role, name in UP_CERTS:
+        pki.issue(folder, role, name, hosts=("127.0.0.1", "localhost") if role == "rover" else (), days=1)
+    return folder
+
+
 def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, duration_s: float | None = None,
            estimators: str = "tdkf,smoother", offline: bool = True, live: bool = False,
            timeout_s: float | None = None, nice: dict[str, int] | None = None,
            realtime: int = UP_REALTIME, smoother_realtime: int | None = None, loop_s: float | None = None,
-           force: bool = False) -> int:
+           force: bool = False, secure: bool = False) -> int:
     """``nvbm up``: play, front end, back end and station as separate processes on localhost.
+
+    ``secure`` (``--secure``): every link is TLS with mutual authentication and the back end's router
+    enforces the access control (:mod:`nvbm.secure`), with a throwaway PKI (:func:`throwaway_pki`) in
+    ``out/pki`` (0700; beside the recording and the station's folder, never in them).
 
     ``realtime``: ``SCHED_RR`` priority of :data:`~nvbm.scheduling.UP_REALTIME_NODES` where this
     process may use it (0: off); the smoother's ``smoother_realtime``, by default
@@ -180,6 +201,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     rt_of = up_priorities(rt, smoother_realtime)
     prepare_dir(out, kind="up", force=force)  # an earlier up's recording/, live/, offline/ go with it
     rec_dir = resolve_recording(recording, out, seed=seed, duration_s=duration_s).resolve()
+    pki_args = ["--pki", str(throwaway_pki(out / PKI_DIR))] if secure else []
     from nvbm.messages.recording import open_recording
 
     rec = open_recording(rec_dir)
@@ -191,7 +213,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     live_dir = out / "live"
-    common = ["--no-shm", "--prefix", "nvbm"]
+    common = ["--no-shm", "--prefix", "nvbm", *pki_args]
     specs = [("backend", ["--rig", rig, "--mode", "router", "--listen", hub, "--estimators", "tdkf", *common])]
     if "smoother" in est:  # its own process: a GTSAM update holds the GIL and would delay the filter
         specs.append(("smoother", ["--rig", rig, "--mode", "client", "--connect", hub, "--estimators", "smoother",
@@ -256,7 +278,8 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
         prio = f"front end, back end, station SCHED_RR {rt}" + (
             f", smoother {rt_of.get('smoother', 'normal class')}" if "smoother" in est else "")
     prio += "; niceness " + (", ".join(f"{k} {v:+d}" for k, v in nice.items() if v) or "default")
-    text = comparison_text(report, off, rate=rate) + f"\npriorities: {prio}"
+    text = comparison_text(report, off, rate=rate) + f"\npriorities: {prio}" + (
+        f"\nlinks: TLS, mutual authentication, access control (throwaway PKI in {out / PKI_DIR})" if secure else "")
     (out / "comparison.md").write_text(text + "\n")
     print(text)
     none = silent_estimators(report, est)
