@@ -218,9 +218,9 @@ def _link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prefix", default="nvbm", help="key prefix (default nvbm)")
     p.add_argument("--uav", default="uav", help="UAV name in the keys")
     p.add_argument("--rover", default="rover", help="rover name in the keys")
-    p.add_argument("--pki", type=Path, default=None, metavar="DIR",
+    p.add_argument("--pki", type=lambda v: Path(v) if v else None, default=None, metavar="DIR",
                    help="secure links: TLS with mutual authentication by DIR's ca.crt and this node's ROLE/NAME.crt "
-                        "(nvbm pki; its common name must be this node's name), access control on a router")
+                        "(nvbm pki; its common name must be this node's name), access control on a router; empty: plain TCP")
     p.add_argument("--nice", type=int, default=0,
                    help="niceness increment of this node's process (e.g. 5: below the filter's path; "
                         "negative needs root)")

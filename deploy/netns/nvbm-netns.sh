@@ -15,11 +15,15 @@
 #   nvbm-netns.sh link-down | link-up     cut / restore the uav-rover link (on both ends)
 #   nvbm-netns.sh loss PCT | loss-clear   drop PCT % of packets on the uav-rover link (nft numgen)
 #   nvbm-netns.sh where                   the Zenoh configs' folder and the Python the nodes run with
+#   nvbm-netns.sh pki DIR                 a throwaway PKI for the namespaces in DIR (nvbm pki: the rover's
+#                                         certificate names its link addresses and 127.0.0.1; rover-smoother,
+#                                         uav, ground)
 #   nvbm-netns.sh demo RECORDING OUT [RATE]
 #                                         up, run backend + smoother (rover), station (ground), frontend
 #                                         and play (uav), wait for the player, stop all, down
 #                                         (SCHED_RR priorities: NVBM_REALTIME, default 10, and
-#                                         NVBM_SMOOTHER_REALTIME, default 5; 0: normal class)
+#                                         NVBM_SMOOTHER_REALTIME, default 5; 0: normal class;
+#                                         NVBM_PKI=DIR: secure links, every node with --pki DIR)
 set -euo pipefail
 
 P="${NVBM_NS_PREFIX:-nvbm-}"
@@ -108,9 +112,21 @@ loss_clear() {
   for r in uav rover; do in_ns "$r" nft delete table inet nvbm_loss 2>/dev/null || true; done
 }
 
+make_pki() {
+  local dir="$1"
+  "$PY" -m nvbm.cli pki init "$dir"
+  "$PY" -m nvbm.cli pki issue "$dir" --role rover --name rover --host "$ROVER_UAV_IP" --host "$ROVER_GROUND_IP" \
+    --host 127.0.0.1
+  "$PY" -m nvbm.cli pki issue "$dir" --role rover --name rover-smoother
+  "$PY" -m nvbm.cli pki issue "$dir" --role uav --name uav
+  "$PY" -m nvbm.cli pki issue "$dir" --role ground --name ground
+}
+
 demo() {
   local rec="$1" out="$2" rate="${3:-1}"
   local rig="$rec/rig.toml" node=("$PY" -m nvbm.distributed) pids=()
+  local sec=()
+  if [[ -n "${NVBM_PKI:-}" ]]; then sec=(--pki "$NVBM_PKI"); fi
   local RT="${NVBM_REALTIME:-10}" RT_SMOOTHER="${NVBM_SMOOTHER_REALTIME:-5}"
   mkdir -p "$out/logs"
   up
@@ -118,23 +134,23 @@ demo() {
   # script ignore SIGINT) makes each close its session and exit
   trap 'kill -TERM "${pids[@]}" 2>/dev/null || true; sleep 3; kill -KILL "${pids[@]}" 2>/dev/null || true; down' EXIT
   ip netns exec "$(ns rover)" "${node[@]}" backend --zenoh "$DEPLOY/rover.json5" --rig "$rig" --estimators tdkf \
-    --realtime "$RT" >"$out/logs/backend.log" 2>&1 &
+    --realtime "$RT" "${sec[@]}" >"$out/logs/backend.log" 2>&1 &
   pids+=($!)
   sleep 3
   # the smoother in its own process (a GTSAM update holds the GIL), a client of the rover's hub,
   # real-time below the filter's path (as `nvbm up` runs it)
   ip netns exec "$(ns rover)" "${node[@]}" backend --zenoh "$DEPLOY/rover.json5" --mode client --listen "" \
     --connect "tcp/127.0.0.1:$PORT" --rig "$rig" --estimators smoother --name rover-smoother \
-    --realtime "$RT_SMOOTHER" >"$out/logs/smoother.log" 2>&1 &
+    --realtime "$RT_SMOOTHER" "${sec[@]}" >"$out/logs/smoother.log" 2>&1 &
   pids+=($!)
   ip netns exec "$(ns ground)" "${node[@]}" station --zenoh "$DEPLOY/ground.json5" \
-    --connect "tcp/$ROVER_GROUND_IP:$PORT" --out "$out/station" --view none --realtime "$RT" >"$out/logs/station.log" 2>&1 &
+    --connect "tcp/$ROVER_GROUND_IP:$PORT" --out "$out/station" --view none --realtime "$RT" "${sec[@]}" >"$out/logs/station.log" 2>&1 &
   pids+=($!)
   ip netns exec "$(ns uav)" "${node[@]}" frontend --zenoh "$DEPLOY/uav.json5" --connect "tcp/$ROVER_UAV_IP:$PORT" \
-    --rig "$rig" --realtime "$RT" >"$out/logs/frontend.log" 2>&1 &
+    --rig "$rig" --realtime "$RT" "${sec[@]}" >"$out/logs/frontend.log" 2>&1 &
   pids+=($!)
   ip netns exec "$(ns uav)" "${node[@]}" play "$rec" --rate "$rate" --zenoh "$DEPLOY/uav.json5" \
-    --connect "tcp/$ROVER_UAV_IP:$PORT" --wait-for frontend,backend,station >"$out/logs/play.log" 2>&1
+    --connect "tcp/$ROVER_UAV_IP:$PORT" --wait-for frontend,backend,station "${sec[@]}" >"$out/logs/play.log" 2>&1
   sleep 1
   for i in 3 0 1 2; do  # frontend, backend, smoother, then the station (it writes its report on the way out)
     kill -TERM "${pids[$i]}" 2>/dev/null || true
@@ -156,6 +172,7 @@ case "$cmd" in
   loss) PCT="$1"; loss ;;
   loss-clear) loss_clear ;;
   where) echo "deploy=$DEPLOY python=$PY" ;;
+  pki) make_pki "$1" ;;
   addresses) echo "uav=$UAV_IP rover_uav=$ROVER_UAV_IP rover_ground=$ROVER_GROUND_IP ground=$GROUND_IP port=$PORT" ;;
   demo) demo "$@" ;;
   *) sed -n '2,22p' "$0"; exit 2 ;;
