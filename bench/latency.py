@@ -4,6 +4,7 @@
     python bench/latency.py --repeat 3           # three loopback runs (the load average before each)
     python bench/latency.py --netns              # ... and the same across the uav/rover/ground namespaces (root)
     python bench/latency.py --codec-only
+    python bench/latency.py --secure --repeat 4  # TLS (mutual, access control) vs plain TCP, alternating runs
 
 Latency: from the window close on the UAV (the ``stamp_ns`` of the tracks / NVBM the front end
 publishes right after the IMU sample that closes the window) to the estimate's arrival at the
@@ -369,14 +370,54 @@ def zenoh_reference(rate: float = 1000.0, dur_s: float = 6.0) -> dict | None:
     return {**cpu, "rate": rate, "us_per_msg": sum(cpu.values()) / 100.0 / rate * 1e6}
 
 
-def run_loopback(rec: Path, rate: float, out: Path) -> tuple[dict, dict, NodeLoad]:
+def run_loopback(rec: Path, rate: float, out: Path, secure: bool = False) -> tuple[dict, dict, NodeLoad]:
     from nvbm.up import cmd_up
 
     with NodeLoad() as load:
-        cmd_up(str(rec), out, rate=rate, estimators="tdkf,smoother", offline=False, timeout_s=120)
+        cmd_up(str(rec), out, rate=rate, estimators="tdkf,smoother", offline=False, timeout_s=120, secure=secure)
     prio = [line for line in (out / "comparison.md").read_text().splitlines() if line.startswith("priorities:")]
     print(prio[0] if prio else "priorities: ?")
     return json.loads((out / "live" / "report.json").read_text()), node_hops(out / "logs"), load
+
+
+def secure_figures(rec: Path, rate: float, tmp: Path, repeat: int) -> None:
+    """TLS (``nvbm up --secure``: mutual TLS, the rover's access control) against plain TCP, alternating
+    the two ``repeat`` times (TCP first in odd pairs, TLS first in even ones: a drifting load favours
+    neither), one row per run, then the median of each figure per transport."""
+    rows: dict[str, list[dict]] = {"tcp": [], "tls": []}
+    print("\n## TLS vs plain TCP (nvbm up, loopback, alternating)\n")
+    print("| run | links | load before | tdkf p50 / p99 ms | smoother p50 / p99 ms | received tdkf | CPU % "
+          "play / frontend / backend / smoother / station |")
+    print("|---|---|---|---|---|---|---|")
+    k = 0
+    for pair in range(repeat):
+        for links in (("tcp", "tls") if pair % 2 == 0 else ("tls", "tcp")):
+            k += 1
+            load0 = os.getloadavg()[0]
+            report, _hops, load = run_loopback(rec, rate, tmp / f"{links}{pair}", secure=links == "tls")
+            lat, cpu = report.get("latency_ms", {}), {r.split()[0]: c for r, (c, _i) in load.figures().items()}
+            row = {"load": load0, "cpu": cpu, **{f"{n}_{q}": lat.get(n, {}).get(q, float("nan"))
+                                                for n in ("tdkf", "smoother") for q in ("p50", "p99")},
+                   "ratio": report.get("estimates", {}).get("tdkf", {}).get("ratio", float("nan"))}
+            rows[links].append(row)
+            print(f"| {k} | {links} | {load0:.2f} | {row['tdkf_p50']:.2f} / {row['tdkf_p99']:.2f} | "
+                  f"{row['smoother_p50']:.2f} / {row['smoother_p99']:.2f} | {100 * row['ratio']:.1f} % | "
+                  + " / ".join(f"{cpu.get(r, float('nan')):.0f}" for r in ("play", "frontend", "backend", "smoother",
+                                                                           "station")) + " |", flush=True)
+    print(f"\n| median of {repeat} runs | tdkf p50 | tdkf p99 | smoother p50 | smoother p99 | CPU % play / frontend / "
+          "backend / smoother / station |")
+    print("|---|---|---|---|---|---|")
+    med = {}
+    for links, rs in rows.items():
+        m = {q: float(np.nanmedian([r[q] for r in rs])) for q in ("tdkf_p50", "tdkf_p99", "smoother_p50",
+                                                                   "smoother_p99")}
+        c = {r: float(np.nanmedian([x["cpu"].get(r, np.nan) for x in rs])) for r in
+             ("play", "frontend", "backend", "smoother", "station")}
+        med[links] = m
+        print(f"| {links} | {m['tdkf_p50']:.2f} | {m['tdkf_p99']:.2f} | {m['smoother_p50']:.2f} | "
+              f"{m['smoother_p99']:.2f} | " + " / ".join(f"{v:.0f}" for v in c.values()) + " |")
+    print(f"\nTLS - TCP on the TDKF's median p99: {med['tls']['tdkf_p99'] - med['tcp']['tdkf_p99']:+.2f} ms; "
+          f"p50: {med['tls']['tdkf_p50'] - med['tcp']['tdkf_p50']:+.2f} ms (load average now {os.getloadavg()[0]:.2f})")
 
 
 def run_netns(rec: Path, rate: float, out: Path) -> dict:
@@ -393,7 +434,9 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=1.0)
     ap.add_argument("--netns", action="store_true", help="also across network namespaces (root, iproute2)")
     ap.add_argument("--codec-only", action="store_true")
-    ap.add_argument("--repeat", type=int, default=1, help="loopback runs (default 1)")
+    ap.add_argument("--repeat", type=int, default=1, help="loopback runs (default 1); with --secure, TCP/TLS pairs")
+    ap.add_argument("--secure", action="store_true",
+                    help="TLS (nvbm up --secure) vs plain TCP, alternating --repeat pairs, p50/p99 and CPU per node")
     a = ap.parse_args()
     print("## wire codec (msgspec msgpack, array-like structs) vs json and pickle of the numpy rows\n")
     codec_figures()
@@ -404,6 +447,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         rec = Path(run_sim(a.scenario, tmp / "rec", seed=0, duration_s=a.duration, fmt="npz", progress=False))
+        if a.secure:
+            secure_figures(rec, a.rate, tmp, max(1, a.repeat))
+            return 0
         runs = []
         zref = zenoh_reference()
         for k in range(a.repeat):

@@ -5,6 +5,7 @@ nodes and a legitimate observer saw, never only against the attacker's own error
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -126,3 +127,81 @@ def test_forged_messages_are_dropped_and_the_run_goes_on(cluster, square3, tmp_p
     assert rep["tdkf_metrics"]["position_error_norm_mean_m"] < 0.02
     for name in cluster.procs:
         assert "PRIVATE KEY" not in cluster.log(name)
+
+
+
+def test_rotate_while_the_rover_runs_then_revoke(cluster, square3, tmp_path):
+    """Rotation: the UAV's re-issued certificate (new key, same name) connects to the running rover --
+    its access control names the vehicle, not the key -- and its IMU and token reach a station.
+    Revocation: the UAV's .crt taken out of the rover's folder and the rover restarted: the UAV still
+    completes the TLS handshake (Zenoh has no CRL check) but matches no subject, so its token and its
+    puts reach nobody, while a valid vehicle's messages sent after them do."""
+    from nvbm import pki
+
+    d = deployment(tmp_path)
+    port = free_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    rover = ["--rig", str(square3 / "rig.toml"), "--mode", "router", "--listen", hub, "--estimators", "tdkf",
+             "--no-shm", "--pki", str(d)]
+    cluster.start("backend", "backend", *rover)
+    wait_port(hub)
+    tls, ca, keys = f"tls/127.0.0.1:{port}", d / "ca.crt", Keys()
+    old = (d / "uav" / "uav.key").read_bytes()
+    pki.issue(d, "uav", "uav")  # rotation: a new key and certificate under the same name
+    assert (d / "uav" / "uav.key").read_bytes() != old
+    uav_pair = tmp_path / "uav-pair"  # what the UAV holds
+    uav_pair.mkdir()
+    for ext in ("crt", "key"):
+        (uav_pair / f"uav.{ext}").write_bytes((d / "uav" / f"uav.{ext}").read_bytes())
+    os.chmod(uav_pair / "uav.key", 0o600)
+    imu: list[int] = []
+    tokens: list[str] = []
+    status: list[str] = []
+
+    def open_as(cert):
+        return open_session(client_config(tls, ca=ca, cert=cert, timeout_ms=60_000))
+
+    def send_imu(session, until) -> None:
+        tok = session.liveliness().declare_token(keys.alive("frontend", "uav"))
+        pub = session.declare_publisher(keys.imu)
+        k = 0
+        while not until(k):
+            pub.put(_fake_imu(k))
+            k += 1
+            time.sleep(0.02)
+        pub.undeclare()
+        tok.undeclare()
+
+    with open_as(d / "ground" / "watch.crt") as watch:
+        subs = [watch.declare_subscriber(keys.imu, lambda smp: imu.append(decode(smp.payload.to_bytes(), ImuBatch).seq)),
+                watch.declare_subscriber(keys.all_status, lambda smp: status.append(str(smp.key_expr))),
+                watch.liveliness().declare_subscriber(keys.all_alive, lambda smp: tokens.append(str(smp.key_expr)),
+                                                     history=True)]
+        wait_alive(watch, ("backend",))
+        t_end = time.monotonic() + 60
+        with open_as(uav_pair / "uav.crt") as uav:  # the rotated certificate; the rover never restarted
+            send_imu(uav, lambda k: len(imu) >= 20 or time.monotonic() > t_end)
+        assert len(imu) >= 20 and "nvbm/alive/frontend/uav" in tokens, (imu, tokens)
+        # revoke: the rover's folder no longer lists the UAV; the rover restarts on the same port
+        assert cluster.stop("backend") == 0
+        (d / "uav" / "uav.crt").unlink()
+        (d / "uav" / "uav.key").unlink()
+        imu.clear()
+        tokens.clear()
+        cluster.start("backend2", "backend", *rover)
+        wait_alive(watch, ("backend",))  # the watcher's session found the restarted rover
+        with open_as(uav_pair / "uav.crt") as uav:  # the handshake still succeeds: no CRL in Zenoh
+            send_imu(uav, lambda k: k >= 20)
+        with open_as(d / "ground" / "rogue.crt") as later:  # a valid vehicle, after the revoked one
+            pub = later.declare_publisher(keys.status("station", "rogue"))
+            t_end = time.monotonic() + 60
+            while "nvbm/status/station/rogue" not in status and time.monotonic() < t_end:
+                pub.put(b"x")
+                time.sleep(0.05)
+            pub.undeclare()
+        for s in subs:
+            s.undeclare()
+    assert "nvbm/status/station/rogue" in status
+    assert imu == [] and "nvbm/alive/frontend/uav" not in tokens, (imu, tokens)
+    assert cluster.procs["backend2"].poll() is None
+    assert cluster.stop("backend2") == 0
