@@ -189,3 +189,22 @@ def test_nodeio_refuses_what_its_role_table_does_not_list():
         io.close()
         fe.close()
     assert zenoh  # imported: the session module is zenoh's
+
+
+def test_netns_script_makes_the_namespaces_pki(tmp_path):
+    """`nvbm-netns.sh pki DIR` (no root needed): the rover's certificate names its two link addresses and
+    127.0.0.1 (the smoother's connection), one certificate per node name the demo runs."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from nvbm.nodes import DEPLOY
+
+    env = dict(os.environ, NVBM_PYTHON=sys.executable)
+    r = subprocess.run(["bash", str(DEPLOY / "netns" / "nvbm-netns.sh"), "pki", str(tmp_path / "p")], env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "PRIVATE KEY" not in r.stdout + r.stderr
+    certs = {c.common_name: c for c in pki.certificates(Path(tmp_path / "p"))}
+    assert set(certs) == {"uav/uav", "rover/rover", "rover/rover-smoother", "ground/ground"}
+    assert set(certs["rover/rover"].hosts) == {"10.77.1.1", "10.77.2.1", "127.0.0.1"}
