@@ -13,8 +13,8 @@ checked against -- for every certificate in the rover's PKI folder: a subject pe
 (its common name) and the rules of its vehicle role. Zenoh checks them on the router's faces:
 *ingress* for what a client sends (its puts, its subscriber and token declarations), *egress* for
 what the router forwards to it. A certificate whose ``.crt`` is not in the rover's folder matches no
-subject and, with default deny, can neither put nor subscribe anything (how a vehicle is revoked:
-:func:`revocation`).
+subject and, with default deny, can neither put nor subscribe anything: that is how a vehicle is
+revoked (Zenoh 1.x checks no CRL; README, "Securing the links").
 """
 
 from __future__ import annotations
@@ -115,10 +115,3 @@ def secure_config(cfg, pki: Path, node_role: str, name: str, keys: Keys, *, acl:
         cfg.insert_json5("access_control", json.dumps(access_control(keys, deployment_subjects(pki))))
     return cfg
 
-
-def revocation() -> str:
-    """What revoking a certificate means here (README, "Securing the links")."""
-    return ("Zenoh 1.x has no CRL or OCSP check: a revoked certificate still completes the TLS handshake. "
-            "Remove its .crt from the rover's PKI folder and restart the rover's back end: its common name "
-            "then matches no access-control subject and, with default deny, it can neither put nor "
-            "subscribe. To shut it out at the handshake too, re-key: a new CA, every vehicle re-issued.")

@@ -93,6 +93,11 @@ def test_node_credentials_refusals(dep, tmp_path):
         pki.node_credentials(dep, "backend", "old")
     assert "EXPIRED" in pki.list_text(dep)
     assert ("rover", "old") not in deployment_subjects(dep)
+    # a key that is not the certificate's
+    pki.issue(dep, "uav", "uav3")
+    (dep / "uav" / "uav3.key").write_bytes((dep / "ground" / "ground.key").read_bytes())
+    with pytest.raises(pki.PkiError, match="does not belong to uav3.crt"):
+        pki.node_credentials(dep, "frontend", "uav3")
     # a key readable by others
     os.chmod(dep / "rover" / "rover.key", 0o644)
     with pytest.raises(pki.PkiError, match="expected 0600"):
