@@ -418,6 +418,12 @@ def secure_figures(rec: Path, rate: float, tmp: Path, repeat: int) -> None:
               f"{m['smoother_p99']:.2f} | " + " / ".join(f"{v:.0f}" for v in c.values()) + " |")
     print(f"\nTLS - TCP on the TDKF's median p99: {med['tls']['tdkf_p99'] - med['tcp']['tdkf_p99']:+.2f} ms; "
           f"p50: {med['tls']['tdkf_p50'] - med['tcp']['tdkf_p50']:+.2f} ms (load average now {os.getloadavg()[0]:.2f})")
+    # the two runs of a pair ran back to back, under nearly the same load: their difference is the
+    # steadier estimate of TLS's cost when the host's load drifts between pairs
+    paired = {q: float(np.median([b[q] - a[q] for a, b in zip(rows["tcp"], rows["tls"])]))
+              for q in ("tdkf_p50", "tdkf_p99", "smoother_p50", "smoother_p99")}
+    print("median over the pairs of (TLS - TCP): " + ", ".join(f"{q.replace('_', ' ')} {v:+.2f} ms"
+                                                              for q, v in paired.items()))
 
 
 def run_netns(rec: Path, rate: float, out: Path) -> dict:
