@@ -35,8 +35,9 @@ ROLES = ("play", "frontend", "backend", "station")
 #: The calibration key's publishers and subscribers, by role.
 CALIBRATION_ROLES = {"put": ("backend",), "take": ("frontend", "backend", "station")}
 #: The rover IMU key's publishers and subscribers, by role: ``rover`` is a process on the rover
-#: (its IMU driver, or ``nvbm play --role rover``, whose liveliness role is ``play`` under the rover's name).
-ROVER_IMU_ROLES = {"put": ("rover",), "take": ("backend", "station")}
+#: (its IMU driver, or ``nvbm play --role rover``: node role ``rover_play`` under the rover's name,
+#: a rover process in :data:`VEHICLE_ROLES`, so a UAV's certificate may never put it).
+ROVER_IMU_ROLES = {"put": ("rover_play",), "take": ("backend", "station")}
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 
@@ -148,7 +149,7 @@ class Keys:
 #: The vehicle roles of a deployment (a certificate's common name is ``ROLE/NAME``, :mod:`nvbm.pki`)
 #: and the node roles each runs: a UAV the player (its sensor source) and the front end, a rover the
 #: back end and the smoother (both node role ``backend``), the ground the station.
-VEHICLE_ROLES: dict[str, tuple[str, ...]] = {"uav": ("play", "frontend"), "rover": ("backend",),
+VEHICLE_ROLES: dict[str, tuple[str, ...]] = {"uav": ("play", "frontend"), "rover": ("backend", "rover_play"),
                                              "ground": ("station",)}
 
 #: Per node role, the streams it puts on the vehicle link (names of :func:`link_key`). Every role
@@ -159,14 +160,16 @@ LINK_PUTS: dict[str, tuple[str, ...]] = {
     "play": ("truth",),
     "frontend": ("imu", "nvbm", "tracks"),
     "backend": ("tdkf", "smoother", "calibration"),
+    "rover_play": ("rover_imu",),
     "station": (),
 }
 #: Per node role, the streams it subscribes on the vehicle link; every role also watches ``alive/**``.
 LINK_SUBS: dict[str, tuple[str, ...]] = {
     "play": (),
     "frontend": ("tdkf", "calibration"),
-    "backend": ("imu", "tracks", "nvbm", "calibration"),
-    "station": ("imu", "nvbm", "tracks", "tdkf", "smoother", "truth", "calibration", "status"),
+    "backend": ("imu", "tracks", "nvbm", "calibration", "rover_imu"),
+    "rover_play": (),
+    "station": ("imu", "nvbm", "tracks", "tdkf", "smoother", "truth", "calibration", "status", "rover_imu"),
 }
 #: The UAV's same-host bus (never a vehicle link): the player puts, the front end subscribes.
 LOCAL_PUTS: dict[str, tuple[str, ...]] = {"play": ("events", "imu")}
@@ -177,7 +180,7 @@ def link_key(keys: Keys, stream: str) -> str:
     """The key expression of a stream name of :data:`LINK_PUTS` / :data:`LINK_SUBS` (``status``: every
     node's heartbeat, a wildcard; ``calibration``: the rover's published calibration)."""
     special = {"calibration": f"{keys.prefix}/{keys.rover}/calibration", "status": keys.all_status,
-               "events": keys.events}
+               "events": keys.events, "rover_imu": keys.rover_imu}
     if stream in special:
         return special[stream]
     streams = keys.link_streams()

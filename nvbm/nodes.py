@@ -205,7 +205,8 @@ def cmd_play_rover(recording: Path, *, rate: float = 1.0, zenoh: Path | None = N
                    loop: bool = False) -> int:
     """``nvbm play --role rover``: the rover-side player -- the recording's rover IMU on ``<rover>/rover_imu``
     (the rover's bus: ``--zenoh``/``--connect`` as for the back end), paced like the UAV's player
-    (:func:`nvbm.play.play_rover`); its liveliness token is ``play`` under the rover's name."""
+    (:func:`nvbm.play.play_rover`); its node role is ``rover_play`` under the rover's name (a rover
+    process: messages/keys.py's tables)."""
     from nvbm.messages.formats import open_any
     from nvbm.messages.transport import NodeIO, make_config, open_session
 
@@ -229,7 +230,7 @@ def cmd_play_rover(recording: Path, *, rate: float = 1.0, zenoh: Path | None = N
         print(json.dumps({"play_start": {"role": "rover", "rate": rate, "wall_time": time.time()}}), flush=True)
 
     with open_session(make_config(zenoh, _options(mode, listen, connect, no_shm))) as s:
-        io = NodeIO(s, keys, "play", rover)
+        io = NodeIO(s, keys, "rover_play", rover)
         io.watch_alive(lambda r, n, a: seen.__setitem__((r, n), a))
         settle()
         io.announce()

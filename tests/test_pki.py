@@ -138,9 +138,10 @@ def test_access_control_is_the_role_tables():
                                                                        "nvbm/alive/frontend/uav"}
     assert _allowed(acl, "rover/rover", "put", "ingress") == {
         "nvbm/rover/estimate/tdkf", "nvbm/rover/estimate/smoother", "nvbm/rover/calibration",
-        "nvbm/status/backend/rover"}
+        "nvbm/status/backend/rover", "nvbm/rover/rover_imu", "nvbm/status/rover_play/rover"}
     assert _allowed(acl, "rover/rover", "declare_subscriber", "ingress") == {
-        "nvbm/uav/imu", "nvbm/uav/tracks", "nvbm/uav/nvbm", "nvbm/rover/calibration"}
+        "nvbm/uav/imu", "nvbm/uav/tracks", "nvbm/uav/nvbm", "nvbm/rover/calibration", "nvbm/rover/rover_imu"}
+    assert "nvbm/rover/rover_imu" not in _allowed(acl, "uav/uav", "put", "ingress")  # never the UAV
     assert _allowed(acl, "ground/ground", "put", "ingress") == {"nvbm/status/station/ground"}
     assert "nvbm/status/**" in _allowed(acl, "ground/ground", "put", "egress")
     for cn in ("uav/uav", "rover/rover", "ground/ground"):

@@ -73,7 +73,8 @@ def test_a_new_calibration_reaches_the_tdkf_and_the_front_end(sessions):
     tdkf_io = NodeIO(cl, keys, "backend", "rover")
     tdkf = BackendNode(rig, keys, tdkf_io, online)
     fe_io = NodeIO(cl, keys, "frontend", "uav")
-    fe = FrontendNode(rig, keys, fe_io, fe_io)
+    fe_local = NodeIO(cl, keys, "frontend", "uav", bus="local")  # its sensor bus (nothing arrives on it here)
+    fe = FrontendNode(rig, keys, fe_local, fe_io)
     tracks: list[TrackSet] = []
     sub = hub.declare_subscriber(keys.tracks, lambda s: tracks.append(decode(s.payload.to_bytes(), TrackSet)))
     try:
@@ -120,7 +121,7 @@ def test_a_new_calibration_reaches_the_tdkf_and_the_front_end(sessions):
         assert tdkf.be.calibration_version == 3 and fe.fe.calibration_version == 3
     finally:
         sub.undeclare()
-        for io in (pub_io, tdkf_io, fe_io):
+        for io in (pub_io, tdkf_io, fe_io, fe_local):
             io.close()
 
 

@@ -19,7 +19,11 @@ def test_the_key_is_on_the_rover_and_put_on_the_rover():
     assert k.rover_imu == "nvbm/rover1/rover_imu"
     assert k.stream_of(k.rover_imu) == "rover_imu"
     assert not k.rover_imu.startswith("nvbm/uav1/")
-    assert ROVER_IMU_ROLES["put"] == ("rover",) and "backend" in ROVER_IMU_ROLES["take"]
+    assert ROVER_IMU_ROLES["put"] == ("rover_play",) and "backend" in ROVER_IMU_ROLES["take"]
+    from nvbm.messages.keys import LINK_PUTS, VEHICLE_ROLES
+
+    assert "rover_play" in VEHICLE_ROLES["rover"] and "rover_play" not in VEHICLE_ROLES["uav"]
+    assert all("rover_imu" not in LINK_PUTS[r] for r in VEHICLE_ROLES["uav"])
     assert "frontend" not in ROVER_IMU_ROLES["put"] and "play" not in ROVER_IMU_ROLES["put"]
 
 
