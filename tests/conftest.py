@@ -9,12 +9,11 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
-from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig
+from nvbm.messages.rig import Rig
+from rig_factory import PAPER_FREQS, make_rig  # noqa: F401 (re-exported for the tests that import it from here)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
-
-PAPER_FREQS = (200.0, 250.0, 300.0, 350.0, 400.0, 500.0, 600.0)
 
 # Property-based tests (marker `property`): "ci" is the bounded default of `make test` --
 # derandomized, so every run tries the same examples and a CI failure reproduces; "fuzz"
@@ -39,37 +38,6 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.path.name in SLOW_FILES or SLOW_FIXTURES.intersection(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
-
-
-def make_rig(
-    freqs=PAPER_FREQS,
-    *,
-    positions=None,
-    width=640,
-    height=480,
-    f_px=772.5,
-    distortion=(0.0, 0.0, 0.0, 0.0, 0.0),
-    t_CB=(0.0, 0.0, 0.0),
-    time_offset_s=0.0032,
-    gravity=9.81,
-) -> Rig:
-    """A paper-like rig: landmarks ~1 m apart on a 3x3x3 m rover, not coplanar."""
-    if positions is None:
-        base = np.array(
-            [[0.0, 0.0, 0.5], [0.0, 1.0, 1.0], [1.0, -1.0, 1.5], [-1.0, 0.5, 2.0],
-             [0.5, 1.2, 2.5], [-0.8, -1.2, 0.8], [1.2, 0.3, 2.2]]
-        )
-        positions = base[: len(freqs)]
-    lms = tuple(
-        Landmark(i + 1, float(f), np.asarray(p, dtype=float)) for i, (f, p) in enumerate(zip(freqs, positions))
-    )
-    R_CB = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-    return Rig(
-        camera=Camera(width, height, f_px, f_px, width / 2, height / 2, tuple(distortion)),
-        camera_imu=CameraImu(R_CB, np.asarray(t_CB, dtype=float), time_offset_s),
-        imu=ImuNoise(200.0, 1.2e-4, 5.9e-4, 1.0e-5, 1.0e-4, gravity),
-        landmarks=lms,
-    )
 
 
 @pytest.fixture

@@ -25,7 +25,7 @@ from nvbm.messages.outdir import OutputError, read_marker
 from nvbm.messages.rig import CameraImu, Uncertainty, load_rig
 from nvbm.sim.generate import run_sim
 
-from conftest import make_rig
+from rig_factory import make_rig
 
 SIGMAS = dict(focal_rel=0.003, principal_px=0.5, R_CB_deg=0.15, t_CB_m=0.003, time_offset_s=0.001)
 #: The miscalibration: about one prior sigma of each.
