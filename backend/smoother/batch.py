@@ -16,7 +16,7 @@ from nvbm.messages.profiling import Profiler, no_profile
 from nvbm.messages.rig import Rig
 
 from .config import SmootherConfig, SmootherError, SmootherEstimate
-from .factors import GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, check_imu, check_nvbm, common_parts, insert_state, to_estimate
+from .factors import GRAVITY_KEY, GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, check_imu, check_nvbm, common_parts, insert_state, to_estimate
 from .timing import Timed
 
 
@@ -35,6 +35,8 @@ class BatchSmoother:
         self._nvbm: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.stats: dict = {"keyframes": 0, "rows_rejected": 0, "imu_rejected": 0, "iterations": 0,
                             "error_initial": math.nan, "error_final": math.nan, "solve_ms": math.nan}
+        #: gravity's direction in L: the rig's, or the solve's estimate when it is estimated (factors.py)
+        self.gravity_direction_L = self._f.gravity_direction_L.copy()
 
     def add_imu(self, t_s: float, accel_B: np.ndarray, gyro_B: np.ndarray) -> None:
         """Accumulate one IMU sample (m/s², rad/s in B, camera clock)."""
@@ -120,6 +122,7 @@ class BatchSmoother:
         graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(gtsam.Rot3(R0[0]), p0[0]), f.init_pose_noise))
         graph.add(gtsam.PriorFactorVector(V(0), v0[0], f.init_vel_noise))
         graph.add(gtsam.PriorFactorConstantBias(B(0), f.zero_bias, f.init_bias_noise))
+        f.gravity_prior(graph, values)
         for k, (t, ids, uv) in enumerate(kf):
             insert_state(values, k, gtsam.Pose3(gtsam.Rot3(R0[k]), p0[k]), v0[k], f.zero_bias)
             seg = int((t - kf[0][0]) // mem) if mem > 0 else 0
@@ -163,6 +166,8 @@ class BatchSmoother:
         except GTSAM_ERRORS as exc:
             raise SmootherError(f"BatchSmoother.solve: optimisation failed over {n} keyframes: {exc}") from None
         self.stats.update(keyframes=n, iterations=it, error_final=err)
+        if f.estimate_gravity:
+            self.gravity_direction_L = np.asarray(result.atUnit3(GRAVITY_KEY).point3(), dtype=np.float64)
         return kf, result, marg
 
     # ------------------------------------------------------------------------------------------

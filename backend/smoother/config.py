@@ -14,6 +14,7 @@ from ..geometry import quat_xyzw_from_R
 
 ROBUST_KERNELS = ("huber", "cauchy", "none")
 IMU_FACTORS = ("imu+between", "combined")
+CALIBRATION_MODES = ("auto", "fixed", "online")
 
 
 class SmootherError(NvbmError):
@@ -94,6 +95,9 @@ class SmootherConfig:
         batch_max_iterations, batch_relative_tol: Levenberg-Marquardt stopping rule (batch).
         batch_covariance: compute per-keyframe pose marginals after the batch solve (costly on
             long recordings).
+        calibration: "auto" (online iff the rig declares ``[uncertainty]``), "fixed" (the rig's
+            values as constants: the smoother as without calibration, bit for bit) or "online"
+            (what the rig's ``[uncertainty]`` declares is estimated under those priors).
     """
 
     lag_s: float = 1.0
@@ -124,6 +128,7 @@ class SmootherConfig:
     batch_max_iterations: int = 50
     batch_relative_tol: float = 1e-6
     batch_covariance: bool = False
+    calibration: str = "auto"
 
     def __post_init__(self) -> None:
         positive = (
@@ -140,6 +145,10 @@ class SmootherConfig:
                 raise ValueError(f"SmootherConfig.{name}: expected True or False, got {getattr(self, name)!r}")
         if self.robust not in ROBUST_KERNELS:
             raise ValueError(f"SmootherConfig.robust: expected one of {ROBUST_KERNELS}, got {self.robust!r}")
+        if self.calibration not in CALIBRATION_MODES:
+            raise ValueError(
+                f"SmootherConfig.calibration: expected one of {CALIBRATION_MODES}, got {self.calibration!r}"
+            )
         if self.imu_factor not in IMU_FACTORS:
             raise ValueError(f"SmootherConfig.imu_factor: expected one of {IMU_FACTORS}, got {self.imu_factor!r}")
         for name, lo in (

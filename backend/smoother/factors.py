@@ -5,8 +5,17 @@ Factors:
 
 * IMU between consecutive keyframes: preintegrated ``CombinedImuFactor`` (``imu_factor=
   "combined"``, the default) or ``ImuFactor`` + ``BetweenFactorConstantBias`` (``"imu+between"``).
-  The preintegration params (gravity ``[0, 0, -g]`` in L, the rig's noise densities and bias
-  random walks) are built once.
+  The preintegration params (the rig's gravity ``rig.imu.gravity_L``: ``[0, 0, -g]`` for a level
+  rover, as ``MakeSharedU`` builds it; the rig's noise densities and bias random walks) are built
+  once.
+* Gravity's direction in L as a variable: when the calibration is online (``SmootherConfig.
+  calibration``) and the rig declares ``[uncertainty] gravity_tilt_deg``, the IMU factors are
+  GTSAM's ``CombinedImuFactorWithGravityDirection`` / ``ImuFactorWithGravityDirection`` on one
+  ``Unit3`` variable :data:`GRAVITY_KEY` (the gravity vector is ``g`` times it; the preintegrated
+  deltas do not depend on gravity, so the same params serve), under a ``PriorFactorUnit3`` at the
+  rig's direction with sigma ``gravity_tilt_deg`` on each of its two tangent axes. A rover on a
+  slope the rig does not know of otherwise makes every IMU factor pull the attitude and the
+  velocity towards the wrong vertical (a 5 deg tilt is 0.85 m/s² of unmodelled acceleration).
 * ``GenericProjectionFactorCal3_S2`` of every landmark centroid of the NVBM (undistorted pinhole
   pixels), camera-IMU extrinsic as ``body_P_sensor = T_BC``, isotropic ``sigma_px`` under a robust
   m-estimator (Cauchy by default, or Huber) applied to the whitened 2-D residual norm.
@@ -27,7 +36,7 @@ from typing import Sequence
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, L, V, X
+from gtsam.symbol_shorthand import B, G, L, V, X
 
 from nvbm.messages.rig import Rig
 
@@ -36,6 +45,8 @@ from .config import SmootherConfig, SmootherEstimate
 
 #: Slack on ``keyframe_min_dt_s`` so that NVBM windows exactly 10 ms apart are never skipped.
 KEYFRAME_DT_SLACK_S = 1e-4
+#: The gravity-direction variable (``Unit3``, in L), when it is estimated (:attr:`Factors.estimate_gravity`).
+GRAVITY_KEY = G(0)
 #: Exceptions GTSAM raises from a failed update (IndeterminantLinearSystemException,
 #: CheiralityException, marginalisation of a missing key, ValuesKeyDoesNotExist ...).
 GTSAM_ERRORS = (RuntimeError, ValueError, IndexError, KeyError)
@@ -131,6 +142,14 @@ def imu_segments(ts: Sequence[float], acc: Sequence[np.ndarray], gyro: Sequence[
     return out
 
 
+def calibration_online(rig: Rig, config: SmootherConfig) -> bool:
+    """Whether the smoother estimates what the rig's ``[uncertainty]`` declares
+    (``SmootherConfig.calibration``: "auto" is online iff the rig declares the table)."""
+    if config.calibration == "auto":
+        return rig.uncertainty.declared
+    return config.calibration == "online"
+
+
 def common_parts(who: str, rig: Rig, config: SmootherConfig):
     """What both forms are built on: the checked config, the factors and the PnP initialiser."""
     if not isinstance(config, SmootherConfig):
@@ -162,17 +181,29 @@ class Factors:
         self.lm_noise = {int(lm.id): gtsam.noiseModel.Isotropic.Sigma(3, lm.position_sigma_m) for lm in rig.landmarks}
         self.lm_index = {int(i): n for n, i in enumerate(self.ids_sorted)}
         self.gravity_L = rig.imu.gravity_L
+        self.gravity_direction_L = np.asarray(rig.imu.gravity_direction_L, dtype=np.float64)
+        tilt = rig.uncertainty.gravity_tilt_deg
+        #: gravity's direction is the variable GRAVITY_KEY (module docstring)
+        self.estimate_gravity = tilt is not None and calibration_online(rig, cfg)
+        self.gravity_noise = (
+            gtsam.noiseModel.Isotropic.Sigma(2, math.radians(tilt)) if self.estimate_gravity else None
+        )
 
         imu = rig.imu
         self.combined = cfg.imu_factor == "combined"
         self.acc_rw = imu.accel_random_walk * cfg.bias_rw_scale
         self.gyro_rw = imu.gyro_random_walk * cfg.bias_rw_scale
         if self.combined:
-            p = gtsam.PreintegrationCombinedParams.MakeSharedU(imu.gravity)  # gravity [0, 0, -g] in L
+            if imu.level:
+                p = gtsam.PreintegrationCombinedParams.MakeSharedU(imu.gravity)  # gravity [0, 0, -g] in L
+            else:
+                p = gtsam.PreintegrationCombinedParams(self.gravity_L)
             p.setBiasAccCovariance(np.eye(3) * self.acc_rw**2)
             p.setBiasOmegaCovariance(np.eye(3) * self.gyro_rw**2)
-        else:
+        elif imu.level:
             p = gtsam.PreintegrationParams.MakeSharedU(imu.gravity)
+        else:
+            p = gtsam.PreintegrationParams(self.gravity_L)
         k2 = cfg.imu_noise_scale**2
         p.setAccelerometerCovariance(np.eye(3) * k2 * imu.accel_noise_density**2)  # continuous-time
         p.setGyroscopeCovariance(np.eye(3) * k2 * imu.gyro_noise_density**2)
@@ -236,9 +267,16 @@ class Factors:
 
     def imu(self, graph: gtsam.NonlinearFactorGraph, i: int, j: int, pim) -> None:
         if self.combined:
-            graph.add(gtsam.CombinedImuFactor(X(i), V(i), X(j), V(j), B(i), B(j), pim))
+            if self.estimate_gravity:
+                graph.add(gtsam.CombinedImuFactorWithGravityDirection(
+                    X(i), V(i), X(j), V(j), B(i), B(j), GRAVITY_KEY, pim))
+            else:
+                graph.add(gtsam.CombinedImuFactor(X(i), V(i), X(j), V(j), B(i), B(j), pim))
             return
-        graph.add(gtsam.ImuFactor(X(i), V(i), X(j), V(j), B(i), pim))
+        if self.estimate_gravity:
+            graph.add(gtsam.ImuFactorWithGravityDirection(X(i), V(i), X(j), V(j), B(i), GRAVITY_KEY, pim))
+        else:
+            graph.add(gtsam.ImuFactor(X(i), V(i), X(j), V(j), B(i), pim))
         dt = max(pim.deltaTij(), 1e-6)
         sig = np.r_[np.full(3, self.acc_rw), np.full(3, self.gyro_rw)] * math.sqrt(dt)  # random walk over dt
         graph.add(gtsam.BetweenFactorConstantBias(B(i), B(j), self.zero_bias, gtsam.noiseModel.Diagonal.Sigmas(sig)))
@@ -250,9 +288,37 @@ class Factors:
             if dt > 0.0:
                 pim.integrateMeasurement(ai, wi, dt)
 
-    def hover_sample(self, R_LB: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Specific force and rate of a body at rest, for intervals with no IMU sample at all."""
-        return R_LB.T @ (-self.gravity_L), np.zeros(3)
+    def hover_sample(self, R_LB: np.ndarray, gravity_L: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Specific force and rate of a body at rest, for intervals with no IMU sample at all
+        (``gravity_L``: the current estimate of gravity in L; default the rig's)."""
+        g = self.gravity_L if gravity_L is None else gravity_L
+        return R_LB.T @ (-g), np.zeros(3)
+
+    def gravity_prior(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                      direction_L: np.ndarray | None = None, noise=None) -> None:
+        """The gravity-direction variable (when estimated) under its prior: the rig's direction
+        with sigma ``gravity_tilt_deg`` by default, or ``direction_L`` under ``noise`` (a re-seed)."""
+        if not self.estimate_gravity:
+            return
+        d = gtsam.Unit3(self.gravity_direction_L if direction_L is None else np.asarray(direction_L, dtype=np.float64))
+        graph.add(gtsam.PriorFactorUnit3(GRAVITY_KEY, d, self.gravity_noise if noise is None else noise))
+        values.insert(GRAVITY_KEY, d)
+
+    def gravity_keys(self) -> list[int]:
+        """The calibration keys of gravity: ``[GRAVITY_KEY]`` when estimated, else none."""
+        return [GRAVITY_KEY] if self.estimate_gravity else []
+
+    def predict(self, pim, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias,
+                gravity_L: np.ndarray | None = None) -> gtsam.NavState:
+        """``pim.predict`` under gravity ``gravity_L`` (default: the params', the rig's). Gravity
+        enters the prediction linearly (``v += g dt``, ``p += g dt²/2``), so a different gravity is
+        a correction of the params' prediction."""
+        out = pim.predict(nav, bias)
+        if gravity_L is None:
+            return out
+        dg = np.asarray(gravity_L, dtype=np.float64) - self.gravity_L
+        dt = pim.deltaTij()
+        return gtsam.NavState(out.attitude(), out.position() + 0.5 * dt * dt * dg, out.velocity() + dt * dg)
 
 
 def _cov_left_L(R_LB: np.ndarray, cov_body: np.ndarray) -> np.ndarray:

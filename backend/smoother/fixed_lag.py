@@ -1,7 +1,8 @@
 """The real-time smoother: GTSAM ``IncrementalFixedLagSmoother`` (iSAM2) over ``lag_s``.
 
-Every new key is stamped; the current landmark keys are *re-stamped at every update* so that they
-are never marginalised while in use (DESIGN: otherwise the next projection factor refers to a
+Every new key is stamped; the current landmark keys (and the calibration keys: gravity's
+direction, ``factors.py``) are *re-stamped at every update* so that they are never marginalised
+while in use (DESIGN: otherwise the next projection factor refers to a
 marginalised key and the update fails); those of a finished landmark-memory segment are no longer
 used and leave the window with the keyframes that observed them. Keyframe keys are stamped on a
 ``marginalise_every_s`` grid so that old keyframes are marginalised in blocks, and the
@@ -27,12 +28,13 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
+from nvbm.messages.calibration import Calibration
 from nvbm.messages.profiling import Profiler, no_profile
 from nvbm.messages.rig import Rig
 
 from .config import SmootherConfig, SmootherEstimate
 from .factors import (
-    GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, check_imu, check_nvbm, common_parts, finite, insert_state, to_estimate,
+    GRAVITY_KEY, GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, check_imu, check_nvbm, common_parts, finite, insert_state, to_estimate,
 )
 from .ordering import block_stamp, order_all, order_recent
 from .timing import Timed
@@ -94,6 +96,7 @@ class FixedLagSmoother:
         self._imu_a: list[np.ndarray] = []
         self._imu_w: list[np.ndarray] = []
         self._last: SmootherEstimate | None = None
+        self._gravity_version = 0  # counts the gravity estimates (calibration())
         self._reset_state()
 
     # ------------------------------------------------------------------------------------------
@@ -104,6 +107,22 @@ class FixedLagSmoother:
     def estimate(self) -> SmootherEstimate | None:
         """The latest estimate: the last keyframe, or the IMU prediction made after it."""
         return self._last
+
+    def calibration(self) -> Calibration:
+        """The current calibration: the rig's values (version 0, :meth:`Calibration.from_rig`)
+        with, when gravity's direction is estimated, its current estimate and posterior sigma
+        (``gravity_tilt_deg``: the larger axis of its marginal); the version increases each
+        time the estimate changes (at every keyframe while it is estimated)."""
+        cal = Calibration.from_rig(self.rig)
+        if not self._f.estimate_gravity or self._gravity_version == 0:
+            return cal
+        from dataclasses import replace
+
+        sigma = cal.sigma
+        if self._cov_g is not None:
+            sigma = replace(sigma, gravity_tilt_deg=math.degrees(math.sqrt(max(np.linalg.eigvalsh(self._cov_g)))))
+        return replace(cal, version=self._gravity_version, t_s=self._t_kf, gravity_direction_L=self._gravity_dir.copy(),
+                       sigma=sigma, observed=("gravity_tilt_deg",))
 
     def add_imu(self, t_s: float, accel_B: np.ndarray, gyro_B: np.ndarray,
                 predict: bool = True) -> SmootherEstimate | None:
@@ -195,7 +214,7 @@ class FixedLagSmoother:
             self._cursor = t
         if not predict:
             return None
-        nav = self._pim_pred.predict(self._nav, self._bias)
+        nav = self._f.predict(self._pim_pred, self._nav, self._bias, self._gravity_L())
         est = to_estimate(self._cursor, nav.pose(), nav.velocity(), self._bias, None, math.nan, False)
         self._last = est
         return est
@@ -236,6 +255,15 @@ class FixedLagSmoother:
         self._order_all_due = False  # the next maintain() re-eliminates the whole window in time order
         self._reseed_next = False
         self._t_seg0 = math.nan  # start of segment 0
+        # gravity's direction in L (estimated when factors.estimate_gravity), its 2x2 marginal, version
+        self._gravity_dir = self._f.gravity_direction_L.copy()
+        self._cov_g = None
+
+    def _gravity_L(self) -> np.ndarray | None:
+        """The current gravity vector in L when it is estimated (``None``: the rig's, the params')."""
+        if not self._f.estimate_gravity:
+            return None
+        return self.rig.imu.gravity * self._gravity_dir
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         return gtsam.IncrementalFixedLagSmoother(self.config.lag_s, self._isam_params)
@@ -250,6 +278,7 @@ class FixedLagSmoother:
         pose = gtsam.Pose3(gtsam.Rot3(sol.R_LB), sol.t_LB)
         warm = Warmup()
         f.landmark_priors(warm.graph, warm.values)
+        f.gravity_prior(warm.graph, warm.values)
         warm.graph.add(gtsam.PriorFactorPose3(X(0), pose, f.init_pose_noise))
         warm.graph.add(gtsam.PriorFactorVector(V(0), np.zeros(3), f.init_vel_noise))
         warm.graph.add(gtsam.PriorFactorConstantBias(B(0), f.zero_bias, f.init_bias_noise))
@@ -283,7 +312,7 @@ class FixedLagSmoother:
             smoother = self._new_smoother()
             try:
                 stamps = {key: self._stamp(st) for key, st in warm.stamps.items()}
-                for key in f.lm_keys():
+                for key in f.lm_keys() + f.gravity_keys():
                     stamps[key] = self._stamp(t)
                 smoother.update(warm.graph, warm.values, stamps)
                 self._clock = self._stamp(t)
@@ -312,7 +341,7 @@ class FixedLagSmoother:
         seg = self._seg if seg is None else seg
         t_stamp = self._stamp(t)
         stamps = {key: t_stamp for key in new_keys}
-        for key in self._f.lm_keys(seg):
+        for key in self._current_keys(seg):
             stamps[key] = t_stamp
         # Deferred marginalisation: for the keyframe's own update the lag is one block longer, so
         # nothing leaves the window there and its estimate is out at once; :meth:`maintain` then
@@ -332,6 +361,10 @@ class FixedLagSmoother:
         for _ in range(self.config.extra_iterations):
             smoother.update()
 
+    def _current_keys(self, seg: int) -> list[int]:
+        """The keys re-stamped at every update: segment ``seg``'s landmarks, the calibration's."""
+        return self._f.lm_keys(seg) + self._f.gravity_keys()
+
     def _maintain(self, t: float, seg: int) -> None:
         """:meth:`maintain`'s work for the keyframe at ``t`` (landmark-memory segment ``seg``)."""
         sm = self._smoother
@@ -342,7 +375,7 @@ class FixedLagSmoother:
             stamps = sm.timestamps()
             if self._order_all_due:  # a whole graph was just handed to iSAM2 (warm-up), in CCOLAMD's order
                 self._order_all_due = False
-                order_all(sm, f.lm_keys(seg), stamps)
+                order_all(sm, self._current_keys(seg), stamps)
             if t_stamp > self._clock:  # a new block began: the oldest block leaves the window
                 n_before = len(stamps)
                 sm.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
@@ -351,7 +384,7 @@ class FixedLagSmoother:
                 if len(stamps) < n_before:  # it marginalised
                     self._marginal_reelim.append((t, r.getVariablesReeliminated()))
                 if len(stamps) < n_before and r.getVariablesReeliminated() > 0.5 * len(stamps):  # the order was lost
-                    order_all(sm, f.lm_keys(seg), stamps)
+                    order_all(sm, self._current_keys(seg), stamps)
                     self.stats["reorders"] += 1
                 elif r.getVariablesReeliminated():  # what it re-ordered its own way
                     marked |= set(r.getMarkedKeys())
@@ -360,7 +393,7 @@ class FixedLagSmoother:
             if self._ordered_seg != seg:  # the previous segment's landmarks, last re-eliminated at its end
                 previous = f.lm_keys(self._ordered_seg)
                 self._ordered_seg = seg
-            order_recent(sm, self._k, f.lm_keys(seg), previous, marked, stamps)
+            order_recent(sm, self._k, self._current_keys(seg), previous, marked, stamps)
         except GTSAM_ERRORS as exc:
             self.stats["last_error"] = str(exc)
             self._reseed_next = True
@@ -387,6 +420,8 @@ class FixedLagSmoother:
             J = np.zeros((6, 6))
             J[:3, :3], J[3:, 3:] = R.T, R.T
             self._cov_x = J @ est.cov_pose @ J.T
+        if self._f.estimate_gravity:
+            self._read_gravity(smoother)
         if smoother is not None and (k % self.config.cov_refresh_keyframes == 0 or self._cov_v is None):
             try:
                 isam = smoother.getISAM2()
@@ -394,6 +429,8 @@ class FixedLagSmoother:
                     self._cov_x = isam.marginalCovariance(X(k))
                 self._cov_v = isam.marginalCovariance(V(k))
                 self._cov_b = isam.marginalCovariance(B(k))
+                if self._f.estimate_gravity:
+                    self._cov_g = isam.marginalCovariance(GRAVITY_KEY)
             except GTSAM_ERRORS:
                 pass
         self.stats["keyframes"] += 1
@@ -409,6 +446,22 @@ class FixedLagSmoother:
             self._f.integrate(self._pim_pred, self._imu_t, self._imu_a, self._imu_w, t, self._imu_t[-1])
             self._cursor = self._imu_t[-1]
 
+    def _read_gravity(self, smoother) -> None:
+        """The gravity direction's current estimate (from iSAM2, or the warm-up's LM solution)."""
+        try:
+            if smoother is None:
+                d = self._warm.values.atUnit3(GRAVITY_KEY) if self._warm is not None else None
+            else:
+                d = smoother.getISAM2().calculateEstimate([GRAVITY_KEY]).atUnit3(GRAVITY_KEY)
+        except GTSAM_ERRORS:
+            return
+        if d is None:
+            return
+        g = np.asarray(d.point3(), dtype=np.float64)
+        if finite(g):
+            self._gravity_dir = g
+            self._gravity_version += 1
+
     def _factor_pim(self, t: float):
         """Preintegration over ``[t_kf, t]`` for the IMU factor of the new keyframe."""
         f = self._f
@@ -416,7 +469,7 @@ class FixedLagSmoother:
         if self._imu_t:
             ts, acc, gyro = self._imu_t, self._imu_a, self._imu_w
         else:  # no IMU sample at all since start-up: bridge with a body at rest
-            a, w = f.hover_sample(self._nav.attitude().matrix())
+            a, w = f.hover_sample(self._nav.attitude().matrix(), self._gravity_L())
             ts, acc, gyro = [self._t_kf], [a], [w]
         f.integrate(pim, ts, acc, gyro, self._t_kf, t)
         return pim
@@ -425,7 +478,7 @@ class FixedLagSmoother:
         f = self._f
         i, j = self._k, self._k + 1
         pim = self._factor_pim(t)
-        nav = pim.predict(self._nav, self._bias)
+        nav = f.predict(pim, self._nav, self._bias, self._gravity_L())
         if self._warm is not None:
             return self._warm_keyframe(t, ids, uv, pim, nav)
         attempts = (
@@ -476,6 +529,7 @@ class FixedLagSmoother:
         f = self._f
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         f.landmark_priors(graph, values, seg)
+        f.gravity_prior(graph, values, self._gravity_dir, _gaussian(self._cov_g, f.gravity_noise, floor=np.full(2, 1e-5)))
         pose = self._nav.pose()
         noise_x = _gaussian(self._cov_x, f.init_pose_noise, floor=np.r_[np.full(3, 1e-4), np.full(3, 1e-3)])
         noise_v = _gaussian(self._cov_v, f.init_vel_noise, floor=np.full(3, 1e-3))
