@@ -95,9 +95,10 @@ class SmootherConfig:
         batch_max_iterations, batch_relative_tol: Levenberg-Marquardt stopping rule (batch).
         batch_covariance: compute per-keyframe pose marginals after the batch solve (costly on
             long recordings).
-        calibration: "auto" (online iff the rig declares ``[uncertainty]``), "fixed" (the rig's
-            values as constants: the smoother as without calibration, bit for bit) or "online"
-            (what the rig's ``[uncertainty]`` declares is estimated under those priors).
+        calibration: "auto" (default: online iff the rig declares ``[uncertainty]``), "fixed"
+            (the rig's values as they are: today's factors bit for bit) or "online" (the declared
+            calibration parameters and a persistent landmark map are variables;
+            ``backend/smoother/calibration.py``).
     """
 
     lag_s: float = 1.0
