@@ -41,6 +41,7 @@ from gtsam.symbol_shorthand import B, G, L, V, X
 from nvbm.messages.rig import Rig
 
 from ..pnp import PnpSolver
+from .calibration import calibration_online
 from .config import SmootherConfig, SmootherEstimate
 
 #: Slack on ``keyframe_min_dt_s`` so that NVBM windows exactly 10 ms apart are never skipped.
@@ -142,14 +143,6 @@ def imu_segments(ts: Sequence[float], acc: Sequence[np.ndarray], gyro: Sequence[
     return out
 
 
-def calibration_online(rig: Rig, config: SmootherConfig) -> bool:
-    """Whether the smoother estimates what the rig's ``[uncertainty]`` declares
-    (``SmootherConfig.calibration``: "auto" is online iff the rig declares the table)."""
-    if config.calibration == "auto":
-        return rig.uncertainty.declared
-    return config.calibration == "online"
-
-
 def common_parts(who: str, rig: Rig, config: SmootherConfig):
     """What both forms are built on: the checked config, the factors and the PnP initialiser."""
     if not isinstance(config, SmootherConfig):
@@ -184,7 +177,7 @@ class Factors:
         self.gravity_direction_L = np.asarray(rig.imu.gravity_direction_L, dtype=np.float64)
         tilt = rig.uncertainty.gravity_tilt_deg
         #: gravity's direction is the variable GRAVITY_KEY (module docstring)
-        self.estimate_gravity = tilt is not None and calibration_online(rig, cfg)
+        self.estimate_gravity = tilt is not None and calibration_online(rig, cfg.calibration)
         self.gravity_noise = (
             gtsam.noiseModel.Isotropic.Sigma(2, math.radians(tilt)) if self.estimate_gravity else None
         )

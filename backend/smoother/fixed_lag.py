@@ -32,6 +32,7 @@ from nvbm.messages.calibration import Calibration
 from nvbm.messages.profiling import Profiler, no_profile
 from nvbm.messages.rig import Rig
 
+from .calibration import CLOCK_MAX_DT_S, calibration_variables
 from .config import SmootherConfig, SmootherEstimate
 from .factors import (
     GRAVITY_KEY, GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, check_imu, check_nvbm, common_parts, finite, insert_state, to_estimate,
@@ -39,6 +40,10 @@ from .factors import (
 from .ordering import block_stamp, order_all, order_recent
 from .timing import Timed
 from .warmup import Warmup
+
+
+#: Every this-many-th keyframe's projections carry the clock shift in the fixed-lag form.
+CLOCK_EVERY_FIXED_LAG = 1
 
 
 class FixedLagSmoother:
@@ -73,6 +78,9 @@ class FixedLagSmoother:
         p.setRelinearizeThreshold(config.relinearize_threshold)
         p.relinearizeSkip = config.relinearize_skip
         p.findUnusedFactorSlots = True  # removed (marginalised) factor slots are reused: bounded memory
+        self._cal = calibration_variables(rig, config.calibration)  # None: the rig's values as constants
+        if self._cal is not None:
+            p.setRelinearizeThreshold(_thresholds(config.relinearize_threshold, self._cal))
         self._isam_params = p
         self.stats: dict = {
             "keyframes": 0,
@@ -96,7 +104,10 @@ class FixedLagSmoother:
         self._imu_a: list[np.ndarray] = []
         self._imu_w: list[np.ndarray] = []
         self._last: SmootherEstimate | None = None
-        self._gravity_version = 0  # counts the gravity estimates (calibration())
+        self._cal_stamp = 0  # the calibration's version: keyframes solved with it online (calibration())
+        self._cal_out = None  # (version, Calibration) last computed
+        self._cal_prior = None  # ({key: value}, {key: covariance}): calibration re-seed priors
+        self._prev_z: deque | None = None  # the last keyframes' (t, {id: centroid}) (pixel velocities)
         self._reset_state()
 
     # ------------------------------------------------------------------------------------------
@@ -113,16 +124,33 @@ class FixedLagSmoother:
         with, when gravity's direction is estimated, its current estimate and posterior sigma
         (``gravity_tilt_deg``: the larger axis of its marginal); the version increases each
         time the estimate changes (at every keyframe while it is estimated)."""
-        cal = Calibration.from_rig(self.rig)
-        if not self._f.estimate_gravity or self._gravity_version == 0:
-            return cal
         from dataclasses import replace
 
-        sigma = cal.sigma
-        if self._cov_g is not None:
-            sigma = replace(sigma, gravity_tilt_deg=math.degrees(math.sqrt(max(np.linalg.eigvalsh(self._cov_g)))))
-        return replace(cal, version=self._gravity_version, t_s=self._t_kf, gravity_direction_L=self._gravity_dir.copy(),
-                       sigma=sigma, observed=("gravity_tilt_deg",))
+        if self._cal is None:
+            return Calibration.from_rig(self.rig)
+        if self._cal_out is not None and self._cal_out[0] == self._cal_stamp:
+            return self._cal_out[1]
+        if self._smoother is None or self._cal_stamp == 0:
+            cal = Calibration.from_rig(self.rig) if self._cal_out is None else self._cal_out[1]
+        else:
+            isam = self._smoother.getISAM2()
+            keys = self._cal.keys + self._f.lm_keys(0)
+            try:
+                values = isam.calculateEstimate(keys)
+                cal = self._cal.calibration(values, _IsamMarginals(isam), self._f.lm_keys(0),
+                                            version=self._cal_stamp, t_s=self._t_kf)
+            except GTSAM_ERRORS:
+                cal = Calibration.from_rig(self.rig) if self._cal_out is None else self._cal_out[1]
+            if self._f.estimate_gravity:
+                sigma = cal.sigma
+                if self._cov_g is not None:
+                    tilt = math.degrees(math.sqrt(max(np.linalg.eigvalsh(self._cov_g))))
+                    sigma = replace(sigma, gravity_tilt_deg=tilt)
+                observed = cal.observed + ("gravity_tilt_deg",)
+                cal = replace(cal, gravity_direction_L=self._gravity_dir.copy(), sigma=sigma, observed=observed)
+        cal = replace(cal, version=self._cal_stamp)
+        self._cal_out = (self._cal_stamp, cal)
+        return cal
 
     def add_imu(self, t_s: float, accel_B: np.ndarray, gyro_B: np.ndarray,
                 predict: bool = True) -> SmootherEstimate | None:
@@ -279,10 +307,13 @@ class FixedLagSmoother:
         warm = Warmup()
         f.landmark_priors(warm.graph, warm.values)
         f.gravity_prior(warm.graph, warm.values)
+        if self._cal is not None:
+            self._cal.add_priors(warm.graph, warm.values)
         warm.graph.add(gtsam.PriorFactorPose3(X(0), pose, f.init_pose_noise))
         warm.graph.add(gtsam.PriorFactorVector(V(0), np.zeros(3), f.init_vel_noise))
         warm.graph.add(gtsam.PriorFactorConstantBias(B(0), f.zero_bias, f.init_bias_noise))
-        f.projections(warm.graph, 0, ids, uv)
+        self._prev_z = None
+        self._projections(warm.graph, 0, t, ids, uv, 0)
         warm.add_state(0, t, pose, np.zeros(3), f.zero_bias)
         try:
             est = warm.solve(0, t, self.config.compute_covariance)
@@ -298,7 +329,7 @@ class FixedLagSmoother:
         f, warm = self._f, self._warm
         i, j = self._k, self._k + 1
         f.imu(warm.graph, i, j, pim)
-        f.projections(warm.graph, j, ids, uv)
+        self._projections(warm.graph, j, t, ids, uv, 0)
         warm.add_state(j, t, nav.pose(), nav.velocity(), self._bias)
         try:
             est = warm.solve(j, t, self.config.compute_covariance)
@@ -312,7 +343,7 @@ class FixedLagSmoother:
             smoother = self._new_smoother()
             try:
                 stamps = {key: self._stamp(st) for key, st in warm.stamps.items()}
-                for key in f.lm_keys() + f.gravity_keys():
+                for key in self._current_keys(0):
                     stamps[key] = self._stamp(t)
                 smoother.update(warm.graph, warm.values, stamps)
                 self._clock = self._stamp(t)
@@ -363,7 +394,39 @@ class FixedLagSmoother:
 
     def _current_keys(self, seg: int) -> list[int]:
         """The keys re-stamped at every update: segment ``seg``'s landmarks, the calibration's."""
-        return self._f.lm_keys(seg) + self._f.gravity_keys()
+        keys = self._f.lm_keys(seg) + self._f.gravity_keys()
+        return keys if self._cal is None else keys + self._cal.keys
+
+    def _projections(self, graph, k: int, t: float, ids: np.ndarray, uv: np.ndarray, seg: int) -> None:
+        """Keyframe ``k``'s projection factors: today's (``factors.py``), or online those of the
+        calibration variables (``calibration.py``), every ``CLOCK_EVERY``-th keyframe with the
+        clock shift.
+
+        The clock factor's pixel velocity must be causal here and must not contain this
+        keyframe's own centroid: a difference that does shares its noise with the residual, and
+        that correlation biases the offset by about ``-sigma² / (dt · ż²)`` (-2 to -3 ms at 0.3 px
+        and 10 ms, measured on simulated flights). So it is the chord of the previous keyframes'
+        centroids of the landmark over up to ``CLOCK_MAX_DT_S`` (``_vel_chord``), its noise
+        independent of the residual's; it is the velocity ~20 ms earlier, which for the
+        flight's pixel accelerations changes ``δ ż`` by far less than the noise."""
+        cal = self._cal
+        if cal is None:
+            self._f.projections(graph, k, ids, uv, seg)
+            return
+        z = cal.measurement(uv)
+        history = self._prev_z if cal.clock and k % CLOCK_EVERY_FIXED_LAG == 0 else None
+        noise = self._f.px_noise
+        for n, i in enumerate(ids.tolist()):
+            key = self._f.lm_key(i, seg)
+            zdot = None if history is None else _vel_chord(history, i, t)
+            if zdot is not None:
+                graph.add(cal.clock_projection(z[n], zdot, noise, X(k), key))
+            else:
+                graph.add(cal.projection(z[n], noise, X(k), key))
+        if cal.clock:
+            if self._prev_z is None or (self._prev_z and t <= self._prev_z[-1][0]):
+                self._prev_z = deque(maxlen=6)
+            self._prev_z.append((t, dict(zip(ids.tolist(), z))))
 
     def _maintain(self, t: float, seg: int) -> None:
         """:meth:`maintain`'s work for the keyframe at ``t`` (landmark-memory segment ``seg``)."""
@@ -431,8 +494,14 @@ class FixedLagSmoother:
                 self._cov_b = isam.marginalCovariance(B(k))
                 if self._f.estimate_gravity:
                     self._cov_g = isam.marginalCovariance(GRAVITY_KEY)
+                if self._cal is not None:
+                    keys = self._cal.keys + self._f.lm_keys(0)
+                    values = isam.calculateEstimate(keys)
+                    self._cal_prior = (values, {key: isam.marginalCovariance(key) for key in keys})
             except GTSAM_ERRORS:
                 pass
+        if self._cal is not None and smoother is not None:
+            self._cal_stamp += 1
         self.stats["keyframes"] += 1
         # Keep the last sample at or before t (for interpolation), and everything after it.
         ts = self._imu_t
@@ -460,7 +529,6 @@ class FixedLagSmoother:
         g = np.asarray(d.point3(), dtype=np.float64)
         if finite(g):
             self._gravity_dir = g
-            self._gravity_version += 1
 
     def _factor_pim(self, t: float):
         """Preintegration over ``[t_kf, t]`` for the IMU factor of the new keyframe."""
@@ -489,7 +557,7 @@ class FixedLagSmoother:
         mem = self.config.landmark_memory_s
         if math.isnan(self._t_seg0):
             self._t_seg0 = t
-        seg = int((t - self._t_seg0) // mem) if mem > 0 else 0
+        seg = int((t - self._t_seg0) // mem) if mem > 0 and self._cal is None else 0  # online: one persistent map
         new_seg = seg != self._seg  # the landmarks' memory is full: new variables from the survey
         if self._reseed_next:  # the deferred marginalisation failed
             self._reseed_next = False
@@ -499,7 +567,7 @@ class FixedLagSmoother:
             f.imu(graph, i, j, pim)
             if new_seg and not reseed:
                 f.landmark_priors(graph, values, seg)
-            f.projections(graph, j, ids_k, uv_k, seg)
+            self._projections(graph, j, t, ids_k, uv_k, seg)
             insert_state(values, j, nav.pose(), nav.velocity(), self._bias)
             smoother = self._smoother
             try:
@@ -528,7 +596,12 @@ class FixedLagSmoother:
         the landmarks of segment ``seg`` under their survey priors."""
         f = self._f
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        f.landmark_priors(graph, values, seg)
+        if self._cal is None or self._cal_prior is None:
+            f.landmark_priors(graph, values, seg)
+            if self._cal is not None:
+                self._cal.add_priors(graph, values)
+        else:
+            _add_priors(graph, values, *self._cal_prior)
         f.gravity_prior(graph, values, self._gravity_dir, _gaussian(self._cov_g, f.gravity_noise, floor=np.full(2, 1e-5)))
         pose = self._nav.pose()
         noise_x = _gaussian(self._cov_x, f.init_pose_noise, floor=np.r_[np.full(3, 1e-4), np.full(3, 1e-3)])
@@ -541,6 +614,78 @@ class FixedLagSmoother:
         smoother = self._new_smoother()
         self._update(smoother, graph, values, self._t_kf, (X(k), V(k), B(k)), seg)  # (sets the clock)
         return smoother
+
+
+def _vel_chord(history, landmark_id: int, t: float) -> np.ndarray | None:
+    """(2,) pixel velocity of a landmark: the chord from its newest earlier centroid back to the
+    oldest within ``CLOCK_MAX_DT_S`` of it (``history``: recent keyframes' ``(t, {id: z})``,
+    oldest first, all before ``t``); ``None`` when it has no such pair or the newest is more than
+    ``CLOCK_MAX_DT_S`` before ``t``."""
+    newest = oldest = None
+    for tk, zs in reversed(history):
+        z = zs.get(landmark_id)
+        if z is None:
+            continue
+        if newest is None:
+            if t - tk > CLOCK_MAX_DT_S:
+                return None
+            newest = (tk, z)
+        elif newest[0] - tk <= CLOCK_MAX_DT_S:
+            oldest = (tk, z)
+        else:
+            break
+    if oldest is None:
+        return None
+    return (newest[1] - oldest[1]) / (newest[0] - oldest[0])
+
+
+class _IsamMarginals:
+    """``Marginals``' ``marginalCovariance`` from iSAM2's Bayes tree (the calibration's sigmas)."""
+
+    def __init__(self, isam: gtsam.ISAM2):
+        self._isam = isam
+
+    def marginalCovariance(self, key: int) -> np.ndarray:
+        return self._isam.marginalCovariance(key)
+
+
+def _thresholds(threshold: float, cal) -> gtsam.ISAM2ThresholdMap:
+    """Per-variable-type relinearisation thresholds, online: ``relinearize_threshold`` for the
+    states, landmarks, gravity, extrinsic and clock; the intrinsics relinearise only past 0.5 px
+    (fx fy s cx cy) and 1e-3 (distortion). A projection is linear in ``fx fy cx cy`` and nearly so
+    in the distortion, and relinearising K relinearises every projection of the window (and
+    re-eliminates the whole tree): at the states' 0.01 it would happen at most keyframes."""
+    m = gtsam.ISAM2ThresholdMap()
+    for c, dim in (("x", 6), ("v", 3), ("b", 6), ("l", 3), ("g", 2), ("e", 6), ("d", 1)):
+        m.insert((c, np.full(dim, threshold)))
+    m.insert(("k", np.r_[np.full(5, 0.5), np.full(4, 1e-3)][: cal.K0_var.dim()]))
+    return m
+
+
+def _add_priors(graph, values: gtsam.Values, estimate: gtsam.Values, covs: dict) -> None:
+    """Re-seed priors on the calibration variables and the landmarks: their last estimate and
+    marginal (per variable: the correlations between them are lost)."""
+    for key, cov in covs.items():
+        noise = _gaussian(cov, None, floor=np.full(cov.shape[0], 1e-9))
+        if noise is None:
+            noise = gtsam.noiseModel.Isotropic.Sigma(cov.shape[0], 1e-3)
+        chr_ = chr(key >> 56)
+        if chr_ == "l":
+            v = estimate.atPoint3(key)
+            graph.add(gtsam.PriorFactorPoint3(key, v, noise))
+        elif chr_ == "e":
+            v = estimate.atPose3(key)
+            graph.add(gtsam.PriorFactorPose3(key, v, noise))
+        elif chr_ == "d":
+            v = estimate.atVector(key)
+            graph.add(gtsam.PriorFactorVector(key, v, noise))
+        elif cov.shape[0] == 5:
+            v = estimate.atCal3_S2(key)
+            graph.add(gtsam.PriorFactorCal3_S2(key, v, noise))
+        else:
+            v = estimate.atCal3DS2(key)
+            graph.add(gtsam.PriorFactorCal3DS2(key, v, noise))
+        values.insert(key, v)
 
 
 def _gaussian(cov: np.ndarray | None, fallback, floor: np.ndarray):

@@ -16,7 +16,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from nvbm.backend.smoother import BatchSmoother, FixedLagSmoother, SmootherConfig
-from nvbm.backend.smoother.factors import GRAVITY_KEY, Factors, calibration_online
+from nvbm.backend.smoother.calibration import calibration_online
+from nvbm.backend.smoother.factors import GRAVITY_KEY, Factors
 from nvbm.messages.calibration import Calibration
 from nvbm.messages.rig import Uncertainty
 
@@ -148,7 +149,7 @@ def test_tilt_is_estimated_by_the_batch_smoother(level, slope, tilt_rig):
 def test_fixed_calibration_ignores_the_declared_tilt(level, tilt_rig, level_fixed_lag):
     """``calibration="fixed"`` with ``[uncertainty]`` declared: today's estimates bit for bit."""
     cfg = SmootherConfig(calibration="fixed")
-    assert not calibration_online(tilt_rig, cfg) and calibration_online(tilt_rig, SmootherConfig())
+    assert not calibration_online(tilt_rig, cfg.calibration) and calibration_online(tilt_rig, "auto")
     sm = FixedLagSmoother(tilt_rig, cfg)
     ests = level.feed(sm, n=150)
     for a, b in zip(ests, level_fixed_lag[1][:150]):
