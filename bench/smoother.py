@@ -2,12 +2,18 @@
 
     python bench/smoother.py [--minutes 10] [--batch-seconds 60] [--imu-factor imu+between|combined]
                              [--marginalise-every-s 0.1] [--no-defer] [--no-covariance]
+                             [--calibration fixed|online]
 
 A synthetic 100 Hz keyframe stream (a smooth flight 5-8 m in front of the paper's 7 LEDs, exact
 IMU at 200 Hz + white noise + bias, centroids + 0.3 px noise) is fed to the fixed-lag smoother in
 time order. Printed per minute of the run: keyframe update time (mean / p50 / p99 / max, ms), IMU
 prediction time, the resident memory, and the position error against the truth -- flat columns
 are the proof of bounded cost. Then the batch smoother on a shorter run: solve time per keyframe.
+
+``--calibration online``: the rig declares the real-calibration ``[uncertainty]`` (focal 0.3 %,
+principal point 0.5 px, mount 0.15 deg, lever arm 3 mm, clock 1 ms, gravity tilt 10 deg; LEDs
+3 mm) and the smoother estimates them all (``backend/smoother/calibration.py``), the values being
+exact: the cost of the calibration variables, not their accuracy (``bench/smoother_calibration.py``).
 
 Timings are wall time on a shared machine: run it when the machine is otherwise idle (the load
 average is printed with the figures).
@@ -29,7 +35,12 @@ from scipy.spatial.transform import Rotation
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from nvbm.backend.smoother import BatchSmoother, FixedLagSmoother, SmootherConfig  # noqa: E402
-from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig  # noqa: E402
+from nvbm.messages.rig import Camera, CameraImu, ImuNoise, Landmark, Rig, Uncertainty  # noqa: E402
+
+#: ``--calibration online``'s declared uncertainty (the issue's real calibration) and LED survey sigma.
+ONLINE_UNCERTAINTY = Uncertainty(focal_rel=0.003, principal_px=0.5, R_CB_deg=0.15, t_CB_m=0.003,
+                                 time_offset_s=0.001, gravity_tilt_deg=10.0)
+ONLINE_LANDMARK_SIGMA_M = 0.003
 
 LEDS = np.array(
     [[0.0, 0.0, 0.5], [0.0, 1.0, 1.0], [1.0, -1.0, 1.5], [-1.0, 0.5, 2.0],
@@ -46,12 +57,17 @@ ANG = (np.array([0.0, 0.0, -0.04]), [(0.04, 0.7, 0.3), (0.02, 1.9, 1.0)], [(0.03
        [(0.06, 0.5, 2.0), (0.02, 1.7, 0.5)])
 
 
-def make_rig() -> Rig:
+def make_rig(online: bool = False) -> Rig:
+    if online:
+        lms = tuple(Landmark(i + 1, 200.0 + 50.0 * i, p, ONLINE_LANDMARK_SIGMA_M) for i, p in enumerate(LEDS))
+    else:
+        lms = tuple(Landmark(i + 1, 200.0 + 50.0 * i, p) for i, p in enumerate(LEDS))
     return Rig(
         camera=Camera(640, 480, 772.5, 772.5, 320.0, 240.0),
         camera_imu=CameraImu(R_CB, T_CB, 0.0),
         imu=ImuNoise(200.0, 1.2e-4, 5.9e-4, 1.0e-5, 1.0e-4, 9.81),
-        landmarks=tuple(Landmark(i + 1, 200.0 + 50.0 * i, p) for i, p in enumerate(LEDS)),
+        landmarks=lms,
+        uncertainty=ONLINE_UNCERTAINTY if online else Uncertainty(),
     )
 
 
@@ -80,10 +96,10 @@ def truth(t):
     return R, p, v, a, w
 
 
-def make_stream(seconds: float, seed: int = 0):
+def make_stream(seconds: float, seed: int = 0, online: bool = False):
     """IMU (t, acc, gyro) at 200 Hz and NVBMs (t, uv (K, 7, 2)) at 100 Hz, plus the truth at the NVBMs."""
     rng = np.random.default_rng(seed)
-    rig = make_rig()
+    rig = make_rig(online)
     imu_t = 0.0032 + np.arange(int(seconds * 200) + 1) / 200.0
     R, _, _, a, w = truth(imu_t)
     f_B = np.einsum("nji,nj->ni", R, a + [0.0, 0.0, 9.81])
@@ -104,10 +120,10 @@ def rss_mb() -> float:
 
 
 def bench_fixed_lag(minutes: float, cfg: SmootherConfig, seed: int) -> None:
-    rig, (imu_t, acc, gyro), (nv_t, uv), p_true = make_stream(minutes * 60.0, seed)
+    rig, (imu_t, acc, gyro), (nv_t, uv), p_true = make_stream(minutes * 60.0, seed, cfg.calibration == "online")
     ids = rig.landmark_ids
     sm = FixedLagSmoother(rig, cfg)
-    print(f"fixed-lag: {minutes:g} min, {nv_t.size} keyframes at 100 Hz, lag {cfg.lag_s} s, "
+    print(f"fixed-lag: {minutes:g} min, {nv_t.size} keyframes at 100 Hz, lag {cfg.lag_s} s, calibration={cfg.calibration}, "
           f"imu_factor={cfg.imu_factor}, robust={cfg.robust}, covariance={cfg.compute_covariance}, "
           f"blocks {cfg.marginalise_every_s} s, deferred={cfg.defer_marginalisation}")
     print("kf: the keyframe update, up to its estimate; maint: the deferred marginalisation after it")
@@ -158,7 +174,7 @@ def bench_fixed_lag(minutes: float, cfg: SmootherConfig, seed: int) -> None:
 
 
 def bench_batch(seconds: float, cfg: SmootherConfig, seed: int) -> None:
-    rig, (imu_t, acc, gyro), (nv_t, uv), p_true = make_stream(seconds, seed + 1)
+    rig, (imu_t, acc, gyro), (nv_t, uv), p_true = make_stream(seconds, seed + 1, cfg.calibration == "online")
     ids = rig.landmark_ids
     bs = BatchSmoother(rig, cfg)
     i, M = 0, imu_t.size
@@ -190,8 +206,10 @@ def main(argv=None) -> int:
     ap.add_argument("--no-defer", action="store_true",
                     help="marginalise inside the keyframe update instead of in maintain() after it")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--calibration", choices=("fixed", "online"), default="fixed",
+                    help="online: the rig declares the real-calibration [uncertainty], estimated (see above)")
     args = ap.parse_args(argv)
-    cfg = SmootherConfig(imu_factor=args.imu_factor, bias_rw_scale=args.bias_rw_scale,
+    cfg = SmootherConfig(imu_factor=args.imu_factor, bias_rw_scale=args.bias_rw_scale, calibration=args.calibration,
                          compute_covariance=not args.no_covariance, marginalise_every_s=args.marginalise_every_s,
                          defer_marginalisation=not args.no_defer)
     print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())} ({os.cpu_count()} cores)")

@@ -30,7 +30,7 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 #: Tests that start node processes, simulate seconds of recording in a fixture, or build and install a
 #: wheel: marked ``slow`` here, by what they use, so that ``make test-fast`` (``-m "not slow"``) leaves
 #: them out of the edit loop; ``make test`` runs everything.
-SLOW_FIXTURES = {"cluster", "square3", "square_long", "steps"}
+SLOW_FIXTURES = {"cluster", "square3", "square_long", "steps", "miscalibrated_runs"}
 SLOW_FILES = {"test_faults_local.py", "test_input_boundary.py", "test_netns_faults.py", "test_nvbm_up.py",
               "test_wheel.py", "test_recorder_partial.py", "test_run_e2e.py", "test_evo_mcap_outputs.py"}
 

@@ -42,8 +42,11 @@ from .timing import Timed
 from .warmup import Warmup
 
 
-#: Every this-many-th keyframe's projections carry the clock shift in the fixed-lag form.
-CLOCK_EVERY_FIXED_LAG = 1
+#: Every this-many-th keyframe's projections carry the clock shift in the fixed-lag form (a
+#: Python ``CustomFactor``, re-linearised with its pose: at every keyframe it was most of the
+#: update's cost); none during the warm-up, whose Levenberg-Marquardt evaluates every factor at
+#: every iteration.
+CLOCK_EVERY_FIXED_LAG = 10
 
 
 class FixedLagSmoother:
@@ -134,10 +137,10 @@ class FixedLagSmoother:
             cal = Calibration.from_rig(self.rig) if self._cal_out is None else self._cal_out[1]
         else:
             isam = self._smoother.getISAM2()
-            keys = self._cal.keys + self._f.lm_keys(0)
+            keys = self._cal.keys + self._f.lm_keys(self._seg)
             try:
                 values = isam.calculateEstimate(keys)
-                cal = self._cal.calibration(values, _IsamMarginals(isam), self._f.lm_keys(0),
+                cal = self._cal.calibration(values, _IsamMarginals(isam), self._f.lm_keys(self._seg),
                                             version=self._cal_stamp, t_s=self._t_kf)
             except GTSAM_ERRORS:
                 cal = Calibration.from_rig(self.rig) if self._cal_out is None else self._cal_out[1]
@@ -414,7 +417,8 @@ class FixedLagSmoother:
             self._f.projections(graph, k, ids, uv, seg)
             return
         z = cal.measurement(uv)
-        history = self._prev_z if cal.clock and k % CLOCK_EVERY_FIXED_LAG == 0 else None
+        clock_now = cal.clock and k % CLOCK_EVERY_FIXED_LAG == 0 and self._warm is None
+        history = self._prev_z if clock_now else None
         noise = self._f.px_noise
         for n, i in enumerate(ids.tolist()):
             key = self._f.lm_key(i, seg)
@@ -495,7 +499,7 @@ class FixedLagSmoother:
                 if self._f.estimate_gravity:
                     self._cov_g = isam.marginalCovariance(GRAVITY_KEY)
                 if self._cal is not None:
-                    keys = self._cal.keys + self._f.lm_keys(0)
+                    keys = self._cal.keys + (self._f.lm_keys(0) if self._cal.persistent_map else [])
                     values = isam.calculateEstimate(keys)
                     self._cal_prior = (values, {key: isam.marginalCovariance(key) for key in keys})
             except GTSAM_ERRORS:
@@ -557,7 +561,8 @@ class FixedLagSmoother:
         mem = self.config.landmark_memory_s
         if math.isnan(self._t_seg0):
             self._t_seg0 = t
-        seg = int((t - self._t_seg0) // mem) if mem > 0 and self._cal is None else 0  # online: one persistent map
+        persistent = self._cal is not None and self._cal.persistent_map  # online: one persistent map
+        seg = int((t - self._t_seg0) // mem) if mem > 0 and not persistent else 0
         new_seg = seg != self._seg  # the landmarks' memory is full: new variables from the survey
         if self._reseed_next:  # the deferred marginalisation failed
             self._reseed_next = False
@@ -601,6 +606,8 @@ class FixedLagSmoother:
             if self._cal is not None:
                 self._cal.add_priors(graph, values)
         else:
+            if not self._cal.persistent_map:
+                f.landmark_priors(graph, values, seg)
             _add_priors(graph, values, *self._cal_prior)
         f.gravity_prior(graph, values, self._gravity_dir, _gaussian(self._cov_g, f.gravity_noise, floor=np.full(2, 1e-5)))
         pose = self._nav.pose()

@@ -174,3 +174,88 @@ def test_gravity_survives_a_reseed(slope, tilt_rig):
     assert sm._smoother.getISAM2().valueExists(GRAVITY_KEY)
     assert angle_deg(sm.calibration().gravity_direction_L, before) < 0.2
     assert ests[-1] is not None
+
+
+# -- online calibration ------------------------------------------------------------------------
+
+#: The issue's real calibration (a pinhole lens: no distortion), LEDs surveyed to 2 mm, declared 3 mm.
+REAL = Uncertainty(focal_rel=0.003, principal_px=0.5, R_CB_deg=0.15, t_CB_m=0.003, time_offset_s=0.001)
+
+
+def declared(rig, sigma_m=0.003):
+    lms = tuple(dataclasses.replace(lm, position_sigma_m=sigma_m) for lm in rig.landmarks)
+    return dataclasses.replace(rig, landmarks=lms)
+
+
+def feed_shifted(flight, sm, dt_imu):
+    """``flight.feed`` with the IMU put on the camera clock by a rig whose offset is ``dt_imu`` off."""
+    out, i = [], 0
+    for k, t in enumerate(flight.nv_t):
+        while i < flight.imu_t.size and flight.imu_t[i] + dt_imu <= t:
+            sm.add_imu(flight.imu_t[i] + dt_imu, flight.acc[i], flight.gyro[i], predict=False)
+            i += 1
+        out.append(sm.add_nvbm(t, *flight.nvbm(k)))
+    return out
+
+
+def test_fixed_calibration_with_the_table_is_todays_smoother(level):
+    """A rig declaring every calibration uncertainty, run with ``calibration="fixed"``: the same
+    estimates, bit for bit, as the same rig without the table (the default, "auto")."""
+    n = 120
+    rig = declared(level.rig)
+    a = level.feed(FixedLagSmoother(rig), n=n)
+    sm = FixedLagSmoother(dataclasses.replace(rig, uncertainty=REAL), SmootherConfig(calibration="fixed"))
+    b = level.feed(sm, n=n)
+    assert sum(e is not None for e in a) > 100
+    for x, y in zip(a, b):
+        assert (x is None) == (y is None)
+        if x is not None:
+            assert np.array_equal(x.p_LB, y.p_LB) and np.array_equal(x.R_LB, y.R_LB)
+            assert np.array_equal(x.bias_acc, y.bias_acc) and np.array_equal(x.cov_pose, y.cov_pose)
+    assert sm.calibration().version == 0
+
+
+def test_velocity_chord_leaves_out_the_keyframes_own_centroid():
+    from collections import deque
+
+    from nvbm.backend.smoother.fixed_lag import _vel_chord
+
+    h = deque([(0.00, {1: np.array([0.0, 0.0])}), (0.01, {1: np.array([1.0, 2.0])}),
+               (0.02, {1: np.array([2.0, 4.0]), 2: np.array([5.0, 5.0])}), (0.03, {1: np.array([3.0, 6.0])})])
+    np.testing.assert_allclose(_vel_chord(h, 1, 0.04), [100.0, 200.0])  # (z(0.03) - z(0.00)) / 0.03
+    assert _vel_chord(h, 2, 0.04) is None  # one earlier centroid: no chord
+    assert _vel_chord(h, 1, 0.08) is None  # the newest is too old
+    assert _vel_chord(h, 3, 0.04) is None
+
+
+@pytest.fixture(scope="module")
+def miscalibrated_runs():
+    """Three seeds of calibration errors drawn from REAL (and 2 mm per LED axis) on 6 s flights:
+    (errors fixed, errors online, true focal error drawn, online focal error) per seed."""
+    from nvbm.sim.calibration_errors import miscalibrate
+
+    out = []
+    for seed in (1, 2, 3):
+        fl = make_flight(6.0, seed=seed)
+        rig, _ = miscalibrate(fl.rig, seed, uncertainty=REAL, landmark_sigma_m=0.002)
+        rig = declared(rig)
+        dt = rig.camera_imu.time_offset_s - fl.rig.camera_imu.time_offset_s
+        fixed = errors(fl, feed_shifted(fl, FixedLagSmoother(rig, SmootherConfig(calibration="fixed")), dt))[0].mean()
+        sm = FixedLagSmoother(rig)
+        online = errors(fl, feed_shifted(fl, sm, dt))[0].mean()
+        cal = sm.calibration()
+        out.append((fixed, online, rig.camera.fx / fl.rig.camera.fx - 1.0, cal.camera.fx / fl.rig.camera.fx - 1.0, cal))
+    return out
+
+
+def test_online_calibration_improves_miscalibrated_flights(miscalibrated_runs):
+    """On every seed the online calibration's error is below the fixed one's, by 8 % or more on
+    average, and its focal length is closer to the truth. (On 6 s flights the focal length moves
+    a fraction of the way: at ~6 m it is weakly observable, through the map's perspective.)"""
+    gains = []
+    for fixed, online, focal_drawn, focal_online, cal in miscalibrated_runs:
+        assert online < fixed
+        assert abs(focal_online) < abs(focal_drawn)
+        assert cal.version > 100 and "focal_rel" in cal.observed
+        gains.append(1.0 - online / fixed)
+    assert np.mean(gains) > 0.08
