@@ -41,7 +41,7 @@ from gtsam.symbol_shorthand import B, G, L, V, X
 from nvbm.messages.rig import Rig
 
 from ..pnp import PnpSolver
-from .calibration import calibration_online
+from .calibration import OBSERVED_RATIO, calibration_online
 from .config import SmootherConfig, SmootherEstimate
 
 #: Slack on ``keyframe_min_dt_s`` so that NVBM windows exactly 10 ms apart are never skipped.
@@ -176,6 +176,7 @@ class Factors:
         self.gravity_L = rig.imu.gravity_L
         self.gravity_direction_L = np.asarray(rig.imu.gravity_direction_L, dtype=np.float64)
         tilt = rig.uncertainty.gravity_tilt_deg
+        self.gravity_tilt_deg = tilt
         #: gravity's direction is the variable GRAVITY_KEY (module docstring)
         self.estimate_gravity = tilt is not None and calibration_online(rig, cfg.calibration)
         self.gravity_noise = (
@@ -312,6 +313,25 @@ class Factors:
         dg = np.asarray(gravity_L, dtype=np.float64) - self.gravity_L
         dt = pim.deltaTij()
         return gtsam.NavState(out.attitude(), out.position() + 0.5 * dt * dt * dg, out.velocity() + dt * dg)
+
+
+def gravity_posterior(cal, f: "Factors", values: gtsam.Values, marginals) -> "Calibration":
+    """``cal`` with the estimated gravity direction (when :attr:`Factors.estimate_gravity`) from
+    ``values`` and its posterior sigma (the larger axis of the ``Unit3`` marginal, degrees) from
+    ``marginals`` (anything with ``marginalCovariance(key)``; ``None``: the declared sigma)."""
+    if not f.estimate_gravity:
+        return cal
+    from dataclasses import replace
+
+    d = np.asarray(values.atUnit3(GRAVITY_KEY).point3(), dtype=np.float64)
+    sigma = cal.sigma
+    if marginals is not None:
+        c = np.asarray(marginals.marginalCovariance(GRAVITY_KEY), dtype=np.float64)
+        sigma = replace(sigma, gravity_tilt_deg=math.degrees(math.sqrt(max(np.linalg.eigvalsh(0.5 * (c + c.T))))))
+    observed = tuple(n for n in cal.observed if n != "gravity_tilt_deg")
+    if sigma.gravity_tilt_deg < OBSERVED_RATIO * f.gravity_tilt_deg:
+        observed += ("gravity_tilt_deg",)
+    return replace(cal, gravity_direction_L=d, sigma=sigma, observed=observed)
 
 
 def _cov_left_L(R_LB: np.ndarray, cov_body: np.ndarray) -> np.ndarray:

@@ -13,6 +13,24 @@ estimate and its marginal covariances (``stats["reseeds"]``); if even that fails
 re-initialises from PnP (``stats["resets"]``). Cost per update is bounded: no Python work grows
 with history (``bench/smoother.py``).
 
+Online calibration (``SmootherConfig.calibration``; ``calibration.py``): the calibration variables
+-- intrinsics, camera mount, gravity's direction -- and one persistent landmark map are variables
+of the iSAM2 window itself, re-stamped at every update like the current landmarks, so never
+marginalised; what leaves the window as old keyframes are marginalised is kept in the marginal
+factor on them, so their posterior accumulates over the whole flight at no growing cost. Why
+not a low-rate estimator (a sliding-window batch every second whose values the fixed-lag uses as
+constants): its solve (hundreds of keyframes by Levenberg-Marquardt) would run in the same
+thread as the 100 Hz updates, one blocked update a second, and its posterior would reach the
+poses only after it; in the window the calibration corrects the current pose at once and costs
+a few more dense columns in the top of the Bayes tree. The intrinsics relinearise only past
+0.5 px (``_thresholds``): a projection is linear in them, and relinearising them relinearises
+every projection of the window. Not estimated here: the clock offset -- on a subset of the
+projections the clock factor is pinned to its prior by the unshifted others (the batch form
+estimates it by profile likelihood instead), and on all of them the Python ``CustomFactor`` is
+most of an update's cost -- and the lever arm (held by the calibration module). The first
+estimate is the warm-up's (LM with the calibration variables), so ``calibration()`` is the rig's
+until iSAM2 takes over.
+
 IMU samples that arrive before the NVBM they precede (the normal live case, since an NVBM is
 published after its window) are kept in a small buffer and integrated into the right interval.
 The pose marginal is iSAM2's Bayes-tree marginal (``getISAM2().marginalCovariance``): the
@@ -32,21 +50,15 @@ from nvbm.messages.calibration import Calibration
 from nvbm.messages.profiling import Profiler, no_profile
 from nvbm.messages.rig import Rig
 
-from .calibration import CLOCK_MAX_DT_S, calibration_variables
+from .calibration import calibration_variables
 from .config import SmootherConfig, SmootherEstimate
 from .factors import (
-    GRAVITY_KEY, GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, check_imu, check_nvbm, common_parts, finite, insert_state, to_estimate,
+    GRAVITY_KEY, GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, check_imu, check_nvbm, common_parts, finite, gravity_posterior,
+    insert_state, to_estimate,
 )
 from .ordering import block_stamp, order_all, order_recent
 from .timing import Timed
 from .warmup import Warmup
-
-
-#: Every this-many-th keyframe's projections carry the clock shift in the fixed-lag form (a
-#: Python ``CustomFactor``, re-linearised with its pose: at every keyframe it was most of the
-#: update's cost); none during the warm-up, whose Levenberg-Marquardt evaluates every factor at
-#: every iteration.
-CLOCK_EVERY_FIXED_LAG = 10
 
 
 class FixedLagSmoother:
@@ -81,7 +93,8 @@ class FixedLagSmoother:
         p.setRelinearizeThreshold(config.relinearize_threshold)
         p.relinearizeSkip = config.relinearize_skip
         p.findUnusedFactorSlots = True  # removed (marginalised) factor slots are reused: bounded memory
-        self._cal = calibration_variables(rig, config.calibration)  # None: the rig's values as constants
+        # None: the rig's values as constants. The clock offset is not a variable here (see the module docstring).
+        self._cal = calibration_variables(rig, config.calibration, clock_variable=False)
         if self._cal is not None:
             p.setRelinearizeThreshold(_thresholds(config.relinearize_threshold, self._cal))
         self._isam_params = p
@@ -110,7 +123,6 @@ class FixedLagSmoother:
         self._cal_stamp = 0  # the calibration's version: keyframes solved with it online (calibration())
         self._cal_out = None  # (version, Calibration) last computed
         self._cal_prior = None  # ({key: value}, {key: covariance}): calibration re-seed priors
-        self._prev_z: deque | None = None  # the last keyframes' (t, {id: centroid}) (pixel velocities)
         self._reset_state()
 
     # ------------------------------------------------------------------------------------------
@@ -140,17 +152,13 @@ class FixedLagSmoother:
             keys = self._cal.keys + self._f.lm_keys(self._seg)
             try:
                 values = isam.calculateEstimate(keys)
-                cal = self._cal.calibration(values, _IsamMarginals(isam), self._f.lm_keys(self._seg),
+                marginals = _IsamMarginals(isam)
+                cal = self._cal.calibration(values, marginals, self._f.lm_keys(self._seg),
                                             version=self._cal_stamp, t_s=self._t_kf)
+                if self._f.estimate_gravity:
+                    cal = gravity_posterior(cal, self._f, isam.calculateEstimate([GRAVITY_KEY]), marginals)
             except GTSAM_ERRORS:
                 cal = Calibration.from_rig(self.rig) if self._cal_out is None else self._cal_out[1]
-            if self._f.estimate_gravity:
-                sigma = cal.sigma
-                if self._cov_g is not None:
-                    tilt = math.degrees(math.sqrt(max(np.linalg.eigvalsh(self._cov_g))))
-                    sigma = replace(sigma, gravity_tilt_deg=tilt)
-                observed = cal.observed + ("gravity_tilt_deg",)
-                cal = replace(cal, gravity_direction_L=self._gravity_dir.copy(), sigma=sigma, observed=observed)
         cal = replace(cal, version=self._cal_stamp)
         self._cal_out = (self._cal_stamp, cal)
         return cal
@@ -315,8 +323,7 @@ class FixedLagSmoother:
         warm.graph.add(gtsam.PriorFactorPose3(X(0), pose, f.init_pose_noise))
         warm.graph.add(gtsam.PriorFactorVector(V(0), np.zeros(3), f.init_vel_noise))
         warm.graph.add(gtsam.PriorFactorConstantBias(B(0), f.zero_bias, f.init_bias_noise))
-        self._prev_z = None
-        self._projections(warm.graph, 0, t, ids, uv, 0)
+        self._projections(warm.graph, 0, ids, uv, 0)
         warm.add_state(0, t, pose, np.zeros(3), f.zero_bias)
         try:
             est = warm.solve(0, t, self.config.compute_covariance)
@@ -332,7 +339,7 @@ class FixedLagSmoother:
         f, warm = self._f, self._warm
         i, j = self._k, self._k + 1
         f.imu(warm.graph, i, j, pim)
-        self._projections(warm.graph, j, t, ids, uv, 0)
+        self._projections(warm.graph, j, ids, uv, 0)
         warm.add_state(j, t, nav.pose(), nav.velocity(), self._bias)
         try:
             est = warm.solve(j, t, self.config.compute_covariance)
@@ -400,37 +407,16 @@ class FixedLagSmoother:
         keys = self._f.lm_keys(seg) + self._f.gravity_keys()
         return keys if self._cal is None else keys + self._cal.keys
 
-    def _projections(self, graph, k: int, t: float, ids: np.ndarray, uv: np.ndarray, seg: int) -> None:
+    def _projections(self, graph, k: int, ids: np.ndarray, uv: np.ndarray, seg: int) -> None:
         """Keyframe ``k``'s projection factors: today's (``factors.py``), or online those of the
-        calibration variables (``calibration.py``), every ``CLOCK_EVERY``-th keyframe with the
-        clock shift.
-
-        The clock factor's pixel velocity must be causal here and must not contain this
-        keyframe's own centroid: a difference that does shares its noise with the residual, and
-        that correlation biases the offset by about ``-sigma² / (dt · ż²)`` (-2 to -3 ms at 0.3 px
-        and 10 ms, measured on simulated flights). So it is the chord of the previous keyframes'
-        centroids of the landmark over up to ``CLOCK_MAX_DT_S`` (``_vel_chord``), its noise
-        independent of the residual's; it is the velocity ~20 ms earlier, which for the
-        flight's pixel accelerations changes ``δ ż`` by far less than the noise."""
+        calibration variables (``calibration.py``)."""
         cal = self._cal
         if cal is None:
             self._f.projections(graph, k, ids, uv, seg)
             return
-        z = cal.measurement(uv)
-        clock_now = cal.clock and k % CLOCK_EVERY_FIXED_LAG == 0 and self._warm is None
-        history = self._prev_z if clock_now else None
         noise = self._f.px_noise
-        for n, i in enumerate(ids.tolist()):
-            key = self._f.lm_key(i, seg)
-            zdot = None if history is None else _vel_chord(history, i, t)
-            if zdot is not None:
-                graph.add(cal.clock_projection(z[n], zdot, noise, X(k), key))
-            else:
-                graph.add(cal.projection(z[n], noise, X(k), key))
-        if cal.clock:
-            if self._prev_z is None or (self._prev_z and t <= self._prev_z[-1][0]):
-                self._prev_z = deque(maxlen=6)
-            self._prev_z.append((t, dict(zip(ids.tolist(), z))))
+        for i, z in zip(ids.tolist(), cal.measurement(uv)):
+            graph.add(cal.projection(z, noise, X(k), self._f.lm_key(i, seg)))
 
     def _maintain(self, t: float, seg: int) -> None:
         """:meth:`maintain`'s work for the keyframe at ``t`` (landmark-memory segment ``seg``)."""
@@ -572,7 +558,7 @@ class FixedLagSmoother:
             f.imu(graph, i, j, pim)
             if new_seg and not reseed:
                 f.landmark_priors(graph, values, seg)
-            self._projections(graph, j, t, ids_k, uv_k, seg)
+            self._projections(graph, j, ids_k, uv_k, seg)
             insert_state(values, j, nav.pose(), nav.velocity(), self._bias)
             smoother = self._smoother
             try:
@@ -621,29 +607,6 @@ class FixedLagSmoother:
         smoother = self._new_smoother()
         self._update(smoother, graph, values, self._t_kf, (X(k), V(k), B(k)), seg)  # (sets the clock)
         return smoother
-
-
-def _vel_chord(history, landmark_id: int, t: float) -> np.ndarray | None:
-    """(2,) pixel velocity of a landmark: the chord from its newest earlier centroid back to the
-    oldest within ``CLOCK_MAX_DT_S`` of it (``history``: recent keyframes' ``(t, {id: z})``,
-    oldest first, all before ``t``); ``None`` when it has no such pair or the newest is more than
-    ``CLOCK_MAX_DT_S`` before ``t``."""
-    newest = oldest = None
-    for tk, zs in reversed(history):
-        z = zs.get(landmark_id)
-        if z is None:
-            continue
-        if newest is None:
-            if t - tk > CLOCK_MAX_DT_S:
-                return None
-            newest = (tk, z)
-        elif newest[0] - tk <= CLOCK_MAX_DT_S:
-            oldest = (tk, z)
-        else:
-            break
-    if oldest is None:
-        return None
-    return (newest[1] - oldest[1]) / (newest[0] - oldest[0])
 
 
 class _IsamMarginals:

@@ -215,19 +215,6 @@ def test_fixed_calibration_with_the_table_is_todays_smoother(level):
     assert sm.calibration().version == 0
 
 
-def test_velocity_chord_leaves_out_the_keyframes_own_centroid():
-    from collections import deque
-
-    from nvbm.backend.smoother.fixed_lag import _vel_chord
-
-    h = deque([(0.00, {1: np.array([0.0, 0.0])}), (0.01, {1: np.array([1.0, 2.0])}),
-               (0.02, {1: np.array([2.0, 4.0]), 2: np.array([5.0, 5.0])}), (0.03, {1: np.array([3.0, 6.0])})])
-    np.testing.assert_allclose(_vel_chord(h, 1, 0.04), [100.0, 200.0])  # (z(0.03) - z(0.00)) / 0.03
-    assert _vel_chord(h, 2, 0.04) is None  # one earlier centroid: no chord
-    assert _vel_chord(h, 1, 0.08) is None  # the newest is too old
-    assert _vel_chord(h, 3, 0.04) is None
-
-
 @pytest.fixture(scope="module")
 def miscalibrated_runs():
     """Three seeds of calibration errors drawn from REAL (and 2 mm per LED axis) on 6 s flights:
