@@ -135,10 +135,12 @@ class FixedLagSmoother:
         return self._last
 
     def calibration(self) -> Calibration:
-        """The current calibration: the rig's values (version 0, :meth:`Calibration.from_rig`)
-        with, when gravity's direction is estimated, its current estimate and posterior sigma
-        (``gravity_tilt_deg``: the larger axis of its marginal); the version increases each
-        time the estimate changes (at every keyframe while it is estimated)."""
+        """The current calibration: with calibration fixed, the rig's (version 0,
+        :meth:`Calibration.from_rig`); online, the posterior of the window's calibration variables,
+        landmark map and gravity direction (values and marginal sigmas from iSAM2's Bayes tree,
+        ``calibration.py``'s :meth:`~CalibrationVariables.calibration`), version = the keyframes
+        solved by iSAM2 so far (it increases at every keyframe; the rig's, version 0, during the
+        warm-up). Computed on demand (a few marginals: call it at a low rate), cached per version."""
         from dataclasses import replace
 
         if self._cal is None:
