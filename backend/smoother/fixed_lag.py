@@ -24,7 +24,10 @@ thread as the 100 Hz updates, one blocked update a second, and its posterior wou
 poses only after it; in the window the calibration corrects the current pose at once and costs
 a few more dense columns in the top of the Bayes tree. The intrinsics relinearise only past
 0.5 px (``_thresholds``): a projection is linear in them, and relinearising them relinearises
-every projection of the window. Not estimated here: the clock offset -- on a subset of the
+every projection of the window. Not estimated here: the intrinsics (``ESTIMATE_INTRINSICS``):
+at 4-7 m the focal length trades with range and map scale, and on the simulated pipeline's
+centroids (errors correlated over seconds) the window's estimate drifted -- on an exact rig with
+the table declared it moved 0.13 % and the fixed-lag's error grew from 0.84 to 4.6 mm; the clock offset -- on a subset of the
 projections the clock factor is pinned to its prior by the unshifted others (the batch form
 estimates it by profile likelihood instead), and on all of them the Python ``CustomFactor`` is
 most of an update's cost -- and the lever arm (held by the calibration module). The first
@@ -61,6 +64,24 @@ from .timing import Timed
 from .warmup import Warmup
 
 
+#: Whether the fixed-lag form estimates the intrinsics (see the module docstring: on the
+#: simulated pipeline they drift, and the position error with them; the batch form and ``nvbm
+#: calibrate`` estimate them, and a refined rig carries them here).
+ESTIMATE_INTRINSICS = False
+
+
+def _held_here(rig: Rig) -> Rig:
+    """``rig`` without the ``[uncertainty]`` entries this form does not estimate (the intrinsics
+    unless :data:`ESTIMATE_INTRINSICS`): the calibration module then makes no variable of them
+    (a rig that declares nothing else runs as with calibration fixed)."""
+    u = rig.uncertainty
+    if ESTIMATE_INTRINSICS or not u.declared:
+        return rig
+    from dataclasses import replace
+
+    return replace(rig, uncertainty=replace(u, focal_rel=None, principal_px=None, distortion=None))
+
+
 class FixedLagSmoother:
     """Real-time smoother: iSAM2 over a fixed lag, one keyframe per NVBM window.
 
@@ -93,8 +114,9 @@ class FixedLagSmoother:
         p.setRelinearizeThreshold(config.relinearize_threshold)
         p.relinearizeSkip = config.relinearize_skip
         p.findUnusedFactorSlots = True  # removed (marginalised) factor slots are reused: bounded memory
-        # None: the rig's values as constants. The clock offset is not a variable here (see the module docstring).
-        self._cal = calibration_variables(rig, config.calibration, clock_variable=False)
+        # None: the rig's values as constants. Neither the clock offset nor (by default) the
+        # intrinsics are variables here (see the module docstring).
+        self._cal = calibration_variables(_held_here(rig), config.calibration, clock_variable=False)
         if self._cal is not None:
             p.setRelinearizeThreshold(_thresholds(config.relinearize_threshold, self._cal))
         self._isam_params = p
@@ -161,6 +183,12 @@ class FixedLagSmoother:
                     cal = gravity_posterior(cal, self._f, isam.calculateEstimate([GRAVITY_KEY]), marginals)
             except GTSAM_ERRORS:
                 cal = Calibration.from_rig(self.rig) if self._cal_out is None else self._cal_out[1]
+        u = self.rig.uncertainty
+        if not ESTIMATE_INTRINSICS and (u.focal_rel, u.principal_px, u.distortion) != (None, None, None):
+            # held at the rig's values: their sigma is the declared one (not "observed")
+            cal = replace(cal, camera=self.rig.camera,
+                          sigma=replace(cal.sigma, focal_rel=u.focal_rel, principal_px=u.principal_px,
+                                        distortion=u.distortion))
         cal = replace(cal, version=self._cal_stamp)
         self._cal_out = (self._cal_stamp, cal)
         return cal
@@ -623,7 +651,7 @@ class _IsamMarginals:
 
 def _thresholds(threshold: float, cal) -> gtsam.ISAM2ThresholdMap:
     """Per-variable-type relinearisation thresholds, online: ``relinearize_threshold`` for the
-    states, landmarks, gravity, extrinsic and clock; the intrinsics relinearise only past 0.5 px
+    states, landmarks, gravity, extrinsic and clock; the intrinsics (when estimated) relinearise only past 0.5 px
     (fx fy s cx cy) and 1e-3 (distortion). A projection is linear in ``fx fy cx cy`` and nearly so
     in the distortion, and relinearising K relinearises every projection of the window (and
     re-eliminates the whole tree): at the states' 0.01 it would happen at most keyframes."""

@@ -215,12 +215,30 @@ def test_fixed_calibration_with_the_table_is_todays_smoother(level):
     assert sm.calibration().version == 0
 
 
+def test_fixed_lag_holds_the_intrinsics_by_default(level):
+    """By default the fixed-lag form makes no variable of the intrinsics (fixed_lag.ESTIMATE_INTRINSICS):
+    its calibration reports the rig's camera with the declared sigmas, not observed; the mount
+    and the map are variables."""
+    from gtsam.symbol_shorthand import E, K
+
+    sm = FixedLagSmoother(dataclasses.replace(declared(level.rig), uncertainty=REAL))
+    assert E(0) in sm._cal.keys and K(0) not in sm._cal.keys
+    level.feed(sm, n=150)
+    cal = sm.calibration()
+    assert cal.version > 0 and cal.camera == level.rig.camera
+    assert cal.sigma.focal_rel == REAL.focal_rel and "focal_rel" not in cal.observed
+
+
 @pytest.fixture(scope="module")
 def miscalibrated_runs():
-    """Three seeds of calibration errors drawn from REAL (and 2 mm per LED axis) on 6 s flights:
-    (errors fixed, errors online, true focal error drawn, online focal error) per seed."""
+    """Three seeds of calibration errors drawn from REAL (and 2 mm per LED axis) on 6 s flights,
+    the intrinsics estimated too (``ESTIMATE_INTRINSICS``): (errors fixed, errors online, true
+    focal error drawn, online focal error, calibration) per seed."""
+    from nvbm.backend.smoother import fixed_lag
     from nvbm.sim.calibration_errors import miscalibrate
 
+    mp = pytest.MonkeyPatch()
+    mp.setattr(fixed_lag, "ESTIMATE_INTRINSICS", True)
     out = []
     for seed in (1, 2, 3):
         fl = make_flight(6.0, seed=seed)
@@ -232,13 +250,16 @@ def miscalibrated_runs():
         online = errors(fl, feed_shifted(fl, sm, dt))[0].mean()
         cal = sm.calibration()
         out.append((fixed, online, rig.camera.fx / fl.rig.camera.fx - 1.0, cal.camera.fx / fl.rig.camera.fx - 1.0, cal))
+    mp.undo()
     return out
 
 
 def test_online_calibration_improves_miscalibrated_flights(miscalibrated_runs):
-    """On every seed the online calibration's error is below the fixed one's, by 8 % or more on
-    average, and its focal length is closer to the truth. (On 6 s flights the focal length moves
-    a fraction of the way: at ~6 m it is weakly observable, through the map's perspective.)"""
+    """With the intrinsics estimated, on these flights (white 0.3 px centroids) every seed's
+    online error is below the fixed one's, by 8 % or more on average, and its focal length is
+    closer to the truth. (On 6 s flights the focal length moves a fraction of the way: at ~6 m
+    it is weakly observable, through the map's perspective. On the simulated pipeline's
+    correlated centroids it is not reliable: see fixed_lag.py, why it is off by default.)"""
     gains = []
     for fixed, online, focal_drawn, focal_online, cal in miscalibrated_runs:
         assert online < fixed
