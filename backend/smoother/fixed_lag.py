@@ -68,6 +68,9 @@ from .warmup import Warmup
 #: simulated pipeline they drift, and the position error with them; the batch form and ``nvbm
 #: calibrate`` estimate them, and a refined rig carries them here).
 ESTIMATE_INTRINSICS = False
+#: Online, one landmark map for the whole run (the calibration module's), else the
+#: ``landmark_memory_s`` segments as with calibration fixed.
+PERSISTENT_MAP = True
 
 
 def _held_here(rig: Rig) -> Rig:
@@ -117,6 +120,8 @@ class FixedLagSmoother:
         # None: the rig's values as constants. Neither the clock offset nor (by default) the
         # intrinsics are variables here (see the module docstring).
         self._cal = calibration_variables(_held_here(rig), config.calibration, clock_variable=False)
+        if self._cal is not None and not PERSISTENT_MAP:
+            self._cal.persistent_map = False
         if self._cal is not None:
             p.setRelinearizeThreshold(_thresholds(config.relinearize_threshold, self._cal))
         self._isam_params = p
