@@ -68,9 +68,12 @@ from .warmup import Warmup
 #: simulated pipeline they drift, and the position error with them; the batch form and ``nvbm
 #: calibrate`` estimate them, and a refined rig carries them here).
 ESTIMATE_INTRINSICS = False
-#: Online, one landmark map for the whole run (the calibration module's), else the
-#: ``landmark_memory_s`` segments as with calibration fixed.
-PERSISTENT_MAP = True
+#: Online, one landmark map for the whole run (the calibration module's), or (False, the
+#: default) the ``landmark_memory_s`` segments as with calibration fixed: in the window the
+#: persistent map learns the centroids' seconds-correlated errors for ever -- on an exact rig
+#: with the table declared (simulated pipeline, paper-square 10 s) the fixed-lag's error went
+#: 0.84 -> 1.60 mm with it and stayed 0.84 mm with segments; the batch form keeps one map.
+PERSISTENT_MAP = False
 
 
 def _held_here(rig: Rig) -> Rig:
