@@ -232,13 +232,15 @@ def test_fixed_lag_holds_the_intrinsics_by_default(level):
 @pytest.fixture(scope="module")
 def miscalibrated_runs():
     """Three seeds of calibration errors drawn from REAL (and 2 mm per LED axis) on 6 s flights,
-    the intrinsics estimated too (``ESTIMATE_INTRINSICS``): (errors fixed, errors online, true
+    the intrinsics and one persistent map estimated too (``ESTIMATE_INTRINSICS``,
+    ``PERSISTENT_MAP``, both off by default): (errors fixed, errors online, true
     focal error drawn, online focal error, calibration) per seed."""
     from nvbm.backend.smoother import fixed_lag
     from nvbm.sim.calibration_errors import miscalibrate
 
     mp = pytest.MonkeyPatch()
     mp.setattr(fixed_lag, "ESTIMATE_INTRINSICS", True)
+    mp.setattr(fixed_lag, "PERSISTENT_MAP", True)
     out = []
     for seed in (1, 2, 3):
         fl = make_flight(6.0, seed=seed)
