@@ -14,7 +14,8 @@ re-initialises from PnP (``stats["resets"]``). Cost per update is bounded: no Py
 with history (``bench/smoother.py``).
 
 Online calibration (``SmootherConfig.calibration``; ``calibration.py``): the calibration variables
--- intrinsics, camera mount, gravity's direction -- and one persistent landmark map are variables
+-- the camera mount, gravity's direction (``factors.py``), and optionally the intrinsics
+(``ESTIMATE_INTRINSICS``) and one persistent landmark map (``PERSISTENT_MAP``) -- are variables
 of the iSAM2 window itself, re-stamped at every update like the current landmarks, so never
 marginalised; what leaves the window as old keyframes are marginalised is kept in the marginal
 factor on them, so their posterior accumulates over the whole flight at no growing cost. Why
