@@ -20,7 +20,10 @@ from nvbm.messages.rig import Rig, Uncertainty
 
 from .calibration import MAP_CORRELATION_S, MAP_STRIDE_S, MAP_TWO_STAGE, calibration_variables, scaled_px_noise
 from .config import SmootherConfig, SmootherError, SmootherEstimate
-from .factors import GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, Factors, check_imu, check_nvbm, common_parts, insert_state, to_estimate
+from .factors import (
+    GRAVITY_KEY, GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, Factors, check_imu, check_nvbm, common_parts, gravity_posterior,
+    insert_state, to_estimate,
+)
 from .timing import Timed
 
 
@@ -51,6 +54,8 @@ class BatchSmoother:
         self._nvbm: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.stats: dict = {"keyframes": 0, "rows_rejected": 0, "imu_rejected": 0, "iterations": 0,
                             "error_initial": math.nan, "error_final": math.nan, "solve_ms": math.nan}
+        #: gravity's direction in L: the rig's, or the solve's estimate when it is estimated (factors.py)
+        self.gravity_direction_L = self._f.gravity_direction_L.copy()
 
     def add_imu(self, t_s: float, accel_B: np.ndarray, gyro_B: np.ndarray) -> None:
         """Accumulate one IMU sample (m/s², rad/s in B, camera clock)."""
@@ -150,6 +155,7 @@ class BatchSmoother:
             graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(gtsam.Rot3(R0[0]), p0[0]), f.init_pose_noise))
             graph.add(gtsam.PriorFactorVector(V(0), v0[0], f.init_vel_noise))
             graph.add(gtsam.PriorFactorConstantBias(B(0), f.zero_bias, f.init_bias_noise))
+            f.gravity_prior(graph, values)
             for k, (t, ids, uv) in enumerate(kf):
                 insert_state(values, k, gtsam.Pose3(gtsam.Rot3(R0[k]), p0[k]), v0[k], f.zero_bias)
                 seg = int((t - kf[0][0]) // mem) if mem > 0 else 0
@@ -191,6 +197,8 @@ class BatchSmoother:
             raise SmootherError(f"BatchSmoother.solve: optimisation failed over {n} keyframes: {exc}") from None
         self._posterior = (graph, result, marg, kf[-1][0])
         self.stats.update(keyframes=n, iterations=it, error_final=err)
+        if f.estimate_gravity:
+            self.gravity_direction_L = np.asarray(result.atUnit3(GRAVITY_KEY).point3(), dtype=np.float64)
         return kf, result, marg
 
     def _solve_two_stage(self, build, kf, zs, R0, p0, v0, progress):
@@ -219,6 +227,9 @@ class BatchSmoother:
             graph, result, err, _ = self._clock_profile(build1, graph, result, err, progress)
         marg1 = gtsam.Marginals(graph, result)
         cal1 = cal.calibration(result, marg1, self._f.lm_keys(0), version=1, t_s=kf[-1][0], clock=self._clock)
+        cal1 = gravity_posterior(cal1, self._f, result, marg1)  # stage 2 keeps the estimated gravity direction
+        if self._f.estimate_gravity:
+            self.gravity_direction_L = np.asarray(cal1.gravity_direction_L, dtype=np.float64)
         self._posterior = (graph, result, marg1, kf[-1][0])
         # Stage 2: today's fixed graph (landmark-memory segments) on the refined rig, the IMU on
         # the refined clock; initial states from stage 1, interpolated.
@@ -310,7 +321,8 @@ class BatchSmoother:
             marg = marg or gtsam.Marginals(graph, result)
         except GTSAM_ERRORS as exc:
             raise SmootherError(f"BatchSmoother.calibration: marginals failed: {exc}") from None
-        return self._cal.calibration(result, marg, self._f.lm_keys(0), version=1, t_s=t_last, clock=self._clock)
+        cal = self._cal.calibration(result, marg, self._f.lm_keys(0), version=1, t_s=t_last, clock=self._clock)
+        return gravity_posterior(cal, self._f, result, marg)
 
     # ------------------------------------------------------------------------------------------
     def _keyframes(self) -> list[tuple[float, np.ndarray, np.ndarray]]:
