@@ -50,6 +50,7 @@ class BatchSmoother:
         self._cal = calibration_variables(self.rig, self.config.calibration, clock_variable=False)
         self._clock: tuple[float, float] | None = None  # (delta, sigma) of the clock profile
         self._posterior: tuple | None = None  # (graph, values) of the last solve, for calibration()
+        self._gravity_stage: tuple | None = None  # two-stage solves: (factors, graph, values, marginals) of the pose stage
         self._imu: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._nvbm: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.stats: dict = {"keyframes": 0, "rows_rejected": 0, "imu_rejected": 0, "iterations": 0,
@@ -113,6 +114,7 @@ class BatchSmoother:
     def _solve(self, initial, progress) -> tuple[list, gtsam.Values, gtsam.Marginals | None]:
         """:meth:`solve` up to the optimised values: (keyframes, values, marginals or ``None``)."""
         cfg, f = self.config, self._f
+        self._gravity_stage = None
         kf = self._keyframes()
         if initial is None:
             R0, p0, v0, first = self._pnp_initial(kf)
@@ -227,14 +229,15 @@ class BatchSmoother:
             graph, result, err, _ = self._clock_profile(build1, graph, result, err, progress)
         marg1 = gtsam.Marginals(graph, result)
         cal1 = cal.calibration(result, marg1, self._f.lm_keys(0), version=1, t_s=kf[-1][0], clock=self._clock)
-        cal1 = gravity_posterior(cal1, self._f, result, marg1)  # stage 2 keeps the estimated gravity direction
-        if self._f.estimate_gravity:
-            self.gravity_direction_L = np.asarray(cal1.gravity_direction_L, dtype=np.float64)
         self._posterior = (graph, result, marg1, kf[-1][0])
         # Stage 2: today's fixed graph (landmark-memory segments) on the refined rig, the IMU on
         # the refined clock; initial states from stage 1, interpolated.
-        rig2 = replace(cal1.apply(self.rig, with_sigmas=True), uncertainty=Uncertainty())
-        f2 = Factors(rig2, replace(cfg, calibration="fixed"))
+        # The pose stage keeps estimating gravity's direction (from the rig's prior, on every keyframe:
+        # the calibration stage's 20 Hz subset finds it less well) when the tilt is declared.
+        tilt = self.rig.uncertainty.gravity_tilt_deg if self._f.estimate_gravity else None
+        rig2 = replace(cal1.apply(self.rig, with_sigmas=True), imu=self.rig.imu,
+                       uncertainty=Uncertainty(gravity_tilt_deg=tilt))
+        f2 = Factors(rig2, replace(cfg, calibration="fixed" if tilt is None else "online"))
         if cal.distorted:
             uv2 = [undistort_pixels(rig2.camera, z) for z in zs]
         else:
@@ -254,6 +257,9 @@ class BatchSmoother:
         graph2, values2 = build(delta, None, f=f2, cal=None, kf=kf2, zs=None, R0=R2, p0=P2, v0=V2)
         result2, err2, it2 = self._optimise(graph2, values2, progress)
         marg2 = gtsam.Marginals(graph2, result2) if cfg.batch_covariance else None
+        if f2.estimate_gravity:
+            self.gravity_direction_L = np.asarray(result2.atUnit3(GRAVITY_KEY).point3(), dtype=np.float64)
+            self._gravity_stage = (f2, graph2, result2, marg2)
         self.stats.update(keyframes=len(kf), iterations=it2, error_final=err2, calibration_error_final=err,
                           calibration_keyframes=len(pick))
         return kf, result2, marg2
@@ -322,6 +328,13 @@ class BatchSmoother:
         except GTSAM_ERRORS as exc:
             raise SmootherError(f"BatchSmoother.calibration: marginals failed: {exc}") from None
         cal = self._cal.calibration(result, marg, self._f.lm_keys(0), version=1, t_s=t_last, clock=self._clock)
+        if self._gravity_stage is not None:  # two stages: gravity's direction from the pose stage
+            f2, graph2, result2, marg2 = self._gravity_stage
+            try:
+                marg2 = marg2 or gtsam.Marginals(graph2, result2)
+            except GTSAM_ERRORS as exc:
+                raise SmootherError(f"BatchSmoother.calibration: marginals failed: {exc}") from None
+            return gravity_posterior(cal, f2, result2, marg2)
         return gravity_posterior(cal, self._f, result, marg)
 
     # ------------------------------------------------------------------------------------------

@@ -146,6 +146,22 @@ def test_tilt_is_estimated_by_the_batch_smoother(level, slope, tilt_rig):
     assert pos_slope <= 1.5 * pos_level
 
 
+def test_batch_two_stage_keeps_the_estimated_tilt(level, slope, tilt_rig):
+    """Tilt declared beside other calibration (the batch's two-stage solve): the pose stage keeps
+    the calibration stage's gravity direction, so the slope still costs at most 1.5x."""
+    b = BatchSmoother(level.rig)
+    level.feed(b)
+    pos_level = batch_errors(level, b.solve()).mean()
+    rig = dataclasses.replace(tilt_rig, uncertainty=dataclasses.replace(tilt_rig.uncertainty, principal_px=0.5))
+    b = BatchSmoother(rig)
+    slope.feed(b)
+    pos_slope = batch_errors(slope, b.solve()).mean()
+    cal = b.calibration()
+    assert angle_deg(b.gravity_direction_L, slope_direction()) < 0.2
+    assert angle_deg(cal.gravity_direction_L, slope_direction()) < 0.2
+    assert pos_slope <= 1.5 * pos_level
+
+
 def test_fixed_calibration_ignores_the_declared_tilt(level, tilt_rig, level_fixed_lag):
     """``calibration="fixed"`` with ``[uncertainty]`` declared: today's estimates bit for bit."""
     cfg = SmootherConfig(calibration="fixed")
