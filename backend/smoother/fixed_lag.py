@@ -198,6 +198,14 @@ class FixedLagSmoother:
             cal = replace(cal, camera=self.rig.camera,
                           sigma=replace(cal.sigma, focal_rel=u.focal_rel, principal_px=u.principal_px,
                                         distortion=u.distortion))
+        if not PERSISTENT_MAP:
+            # The landmark variables are the current landmark-memory segment's (0.5 s of views): not a
+            # map estimate, and a filter that took them would solve against a map that jumps at every
+            # version. The published map stays the survey.
+            survey = Calibration.from_rig(self.rig)
+            cal = replace(cal, landmark_ids=survey.landmark_ids, landmark_positions=survey.landmark_positions,
+                          landmark_sigma_m=survey.landmark_sigma_m,
+                          observed=tuple(o for o in cal.observed if o != "landmarks"))
         cal = replace(cal, version=self._cal_stamp)
         self._cal_out = (self._cal_stamp, cal)
         return cal
