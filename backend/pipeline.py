@@ -216,6 +216,10 @@ class BackEnd:
         self.pnp = PnpSolver(rig, method=c.pnp_method, sigma_px=c.sigma_px, min_points=c.min_landmarks)
         if rig.imu.gravity_direction_L != self.rig.imu.gravity_direction_L:
             self.madgwick.set_gravity_direction(rig.imu.gravity_direction_L)
+            if self.initialised:
+                # The TDKF's bias has absorbed the old gravity's error (that is what it is for); hand it
+                # the difference, or the new vector's first seconds are a step in acceleration.
+                self.tdkf.shift_input(rig.imu.gravity_L - self.rig.imu.gravity_L)
         self.rig = rig
         self._g_L = _gravity_input(rig)
         self._last_pnp = None  # a prior from the old camera would rank the candidates of the new one

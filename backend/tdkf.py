@@ -139,6 +139,13 @@ class Tdkf:
         """(3,) acceleration bias in L, m/s² (subtracted from the input)."""
         return self._x[6:].copy()
 
+    def shift_input(self, delta_u: np.ndarray) -> None:
+        """The input ``u`` gains ``delta_u`` (3,) m/s² from now on (e.g. a new gravity vector in
+        :meth:`Madgwick.accel_L`): the bias takes it too, so the acceleration the filter believes,
+        ``u - a_b``, carries on instead of jumping by ``delta_u``; the data then re-learn the bias."""
+        self._x = self._x.copy()
+        self._x[6:] += _vec(delta_u, 3, "delta_u")
+
     def reset(
         self,
         position: np.ndarray,

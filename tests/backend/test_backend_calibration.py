@@ -93,3 +93,33 @@ def test_fixed_mode_publishes_nothing_and_online_publishes_at_a_version_change_a
     assert [m.version for _s, m in io.put] == [0, 1, 1]
     assert [m.seq for _s, m in io.put] == [1, 2, 3]
     assert node.be.calibration_version == 1
+
+
+def test_a_new_gravity_vector_moves_the_tdkf_bias_not_its_trajectory():
+    """The TDKF's input ``u = R f + g_L`` changes by the gravity difference when a calibration
+    brings a new direction: the bias takes the difference, so the predicted trajectory is the one
+    the old vector would have given (before the fix the TDKF on a 10 s slope went 0.72 -> 2.09 mm)."""
+    from nvbm.backend.tdkf import Tdkf
+
+    a, b = (Tdkf(accel_noise_density=0.05, accel_bias_random_walk=1e-3) for _ in range(2))
+    for f in (a, b):
+        f.reset(np.array([1.0, 2.0, 3.0]), np.array([0.1, 0.0, -0.2]), accel_bias=np.array([0.05, -0.02, 0.01]))
+    u = np.array([0.3, -0.1, 0.02])
+    delta = np.array([1.35, -0.8, 0.12])  # ~9 deg of tilt times g
+    b.shift_input(delta)
+    for _ in range(200):
+        a.predict(0.005, u)
+        b.predict(0.005, u + delta)
+    assert np.allclose(a.position, b.position, atol=1e-12) and np.allclose(a.velocity, b.velocity, atol=1e-12)
+    assert np.allclose(b.accel_bias - a.accel_bias, delta)
+
+
+def test_back_end_hands_the_tdkf_the_gravity_difference():
+    rig = get_scenario("paper-hover").rig
+    be = BackEnd(rig)
+    be.initialised = True
+    before = be.tdkf.accel_bias
+    d = np.array([0.1, 0.0, -float(np.sqrt(1 - 0.01))])
+    cal = replace(Calibration.from_rig(rig, version=2), gravity_direction_L=d)
+    assert be.set_calibration(cal)
+    assert np.allclose(be.tdkf.accel_bias - before, rig.imu.gravity * d - rig.imu.gravity_L)
