@@ -142,7 +142,7 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
         return cmd_play_rover(recording, rate=rate, zenoh=zenoh, mode=mode, connect=connect, listen=listen,
                               no_shm=no_shm, rig=rig, prefix=prefix, uav=uav, rover=rover,
                               wait_for="backend" if wait_for is None else wait_for, wait_s=wait_s,
-                              rover_imu_topic=rover_imu_topic, loop=loop or loop_s is not None)
+                              rover_imu_topic=rover_imu_topic, loop=loop or loop_s is not None, pki=pki)
     if rover_imu_topic is not None:
         raise FlagError("--rover-imu-topic: only with --role rover (the UAV's player never publishes the rover's IMU)")
     if wait_for is None:
@@ -202,13 +202,13 @@ def cmd_play_rover(recording: Path, *, rate: float = 1.0, zenoh: Path | None = N
                    connect: str | None = None, listen: str | None = None, no_shm: bool = False,
                    rig: Path | None = None, prefix: str = "nvbm", uav: str = "uav", rover: str = "rover",
                    wait_for: str = "backend", wait_s: float = 180.0, rover_imu_topic: str | None = None,
-                   loop: bool = False) -> int:
+                   loop: bool = False, pki: Path | None = None) -> int:
     """``nvbm play --role rover``: the rover-side player -- the recording's rover IMU on ``<rover>/rover_imu``
     (the rover's bus: ``--zenoh``/``--connect`` as for the back end), paced like the UAV's player
     (:func:`nvbm.play.play_rover`); its node role is ``rover_play`` under the rover's name (a rover
     process: messages/keys.py's tables)."""
     from nvbm.messages.formats import open_any
-    from nvbm.messages.transport import NodeIO, make_config, open_session
+    from nvbm.messages.transport import NodeIO, open_session
 
     from .play import PlayOptions, play_rover
 
@@ -229,7 +229,8 @@ def cmd_play_rover(recording: Path, *, rate: float = 1.0, zenoh: Path | None = N
     def started() -> None:
         print(json.dumps({"play_start": {"role": "rover", "rate": rate, "wall_time": time.time()}}), flush=True)
 
-    with open_session(make_config(zenoh, _options(mode, listen, connect, no_shm))) as s:
+    cfg = _link_config(zenoh, _options(mode, listen, connect, no_shm), pki, "rover_play", rover, keys)
+    with open_session(cfg) as s:
         io = NodeIO(s, keys, "rover_play", rover)
         io.watch_alive(lambda r, n, a: seen.__setitem__((r, n), a))
         settle()

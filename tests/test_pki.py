@@ -71,6 +71,8 @@ def test_bad_input_is_one_error_line(dep, tmp_path, capsys, argv, msg):
 def test_node_credentials_refusals(dep, tmp_path):
     c = pki.node_credentials(dep, "frontend", "uav")
     assert c.common_name == "uav/uav" and c.key == dep / "uav" / "uav.key"
+    # the rover-side player (nvbm play --role rover) runs under the rover's certificate
+    assert pki.node_credentials(dep, "rover_play", "rover").common_name == "rover/rover"
     with pytest.raises(pki.PkiError, match="no certificate for frontend 'uav7'.*certificates here: uav/uav"):
         pki.node_credentials(dep, "frontend", "uav7")
     # a certificate renamed to another node's file: its common name is not that node's name
