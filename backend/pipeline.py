@@ -89,8 +89,11 @@ class BackEndConfig:
 class BackEnd:
     """PnP -> Madgwick (PnP yaw) -> TDKF; see the module docstring for the contract."""
 
-    def __init__(self, rig: Rig, config: BackEndConfig | None = None, *, profiler: Profiler | None = None):
+    def __init__(self, rig: Rig, config: BackEndConfig | None = None, *, profiler: Profiler | None = None,
+                 rover=None):
         self.rig = rig
+        # the rover's own motion (a backend.rover.RoverMotion; None: a static rover, L inertial)
+        self.rover = rover
         self.config = config or BackEndConfig()
         self._profile = profiler or no_profile
         c = self.config
@@ -137,9 +140,13 @@ class BackEnd:
             if dt <= 0:
                 continue
             self.t_s = t
-            with self._profile("madgwick"):
-                self.madgwick.predict(dt, gyro, accel)
-                a_L = self.madgwick.accel_L(accel, g)
+            if self.rover is None:
+                with self._profile("madgwick"):
+                    self.madgwick.predict(dt, gyro, accel)
+                    a_L = self.madgwick.accel_L(accel, g)
+            else:
+                with self._profile("rover"):
+                    a_L = self._predict_moving_rover(t, dt, gyro, accel)
             if self.initialised:
                 a_mid = a_L if self._a_prev is None else 0.5 * (a_L + self._a_prev)
                 with self._profile("tdkf_predict"):
@@ -152,6 +159,27 @@ class BackEnd:
         if len(rows) == 1:  # one sample a call (the nodes): a copy, as concatenate gives (~20 us less)
             return rows[0].copy()
         return np.concatenate(rows)
+
+    def _predict_moving_rover(self, t: float, dt: float, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray:
+        """Madgwick with the relative rate ``w_B - R_BL w_L`` and gravity's direction in L at ``t``;
+        the TDKF's input ``p''`` from both IMUs (:func:`~nvbm.backend.rover.relative_accel_L`)."""
+        from .rover import relative_accel_L
+
+        w_L, alpha_L, f_L, g_L = self.rover.at(t)
+        md = self.madgwick
+        gyro_rel = gyro - md.R_LB.T @ w_L
+        md.set_gravity_direction(g_L / np.linalg.norm(g_L))
+        md.predict(dt, gyro_rel, accel)
+        return relative_accel_L(md.R_LB, accel, f_L, w_L, alpha_L, self.tdkf.position, self.tdkf.velocity,
+                                self.rover.cfg.t_LR)
+
+    def relative_gyro(self, t_cam: float, gyro_B: np.ndarray) -> np.ndarray:
+        """The UAV gyro sample ``gyro_B`` at camera time ``t_cam`` as B's rate relative to L (what the
+        front end's rotation model needs on a moving rover), with the current ``R_LB``; unchanged
+        for a static rover."""
+        if self.rover is None or not self.initialised:  # (before the first fix R_LB's heading is unknown)
+            return gyro_B
+        return gyro_B - self.madgwick.R_LB.T @ self.rover.at(t_cam)[0]
 
     def process_tracks(self, tracks: np.ndarray) -> np.ndarray:
         """Correct with the LTKF tracks of one IMU sample (``TRACK_DTYPE``, camera clock, undistorted px).

@@ -79,25 +79,27 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
 def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: str | None = None,
             plots: bool = True, events_topic: str | None = None, imu_topic: str | None = None,
             progress: bool = True, force: bool = False, allow_gaps: bool = False, calibration: str | None = None,
-            rover_imu_topic: str | None = None) -> int:
+            rover_imu_topic: str | None = None, rover_model: str | None = None) -> int:
     """``nvbm run``: the offline pipeline over a recording (any readable format); ``force`` replaces
     an earlier nvbm output in ``out``; ``calibration``: ``fixed``, ``online`` or ``None`` (online when
     the rig declares ``[uncertainty]``)."""
     from nvbm.messages.formats import open_any
     from nvbm.messages.outdir import check_disjoint, check_out_dir
 
-    from .flags import calibration_mode, check_calibration
+    from .flags import calibration_mode, check_calibration, check_rover_model
     from .runner import parse_estimators, run_offline
 
     est = parse_estimators(estimators)
     check_calibration(calibration)
+    check_rover_model(rover_model)
     check_disjoint([recording, rig], [out])
     check_out_dir(out, force=force)  # before the recording is opened; run_offline checks again
     rec = open_any(recording, rig, events_topic=events_topic, imu_topic=imu_topic, rover_imu_topic=rover_imu_topic)
     update, close = _progress_bar(f"run {Path(recording).name}", progress)
     try:
         res = run_offline(rec, out, estimators=est, progress=update, plots=plots, overwrite=force,
-                          allow_gaps=allow_gaps, calibration=calibration_mode(calibration, rec.rig))
+                          allow_gaps=allow_gaps, calibration=calibration_mode(calibration, rec.rig),
+                          rover_model=rover_model)
     finally:
         close()
     print(_summary(res))
@@ -429,6 +431,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--estimators", default=None,
                    help="comma list of estimators, or 'none' for the front end alone (default: all available)")
     r.add_argument("--calibration", default=None, metavar="fixed|online", help=CALIBRATION_HELP)
+    r.add_argument("--rover-model", default=None, metavar="static|constant-velocity|imu",
+                   help="how the TDKF and the front end model the rover: static (L inertial, the paper's), imu (its "
+                        "own IMU: relative rate, gravity in L, relative acceleration; constant-velocity: not yet). "
+                        "Default: imu when the recording has a rover IMU and the rig [rover_imu], else static")
     r.add_argument("--force", action="store_true", help=FORCE_HELP)
     r.add_argument("--allow-gaps", action="store_true",
                    help="accept gaps over 60 s between events or IMU samples (default: an error saying where)")
@@ -491,7 +497,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators,
                            plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,
                            progress=progress, force=args.force, allow_gaps=args.allow_gaps,
-                           calibration=args.calibration, rover_imu_topic=args.rover_imu_topic)
+                           calibration=args.calibration, rover_imu_topic=args.rover_imu_topic,
+                           rover_model=args.rover_model)
         if args.command == "calibrate":
             return cmd_calibrate(args.recording, args.out, rig=args.rig, start_s=args.start_s,
                                  duration_s=args.duration_s, plots=not args.no_plots, events_topic=args.events_topic,

@@ -99,3 +99,13 @@ def calibration_mode(value: str | None, rig) -> str:
     if value is not None:
         return value
     return "online" if rig.uncertainty.declared else "fixed"
+
+
+def check_rover_model(value: str | None, flag: str = "--rover-model") -> None:
+    """``--rover-model static|constant-velocity|imu`` (``None``: the default, chosen from the recording and
+    the rig by :func:`nvbm.backend.rover.rover_model_for`)."""
+    from nvbm.backend.rover import ROVER_MODELS
+
+    if value is not None and value not in ROVER_MODELS:
+        raise FlagError(f"{flag} {value!r}: expected static, constant-velocity or imu (default: imu when the "
+                        "recording has a rover IMU and the rig a [rover_imu] table, static otherwise)")

@@ -132,7 +132,7 @@ class _Estimators:
     """The selected back ends, fed per IMU sample in the order given in the module docstring."""
 
     def __init__(self, rig, names: tuple[str, ...], timer: BlockTimer, backend_config=None, smoother_config=None,
-                 calibration: str = "fixed"):
+                 calibration: str = "fixed", rover=None):
         self.rig = rig
         self.names = names
         self.timer = timer
@@ -143,7 +143,7 @@ class _Estimators:
         if "tdkf" in names:
             from nvbm.backend.pipeline import BackEnd
 
-            self.tdkf = BackEnd(rig, backend_config, profiler=timer.block)
+            self.tdkf = BackEnd(rig, backend_config, profiler=timer.block, rover=rover)
         if "smoother" in names or "batch" in names:
             from nvbm.backend.smoother import BatchSmoother, FixedLagSmoother, SmootherConfig
 
@@ -275,6 +275,7 @@ def run_offline(
     overwrite: bool = False,
     allow_gaps: bool = False,
     calibration: str | None = None,
+    rover_model: str | None = None,
 ) -> RunResult:
     """Run the front end (and the selected estimators) over a recording and write the results:
     :func:`compute_run`, its front-end outputs streamed into the folder's files (:class:`RunFiles`),
@@ -290,6 +291,7 @@ def run_offline(
         allow_gaps: accept gaps over a minute in the events or the IMU (:mod:`nvbm.messages.validate`).
         calibration: ``"fixed"``, ``"online"`` or ``None`` (online when the rig declares
             ``[uncertainty]``), see :func:`compute_run`.
+        rover_model: ``"static"``, ``"imu"`` or ``None`` (the default), see :func:`compute_run`.
         overwrite: replace an earlier nvbm output in ``out_dir`` (``nvbm run --force``); without
             it a non-empty ``out_dir`` is an :class:`~messages.outdir.OutputError`, as is one nvbm
             did not write.
@@ -301,6 +303,9 @@ def run_offline(
     from nvbm.messages.validate import check_for_run
 
     rec = check_for_run(rec, estimators, allow_gaps=allow_gaps)  # IMU, landmarks, span, gaps: before any output
+    from nvbm.backend.rover import rover_model_for
+
+    rover_model_for(rover_model, rec.rig, rec.rover_imu() is not None)  # a bad --rover-model: before any output
     out_dir = Path(out_dir)
     rig_file = Path(rec.rig.source)
     check_disjoint([rec.path, rig_file if rig_file.is_file() else None], [out_dir])
@@ -309,7 +314,7 @@ def run_offline(
         try:
             res = _run(rec, stage.path, sofar, estimators=estimators, frontend_config=frontend_config,
                        backend_config=backend_config, smoother_config=smoother_config, progress=progress,
-                       batch_events=batch_events, plots=plots, calibration=calibration)
+                       batch_events=batch_events, plots=plots, calibration=calibration, rover_model=rover_model)
         except KeyboardInterrupt:
             _write_interrupted(stage.path, rec, sofar)
             final = stage.commit()
@@ -362,7 +367,7 @@ def _write_interrupted(out_dir: Path, rec: Recording, sofar: RunSoFar) -> None:
 
 def _run(rec: Recording, out_dir: Path, sofar: RunSoFar, *, estimators: tuple[str, ...], frontend_config,
          backend_config, smoother_config, progress, batch_events: int, plots: bool,
-         calibration: str | None = None) -> RunResult:
+         calibration: str | None = None, rover_model: str | None = None) -> RunResult:
     """:func:`run_offline`'s work, into the (temporary) folder ``out_dir``; ``sofar`` follows it.
 
     The front end's outputs stream into the folder's files as they come (:class:`RunFiles`); the
@@ -371,7 +376,7 @@ def _run(rec: Recording, out_dir: Path, sofar: RunSoFar, *, estimators: tuple[st
     with RunFiles(out_dir) as sink:
         run = compute_run(rec, estimators=estimators, frontend_config=frontend_config, backend_config=backend_config,
                           smoother_config=smoother_config, progress=progress, batch_events=batch_events, sink=sink,
-                          calibration=calibration,
+                          calibration=calibration, rover_model=rover_model,
                           sofar=sofar)
         files = write_run(run, out_dir, plots=plots)
     return RunResult(out_dir, files, run.n_events, run.n_nvbm, run.n_track_rows, run.recording_s, run.wall_s,
@@ -397,6 +402,7 @@ def compute_run(
     sink: FrontEndSink | None = None,
     sofar: RunSoFar | None = None,
     calibration: str | None = None,
+    rover_model: str | None = None,
 ) -> OfflineRun:
     """Run the front end (and the selected estimators) over a recording and score the results
     against its ground truth (when it has some); writes no file.
@@ -416,6 +422,12 @@ def compute_run(
             second of data the fixed-lag smoother's newer version goes to the TDKF and the front
             end) or ``None``: online when the rig declares ``[uncertainty]``. ``report.json``'s
             ``calibration`` holds the final one with its sigmas (the batch smoother's when it ran).
+        rover_model: how the TDKF path models the rover (:mod:`nvbm.backend.rover`): ``"static"``
+            (L inertial, the paper's model), ``"imu"`` (the rover's own IMU: the relative rate in
+            Madgwick and the front end's rotation model, gravity's direction in L from the rover
+            gyro, the relative acceleration in the TDKF) or ``None``: ``imu`` when the recording has
+            a rover IMU and the rig a ``[rover_imu]`` table, else ``static``. The smoothers keep
+            the static model. ``report.json``'s ``rover_model`` says which one ran.
 
     Returns:
         the estimates, the front end's outputs (in ``sink``) and the report dict (``report.json``).
@@ -428,7 +440,14 @@ def compute_run(
     from .flags import calibration_mode
 
     mode = calibration_mode(calibration, rec.rig)
-    est = _Estimators(rec.rig, estimators, timer, backend_config, smoother_config, calibration=mode)
+    from nvbm.backend.rover import RoverMotion, rover_model_for
+
+    rover_samples = rec.rover_imu()
+    rover_mode = rover_model_for(rover_model, rec.rig, rover_samples is not None)
+    rover = None
+    if rover_mode == "imu":
+        rover = RoverMotion(rover_samples, rec.rig.rover_imu, gravity=rec.rig.imu.gravity)
+    est = _Estimators(rec.rig, estimators, timer, backend_config, smoother_config, calibration=mode, rover=rover)
     sofar.frontend, sofar.estimators = fe, est
     imu = rec.imu()
     t_imu_cam = imu["t"] + rec.rig.camera_imu.time_offset_s
@@ -449,9 +468,16 @@ def compute_run(
             sink.write(np.concatenate([o.nvbms for o in pending]), np.concatenate([o.tracks for o in pending]))
             pending.clear()
 
+    relative_gyro = rover is not None and est.tdkf is not None
+
     def imu_step(j: int) -> None:
         sample = imu[j : j + 1]
-        o = fe.process_imu(sample)
+        fe_sample = sample
+        if relative_gyro:  # the front end's rotation model sees B's rate relative to the moving L
+            fe_sample = sample.copy()
+            w = est.tdkf.relative_gyro(float(t_imu_cam[j]), np.array([sample["gx"][0], sample["gy"][0], sample["gz"][0]]))
+            fe_sample["gx"], fe_sample["gy"], fe_sample["gz"] = w
+        o = fe.process_imu(fe_sample)
         emit(o)
         hist.look(fe, o)
         if estimators:
@@ -511,6 +537,9 @@ def compute_run(
         "frontend": fe.status,
         "timing_ms": timer.summary_ms(),
         "estimators": list(estimators),
+        "rover_model": {"model": rover_mode, "tdkf": rover_mode if est.tdkf is not None else None,
+                        "frontend": "imu" if relative_gyro else "static",
+                        "smoother": "static" if (est.smoother is not None or est.batch is not None) else None},
     }
     if est.tdkf is not None:
         report["backend"] = dict(est.tdkf.stats)
