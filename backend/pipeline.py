@@ -20,6 +20,14 @@ Gravity: ``g_L`` is the rig's vector (``rig.imu.gravity_L``): a rover on a slope
 off L's -z, and Madgwick's gravity reference and the TDKF's kinematic acceleration use it (a level
 rig runs today's level form bit for bit).
 
+Moving rover: with ``rover`` (a :class:`~nvbm.backend.rover.RoverMotion`, the rover's own IMU on
+the camera clock) L is not taken as inertial: Madgwick integrates B's rate relative to L,
+``w_B - R_BL w_L``, and pulls toward gravity's direction in L at the sample's time (it turns as the
+rover rolls and pitches); the TDKF's input is the relative acceleration ``R_LB f_B - R_LR f_R -
+alpha x r - w x (w x r) - 2 w x v`` (:func:`~nvbm.backend.rover.relative_accel_L`; gravity
+cancels between the two accelerometers). :meth:`BackEnd.relative_gyro` gives the front end the same
+relative rate. Without it (``None``, a static rover) the code path is the paper's, unchanged.
+
 Calibration: :meth:`BackEnd.set_calibration` takes a newer
 :class:`~nvbm.messages.calibration.Calibration` (the smoother's online estimate): PnP is rebuilt
 on ``cal.apply(rig)`` (camera, extrinsic and lever arm, landmark map), and the gravity vector

@@ -69,6 +69,10 @@ def report_md(report: dict) -> str:
             f"{report['wall_s']:.1f} s wall ({(report.get('realtime_factor') or 0):.1f}x real time).",
             "",
         ]
+    rm = report.get("rover_model")
+    if isinstance(rm, dict):  # which rover model each part used (nvbm run --rover-model)
+        parts = ", ".join(f"{k} {v}" for k, v in rm.items() if k != "model" and v is not None)
+        lines += [f"Rover model: {rm.get('model')} ({parts}).", ""]
     st = report.get("station") or (report if "latency_ms" in report and "estimates" in report else None)
     if st:
         lines += ["## Received at the station", "", "| estimator | received / expected | latency p50 / p99 (ms) |",

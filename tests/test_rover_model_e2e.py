@@ -1,0 +1,109 @@
+"""``nvbm run --rover-model`` end to end on a driving rover (issue 17 item 3, the filter path).
+
+One 5 s ``rover-drive`` recording (seed 0), three TDKF runs: the default (``imu``: the recording has
+``rover_imu.txt`` and the rig ``[rover_imu]``), ``static`` (the paper's model), and the same recording
+without ``rover_imu.txt`` (the default is then ``static``: bit for bit the ``static`` run, the code path
+of a recording without a rover IMU). Bad ``--rover-model`` values are one error line before anything
+starts.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import nvbm.messages.formats
+from nvbm.cli import main
+from nvbm.evaluation.report import report_md
+from nvbm.messages.formats import open_any
+from nvbm.runner import compute_run
+from nvbm.sim.generate import run_sim
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory) -> Path:
+    return Path(run_sim("rover-drive", tmp_path_factory.mktemp("rec") / "drive", seed=0, duration_s=5.0, fmt="npz",
+                        progress=False))
+
+
+@pytest.fixture(scope="module")
+def without_rover_imu(drive, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("rec") / "no_rover_imu"
+    shutil.copytree(drive, out)
+    (out / "rover_imu.txt").unlink()
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs(drive, without_rover_imu):
+    return {
+        "imu": compute_run(open_any(drive), estimators=("tdkf",)),
+        "static": compute_run(open_any(drive), estimators=("tdkf",), rover_model="static"),
+        "no_rover_imu": compute_run(open_any(without_rover_imu), estimators=("tdkf",)),
+    }
+
+
+def _mean_axis_mm(run) -> float:
+    return 1e3 * run.report["tdkf_metrics"]["position_mean_axis_m"]  # the worst axis
+
+
+def test_the_rover_imu_takes_the_tdkf_to_millimetres(runs):
+    """After the 1 s of convergence the metrics skip, the worst axis's mean error: the static model
+    is off by centimetres (the rover turns and accelerates under it), the rover IMU's relative
+    kinematics bring it under 3 mm (issue 17's target: 2 mm at 4-8 m; 1.9 mm here, static 39 mm) and
+    the largest error under 3 cm; the front end's centroids follow (the relative rate in its
+    rotation model) and nothing is identified wrongly."""
+    imu, static = runs["imu"].report, runs["static"].report
+    assert imu["rover_model"]["model"] == "imu" and imu["rover_model"]["tdkf"] == "imu"
+    assert imu["rover_model"]["frontend"] == "imu"
+    assert static["rover_model"]["model"] == "static" and static["rover_model"]["frontend"] == "static"
+    assert _mean_axis_mm(runs["imu"]) < 3.0
+    assert _mean_axis_mm(runs["static"]) > 10 * _mean_axis_mm(runs["imu"])
+    assert imu["tdkf_metrics"]["position_max_axis_m"] < 0.03
+    assert imu["frontend_metrics"]["wrong_identifications"] == 0
+    assert imu["frontend_metrics"]["centroid_error_mean_px"] < 0.5
+    assert static["frontend_metrics"]["centroid_error_mean_px"] > 2 * imu["frontend_metrics"]["centroid_error_mean_px"]
+    assert "Rover model: imu (tdkf imu, frontend imu)." in report_md(imu)
+
+
+def test_no_rover_imu_is_the_static_code_path_bit_for_bit(runs):
+    a, b = runs["no_rover_imu"].estimates["tdkf"], runs["static"].estimates["tdkf"]
+    assert runs["no_rover_imu"].report["rover_model"]["model"] == "static"
+    assert a.shape == b.shape and a.shape[0] > 500
+    assert a.tobytes() == b.tobytes()
+    ta, tb = runs["no_rover_imu"].frontend_outputs()[1], runs["static"].frontend_outputs()[1]
+    assert ta.tobytes() == tb.tobytes()
+
+
+@pytest.fixture
+def nothing_may_start(monkeypatch):
+    def forbidden(*_a, **_k):
+        raise AssertionError("started work before the flags were checked")
+
+    monkeypatch.setattr(nvbm.messages.formats, "open_any", forbidden)
+
+
+def test_a_bad_rover_model_is_one_error_line_before_anything_starts(tmp_path, capsys, nothing_may_start):
+    assert main(["run", "rec-never-read", "--out", str(tmp_path / "out"), "--rover-model", "moving"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("nvbm: error: --rover-model 'moving': expected static, "
+                                               "constant-velocity or imu"), err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("model, expect", [
+    ("imu", "--rover-model imu: the recording has no rover IMU (rover_imu.txt); expected both"),
+    ("constant-velocity", "--rover-model constant-velocity: not implemented yet on the filter path"),
+])
+def test_a_model_the_recording_cannot_run_is_refused_before_any_output(without_rover_imu, tmp_path, capsys,
+                                                                        model, expect):
+    out = tmp_path / "out"
+    assert main(["-q", "run", str(without_rover_imu), "--out", str(out), "--estimators", "tdkf", "--no-plots",
+                 "--rover-model", model]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"nvbm: error: {expect}"), err
+    assert not out.exists()
+    assert np.all([p.name != "out" for p in tmp_path.iterdir()])
