@@ -178,8 +178,11 @@ class BackEnd:
         gyro_rel = gyro - md.R_LB.T @ w_L
         md.set_gravity_direction(g_L / np.linalg.norm(g_L))
         md.predict(dt, gyro_rel, accel)
-        return relative_accel_L(md.R_LB, accel, f_L, w_L, alpha_L, self.tdkf.position, self.tdkf.velocity,
-                                self.rover.cfg.t_LR)
+        propagate = getattr(self.rover, "propagate", None)
+        if propagate is not None:  # the constant-rate model integrates the UAV gyro itself
+            propagate(dt, gyro - md.gyro_bias_B)
+        t_LR = self.rover.t_LR if hasattr(self.rover, "t_LR") else self.rover.cfg.t_LR
+        return relative_accel_L(md.R_LB, accel, f_L, w_L, alpha_L, self.tdkf.position, self.tdkf.velocity, t_LR)
 
     def relative_gyro(self, t_cam: float, gyro_B: np.ndarray) -> np.ndarray:
         """The UAV gyro sample ``gyro_B`` at camera time ``t_cam`` as B's rate relative to L (what the
@@ -217,7 +220,11 @@ class BackEnd:
             return np.empty(0, ESTIMATE_DTYPE)
         self.stats["pnp_ok"] += 1
         c = self.config
+        fix = getattr(self.rover, "fix", None)
         if not self.initialised or self._is_lost(t):
+            if fix is not None:
+                self.rover.reset()
+                fix(t, res.R_LB)
             self.madgwick.reset(res.q_xyzw, gyro_bias_B=self.madgwick.gyro_bias_B)
             P = Tdkf.default_P0()
             P[:3, :3] = res.cov_t_LB * c.r_inflation
@@ -236,6 +243,8 @@ class BackEnd:
         if ok:
             self._last_fix_t = t
             self._last_pnp = res
+            if fix is not None:
+                fix(t, res.R_LB)
         else:
             self.stats["fixes_rejected"] += 1
         return self._row()

@@ -43,7 +43,8 @@ Relative kinematics (what the estimators use):
 
 :data:`ROVER_MODELS` are ``nvbm run --rover-model``'s values: ``static`` (the paper's: L inertial,
 the code path of a recording without a rover IMU), ``imu`` (this module), ``constant-velocity``
-(reserved: not implemented on the filter path yet).
+(:class:`ConstantRateRover`: no rover IMU; the rover's rate from the PnP attitudes and the UAV
+gyro, held constant between fixes, its linear acceleration left to the TDKF's bias state).
 """
 
 from __future__ import annotations
@@ -60,6 +61,10 @@ __all__ = ["ROVER_MODELS", "RoverMotion", "RoverModelError", "relative_rate_B", 
 
 #: ``--rover-model`` values.
 ROVER_MODELS = ("static", "constant-velocity", "imu")
+
+#: The TDKF's acceleration-bias random walk under ``constant-velocity``, m/s³/√Hz: the state follows
+#: the rover's unmodelled linear acceleration (a weaving UGV's changes by ~1 m/s² over seconds).
+CV_ACCEL_BIAS_RANDOM_WALK = 0.5
 
 
 class RoverModelError(NvbmError):
@@ -79,9 +84,6 @@ def rover_model_for(value: str | None, rig, has_rover_imu: bool) -> str:
         what = "the recording has no rover IMU (rover_imu.txt)" if not has_rover_imu else \
             f"the rig {getattr(rig, 'source', '')} has no [rover_imu] table"
         raise RoverModelError(f"--rover-model imu: {what}; expected both (or --rover-model static)")
-    if value == "constant-velocity":
-        raise RoverModelError("--rover-model constant-velocity: not implemented yet on the filter path "
-                              "(expected static or imu)")
     return value
 
 
@@ -167,3 +169,66 @@ class RoverMotion:
         g = self.at(t)[3]
         n = math.sqrt(float(g @ g))
         return (float(g[0] / n), float(g[1] / n), float(g[2] / n))
+
+
+class ConstantRateRover:
+    """``--rover-model constant-velocity`` (no rover IMU): the rover's rate ``w_L`` estimated from the
+    PnP attitudes and the UAV's gyro, held constant between fixes (a random walk, low-passed).
+
+    The UAV gyro integrates ``R_WB`` in an inertial frame W (taken as L at the first fix); each PnP
+    fix gives ``R_WL = R_WB R_LB^T``, and the rotation of L over the last ``baseline_s``,
+    ``Log(R_WL(t - b)^T R_WL(t)) / b``, is a measurement of ``w_L`` that a first-order filter of time
+    constant ``tau_s`` smooths (a single fix's attitude noise over 10 ms would be tens of deg/s).
+    Gravity in L is turned by ``-w_L`` from the rig's direction. The rover's linear acceleration is
+    not modelled here (constant velocity): the TDKF's acceleration-bias state takes it, with the
+    larger random walk the runner gives it. :meth:`at` has :class:`RoverMotion`'s interface with the
+    terms a constant-velocity rover has: ``alpha_L = 0``, ``f_L = -g_L`` (use it with ``t_LR = 0``).
+    """
+
+    def __init__(self, gravity_L: np.ndarray, *, baseline_s: float = 0.3, tau_s: float = 0.5):
+        self.g0 = np.asarray(gravity_L, dtype=np.float64).copy()
+        self.baseline_s = float(baseline_s)
+        self.tau_s = float(tau_s)
+        self.t_LR = np.zeros(3)
+        self.reset()
+
+    def reset(self) -> None:
+        self.R_WB: np.ndarray | None = None
+        self.w_L = np.zeros(3)
+        self.g_L = self.g0.copy()
+        self._hist: list[tuple[float, np.ndarray]] = []
+        self._t_last_fix: float | None = None
+
+    def propagate(self, dt: float, gyro_B: np.ndarray) -> None:
+        """One UAV IMU step: ``R_WB`` by the (bias-corrected) gyro, ``g_L`` by ``-w_L``."""
+        from scipy.spatial.transform import Rotation
+
+        if self.R_WB is not None:
+            self.R_WB = self.R_WB @ Rotation.from_rotvec(np.asarray(gyro_B) * dt).as_matrix()
+        w = self.w_L
+        if w.any():
+            self.g_L = Rotation.from_rotvec(w * dt).as_matrix().T @ self.g_L
+
+    def fix(self, t: float, R_LB: np.ndarray) -> None:
+        """A PnP attitude ``R_LB`` at camera time ``t``: the rate measurement and its filter."""
+        from scipy.spatial.transform import Rotation
+
+        if self.R_WB is None:
+            self.R_WB = np.array(R_LB, dtype=np.float64)
+        R_WL = self.R_WB @ np.asarray(R_LB).T
+        hist = self._hist
+        old = None
+        while hist and hist[0][0] <= t - self.baseline_s:
+            old = hist.pop(0)
+        if old is not None:
+            hist.insert(0, old)  # keep the newest one at least baseline_s old
+            dt_b = t - old[0]
+            z = Rotation.from_matrix(old[1].T @ R_WL).as_rotvec() / dt_b
+            dt_f = t - self._t_last_fix if self._t_last_fix is not None else 0.0
+            k = min(1.0, dt_f / self.tau_s)
+            self.w_L = self.w_L + k * (z - self.w_L)
+        hist.append((t, R_WL))
+        self._t_last_fix = t
+
+    def at(self, t: float):
+        return self.w_L, np.zeros(3), -self.g_L, self.g_L

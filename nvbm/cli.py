@@ -433,7 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--calibration", default=None, metavar="fixed|online", help=CALIBRATION_HELP)
     r.add_argument("--rover-model", default=None, metavar="static|constant-velocity|imu",
                    help="how the TDKF and the front end model the rover: static (L inertial, the paper's), imu (its "
-                        "own IMU: relative rate, gravity in L, relative acceleration; constant-velocity: not yet). "
+                        "own IMU: relative rate, gravity in L, relative acceleration), constant-velocity (no rover IMU: its "
+                        "rate from PnP and the UAV gyro, held constant). "
                         "Default: imu when the recording has a rover IMU and the rig [rover_imu], else static")
     r.add_argument("--force", action="store_true", help=FORCE_HELP)
     r.add_argument("--allow-gaps", action="store_true",

@@ -425,7 +425,9 @@ def compute_run(
         rover_model: how the TDKF path models the rover (:mod:`nvbm.backend.rover`): ``"static"``
             (L inertial, the paper's model), ``"imu"`` (the rover's own IMU: the relative rate in
             Madgwick and the front end's rotation model, gravity's direction in L from the rover
-            gyro, the relative acceleration in the TDKF) or ``None``: ``imu`` when the recording has
+            gyro, the relative acceleration in the TDKF), ``"constant-velocity"`` (no rover IMU: the
+            rover's rate estimated from PnP and the UAV gyro, :class:`~nvbm.backend.rover.ConstantRateRover`)
+            or ``None``: ``imu`` when the recording has
             a rover IMU and the rig a ``[rover_imu]`` table, else ``static``. The smoothers keep
             the static model. ``report.json``'s ``rover_model`` says which one ran.
 
@@ -447,6 +449,13 @@ def compute_run(
     rover = None
     if rover_mode == "imu":
         rover = RoverMotion(rover_samples, rec.rig.rover_imu, gravity=rec.rig.imu.gravity)
+    elif rover_mode == "constant-velocity":
+        from nvbm.backend.pipeline import BackEndConfig
+        from nvbm.backend.rover import CV_ACCEL_BIAS_RANDOM_WALK, ConstantRateRover
+
+        rover = ConstantRateRover(rec.rig.imu.gravity_L)
+        if backend_config is None:  # the bias state takes the rover's unmodelled acceleration
+            backend_config = BackEndConfig(accel_bias_random_walk=CV_ACCEL_BIAS_RANDOM_WALK)
     est = _Estimators(rec.rig, estimators, timer, backend_config, smoother_config, calibration=mode, rover=rover)
     sofar.frontend, sofar.estimators = fe, est
     imu = rec.imu()
@@ -538,7 +547,7 @@ def compute_run(
         "timing_ms": timer.summary_ms(),
         "estimators": list(estimators),
         "rover_model": {"model": rover_mode, "tdkf": rover_mode if est.tdkf is not None else None,
-                        "frontend": "imu" if relative_gyro else "static",
+                        "frontend": rover_mode if relative_gyro else "static",
                         "smoother": "static" if (est.smoother is not None or est.batch is not None) else None},
     }
     if est.tdkf is not None:

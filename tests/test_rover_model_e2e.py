@@ -1,7 +1,8 @@
 """``nvbm run --rover-model`` end to end on a driving rover (issue 17 item 3, the filter path).
 
-One 5 s ``rover-drive`` recording (seed 0), three TDKF runs: the default (``imu``: the recording has
-``rover_imu.txt`` and the rig ``[rover_imu]``), ``static`` (the paper's model), and the same recording
+One 5 s ``rover-drive`` recording (seed 0), four TDKF runs: the default (``imu``: the recording has
+``rover_imu.txt`` and the rig ``[rover_imu]``), ``static`` (the paper's model), ``constant-velocity``
+(the rover IMU unused), and the same recording
 without ``rover_imu.txt`` (the default is then ``static``: bit for bit the ``static`` run, the code path
 of a recording without a rover IMU). Bad ``--rover-model`` values are one error line before anything
 starts.
@@ -12,7 +13,6 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import nvbm.messages.formats
@@ -42,6 +42,7 @@ def runs(drive, without_rover_imu):
     return {
         "imu": compute_run(open_any(drive), estimators=("tdkf",)),
         "static": compute_run(open_any(drive), estimators=("tdkf",), rover_model="static"),
+        "cv": compute_run(open_any(drive), estimators=("tdkf",), rover_model="constant-velocity"),
         "no_rover_imu": compute_run(open_any(without_rover_imu), estimators=("tdkf",)),
     }
 
@@ -69,6 +70,20 @@ def test_the_rover_imu_takes_the_tdkf_to_millimetres(runs):
     assert "Rover model: imu (tdkf imu, frontend imu)." in report_md(imu)
 
 
+def test_constant_velocity_is_between_static_and_the_rover_imu(runs):
+    """Without the rover's IMU, its rate estimated from PnP and the UAV gyro: the largest error falls
+    well below the static model's (measured 38 mm against 284 mm) and the mean below it (17 against
+    39 mm), still far from what the rover IMU gives (the rover's linear acceleration is only the
+    TDKF's bias state here)."""
+    cv, static = runs["cv"].report, runs["static"].report
+    assert cv["rover_model"] == {"model": "constant-velocity", "tdkf": "constant-velocity",
+                                 "frontend": "constant-velocity", "smoother": None}
+    assert cv["tdkf_metrics"]["position_max_axis_m"] < 0.3 * static["tdkf_metrics"]["position_max_axis_m"]
+    assert _mean_axis_mm(runs["cv"]) < 0.75 * _mean_axis_mm(runs["static"])
+    assert _mean_axis_mm(runs["cv"]) > 3 * _mean_axis_mm(runs["imu"])
+    assert cv["frontend_metrics"]["wrong_identifications"] == 0
+
+
 def test_no_rover_imu_is_the_static_code_path_bit_for_bit(runs):
     a, b = runs["no_rover_imu"].estimates["tdkf"], runs["static"].estimates["tdkf"]
     assert runs["no_rover_imu"].report["rover_model"]["model"] == "static"
@@ -94,16 +109,11 @@ def test_a_bad_rover_model_is_one_error_line_before_anything_starts(tmp_path, ca
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("model, expect", [
-    ("imu", "--rover-model imu: the recording has no rover IMU (rover_imu.txt); expected both"),
-    ("constant-velocity", "--rover-model constant-velocity: not implemented yet on the filter path"),
-])
-def test_a_model_the_recording_cannot_run_is_refused_before_any_output(without_rover_imu, tmp_path, capsys,
-                                                                        model, expect):
+def test_the_imu_model_without_a_rover_imu_is_refused_before_any_output(without_rover_imu, tmp_path, capsys):
+    model, expect = "imu", "--rover-model imu: the recording has no rover IMU (rover_imu.txt); expected both"
     out = tmp_path / "out"
     assert main(["-q", "run", str(without_rover_imu), "--out", str(out), "--estimators", "tdkf", "--no-plots",
                  "--rover-model", model]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"nvbm: error: {expect}"), err
-    assert not out.exists()
-    assert np.all([p.name != "out" for p in tmp_path.iterdir()])
+    assert list(tmp_path.iterdir()) == []  # no output folder, no staged one

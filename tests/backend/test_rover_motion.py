@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from nvbm.backend.rover import RoverModelError, RoverMotion, relative_accel_L, relative_rate_B, rover_model_for
+from nvbm.backend.rover import ConstantRateRover, RoverModelError, RoverMotion, relative_accel_L, relative_rate_B, rover_model_for
 from nvbm.messages.recording import open_recording
 from nvbm.sim.generate import run_sim
 from nvbm.sim.rover import RelativeTrajectory, build_follow, build_rover, true_rover_imu
@@ -131,7 +131,32 @@ def test_rover_model_default_and_refusals(drive_rec):
         rover_model_for("imu", rig, False)
     with pytest.raises(RoverModelError, match=r"no \[rover_imu\] table"):
         rover_model_for("imu", replace(rig, rover_imu=None), True)
-    with pytest.raises(RoverModelError, match="not implemented"):
-        rover_model_for("constant-velocity", rig, True)
+    assert rover_model_for("constant-velocity", replace(rig, rover_imu=None), False) == "constant-velocity"
     with pytest.raises(RoverModelError, match="expected static, constant-velocity or imu"):
         rover_model_for("moving", rig, True)
+
+
+def test_constant_rate_rover_recovers_a_turning_rovers_rate_and_gravity():
+    """A rover turning at a constant 0.5 rad/s (yaw, with some roll rate) under a UAV fixed in the
+    world (gyro 0): from exact PnP attitudes ``R_LB = R_WL^T R_WB`` at 100 Hz the estimated rate
+    converges to the truth (the measurement is exact over its baseline; the filter's start-up decays
+    as exp(-t / 0.5 s): under 1e-4 rad/s after 5 s), and gravity in L turns with the rover."""
+    w_true = np.array([0.05, 0.0, 0.5])
+    g0 = np.array([0.0, 0.0, -9.81])
+    cr = ConstantRateRover(g0)
+    R_WB = Rotation.from_euler("xyz", [0.1, -0.2, 0.3]).as_matrix()
+    dt = 0.005
+    for k in range(1, 1001):
+        t = k * dt
+        cr.propagate(dt, np.zeros(3))
+        if k % 2 == 0:
+            R_WL = Rotation.from_rotvec(w_true * t).as_matrix()
+            cr.fix(t, R_WL.T @ R_WB)
+    assert np.abs(cr.w_L - w_true).max() < 1e-4
+    w, alpha, f, g = cr.at(5.0)
+    assert np.array_equal(alpha, np.zeros(3)) and np.array_equal(f, -g)
+    # g_L = R_WL(t)^T g_W; W is L at the first fix (t = 0.01 s), so compare L's turn since then: the
+    # rate estimate's start-up lag leaves an error of a few degrees, bounded here by 5 deg
+    g_true = Rotation.from_rotvec(w_true * (5.0 - 0.01)).as_matrix().T @ g0
+    ang = np.degrees(np.arccos(np.clip(g @ g_true / (9.81 * np.linalg.norm(g)), -1, 1)))
+    assert ang < 5.0
