@@ -305,7 +305,7 @@ def run_offline(
     rec = check_for_run(rec, estimators, allow_gaps=allow_gaps)  # IMU, landmarks, span, gaps: before any output
     from nvbm.backend.rover import rover_model_for
 
-    rover_model_for(rover_model, rec.rig, rec.rover_imu() is not None)  # a bad --rover-model: before any output
+    rover_model_for(rover_model, rec.rig, _rover_imu(rec) is not None)  # a bad --rover-model: before any output
     out_dir = Path(out_dir)
     rig_file = Path(rec.rig.source)
     check_disjoint([rec.path, rig_file if rig_file.is_file() else None], [out_dir])
@@ -444,7 +444,7 @@ def compute_run(
     mode = calibration_mode(calibration, rec.rig)
     from nvbm.backend.rover import RoverMotion, rover_model_for
 
-    rover_samples = rec.rover_imu()
+    rover_samples = _rover_imu(rec)
     rover_mode = rover_model_for(rover_model, rec.rig, rover_samples is not None)
     rover = None
     if rover_mode == "imu":
@@ -578,6 +578,13 @@ def compute_run(
     if hist.freqs is not None:
         report["histogram_window"] = {"t_s": hist.t, "freqs_hz": hist.freqs, "fit": hist.fit}
     return OfflineRun(rec.rig, gt, results, sink, report, n_events, sink.n_nvbm, sink.n_tracks, total, wall)
+
+
+def _rover_imu(rec):
+    """The recording's rover IMU samples, or None (none recorded, or a reader without the method:
+    e.g. ``nvbm calibrate``'s time window of a recording)."""
+    get = getattr(rec, "rover_imu", None)
+    return get() if callable(get) else None
 
 
 class _HistogramProbe:
