@@ -20,6 +20,14 @@ Gravity: ``g_L`` is the rig's vector (``rig.imu.gravity_L``): a rover on a slope
 off L's -z, and Madgwick's gravity reference and the TDKF's kinematic acceleration use it (a level
 rig runs today's level form bit for bit).
 
+Moving rover: with ``rover`` (a :class:`~nvbm.backend.rover.RoverMotion`, the rover's own IMU on
+the camera clock) L is not taken as inertial: Madgwick integrates B's rate relative to L,
+``w_B - R_BL w_L``, and pulls toward gravity's direction in L at the sample's time (it turns as the
+rover rolls and pitches); the TDKF's input is the relative acceleration ``R_LB f_B - R_LR f_R -
+alpha x r - w x (w x r) - 2 w x v`` (:func:`~nvbm.backend.rover.relative_accel_L`; gravity
+cancels between the two accelerometers). :meth:`BackEnd.relative_gyro` gives the front end the same
+relative rate. Without it (``None``, a static rover) the code path is the paper's, unchanged.
+
 Calibration: :meth:`BackEnd.set_calibration` takes a newer
 :class:`~nvbm.messages.calibration.Calibration` (the smoother's online estimate): PnP is rebuilt
 on ``cal.apply(rig)`` (camera, extrinsic and lever arm, landmark map), and the gravity vector
@@ -89,8 +97,11 @@ class BackEndConfig:
 class BackEnd:
     """PnP -> Madgwick (PnP yaw) -> TDKF; see the module docstring for the contract."""
 
-    def __init__(self, rig: Rig, config: BackEndConfig | None = None, *, profiler: Profiler | None = None):
+    def __init__(self, rig: Rig, config: BackEndConfig | None = None, *, profiler: Profiler | None = None,
+                 rover=None):
         self.rig = rig
+        # the rover's own motion (a backend.rover.RoverMotion; None: a static rover, L inertial)
+        self.rover = rover
         self.config = config or BackEndConfig()
         self._profile = profiler or no_profile
         c = self.config
@@ -137,9 +148,13 @@ class BackEnd:
             if dt <= 0:
                 continue
             self.t_s = t
-            with self._profile("madgwick"):
-                self.madgwick.predict(dt, gyro, accel)
-                a_L = self.madgwick.accel_L(accel, g)
+            if self.rover is None:
+                with self._profile("madgwick"):
+                    self.madgwick.predict(dt, gyro, accel)
+                    a_L = self.madgwick.accel_L(accel, g)
+            else:
+                with self._profile("rover"):
+                    a_L = self._predict_moving_rover(t, dt, gyro, accel)
             if self.initialised:
                 a_mid = a_L if self._a_prev is None else 0.5 * (a_L + self._a_prev)
                 with self._profile("tdkf_predict"):
@@ -152,6 +167,30 @@ class BackEnd:
         if len(rows) == 1:  # one sample a call (the nodes): a copy, as concatenate gives (~20 us less)
             return rows[0].copy()
         return np.concatenate(rows)
+
+    def _predict_moving_rover(self, t: float, dt: float, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray:
+        """Madgwick with the relative rate ``w_B - R_BL w_L`` and gravity's direction in L at ``t``;
+        the TDKF's input ``p''`` from both IMUs (:func:`~nvbm.backend.rover.relative_accel_L`)."""
+        from .rover import relative_accel_L
+
+        w_L, alpha_L, f_L, g_L = self.rover.at(t)
+        md = self.madgwick
+        gyro_rel = gyro - md.R_LB.T @ w_L
+        md.set_gravity_direction(g_L / np.linalg.norm(g_L))
+        md.predict(dt, gyro_rel, accel)
+        propagate = getattr(self.rover, "propagate", None)
+        if propagate is not None:  # the constant-rate model integrates the UAV gyro itself
+            propagate(dt, gyro - md.gyro_bias_B)
+        t_LR = self.rover.t_LR if hasattr(self.rover, "t_LR") else self.rover.cfg.t_LR
+        return relative_accel_L(md.R_LB, accel, f_L, w_L, alpha_L, self.tdkf.position, self.tdkf.velocity, t_LR)
+
+    def relative_gyro(self, t_cam: float, gyro_B: np.ndarray) -> np.ndarray:
+        """The UAV gyro sample ``gyro_B`` at camera time ``t_cam`` as B's rate relative to L (what the
+        front end's rotation model needs on a moving rover), with the current ``R_LB``; unchanged
+        for a static rover."""
+        if self.rover is None or not self.initialised:  # (before the first fix R_LB's heading is unknown)
+            return gyro_B
+        return gyro_B - self.madgwick.R_LB.T @ self.rover.at(t_cam)[0]
 
     def process_tracks(self, tracks: np.ndarray) -> np.ndarray:
         """Correct with the LTKF tracks of one IMU sample (``TRACK_DTYPE``, camera clock, undistorted px).
@@ -181,7 +220,11 @@ class BackEnd:
             return np.empty(0, ESTIMATE_DTYPE)
         self.stats["pnp_ok"] += 1
         c = self.config
+        fix = getattr(self.rover, "fix", None)
         if not self.initialised or self._is_lost(t):
+            if fix is not None:
+                self.rover.reset()
+                fix(t, res.R_LB)
             self.madgwick.reset(res.q_xyzw, gyro_bias_B=self.madgwick.gyro_bias_B)
             P = Tdkf.default_P0()
             P[:3, :3] = res.cov_t_LB * c.r_inflation
@@ -200,6 +243,8 @@ class BackEnd:
         if ok:
             self._last_fix_t = t
             self._last_pnp = res
+            if fix is not None:
+                fix(t, res.R_LB)
         else:
             self.stats["fixes_rejected"] += 1
         return self._row()
