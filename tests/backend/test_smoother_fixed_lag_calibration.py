@@ -248,13 +248,14 @@ def test_fixed_lag_holds_the_intrinsics_by_default(level):
 @pytest.fixture(scope="module")
 def miscalibrated_runs():
     """Three seeds of calibration errors drawn from REAL (and 2 mm per LED axis) on 6 s flights,
-    the intrinsics and one persistent map estimated too (``ESTIMATE_INTRINSICS``,
-    ``PERSISTENT_MAP``, both off by default): (errors fixed, errors online, true
+    the intrinsics (focal length included) and one persistent map estimated too
+    (``ESTIMATE_INTRINSICS``, ``calibration.ESTIMATE_FOCAL``, ``PERSISTENT_MAP``, all off by default): (errors fixed, errors online, true
     focal error drawn, online focal error, calibration) per seed."""
-    from nvbm.backend.smoother import fixed_lag
+    from nvbm.backend.smoother import calibration, fixed_lag
     from nvbm.sim.calibration_errors import miscalibrate
 
     mp = pytest.MonkeyPatch()
+    mp.setattr(calibration, "ESTIMATE_FOCAL", True)  # the focal length is held by default too
     mp.setattr(fixed_lag, "ESTIMATE_INTRINSICS", True)
     mp.setattr(fixed_lag, "PERSISTENT_MAP", True)
     out = []
