@@ -96,12 +96,13 @@ link() {  # link-down / link-up: both ends of the uav-rover veth
 }
 
 loss() {
+  # each end drops PCT % of what it sends on the link, so each direction loses PCT % (dropping on input
+  # as well would lose 1 - (1 - PCT/100)^2 each way: 36 % for 20)
   loss_clear
   for side in "uav ${P}u0" "rover ${P}r0"; do
     set -- $side
     in_ns "$1" nft -f - <<EOF
 table inet nvbm_loss {
-  chain in { type filter hook input priority 0; iifname "$2" numgen random mod 100 < $PCT drop; }
   chain out { type filter hook output priority 0; oifname "$2" numgen random mod 100 < $PCT drop; }
 }
 EOF

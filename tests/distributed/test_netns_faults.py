@@ -88,23 +88,21 @@ def test_five_second_link_outage(cluster, netns, square_long):
 
 @pytest.mark.skipif(shutil.which("nft") is None, reason="needs nftables (`nft`) for the packet-loss rule")
 def test_twenty_percent_packet_loss(cluster, netns, square_long):
-    # 10 s, not 3: under this loss the link's TCP stalls for up to a second or two at a time (and at
-    # connection set-up), and the front end's DROP publishers let those seconds go; in a 3 s run a
-    # stall could take everything (measured: 2 runs in 8 with nothing or 19 samples at the rover)
+    # 10 s, not 3: under this loss the link's TCP stalls for a fraction of a second at a time (and at
+    # connection set-up), and the front end's DROP publishers let what a stall holds back go
     square3 = square_long
     prefix, sh = netns
     sh("loss", "20")
     _start(cluster, prefix, square3)
-    # under 20 % loss each way TCP retransmissions hold messages back ~1-2 s (measured p50 0.95 s,
-    # p99 1.75 s UAV -> rover): let them drain before the nodes stop
+    # TCP's retransmissions hold messages back for up to a second or so: let them drain before the nodes stop
     rep = _stop(cluster, drain_s=5.0)
+    # most of the UAV's IMU stream crossed the link (10 s at 200 Hz; DROP publishers may let a stall go)
+    assert rep["streams"].get("imu", {}).get("rx", 0) >= 1000, rep["streams"]
     assert "tdkf" in rep["estimates"], (rep, cluster.log("backend")[-1500:], cluster.log("frontend")[-1500:])
     est = rep["estimates"]["tdkf"]
     assert est["ratio"] >= 0.95, est  # of what the back end published, reached the ground station
-    # no process died (checked in _stop); the filter kept tracking through the loss. Measured here:
-    # with DROP publishers ~2/3 of the IMU samples cross a link losing 20 % of the packets each way
-    # (TCP retransmission stalls), latency p50 0.2 s -- the truth stream may lose batches too, so
-    # the errors are taken against the recording's ground truth
+    # no process died (checked in _stop); the filter kept tracking through the loss. The truth stream
+    # may lose batches too, so the errors are taken against the recording's ground truth
     _t, e = position_errors(cluster.out / "station", square3, "tdkf")
     assert e.size > 100
     assert np.median(e) < 0.02, np.median(e)
