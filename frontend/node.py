@@ -34,6 +34,24 @@ once, and a fresh :class:`FrontEnd` (LTKF, windows) takes over. The back end's e
 node's own samples: one more than a second from the clock is dropped (``time_dropped.tdkf``).
 Payloads over the rig's limits (an IMU batch of more than 1 s) are rejected by the codec.
 
+Overload (live only; offline, ``nvbm run`` processes everything): the node watches its inbox -- the
+age of the oldest queued message (from its ``stamp_ns``, the sensor source's publish time on this
+host, else its arrival) and the queue depth -- and when events come faster than the front end takes
+them it sheds what matters least first (:class:`ShedController`): level 1, no periodic full-frame
+passes (only the events in the landmarks' regions of interest are processed,
+``FrontEnd.set_shed_level(1)``); level 2, also every other window
+(``set_shed_level(2)``); level 3, whole event packets older than ``ShedConfig.behind_s`` are
+dropped before they are processed. A level goes up after the inbox has been behind (older than
+``behind_s``) for ``up_s``, and down after it has been caught up (younger than ``clear_s``) for
+``down_s``: the hysteresis that keeps it from flapping. At any level a packet older than
+``max_age_s`` is dropped (a burst the levels have not caught up with yet), and once shedding, an
+IMU sample never waits more than ``behind_s`` for its event packets: they are dropped, so that the
+IMU, the tracks and the back end's estimates keep flowing at their rate whatever the events do.
+Without ``set_shed_level`` (a front end without region-of-interest gating) levels 1 and 2 do
+nothing and are skipped. Every shed is counted (``shed.events``, ``shed.packets``, the front end's
+``shed.windows``; the time spent at each level) in :meth:`FrontendNode.counters` and so in the
+status heartbeat the station shows.
+
 Calibration: the back end's current calibration (``nvbm/<rover>/calibration``, when it runs
 online) is taken in Zenoh's thread and handed to the :class:`FrontEnd` before the next IMU sample
 (:meth:`FrontEnd.set_calibration`: the LTKF's camera, extrinsic and map switch at a new version;
@@ -65,6 +83,102 @@ from .pipeline import FrontEnd, FrontEndConfig
 
 log = logging.getLogger(__name__)
 _WHAT = {"events": "an event packet", "imu": "an IMU sample", "tdkf": "a TDKF estimate"}
+SHED_LEVELS = ("none", "roi-only", "half-windows", "packets")  # what each shed level adds (module docstring)
+
+
+@dataclass(frozen=True)
+class ShedConfig:
+    """The thresholds of :class:`ShedController` (seconds of inbox age: now minus a message's publish time).
+
+    ``behind_s``: the inbox is behind real time when its oldest message is older than this; at level 3
+    an event packet this old is dropped, and once shedding an IMU sample waits no longer for its
+    events. ``clear_s``: caught up. ``up_s`` / ``down_s``: how long it must stay behind / caught up
+    (since the last change) before the level goes one up / down. ``max_age_s``: a packet this old is
+    dropped at any level. ``enabled=False``: nothing is ever shed (the inbox is still measured).
+    """
+
+    behind_s: float = 0.1
+    clear_s: float = 0.02
+    up_s: float = 0.2
+    down_s: float = 1.0
+    max_age_s: float = 0.5
+    enabled: bool = True
+
+    def __post_init__(self) -> None:
+        for k in ("behind_s", "clear_s", "up_s", "down_s", "max_age_s"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"ShedConfig.{k} must be finite and > 0, got {v}")
+        if not self.clear_s < self.behind_s <= self.max_age_s:
+            raise ValueError(f"ShedConfig: expected clear_s < behind_s <= max_age_s, got {self.clear_s}, "
+                             f"{self.behind_s}, {self.max_age_s}")
+
+
+class ShedController:
+    """The shed level from the inbox's age over time, with hysteresis (module docstring).
+
+    ``soft=False``: the front end cannot shed inside itself (no ``set_shed_level``), so the level
+    goes from 0 straight to 3 and back. Pure: time comes in (``update(now_s, age_s)``), so that it
+    can be driven by a synthetic load.
+    """
+
+    def __init__(self, config: ShedConfig = ShedConfig(), soft: bool = True):
+        self.config = config
+        self.soft = soft
+        self.level = 0
+        self.level_max = 0
+        self.changes = 0
+        self.time_at = [0.0, 0.0, 0.0, 0.0]  # seconds spent at each level
+        self._changed_s: float | None = None
+        self._behind_since: float | None = None
+        self._clear_since: float | None = None
+        self._last_s: float | None = None
+
+    def _step(self, now_s: float, up: bool) -> None:
+        if up:
+            self.level = (self.level + 1) if self.soft else 3
+        else:
+            self.level = (self.level - 1) if self.soft else 0
+        self.level_max = max(self.level_max, self.level)
+        self.changes += 1
+        self._changed_s = now_s
+
+    def update(self, now_s: float, age_s: float) -> int:
+        """Take the inbox age ``age_s`` at ``now_s`` (s, any monotonic origin); returns the level."""
+        c = self.config
+        if self._last_s is not None and now_s > self._last_s:
+            self.time_at[self.level] += now_s - self._last_s
+        self._last_s = now_s
+        if self._changed_s is None:
+            self._changed_s = now_s
+        if not c.enabled:
+            return self.level
+        if age_s > c.behind_s:
+            self._clear_since = None
+            if self._behind_since is None:
+                self._behind_since = now_s
+            if self.level < 3 and now_s - max(self._behind_since, self._changed_s) >= c.up_s:
+                self._step(now_s, up=True)
+        elif age_s < c.clear_s:
+            self._behind_since = None
+            if self._clear_since is None:
+                self._clear_since = now_s
+            if self.level > 0 and now_s - max(self._clear_since, self._changed_s) >= c.down_s:
+                self._step(now_s, up=False)
+        else:  # in between: hold the level, restart both clocks
+            self._behind_since = self._clear_since = None
+        return self.level
+
+    def drop(self, age_s: float) -> bool:
+        """Whether an event packet of this age is dropped before it is processed."""
+        c = self.config
+        if not c.enabled:
+            return False
+        return age_s > c.max_age_s or (self.level >= 3 and age_s > c.behind_s)
+
+    def imu_waits(self, age_s: float) -> bool:
+        """Whether an IMU sample of this age may still wait for its event packets."""
+        return not (self.config.enabled and self.level >= 1 and age_s > self.config.behind_s)
 
 
 def feedback_from_estimate(est: Estimate) -> BackendFeedback | None:
@@ -153,16 +267,26 @@ class FrontendStats:
     calibration_rx: int = 0  # calibration messages taken in (any version)
     calibration_changes: int = 0  # ... that switched the front end to a newer version
     time_dropped: dict = field(default_factory=lambda: {"events": 0, "imu": 0, "tdkf": 0})  # far from the clock
+    shed_packets: int = 0  # event packets dropped before processing (overload)
+    shed_events: int = 0  # ... the events in them
+    inbox_age_ms: float = 0.0  # the inbox's oldest message (now minus its publish time), at the last look
+    inbox_age_ms_max: float = 0.0
+    inbox_depth: int = 0  # messages queued (taken from Zenoh, not processed yet), at the last look
+    inbox_depth_max: int = 0
 
 
 class FrontendNode:
     """The node's state: one :class:`FrontEnd` fed from ``local`` and published on ``link``."""
 
     def __init__(self, rig: Rig, keys: Keys, local: NodeIO, link: NodeIO, config: FrontEndConfig | None = None,
-                 sync_s: float = 0.01, sync_max_lag_s: float = 0.05, clock: ClockConfig = ClockConfig()):
+                 sync_s: float = 0.01, sync_max_lag_s: float = 0.05, clock: ClockConfig = ClockConfig(),
+                 shed: ShedConfig = ShedConfig()):
         self.config = config
         self.rig = rig  # the rig file (a restarted front end starts from it, then the newest calibration)
         self.fe = FrontEnd(rig, config)
+        self.shed = ShedController(shed, soft=self._fe_sheds())
+        self._fe_level = 0  # the level the front end was last told (set_shed_level)
+        self._fe_shed_base: dict[str, int] = {}  # the front ends' shed counters before a restart
         self.clock = StreamClock(clock)  # the sensor's data clock (camera clock): events and IMU
         self._log = RateLimitedLog(log)
         self._done = {"events": 0, "imu": 0}  # the last seq processed per stream (run()'s order)
@@ -298,7 +422,10 @@ class FrontendNode:
         answers and the player's order start again too."""
         log.warning("frontend: the sensor's data clock went back %.2f s (%d consistent samples): its source "
                     "started again; the front end (LTKF, windows) starts afresh", -gap_s, len(run))
+        self._fe_shed_base = self._fe_shed_counters()
         self.fe = FrontEnd(self.rig, self.config)
+        self._fe_level = 0
+        self._apply_shed_level()
         self._last_t = None
         with self._fb_cond:
             self._feedback = None
@@ -353,7 +480,42 @@ class FrontendNode:
                 "errors": s.errors, "ltkf_full": float(self.fe.ltkf.mode == "full"),
                 "calibration_rx": s.calibration_rx, "calibration_changes": s.calibration_changes,
                 "calibration_version": float(self.fe.calibration_version),
-                **{f"time_dropped.{k}": v for k, v in s.time_dropped.items()}, **self.clock.counters()}
+                **{f"time_dropped.{k}": v for k, v in s.time_dropped.items()}, **self.clock.counters(),
+                **self.shed_counters()}
+
+    def shed_counters(self) -> dict[str, float]:
+        """The overload counters (module docstring): the level now and at most, what was shed, the inbox."""
+        s, c = self.stats, self.shed
+        out = {"shed.level": c.level, "shed.level_max": c.level_max, "shed.level_changes": c.changes,
+               "shed.packets": s.shed_packets, "shed.events": s.shed_events,
+               "inbox.age_ms": s.inbox_age_ms, "inbox.age_ms_max": s.inbox_age_ms_max,
+               "inbox.depth": s.inbox_depth, "inbox.depth_max": s.inbox_depth_max,
+               **{f"shed.time_s.{k}": round(t, 3) for k, t in enumerate(c.time_at)}}
+        out.update({f"shed.{k}": v for k, v in self._fe_shed_counters().items()})
+        return out
+
+    def _fe_sheds(self) -> bool:
+        return callable(getattr(self.fe, "set_shed_level", None))
+
+    def _fe_shed_counters(self) -> dict[str, int]:
+        """The front end's region-of-interest counters (``status["roi"]``), plus those of the front ends
+        before a restart: ``windows`` (shed whole), ``roi_events_in`` / ``roi_events_kept``."""
+        st = getattr(self.fe, "status", None)
+        st = st() if callable(st) else st
+        roi = st.get("roi") if isinstance(st, dict) else None
+        now = {}
+        if isinstance(roi, dict):
+            now = {"windows": int(roi.get("shed_windows", 0)), "roi_events_in": int(roi.get("events_in", 0)),
+                   "roi_events_kept": int(roi.get("events_kept", 0))}
+        base = self._fe_shed_base
+        return {k: base.get(k, 0) + now.get(k, 0) for k in set(base) | set(now)}
+
+    def _apply_shed_level(self) -> None:
+        """Tell the front end the shed level (capped at its 2) when it changed."""
+        want = min(self.shed.level, 2)
+        if want != self._fe_level and self._fe_sheds():
+            self.fe.set_shed_level(want)
+            self._fe_level = want
 
     def run(self, stop: threading.Event, hold_s: float = 0.05) -> None:
         """Process the local inbox until ``stop`` is set; heartbeats once a second.
@@ -371,6 +533,7 @@ class FrontendNode:
                 if r.stream in q:
                     q[r.stream].append(r)
             now_ns = time.time_ns()
+            self._watch_inbox(q, now_ns)
             while not stop.is_set():
                 r = self._next_in_order(q, self._done, after, now_ns, hold_s)
                 if r is None:
@@ -381,10 +544,53 @@ class FrontendNode:
                 self._safely(r)
                 if r.stream == "imu" and r.msg.t:
                     t_data = r.msg.t[-1]
+                now_ns = time.time_ns()
+                self._watch_inbox(q, now_ns)
             now = time.monotonic()
             if now - last_hb >= 1.0:
                 last_hb = now
                 self.link.heartbeat("running", t_data, self.counters())
+
+    @staticmethod
+    def _born_ns(r: Received) -> int:
+        """A message's publish time on this host (its ``stamp_ns``) when plausible, else its arrival."""
+        st = r.msg.stamp_ns
+        return st if 0 <= r.recv_ns - st < 10_000_000_000 else r.recv_ns
+
+    def _watch_inbox(self, q: dict[str, deque], now_ns: int) -> None:
+        """Measure the inbox (age of its oldest message, depth), update the shed level and shed: event
+        packets the level drops, and -- once shedding -- those an IMU sample has waited for too long."""
+        heads = [q[s][0] for s in ("events", "imu") if q[s]]
+        if not heads:
+            with self.local.inbox.mutex:
+                if self.local.inbox.queue:
+                    heads = [self.local.inbox.queue[0]]
+        s, c = self.stats, self.shed
+        age_s = max(0.0, (now_ns - min(self._born_ns(r) for r in heads)) * 1e-9) if heads else 0.0
+        s.inbox_age_ms = age_s * 1e3
+        s.inbox_age_ms_max = max(s.inbox_age_ms_max, s.inbox_age_ms)
+        s.inbox_depth = len(q["events"]) + len(q["imu"]) + self.local.inbox.qsize()
+        s.inbox_depth_max = max(s.inbox_depth_max, s.inbox_depth)
+        level = c.level
+        c.update(now_ns * 1e-9, age_s)
+        if c.level != level:
+            log.info("frontend: inbox %.0f ms behind, %d queued: shed level %d -> %d (%s)", s.inbox_age_ms,
+                     s.inbox_depth, level, c.level, SHED_LEVELS[c.level])
+            self._apply_shed_level()
+        ev = q["events"]
+        while ev and c.drop((now_ns - self._born_ns(ev[0])) * 1e-9):
+            self._shed_packet(ev.popleft())
+        if q["imu"]:
+            r = q["imu"][0]
+            if not c.imu_waits((now_ns - self._born_ns(r)) * 1e-9):
+                while ev and ev[0].msg.seq <= r.msg.events_seq:
+                    self._shed_packet(ev.popleft())
+
+    def _shed_packet(self, r: Received) -> None:
+        """Drop an event packet unprocessed (counted); what waits for it goes on."""
+        self._done["events"] = r.msg.seq
+        self.stats.shed_packets += 1
+        self.stats.shed_events += int(r.msg.n)
 
     def _next_in_order(self, q, done, after, now_ns: int, hold_s: float) -> Received | None:
         """The next message whose predecessor is processed; else the oldest one past ``hold_s``."""
