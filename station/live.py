@@ -388,8 +388,23 @@ class StationState:
                 "silent_s": (now_ns - src.last_recv_ns) * 1e-9 if src.last_recv_ns is not None else None,
             }
         return {"uptime_s": (now_ns - self.t0_ns) * 1e-9, "streams": streams, "sources": sources,
+                "shed": self.shed(),
                 "alive": sorted(f"{r}/{n}" for (r, n), a in self.alive.items() if a),
                 "gone": sorted(f"{r}/{n}" for (r, n), a in self.alive.items() if not a)}
+
+    def shed(self) -> dict[str, dict]:
+        """Per front-end node that reports it (its status heartbeat's ``shed.*`` / ``inbox.*`` counters, see
+        :mod:`nvbm.frontend.node`): the overload shed level now and at most, the events, packets and
+        windows shed, the inbox's age and depth now and at most."""
+        out = {}
+        for node, c in sorted(self.nodes.items()):
+            if "shed.level" not in c:
+                continue
+            out[node] = {k: int(c.get(f"shed.{k}", 0)) for k in ("level", "level_max", "events", "packets", "windows")}
+            out[node].update({k.replace(".", "_"): float(c.get(k, 0.0)) for k in
+                              ("inbox.age_ms", "inbox.age_ms_max", "inbox.depth", "inbox.depth_max")})
+            out[node]["time_s"] = {lv: float(c[f"shed.time_s.{lv}"]) for lv in range(4) if f"shed.time_s.{lv}" in c}
+        return out
 
     def report(self, *, t_start_s: float | None = None) -> dict:
         """The final report: streams, estimates received vs published, latencies, links, errors vs truth."""
@@ -427,6 +442,7 @@ class StationState:
                 from nvbm.evaluation.metrics import pose_metrics
 
                 rep[f"{name}_metrics"] = pose_metrics(gt, estimates_to_poses(rows), t_start_s=t_start_s)
+        rep["shed"] = self.shed()
         rep["time_dropped"] = {k: self.time_dropped.get(k, 0) for k in sorted(self.clocks)}
         rep["clock"] = {k: c.counters("") for k, c in sorted(self.clocks.items())}
         rep["wall_s"] = wall
@@ -456,4 +472,9 @@ def render(snap: dict) -> str:
         lines.append(f"{name:10s} {s['n']:7d} {('SILENT' if silent else s['status']):>8s} "
                      f"{_f(s['latency_p50_ms'], '8.2f'):>8s} {_f(s['latency_p99_ms'], '7.2f'):>7s} "
                      f"{_f(s['err_rms_2s_mm'], '10.2f'):>10s}")
+    for node, s in snap.get("shed", {}).items():
+        if s["level_max"] or s["packets"] or s["windows"]:  # a node that never shed keeps the view as it was
+            lines.append(f"shed {node}: level {s['level']} (max {s['level_max']})  events {s['events']}  "
+                         f"packets {s['packets']}  windows {s['windows']}  inbox {s['inbox_age_ms']:.0f} ms "
+                         f"(max {s['inbox_age_ms_max']:.0f}) {s['inbox_depth']:.0f} queued")
     return "\n".join(lines)
