@@ -41,10 +41,12 @@ them it sheds what matters least first (:class:`ShedController`): level 1, no pe
 passes (only the events in the landmarks' regions of interest are processed,
 ``FrontEnd.set_shed_level(1)``); level 2, also every other window
 (``set_shed_level(2)``); level 3, whole event packets older than ``ShedConfig.behind_s`` are
-dropped before they are processed. A level goes up after the inbox has been behind (older than
+dropped before they are processed -- all but the newest at once, down to ``clear_s``
+(:meth:`ShedController.to_drop`: a contiguous stretch of events keeps the LEDs' periods
+measurable, every other packet would not). A level goes up after the inbox has been behind (older than
 ``behind_s``) for ``up_s``, and down after it has been caught up (younger than ``clear_s``) for
 ``down_s``: the hysteresis that keeps it from flapping. At any level a packet older than
-``max_age_s`` is dropped (a burst the levels have not caught up with yet), and once shedding, an
+``max_age_s`` is dropped the same way (a burst the levels have not caught up with yet), and once shedding, an
 IMU sample never waits more than ``behind_s`` for its event packets: they are dropped, so that the
 IMU, the tracks and the back end's estimates keep flowing at their rate whatever the events do.
 Without ``set_shed_level`` (a front end without region-of-interest gating) levels 1 and 2 do
@@ -175,6 +177,21 @@ class ShedController:
         if not c.enabled:
             return False
         return age_s > c.max_age_s or (self.level >= 3 and age_s > c.behind_s)
+
+    def to_drop(self, ages_s) -> int:
+        """How many of the queued event packets (their ages, oldest first) to drop from the head: none
+        unless the oldest is to be dropped (:meth:`drop`); then every one older than ``clear_s`` but the
+        newest -- a jump to now, so that what is processed is a contiguous stretch of events (the
+        transition detector measures a LED's period between consecutive events of a pixel: every other
+        packet would leave it no period to measure), and the newest packet is processed even when the
+        bus itself delivers it late."""
+        n = len(ages_s)
+        if n < 2 or not self.drop(ages_s[0]):
+            return 0
+        k = 0
+        while k < n - 1 and ages_s[k] > self.config.clear_s:
+            k += 1
+        return k
 
     def imu_waits(self, age_s: float) -> bool:
         """Whether an IMU sample of this age may still wait for its event packets."""
@@ -578,8 +595,9 @@ class FrontendNode:
                      s.inbox_depth, level, c.level, SHED_LEVELS[c.level])
             self._apply_shed_level()
         ev = q["events"]
-        while ev and c.drop((now_ns - self._born_ns(ev[0])) * 1e-9):
-            self._shed_packet(ev.popleft())
+        if len(ev) > 1 and c.drop((now_ns - self._born_ns(ev[0])) * 1e-9):
+            for _ in range(c.to_drop([(now_ns - self._born_ns(r)) * 1e-9 for r in ev])):
+                self._shed_packet(ev.popleft())
         if q["imu"]:
             r = q["imu"][0]
             if not c.imu_waits((now_ns - self._born_ns(r)) * 1e-9):

@@ -41,7 +41,7 @@ def simulate(ctl: ShedController, phases, seed: int = 0, dt: float = 1e-3, cost_
                 q.append(t)
             age = t - q[0] if q else 0.0
             ctl.update(t, age)
-            while q and ctl.drop(t - q[0]):
+            for _ in range(ctl.to_drop([t - b for b in q])):
                 q.popleft()
                 shed += 1
             if t >= busy_until and q:
@@ -100,6 +100,15 @@ def test_without_set_shed_level_the_level_goes_straight_to_dropping_packets():
     rows, shed, _ = simulate(ctl, [(2.0, 200.0), (3.0, 20.0)], level_cost=(1.0, 1.0, 1.0, 1.0))
     assert set(np.unique(rows[:, 1]).astype(int)) == {0, 3}
     assert shed > 0 and rows[-1, 1] == 0
+
+
+def test_a_drop_jumps_to_now_keeping_the_newest_packet():
+    ctl = ShedController(ShedConfig(behind_s=0.1, clear_s=0.02, max_age_s=0.5))
+    assert ctl.to_drop([0.3, 0.2, 0.05]) == 0  # level 0: only past max_age_s
+    assert ctl.to_drop([0.6, 0.3, 0.05, 0.01, 0.005]) == 3  # down to clear_s: a contiguous stretch is left
+    assert ctl.to_drop([0.9]) == 0 and ctl.to_drop([0.9, 0.8]) == 1  # the newest is always processed
+    ctl.level = 3
+    assert ctl.to_drop([0.15, 0.12, 0.03, 0.015]) == 3 and ctl.to_drop([0.09, 0.05]) == 0
 
 
 def test_disabled_sheds_nothing_but_still_measures():
@@ -183,22 +192,24 @@ def test_node_raises_the_front_ends_level_drops_old_packets_and_counts_them():
     q = {"events": deque(), "imu": deque()}
     # a backlog whose oldest packet is always 0.3 s old (behind_s 0.1 s, max_age_s 0.5 s)
     step = int(0.05e9)
+    at3 = 0  # steps at level 3
     for k in range(16):  # 0.75 s: a level up every up_s (0.2 s) behind
         now = t0 + k * step
-        q["events"].append(_packet(k + 1, now - int(0.3e9)))
+        q["events"].extend([_packet(2 * k + 1, now - int(0.3e9)), _packet(2 * k + 2, now)])
         node._watch_inbox(q, now)
-        if q["events"] and k < 11:
-            q["events"].popleft()  # served, as the loop would
-            node._done["events"] = k + 1
+        at3 += node.shed.level == 3
+        while q["events"]:
+            node._done["events"] = q["events"].popleft().msg.seq  # served, as the loop would
     # levels 1, 2 told to the front end, then 3: packets older than behind_s dropped, counted
     assert node.fe.levels == [1, 2]
     assert node.shed.level == 3
     cnt = node.counters()
     assert cnt["shed.level"] == 3 and cnt["shed.level_max"] == 3
     assert cnt["shed.packets"] >= 1 and cnt["shed.events"] == 10 * cnt["shed.packets"]
-    assert cnt["inbox.age_ms"] == pytest.approx(300.0, abs=1.0) or cnt["inbox.depth"] == 0
+    assert at3 >= 3 and cnt["shed.packets"] == at3  # the old one of each pair at level 3, never the newest
+    assert cnt["inbox.age_ms"] == pytest.approx(300.0, abs=1.0) and cnt["inbox.depth"] == 2  # measured before the drop
     assert cnt["inbox.age_ms_max"] >= 299.0
-    assert node._done["events"] == 16  # what waited for the dropped packets goes on
+    assert node._done["events"] == 32  # what waited for the dropped packets goes on
     # the front end's own shed counters reach the heartbeat's
     node.fe.roi.update(shed_windows=7, events_in=1000, events_kept=100)
     assert node.counters()["shed.windows"] == 7 and node.counters()["shed.roi_events_kept"] == 100
