@@ -91,6 +91,7 @@ def test_at_three_times_the_capacity_the_inbox_stays_bounded_and_estimates_keep_
     # the overload was real: the front end took only part of what was offered, and shed the rest, counted
     assert fe["shed.packets"] > 0 and fe["shed.events"] > 0 and fe["shed.level_max"] >= 1
     assert fe["events"] + fe["shed.events"] >= 0.99 * flood["sent_events"]
+    assert fe["shed.events"] >= 0.2 * flood["sent_events"]  # (a loaded host's flood can fall behind its pace)
     # no growing queue: at most what arrives in max_age_s (0.5 s) + 0.5 s, 2 messages a sample, where
     # a queue growing at 2/3 of the arrivals would be ~2/3 of all of them by the end
     assert fe["inbox.depth_max"] <= 2 * 200 * (0.5 + 0.5) < 2 * n_imu * 2 / 3
