@@ -52,7 +52,14 @@ def _free_port() -> int:
 
 
 def _load() -> str:
-    return "load average %.2f %.2f %.2f" % os.getloadavg()
+    """The load average and this process's memory copy rate (1.3 MB buffers): what the figures scale with."""
+    buf = np.frombuffer(np.random.default_rng(0).bytes(1_300_000), np.uint8)
+    buf.copy()
+    t0 = time.perf_counter()
+    for _ in range(50):
+        buf.copy()
+    mbs = 50 * 1.3 / (time.perf_counter() - t0)
+    return "load average %.2f %.2f %.2f, copy %.0f MB/s" % (*os.getloadavg(), mbs)
 
 
 # ----------------------------------------------------------------------------- scenes
@@ -135,11 +142,11 @@ def frontend_rate(scene: Scene, n_samples: int = 200, skip: int = 20) -> float:
 # ----------------------------------------------------------------------------- (a) the bus
 
 
-def _bus_publisher(endpoint: str, n_events: int, seconds: float, ready) -> None:
+def _bus_publisher(endpoint: str, n_events: int, seconds: float, ready, encode_each: bool) -> None:
     from nvbm.messages.events import make_events
     from nvbm.messages.keys import Keys
     from nvbm.messages.transport import NodeIO, SessionOptions, make_config, open_session
-    from nvbm.messages.wire import event_packet
+    from nvbm.messages.wire import encode, event_packet
 
     rng = np.random.default_rng(0)
     ev = make_events(np.sort(rng.uniform(0, IMU_DT, n_events)), rng.integers(0, 640, n_events),
@@ -148,6 +155,8 @@ def _bus_publisher(endpoint: str, n_events: int, seconds: float, ready) -> None:
     with open_session(make_config(None, SessionOptions(mode="peer", connect=(endpoint,)))) as s:
         io = NodeIO(s, keys, "bench", "pub", bus="local")
         put = io.publisher("events", keys.events)
+        pub = s.declare_publisher(keys.events)  # the same key, raw bytes: Zenoh alone
+        payload = encode(event_packet(ev, 1, time.time_ns()))
         t_end = time.monotonic() + 30
         while not io.matching["events"]() and time.monotonic() < t_end:
             time.sleep(0.01)
@@ -156,11 +165,15 @@ def _bus_publisher(endpoint: str, n_events: int, seconds: float, ready) -> None:
         seq = 0
         while time.monotonic() < t_end:
             seq += 1
-            put(event_packet(ev, seq, time.time_ns()))  # encode + put, per packet
+            if encode_each:
+                put(event_packet(ev, seq, time.time_ns()))  # encode + put, per packet
+            else:
+                pub.put(payload)
+        pub.undeclare()
         io.close()
 
 
-def bus(sizes=(100_000, 25_000, 5_000), seconds: float = 4.0, extract: bool = True) -> list[dict]:
+def bus(sizes=(100_000, 20_000), seconds: float = 4.0) -> list[dict]:
     from nvbm.messages.keys import Keys
     from nvbm.messages.transport import NodeIO, SessionOptions, make_config, open_session
     from nvbm.messages.wire import EventPacket, WireLimits
@@ -168,7 +181,7 @@ def bus(sizes=(100_000, 25_000, 5_000), seconds: float = 4.0, extract: bool = Tr
     rows = []
     keys = Keys()
     for n in sizes:
-        for take in ((False, True) if extract else (False,)):
+        for encode_each, take in ((True, False), (False, False), (False, True)):
             ep = f"tcp/127.0.0.1:{_free_port()}"
             got = {"n": 0, "ev": 0, "bytes": 0, "t0": None, "t1": None}
 
@@ -187,15 +200,17 @@ def bus(sizes=(100_000, 25_000, 5_000), seconds: float = 4.0, extract: bool = Tr
                 io.subscribe("events", keys.events, EventPacket, callback=on, limits=WireLimits())
                 ctx = mp.get_context("spawn")
                 ready = ctx.Event()
-                p = ctx.Process(target=_bus_publisher, args=(ep, n, seconds, ready))
+                p = ctx.Process(target=_bus_publisher, args=(ep, n, seconds, ready, encode_each))
                 p.start()
                 p.join(seconds + 60)
                 io.close()
             dt = (got["t1"] - got["t0"]) if got["n"] > 1 else float("nan")
             rows.append({"events_per_packet": n, "packet_MB": 13 * n / 1e6, "events_taken": take,
+                         "encoded_per_packet": encode_each,
                          "packets": got["n"], "Mev_s": got["ev"] / dt / 1e6, "MB_s": got["bytes"] / dt / 1e6})
             r = rows[-1]
-            print(f"  bus  {n:7d} ev/packet ({r['packet_MB']:.2f} MB) {'decode+events()' if take else 'decode':16s}"
+            what = ("encode+put" if encode_each else "put") + " -> " + ("decode+events()" if take else "decode")
+            print(f"  bus  {n:7d} ev/packet ({r['packet_MB']:.2f} MB) {what:26s}"
                   f" {r['packets']:6d} packets  {r['Mev_s']:7.1f} Mev/s  {r['MB_s']:7.0f} MB/s", flush=True)
     return rows
 
