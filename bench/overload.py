@@ -346,7 +346,7 @@ def live(rec: Path, x: float, seconds: float, out: Path, background_mevs: float 
 
     start("backend", "-m", "nvbm.distributed", "backend", "--rig", rig, "--mode", "router", "--listen", hub,
           "--estimators", "tdkf", "--no-shm")
-    wait_port(hub)
+    wait_port(hub, 30.0)
     start("station", "-m", "nvbm.distributed", "station", "--out", str(out / "station"), "--mode", "client",
           "--connect", hub, "--view", "none", "--no-shm")
     start("frontend", "-m", "nvbm.distributed", "frontend", "--rig", rig, "--mode", "client", "--connect", hub,

@@ -43,16 +43,20 @@ passes (only the events in the landmarks' regions of interest are processed,
 (``set_shed_level(2)``); level 3, whole event packets older than ``ShedConfig.behind_s`` are
 dropped before they are processed -- all but the newest at once, down to ``clear_s``
 (:meth:`ShedController.to_drop`: a contiguous stretch of events keeps the LEDs' periods
-measurable, every other packet would not). A level goes up after the inbox has been behind (older than
-``behind_s``) for ``up_s``, and down after it has been caught up (younger than ``clear_s``) for
-``down_s``: the hysteresis that keeps it from flapping. At any level a packet older than
-``max_age_s`` is dropped the same way (a burst the levels have not caught up with yet), and once shedding, an
-IMU sample never waits more than ``behind_s`` for its event packets: they are dropped, so that the
-IMU, the tracks and the back end's estimates keep flowing at their rate whatever the events do.
-Without ``set_shed_level`` (a front end without region-of-interest gating) levels 1 and 2 do
-nothing and are skipped. Every shed is counted (``shed.events``, ``shed.packets``, the front end's
-``shed.windows``; the time spent at each level) in :meth:`FrontendNode.counters` and so in the
-status heartbeat the station shows.
+measurable, every other packet would not). A level goes up after the inbox has been behind
+(older than ``behind_s``) for ``up_s``, and down after it has been caught up (younger than
+``clear_s``) for ``down_s``: the hysteresis that keeps it from flapping. At any level a packet
+older than ``max_age_s`` is dropped the same way (a burst the levels have not caught up with
+yet), and once shedding an IMU sample never waits more than ``behind_s`` for its event packets:
+they are dropped, so that the IMU, the tracks and the back end's estimates keep flowing at their
+rate whatever the events do. Without ``set_shed_level`` (a front end without region-of-interest
+gating) levels 1 and 2 do nothing and are skipped. Every shed is counted (``shed.events``,
+``shed.packets``, the front end's ``shed.windows``; the seconds at each level) in
+:meth:`FrontendNode.counters` and so in the status heartbeat the station shows
+(``ShedConfig(enabled=False)``: the inbox is measured, nothing is shed). A dropped packet costs
+nothing more than its decoding, which runs in Zenoh's thread and needs the GIL -- which the
+front end's compiled kernels hold while they run: the slower the front end, the later the
+decoding too, which the inbox's age (from the publish time) includes.
 
 Calibration: the back end's current calibration (``nvbm/<rover>/calibration``, when it runs
 online) is taken in Zenoh's thread and handed to the :class:`FrontEnd` before the next IMU sample

@@ -129,7 +129,11 @@ class EventPacket(Message, frozen=True):
     imu_seq: Int64 = 0  # seq of the last ImuBatch published before this packet (same-host ordering)
 
     def events(self) -> np.ndarray:
-        """The ``EVENT_DTYPE`` array (a copy)."""
+        """The ``EVENT_DTYPE`` array (a copy). On a little-endian host the wire's layout is
+        ``EVENT_DTYPE``'s own: a copy of the bytes (numpy's record-by-record ``astype`` of the packed
+        13-byte records costs several times more, per packet of a 20 Mev/s stream)."""
+        if _EVENT_LE == EVENT_DTYPE:
+            return np.frombuffer(self.data, dtype=np.uint8, count=self.n * EVENT_DTYPE.itemsize).copy().view(EVENT_DTYPE)
         return np.frombuffer(self.data, dtype=_EVENT_LE, count=self.n).astype(EVENT_DTYPE)
 
 
