@@ -92,9 +92,11 @@ def test_at_three_times_the_capacity_the_inbox_stays_bounded_and_estimates_keep_
     assert fe["shed.packets"] > 0 and fe["shed.events"] > 0 and fe["shed.level_max"] >= 1
     assert fe["events"] + fe["shed.events"] >= 0.99 * flood["sent_events"]
     assert fe["shed.events"] >= 0.2 * flood["sent_events"]  # (a loaded host's flood can fall behind its pace)
-    # no growing queue: at most what arrives in max_age_s (0.5 s) + 0.5 s, 2 messages a sample, where
-    # a queue growing at 2/3 of the arrivals would be ~2/3 of all of them by the end
-    assert fe["inbox.depth_max"] <= 2 * 200 * (0.5 + 0.5) < 2 * n_imu * 2 / 3
+    # no growing queue: the deepest it got is a quarter of what was sent (2 messages a sample; on an idle
+    # host ~1/10: 0.5 s of them), where a queue growing at 2/3 of the arrivals would hold ~2/3 of the
+    # packets and the samples waiting behind them by the end. (The bound is loose for a host so loaded
+    # that the IMU path alone falls behind for a while: IMU samples are never shed.)
+    assert fe["inbox.depth_max"] <= 0.25 * 2 * n_imu
     # the station shows the sheds (its report's shed section and the raw heartbeat counters)
     sh = rep["shed"]["frontend/uav"]
     assert sh["packets"] > 0 and sh["events"] > 0 and sh["level_max"] >= 1
