@@ -15,7 +15,8 @@ with the event array taken out of each (``EventPacket.events()``, what the node'
 Mev/s and MB/s at the subscriber.
 (b) The front end (``FrontEnd.process_events`` + ``process_imu`` per IMU sample, events in
 memory, compiled kernels warmed) on paper-square's events plus uniformly random background
-events at several rates (a stand-in for a textured scene until the simulator has one), Mev/s.
+events at several rates (a stand-in for a textured scene until the simulator has one), Mev/s
+(samples that took over 5x the median, stalled by another process, left out).
 (c) The real nodes as processes (``python -m nvbm.distributed backend|frontend|station``) and
 this script's ``flood`` publisher on the front end's local bus, paced at real time by the IMU:
 paper-square plus background at ``--x`` times the front end's capacity measured as in (b) in the
@@ -126,7 +127,7 @@ def frontend_rate(scene: Scene, n_samples: int = 200, skip: int = 20) -> float:
     from nvbm.frontend.pipeline import FrontEnd
 
     fe = FrontEnd(scene.rig)
-    n_ev, t_sum = 0, 0.0
+    n_ev, dts = [], []
     for j in range(n_samples + skip):
         imu, ev = scene.packet(j)
         t0 = time.perf_counter()
@@ -134,9 +135,11 @@ def frontend_rate(scene: Scene, n_samples: int = 200, skip: int = 20) -> float:
         fe.process_imu(imu)
         dt = time.perf_counter() - t0
         if j >= skip:
-            n_ev += ev.shape[0]
-            t_sum += dt
-    return n_ev / t_sum
+            n_ev.append(ev.shape[0])
+            dts.append(dt)
+    n_ev, dts = np.array(n_ev), np.array(dts)
+    keep = dts <= 5.0 * np.median(dts)  # not the samples the host's load stalled (another process ran)
+    return float(n_ev[keep].sum() / dts[keep].sum())
 
 
 # ----------------------------------------------------------------------------- (a) the bus
