@@ -34,14 +34,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from nvbm.messages.events import make_imu, make_poses
 from nvbm.messages.rig import RoverImu
 
 from .errors import SimError
 from .physics import Physics
-from .trajectory import _OMEGA_STEP_S, _exp_so3, _septic, _Sines
+from .trajectory import (VibratingMotion, _exp_so3, _septic, _Sines, body_rate, continuous_quat, draw_disturbances,
+                         thrust_frame)
 
 _STREAM_GROUND = 301
 _STREAM_FOLLOW = 302
@@ -110,14 +110,6 @@ def _rot_zyx(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray
     R[..., 1, 0], R[..., 1, 1], R[..., 1, 2] = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
     R[..., 2, 0], R[..., 2, 1], R[..., 2, 2] = -sp, cp * sr, cp * cr
     return R
-
-
-def _body_rate(rotation, t: np.ndarray) -> np.ndarray:
-    """Body rate ``R^T dR/dt`` of a rotation function: 5-point central difference of the log map."""
-    h = _OMEGA_STEP_S
-    R0T = np.swapaxes(rotation(t), 1, 2)
-    phi = {j: Rotation.from_matrix(R0T @ rotation(t + j * h)).as_rotvec() for j in (-2, -1, 1, 2)}
-    return (-phi[2] + 8.0 * phi[1] - 8.0 * phi[-1] + phi[-2]) / (12.0 * h)
 
 
 @dataclass(frozen=True)
@@ -206,12 +198,12 @@ class RoverPath:
 
     def angular_velocity(self, t) -> np.ndarray:
         """(N, 3) L's rate in L, rad/s (``R_WL^T dR_WL/dt = [omega_L]x``)."""
-        return _body_rate(self.rotation, np.atleast_1d(np.asarray(t, dtype=np.float64)))
+        return body_rate(self.rotation, np.atleast_1d(np.asarray(t, dtype=np.float64)))
 
     def poses(self, t) -> np.ndarray:
         """``POSE_DTYPE`` of ``T_WL`` at times t."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        return make_poses(t, self.position(t), _continuous_quat(self.rotation(t)))
+        return make_poses(t, self.position(t), continuous_quat(self.rotation(t)))
 
     def imu_point(self, t, t_LR: np.ndarray) -> np.ndarray:
         """(N, 3) the rover IMU's position in W, ``p_WL + R_WL t_LR``."""
@@ -227,14 +219,6 @@ class RoverPath:
         arm = {j: self.rotation(t + j * h) @ r for j in (-2, -1, 0, 1, 2)}
         d2 = (-arm[2] + 16.0 * arm[1] - 30.0 * arm[0] + 16.0 * arm[-1] - arm[-2]) / (12.0 * h * h)
         return self.acceleration(t) + d2
-
-
-def _continuous_quat(R: np.ndarray) -> np.ndarray:
-    q = Rotation.from_matrix(R).as_quat()
-    if len(q) > 1:
-        flip = np.sum(q[1:] * q[:-1], axis=1) < 0.0
-        q = q * np.cumprod(np.concatenate([[1.0], np.where(flip, -1.0, 1.0)]))[:, None]
-    return -q if q[0, 3] < 0 else q
 
 
 def _two_sines(rng: np.random.Generator, peak: float, f_range: tuple[float, float]) -> _Sines:
@@ -254,7 +238,7 @@ def build_rover(spec: RoverDriveSpec, seed: int) -> RoverPath:
 
 
 @dataclass(frozen=True)
-class FollowTrajectory:
+class FollowTrajectory(VibratingMotion):
     """The UAV following the rover, in W: ``T_WB(t)``. Build with :func:`build_follow`."""
 
     rover: RoverPath
@@ -282,56 +266,23 @@ class FollowTrajectory:
         a = np.stack([ax - ddd, k * ay, np.zeros_like(t)], 1)
         return p + self.wander.eval(t, 0), v + self.wander.eval(t, 1), a + self.wander.eval(t, 2)
 
-    def position(self, t) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        return self._nominal(t)[0] + self.vib_lin.eval(t, 0)
-
-    def velocity(self, t) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        return self._nominal(t)[1] + self.vib_lin.eval(t, 1)
-
-    def acceleration(self, t) -> np.ndarray:
-        """(N, 3) B's acceleration in W (kinematic), m/s^2."""
-        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        return self._nominal(t)[2] + self.vib_lin.eval(t, 2)
-
     def rotation(self, t) -> np.ndarray:
         """(N, 3, 3) ``R_WB``: thrust along ``a - g_W``, heading toward the rover, then the wobble."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         p, _, a = self._nominal(t)
-        z = a - self.gravity_W[None]
-        z /= np.linalg.norm(z, axis=1, keepdims=True)
         d = self.rover.position(t)[:, :2] - p[:, :2]
-        psi = np.arctan2(d[:, 1], d[:, 0]) + self.yaw_wander.eval(t, 0)[:, 0]
-        xc = np.stack([np.cos(psi), np.sin(psi), np.zeros_like(psi)], axis=1)
-        y = np.cross(z, xc)
-        y /= np.linalg.norm(y, axis=1, keepdims=True)
-        R_nom = np.stack([np.cross(y, z), y, z], axis=2)
+        R_nom = thrust_frame(a, self.gravity_W, np.arctan2(d[:, 1], d[:, 0]) + self.yaw_wander.eval(t, 0)[:, 0])
         return R_nom @ _exp_so3(self.vib_att.eval(t, 0))
 
     def angular_velocity(self, t) -> np.ndarray:
         """(N, 3) ``omega_B``, B's rate in W expressed in B, rad/s."""
-        return _body_rate(self.rotation, np.atleast_1d(np.asarray(t, dtype=np.float64)))
+        return body_rate(self.rotation, np.atleast_1d(np.asarray(t, dtype=np.float64)))
 
 
 def build_follow(rover: RoverPath, physics: Physics, gravity: float, seed: int, *, wander_m: float = 0.03,
                  wander_hz: tuple[float, float] = (0.15, 0.6), yaw_wander_deg: float = 1.0) -> FollowTrajectory:
     """The UAV following ``rover``: wander and vibration drawn as :func:`sim.trajectory.build_trajectory` draws them."""
-    rng_w = np.random.default_rng([seed, 101])
-    rng_v = np.random.default_rng([seed, 102])
-    rng_l = np.random.default_rng([seed, 103])
-    if physics.wander:
-        wander = _Sines.draw(rng_w, 2, np.array([wander_m, wander_m, 0.5 * wander_m]) / np.sqrt(2.0), wander_hz)
-        yaw = _Sines.draw(rng_w, 1, np.array([np.deg2rad(yaw_wander_deg), 0.0, 0.0]), wander_hz)
-    else:
-        wander, yaw = _Sines.zero(), _Sines.zero()
-    vib_att = (_Sines.draw(rng_v, 1, np.full(3, np.deg2rad(physics.vibration_deg)), physics.vibration_hz)
-               if physics.vibration_deg > 0 else _Sines.zero())
-    if physics.vibration_accel_mps2 > 0:
-        lin = _Sines.draw(rng_l, 1, np.ones(3), physics.vibration_accel_hz)
-        vib_lin = _Sines(physics.vibration_accel_mps2 / (2.0 * np.pi * lin.freq_hz) ** 2, lin.freq_hz, lin.phase)
-    else:
-        vib_lin = _Sines.zero()
+    wander, yaw, vib_lin, vib_att = draw_disturbances(physics, seed, wander_m, wander_hz, yaw_wander_deg)
     phase = float(np.random.default_rng([seed, _STREAM_FOLLOW]).uniform(0.0, 2.0 * np.pi))
     return FollowTrajectory(rover, np.array([0.0, 0.0, -float(gravity)]), phase, wander, yaw, vib_lin, vib_att)
 
@@ -370,7 +321,7 @@ class RelativeTrajectory:
     def poses(self, t) -> np.ndarray:
         """``POSE_DTYPE`` of ``T_LB`` at times t (quaternion sign kept continuous)."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        return make_poses(t, self.position(t), _continuous_quat(self.rotation(t)))
+        return make_poses(t, self.position(t), continuous_quat(self.rotation(t)))
 
 
 def rover_imu_times(cfg: RoverImu, duration_s: float) -> np.ndarray:

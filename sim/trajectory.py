@@ -132,8 +132,87 @@ class _Sines:
         return _Sines(np.broadcast_to(np.asarray(amp, dtype=float), (n, 3)).copy(), freq, phase)
 
 
+def body_rate(rotation, t: np.ndarray) -> np.ndarray:
+    """Body rate ``R^T dR/dt`` of a rotation function: 5-point central difference of the log map."""
+    h = _OMEGA_STEP_S
+    R0T = np.swapaxes(rotation(t), 1, 2)
+    phi = {j: Rotation.from_matrix(R0T @ rotation(t + j * h)).as_rotvec() for j in (-2, -1, 1, 2)}
+    return (-phi[2] + 8.0 * phi[1] - 8.0 * phi[-1] + phi[-2]) / (12.0 * h)
+
+
+def continuous_quat(R: np.ndarray) -> np.ndarray:
+    """(N, 4) xyzw quaternions of rotations R, the sign kept continuous and the first with w >= 0."""
+    q = Rotation.from_matrix(R).as_quat()
+    if len(q) > 1:
+        flip = np.sum(q[1:] * q[:-1], axis=1) < 0.0
+        q = q * np.cumprod(np.concatenate([[1.0], np.where(flip, -1.0, 1.0)]))[:, None]
+    return -q if q[0, 3] < 0 else q
+
+
+def thrust_frame(a: np.ndarray, gravity: np.ndarray, psi: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) a multirotor's nominal attitude: ``z_B`` along its thrust ``a - g``, heading ``psi``."""
+    z = a - gravity[None]
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    xc = np.stack([np.cos(psi), np.sin(psi), np.zeros_like(psi)], axis=1)
+    y = np.cross(z, xc)
+    y /= np.linalg.norm(y, axis=1, keepdims=True)
+    return np.stack([np.cross(y, z), y, z], axis=2)
+
+
+def draw_disturbances(physics: Physics, seed: int, wander_m: float, wander_hz: tuple[float, float],
+                      yaw_wander_deg: float) -> tuple[_Sines, _Sines, _Sines, _Sines]:
+    """(wander, yaw wander, linear vibration, attitude vibration) of a hovering UAV, drawn from ``seed``.
+
+    The linear vibration is a position amplitude chosen so that its acceleration amplitude is
+    ``physics.vibration_accel_mps2``; each is zero when the physics switches it off.
+    """
+    rng_w = np.random.default_rng([seed, 101])
+    rng_v = np.random.default_rng([seed, 102])
+    rng_l = np.random.default_rng([seed, 103])
+    if physics.wander:
+        amp = np.array([wander_m, wander_m, 0.5 * wander_m]) / np.sqrt(2.0)
+        wander = _Sines.draw(rng_w, 2, amp, wander_hz)
+        yaw = _Sines.draw(rng_w, 1, np.array([np.deg2rad(yaw_wander_deg), 0.0, 0.0]), wander_hz)
+    else:
+        wander, yaw = _Sines.zero(), _Sines.zero()
+    if physics.vibration_deg > 0:
+        vib_att = _Sines.draw(rng_v, 1, np.full(3, np.deg2rad(physics.vibration_deg)), physics.vibration_hz)
+    else:
+        vib_att = _Sines.zero()
+    if physics.vibration_accel_mps2 > 0:
+        lin = _Sines.draw(rng_l, 1, np.ones(3), physics.vibration_accel_hz)
+        vib_lin = _Sines(physics.vibration_accel_mps2 / (2.0 * np.pi * lin.freq_hz) ** 2, lin.freq_hz, lin.phase)
+    else:
+        vib_lin = _Sines.zero()
+    return wander, yaw, vib_lin, vib_att
+
+
+class VibratingMotion:
+    """Position, velocity and acceleration of a motion: its ``_nominal(t)`` plus the linear vibration ``vib_lin``."""
+
+    vib_lin: _Sines
+
+    def _nominal(self, t: np.ndarray):  # pragma: no cover (abstract)
+        raise NotImplementedError
+
+    def position(self, t) -> np.ndarray:
+        """(N, 3) position, metres."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        return self._nominal(t)[0] + self.vib_lin.eval(t, 0)
+
+    def velocity(self, t) -> np.ndarray:
+        """(N, 3) velocity, m/s."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        return self._nominal(t)[1] + self.vib_lin.eval(t, 1)
+
+    def acceleration(self, t) -> np.ndarray:
+        """(N, 3) acceleration (kinematic, without gravity), m/s^2."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        return self._nominal(t)[2] + self.vib_lin.eval(t, 2)
+
+
 @dataclass(frozen=True)
-class Trajectory:
+class Trajectory(VibratingMotion):
     """The UAV's exact motion ``T_LB(t)``: evaluate at any camera-clock times (vectorised).
 
     Build with :func:`build_trajectory`. ``t`` arguments are (N,) seconds; outside the schedule
@@ -187,61 +266,26 @@ class Trajectory:
         wp, wv, wa = self._wander(t)
         return p + wp, v + wv, a + wa
 
-    def position(self, t) -> np.ndarray:
-        """(N, 3) position of B in L, metres."""
-        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        return self._nominal(t)[0] + self.vib_lin.eval(t, 0)
-
-    def velocity(self, t) -> np.ndarray:
-        """(N, 3) velocity of B in L, m/s."""
-        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        return self._nominal(t)[1] + self.vib_lin.eval(t, 1)
-
-    def acceleration(self, t) -> np.ndarray:
-        """(N, 3) acceleration of B in L (kinematic, without gravity), m/s^2."""
-        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        return self._nominal(t)[2] + self.vib_lin.eval(t, 2)
-
     # --- rotation ------------------------------------------------------------------------------
 
     def rotation(self, t) -> np.ndarray:
         """(N, 3, 3) ``R_LB``: columns are B's axes in L."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         p, _, a = self._nominal(t)
-        z = a - self.gravity_L[None]
-        z /= np.linalg.norm(z, axis=1, keepdims=True)
         d = self.look_at[None, :2] - p[:, :2]
         psi = np.arctan2(d[:, 1], d[:, 0])
         e, _, _ = self._envelope(t)
-        psi = psi + e * self.yaw_wander.eval(t, 0)[:, 0]
-        xc = np.stack([np.cos(psi), np.sin(psi), np.zeros_like(psi)], axis=1)
-        y = np.cross(z, xc)
-        y /= np.linalg.norm(y, axis=1, keepdims=True)
-        x = np.cross(y, z)
-        R_nom = np.stack([x, y, z], axis=2)
+        R_nom = thrust_frame(a, self.gravity_L, psi + e * self.yaw_wander.eval(t, 0)[:, 0])
         return R_nom @ _exp_so3(self.vib_att.eval(t, 0))
 
     def angular_velocity(self, t) -> np.ndarray:
         """(N, 3) body rate ``omega_B`` in B, rad/s (``R_LB^T dR_LB/dt = [omega_B]x``)."""
-        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        h = _OMEGA_STEP_S
-        R0T = np.swapaxes(self.rotation(t), 1, 2)
-        phi = {}
-        for j in (-2, -1, 1, 2):
-            phi[j] = Rotation.from_matrix(R0T @ self.rotation(t + j * h)).as_rotvec()
-        return (-phi[2] + 8.0 * phi[1] - 8.0 * phi[-1] + phi[-2]) / (12.0 * h)
+        return body_rate(self.rotation, np.atleast_1d(np.asarray(t, dtype=np.float64)))
 
     def poses(self, t) -> np.ndarray:
         """``POSE_DTYPE`` array of ``T_LB`` at times t (quaternion sign kept continuous)."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        q = Rotation.from_matrix(self.rotation(t)).as_quat()  # xyzw
-        if len(q) > 1:
-            flip = np.sum(q[1:] * q[:-1], axis=1) < 0.0
-            sign = np.concatenate([[1.0], np.where(flip, -1.0, 1.0)])
-            q = q * np.cumprod(sign)[:, None]
-        if q[0, 3] < 0:
-            q = -q
-        return make_poses(t, self.position(t), q)
+        return make_poses(t, self.position(t), continuous_quat(self.rotation(t)))
 
 
 def _schedule(spec: TrajectorySpec, end_s: float):
@@ -295,27 +339,8 @@ def build_trajectory(spec: TrajectorySpec, physics: Physics, gravity, end_s: flo
             f"TrajectorySpec: takeoff_s and max_accel_mps2 must be > 0, got {spec.takeoff_s}, {spec.max_accel_mps2}"
         )
     t0, T, p0, dp = _schedule(spec, end_s + 1.0)
-    rng_w = np.random.default_rng([seed, 101])
-    rng_v = np.random.default_rng([seed, 102])
-    rng_l = np.random.default_rng([seed, 103])
-    if physics.wander:
-        amp = np.array([spec.wander_m, spec.wander_m, 0.5 * spec.wander_m]) / np.sqrt(2.0)
-        wander = _Sines.draw(rng_w, 2, amp, spec.wander_hz)
-        yaw_amp = np.array([np.deg2rad(spec.yaw_wander_deg), 0.0, 0.0])
-        yaw = _Sines.draw(rng_w, 1, yaw_amp, spec.wander_hz)
-    else:
-        wander, yaw = _Sines.zero(), _Sines.zero()
-    if physics.vibration_deg > 0:
-        vib_att = _Sines.draw(rng_v, 1, np.full(3, np.deg2rad(physics.vibration_deg)), physics.vibration_hz)
-    else:
-        vib_att = _Sines.zero()
-    if physics.vibration_accel_mps2 > 0:
-        lin = _Sines.draw(rng_l, 1, np.ones(3), physics.vibration_accel_hz)
-        # position amplitude so that the acceleration amplitude is vibration_accel_mps2
-        amp = physics.vibration_accel_mps2 / (2.0 * np.pi * lin.freq_hz) ** 2
-        vib_lin = _Sines(amp, lin.freq_hz, lin.phase)
-    else:
-        vib_lin = _Sines.zero()
+    wander, yaw, vib_lin, vib_att = draw_disturbances(physics, seed, spec.wander_m, spec.wander_hz,
+                                                      spec.yaw_wander_deg)
     return Trajectory(
         seg_t0=t0,
         seg_T=T,
@@ -333,4 +358,5 @@ def build_trajectory(spec: TrajectorySpec, physics: Physics, gravity, end_s: flo
     )
 
 
-__all__ = ["TrajectorySpec", "Trajectory", "build_trajectory"]
+__all__ = ["TrajectorySpec", "Trajectory", "build_trajectory", "VibratingMotion", "body_rate", "continuous_quat",
+           "draw_disturbances", "thrust_frame"]
