@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, settings
 
 from nvbm.messages.rig import Rig
+from cli_checks import forbid_starting_work
 from rig_factory import PAPER_FREQS, make_rig  # noqa: F401 (re-exported for the tests that import it from here)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,6 +33,12 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 SLOW_FIXTURES = {"cluster", "square3", "square_long", "steps", "calibration_flight", "miscalibrated_runs"}
 SLOW_FILES = {"test_faults_local.py", "test_input_boundary.py", "test_netns_faults.py", "test_nvbm_up.py",
               "test_wheel.py", "test_recorder_partial.py", "test_run_e2e.py", "test_evo_mcap_outputs.py"}
+
+
+@pytest.fixture
+def nothing_may_start(monkeypatch):
+    """Any attempt to read a recording or rig, open a Zenoh session, prepare an output or start a process fails."""
+    forbid_starting_work(monkeypatch)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -14,6 +14,7 @@ import nvbm.messages.formats
 import nvbm.messages.transport
 import nvbm.nodes
 import nvbm.up
+from cli_checks import one_error_line
 from nvbm.cli import main
 from nvbm.flags import FlagError, calibration_mode, check_calibration
 from nvbm.messages.calibration import Calibration
@@ -47,19 +48,6 @@ def test_the_default_follows_the_rigs_uncertainty_table():
         check_calibration("auto")
 
 
-@pytest.fixture
-def nothing_may_start(monkeypatch):
-    def forbidden(*_a, **_k):
-        raise AssertionError("started work before the flags were checked")
-
-    monkeypatch.setattr(nvbm.messages.formats, "open_any", forbidden)
-    monkeypatch.setattr(nvbm.messages.transport, "open_session", forbidden)
-    monkeypatch.setattr(nvbm.nodes, "_load_rig", forbidden)
-    monkeypatch.setattr(nvbm.up, "resolve_recording", forbidden)
-    monkeypatch.setattr(nvbm.up, "prepare_dir", forbidden)
-    monkeypatch.setattr(nvbm.up.subprocess, "Popen", forbidden)
-
-
 @pytest.mark.parametrize("argv", [
     ["run", REC, "--out", "OUT", "--calibration", "Online"],
     ["backend", "--rig", "r.toml", "--calibration", "auto"],
@@ -68,9 +56,7 @@ def nothing_may_start(monkeypatch):
 def test_a_bad_value_is_one_error_line_before_anything_starts(argv, tmp_path, capsys, nothing_may_start):
     argv = [str(tmp_path / "out") if a == "OUT" else a for a in argv]
     assert main(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("nvbm: error: --calibration "), err
-    assert "expected fixed or online" in err[0]
+    assert "expected fixed or online" in one_error_line(capsys, "--calibration ")
     assert not (tmp_path / "out").exists()
 
 

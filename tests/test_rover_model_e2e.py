@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-import nvbm.messages.formats
+from cli_checks import one_error_line
 from nvbm.cli import main
 from nvbm.evaluation.report import report_md
 from nvbm.messages.formats import open_any
@@ -93,19 +93,9 @@ def test_no_rover_imu_is_the_static_code_path_bit_for_bit(runs):
     assert ta.tobytes() == tb.tobytes()
 
 
-@pytest.fixture
-def nothing_may_start(monkeypatch):
-    def forbidden(*_a, **_k):
-        raise AssertionError("started work before the flags were checked")
-
-    monkeypatch.setattr(nvbm.messages.formats, "open_any", forbidden)
-
-
 def test_a_bad_rover_model_is_one_error_line_before_anything_starts(tmp_path, capsys, nothing_may_start):
     assert main(["run", "rec-never-read", "--out", str(tmp_path / "out"), "--rover-model", "moving"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("nvbm: error: --rover-model 'moving': expected static, "
-                                               "constant-velocity or imu"), err
+    one_error_line(capsys, "--rover-model 'moving': expected static, constant-velocity or imu")
     assert not (tmp_path / "out").exists()
 
 

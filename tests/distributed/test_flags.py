@@ -11,6 +11,7 @@ import pytest
 import nvbm.flags as f
 import nvbm.nodes
 import nvbm.up
+from cli_checks import one_error_line
 from nvbm.cli import main
 
 REC = "rec-that-is-never-read"
@@ -36,31 +37,12 @@ CASES = [
 ]
 
 
-@pytest.fixture
-def nothing_may_start(monkeypatch):
-    """Any attempt to read a recording or rig, open a Zenoh session, simulate or start a process fails the test."""
-    import nvbm.messages.formats
-    import nvbm.messages.transport
-
-    def forbidden(*_a, **_k):
-        raise AssertionError("started work before the flags were checked")
-
-    monkeypatch.setattr(nvbm.messages.formats, "open_any", forbidden)
-    monkeypatch.setattr(nvbm.messages.transport, "open_session", forbidden)
-    monkeypatch.setattr(nvbm.nodes, "_load_rig", forbidden)
-    monkeypatch.setattr(nvbm.up, "resolve_recording", forbidden)
-    monkeypatch.setattr(nvbm.up, "realtime_permitted", forbidden)
-    monkeypatch.setattr(nvbm.up, "prepare_dir", forbidden)
-    monkeypatch.setattr(nvbm.up.subprocess, "Popen", forbidden)
-
-
 @pytest.mark.parametrize("argv,flag", CASES, ids=[" ".join(a[:1] + a[-2:]) for a, _f in CASES])
 def test_a_bad_flag_is_one_error_line_before_anything_starts(argv, flag, tmp_path, capsys, nothing_may_start):
     argv = [str(tmp_path / "out") if a == "OUT" else a for a in argv]
     assert main(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"nvbm: error: {flag} "), err
-    assert "expected" in err[0] or "must" in err[0], err
+    err = one_error_line(capsys, f"{flag} ")
+    assert "expected" in err or "must" in err, err
     assert not (tmp_path / "out").exists()  # nvbm up made nothing
 
 
