@@ -364,11 +364,18 @@ def add_node_commands(sub) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--view", choices=("auto", "tty", "log", "none"), default="auto")
     p.add_argument("--no-record", action="store_true", help="no MCAP recording")
-    p.add_argument("--rig", type=Path, default=None, help="accepted for symmetry; the station needs no rig")
+    p.add_argument("--rig", type=Path, default=None,
+                   help="rig.toml of the vehicle pair: the LEDs and the camera of the Foxglove scene (recorded, and "
+                        "live with --foxglove); without it the scene has neither")
+    p.add_argument("--foxglove", default=None, metavar="[HOST:]PORT",
+                   help="serve the live view over Foxglove's WebSocket protocol on HOST:PORT (HOST default 127.0.0.1; "
+                        "0.0.0.0 for every address; needs --rig); open ws://HOST:PORT in Foxglove, with "
+                        "deploy/foxglove/nvbm-layout.json")
     p.add_argument("--name", default="ground", help="node name in its liveliness token and certificate (default ground)")
     _link_args(p)
     p.set_defaults(func=prioritised(lambda a: cmd_station(a.out, view=a.view, record=not a.no_record,
-                                                           name=a.name, **_link_kw(a))))
+                                                           name=a.name, rig=a.rig, foxglove=a.foxglove,
+                                                           **_link_kw(a))))
 
     p = sub.add_parser("up", help="play + frontend + backend + station as processes on localhost; compare")
     p.add_argument("recording", help="recording folder or scenario name")

@@ -319,12 +319,18 @@ def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str 
 def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None, connect: str | None = None,
                 listen: str | None = None, no_shm: bool = False, prefix: str = "nvbm", uav: str = "uav",
                 rover: str = "rover", view: str = "auto", record: bool = True, name: str = "ground",
-                pki: Path | None = None) -> int:
-    """``nvbm station``: the ground station (live view, MCAP recording, TUM files and report at the end)."""
+                pki: Path | None = None, rig: Path | None = None, foxglove: str | None = None) -> int:
+    """``nvbm station``: the ground station (live view, MCAP recording, TUM files and report at the end;
+    ``foxglove``: ``[HOST:]PORT`` of the live Foxglove server)."""
     from nvbm.messages.outdir import ensure_dir
     from nvbm.messages.transport import NodeIO, make_config, open_session
+    from nvbm.station.foxglove import parse_bind
     from nvbm.station.node import StationNode
 
+    bind = parse_bind(foxglove) if foxglove is not None else None
+    if bind is not None and rig is None:
+        raise NvbmError("--foxglove needs --rig RIG: the LEDs and the camera of the live 3D scene come from the rig")
+    rig_obj = _load_rig(rig) if rig is not None else None
     ensure_dir(out, kind="station")  # a bad --out fails here, before any session opens
     keys = _keys(prefix, uav, rover)
     cfg = _link_config(zenoh, _options(mode, listen, connect, no_shm), pki, "station", name, keys)
@@ -339,7 +345,9 @@ def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None
             print(text + "\n", flush=True)
     with open_session(cfg) as s:
         io = NodeIO(s, keys, "station", name)
-        node = StationNode(keys, io, out, record=record, view=show)
+        node = StationNode(keys, io, out, record=record, view=show, rig=rig_obj, foxglove=bind)
+        if node.live is not None:
+            print(f"nvbm station: Foxglove live view on {node.live.url}", file=sys.stderr, flush=True)
         settle()
         io.announce()
         try:

@@ -7,7 +7,10 @@ hand-over to the loop); everything is recorded into ``recording.mcap`` (``record
 until the end, its chunks completed once a second: a killed station leaves what it had); the loop
 redraws the terminal view (:mod:`station.live`) once a second; at the end :meth:`StationNode.finish`
 writes ``tdkf.tum``, ``smoother.tum`` (the received estimates), ``report.json`` and ``report.md``,
-each complete or not at all (:mod:`messages.outdir`). The folder is the station's own: created and
+each complete or not at all (:mod:`messages.outdir`). The recording also carries the station's Foxglove view
+(:mod:`station.foxglove`: the 3D scene in L -- the rig's LEDs, each estimator's pose as a frame
+transform, the camera frustum --, the NVBM pixels and time series), which ``foxglove=(HOST, PORT)``
+also serves live over Foxglove's WebSocket protocol: the same channels, the same bytes. The folder is the station's own: created and
 marked when new, its files of an earlier session replaced (a TUM file of an estimator that sent
 nothing this time is removed, so the folder never mixes two sessions).
 
@@ -34,6 +37,7 @@ from nvbm.messages.outputs import json_default, write_tum
 from nvbm.messages.transport import NodeIO, Received
 from nvbm.messages.wire import CalibrationMsg, Estimate, ImuBatch, NvbmBatch, Status, TrackSet, TruthBatch
 
+from .foxglove import FoxgloveView, LiveServer
 from .live import StationState, render
 from .memtrace import MemTrace
 from .recorder import McapRecorder
@@ -43,11 +47,17 @@ log = logging.getLogger(__name__)
 
 class StationNode:
     def __init__(self, keys: Keys, io: NodeIO, out_dir: str | Path, *, record: bool = True,
-                 view: Callable[[str], None] | None = None):
+                 view: Callable[[str], None] | None = None, rig=None, foxglove: tuple[str, int] | None = None):
+        """``rig``: the vehicle pair's rig (the scene's LEDs and camera; none without it);
+        ``foxglove``: (host, port) of the live Foxglove server (port 0: any free one, see ``self.live.port``)."""
         self.keys, self.io = keys, io
         self.out = ensure_dir(out_dir, kind="station")
+        self.live = LiveServer(*foxglove) if foxglove is not None else None
         self.state = StationState(spill_dir=self.out)
-        self.recorder = McapRecorder(self.out / "recording.mcap") if record else None
+        self.recorder = None
+        if record or self.live is not None:
+            self.recorder = McapRecorder(self.out / "recording.mcap" if record else None, live=self.live)
+        self.foxglove = FoxgloveView(self.recorder.write_json, rig) if self.recorder is not None else None
         self.view = view
         self._lock = threading.Lock()
         self._finished = False
@@ -95,6 +105,7 @@ class StationNode:
                 if r.stream == "status":
                     topic = self.keys.status(r.msg.role, r.msg.name)
                 self.recorder.write(topic, r.msg, r.recv_ns)
+                self.foxglove.on_message(r.msg, r.recv_ns, st)
 
     def checkpoint(self) -> None:
         """Complete the MCAP chunk in progress (what a kill would otherwise take with it)."""
@@ -110,6 +121,8 @@ class StationNode:
             with self._lock:
                 for stream, s in self.io.stats.items():
                     self.state.on_rx_error(stream, s.rx_errors)
+                if self.foxglove is not None and not self._finished:
+                    self.foxglove.tick(time.time_ns(), self.state)
                 snap = self.state.snapshot() if self.view is not None else None
             if snap is not None:
                 self.view(render(snap))
@@ -138,7 +151,10 @@ class StationNode:
                 path.unlink(missing_ok=True)
         if self.recorder is not None:
             self.recorder.close()
-            files["mcap"] = str(self.recorder.path)
+            if self.recorder.path is not None:
+                files["mcap"] = str(self.recorder.path)
+        if self.live is not None:
+            self.live.close()
         rep["files"] = files
         self.state.close()
         with atomic_write(self.out / "report.json") as fh:

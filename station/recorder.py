@@ -8,7 +8,11 @@ station's receive time, ``publish_time`` the publisher's ``stamp_ns``. Each esti
 = the estimate's camera-clock time) so that the 3D and plot panels show the trajectories as is;
 ground truth likewise on ``/truth/pose``.
 
-Liveliness changes are recorded on ``/nvbm/links`` (role, name, alive).
+Liveliness changes are recorded on ``/nvbm/links`` (role, name, alive). The station's Foxglove view
+(:mod:`station.foxglove`: transforms, scene, annotations, series) is written through
+:meth:`McapRecorder.write_json`. With ``live`` (a :class:`station.foxglove.LiveServer`) every channel
+is also a channel of the Foxglove WebSocket server and every message's JSON bytes, encoded once, go
+to both; ``path=None`` is the live server alone (``nvbm station --no-record --foxglove ...``).
 
 The file is written as ``NAME.partial`` and renamed to ``NAME`` by :meth:`McapRecorder.close` (a
 clean end): a writer killed before that leaves the ``.partial``, whose complete chunks an MCAP
@@ -135,10 +139,22 @@ class McapRecorder:
     file is ``path`` + ``.partial`` (:attr:`partial`). ``spill_indexes``: keep the chunk indexes on
     disk until the end (:class:`_SpilledChunkIndexes`; the file is the same either way)."""
 
-    def __init__(self, path: str | Path, *, spill_indexes: bool = True):
+    def __init__(self, path: str | Path | None, *, spill_indexes: bool = True, live=None):
+        self._live = live
+        self._live_ch: list = []  # per channel id: its live server channel (None: none)
+        self._schemas: dict[str, int] = {}
+        self._schema_bytes: dict[str, bytes] = {}
+        self._channels: dict[str, int] = {}
+        self._titles: dict[str, str] = {}
+        self._seq: dict[int, int] = {}
+        self._mcap_ch: list[int] = []  # per channel id: the MCAP writer's
+        self.messages = 0
+        self._w = self._f = None
+        self.path = Path(path) if path is not None else None
+        if path is None:
+            return
         from mcap.writer import Writer
 
-        self.path = Path(path)
         check_parent_writable(self.path)
         if self.path.is_dir():
             raise OutputError(f"{self.path}: is a folder; expected an MCAP file path")
@@ -153,10 +169,6 @@ class McapRecorder:
         if spill_indexes and getattr(self._w, "_Writer__chunk_indices", None) == []:
             self._indexes = self._w._Writer__chunk_indices = _SpilledChunkIndexes(self.path.parent)
         self._w.start(profile="", library="nvbm")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._seq: dict[int, int] = {}
-        self.messages = 0
 
     def _channel(self, topic: str, title: str, schema: dict | Callable[[], dict]) -> int:
         """The channel id of ``topic``, registered on first use with ``schema`` -- a dict, or a function
@@ -164,21 +176,42 @@ class McapRecorder:
         ``bench/station.py``)."""
         ch = self._channels.get(topic)
         if ch is None:
-            sid = self._schemas.get(title)
-            if sid is None:
+            data = self._schema_bytes.get(title)
+            if data is None:
                 d = schema() if callable(schema) else schema
-                sid = self._w.register_schema(name=title, encoding="jsonschema", data=json.dumps(d).encode())
-                self._schemas[title] = sid
-            ch = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+                data = self._schema_bytes[title] = json.dumps(d).encode()
+            mcap_ch = -1
+            if self._w is not None:
+                sid = self._schemas.get(title)
+                if sid is None:
+                    sid = self._schemas[title] = self._w.register_schema(name=title, encoding="jsonschema", data=data)
+                mcap_ch = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            ch = len(self._mcap_ch)
+            self._mcap_ch.append(mcap_ch)
+            self._live_ch.append(self._live.channel(topic, title, data) if self._live is not None else None)
             self._channels[topic] = ch
+            self._titles[topic] = title
         return ch
 
     def _add(self, ch: int, log_ns: int, publish_ns: int, obj: dict) -> None:
         k = self._seq.get(ch, 0) + 1
         self._seq[ch] = k
-        self._w.add_message(ch, log_time=int(log_ns), data=_json_encode(obj), publish_time=int(publish_ns),
-                            sequence=k)
+        data = _json_encode(obj)
+        if self._w is not None:
+            self._w.add_message(self._mcap_ch[ch], log_time=int(log_ns), data=data, publish_time=int(publish_ns),
+                                sequence=k)
+        live = self._live_ch[ch]
+        if live is not None:
+            self._live.log(live, data, log_ns)
         self.messages += 1
+
+    def write_json(self, topic: str, title: str, schema: dict | Callable[[], dict], log_ns: int, obj: dict) -> None:
+        """Record one JSON message ``obj`` of schema ``title`` on ``topic`` (``publish_time`` = ``log_ns``)."""
+        self._add(self._channel(topic, title, schema), log_ns, log_ns, obj)
+
+    def topics(self) -> dict[str, str]:
+        """The channels registered so far: topic -> schema name."""
+        return dict(self._titles)
 
     def write(self, topic: str, msg: Message, recv_ns: int) -> None:
         """Record one message received on ``topic`` (plus its Foxglove pose view when it has one)."""
@@ -201,7 +234,7 @@ class McapRecorder:
     def flush(self) -> None:
         """Complete the chunk in progress and hand the file's bytes to the OS: what was written so
         far survives the process being killed."""
-        if self._f.closed:
+        if self._f is None or self._f.closed:
             return
         flush = getattr(self._w, "flush", None)  # newer mcap releases; otherwise only the chunks already completed
         if flush is not None:
@@ -211,7 +244,7 @@ class McapRecorder:
 
     def close(self) -> None:
         """Finish the file (summary, footer) and rename it from ``.partial`` to its name."""
-        if self._f.closed:
+        if self._f is None or self._f.closed:
             return
         self._w.finish()
         self._f.close()
