@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+from collections import Counter
 from pathlib import Path
 
 from mcap.records import Chunk, Message
@@ -61,6 +62,12 @@ def _messages(path: Path) -> list[Message]:
     return out
 
 
+def _imu_seqs(msgs: list[Message]) -> list[int]:
+    """The sequence numbers of the IMU channel's messages (the station's Foxglove view writes a few of its own)."""
+    imu = Counter(m.channel_id for m in msgs).most_common(1)[0][0]
+    return sorted(m.sequence for m in msgs if m.channel_id == imu)
+
+
 def _kill_station_mid_recording(out: Path, n: int) -> None:
     p = subprocess.Popen([sys.executable, "-c", CHILD, str(out), str(n)], stdout=subprocess.PIPE, text=True)
     try:
@@ -76,14 +83,14 @@ def test_killed_station_leaves_a_readable_partial_mcap(tmp_path):
     assert not (out / "recording.mcap").exists()
     part = out / "recording.mcap.partial"
     msgs = _messages(part)
-    seq = sorted(m.sequence for m in msgs)
+    seq = _imu_seqs(msgs)
     assert seq[:400] == list(range(1, 401))  # everything before the checkpoint, in order
     # a station started again in the same folder keeps the killed one's recording
     with McapRecorder(out / "recording.mcap") as rec:
         rec.link_event("uav", "frontend", True, 1)
     assert (out / "recording.mcap").is_file() and not part.exists()
     aside = out / "recording.1.mcap.partial"
-    assert sorted(m.sequence for m in _messages(aside))[:400] == list(range(1, 401))
+    assert _imu_seqs(_messages(aside))[:400] == list(range(1, 401))
 
 
 def test_a_clean_close_renames_the_partial(tmp_path):
