@@ -20,7 +20,7 @@ Prints microseconds per message (best of 5 rounds); asserts nothing.
   tracks, the TDKF and the smoother's IMU-rate estimates at 200 Hz, NVBM windows at 100 Hz, ten
   truth samples at 20 Hz, heartbeats; recorded to MCAP as the station does. The CPU is the
   process's (every thread: the SDK's server threads too) over the wall time; the phases
-  alternate, ``--rounds`` times each. Prints each phase, the means, their difference in % of a
+  alternate, ``--rounds`` times each. Prints each phase, the medians, their difference in % of a
   core and their ratio.
 """
 
@@ -136,7 +136,7 @@ with connect(sys.argv[1], subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v
     n = nbytes = 0
     while True:
         try:
-            m = ws.recv(timeout=3.0)
+            m = ws.recv(timeout=60.0)
         except Exception:
             break
         if isinstance(m, bytes):
@@ -185,8 +185,10 @@ class _FullRate:
         return [Received(s, m, recv_ns, size) for s, m, size in out]
 
 
-def _fed_phase(node, gen, seconds: float) -> tuple[float, int]:
-    """Feed ``gen`` in real time for ``seconds``; the process's CPU in % of a core, and messages fed."""
+def _fed_phase(node, gen, seconds: float) -> tuple[float, int, int]:
+    """Feed ``gen`` in real time for ``seconds``; the process's CPU in % of a core at the nominal rate
+    (CPU seconds a 5 ms step x 200 steps a second: the same figure when a busy host makes the feed
+    fall behind), messages fed, steps fed."""
     import time as _t
 
     n = 0
@@ -205,7 +207,7 @@ def _fed_phase(node, gen, seconds: float) -> tuple[float, int]:
         k += 1
         if k % 200 == 0:
             node.checkpoint()  # the station's loop does once a second
-    return 100.0 * (_t.process_time() - cpu0) / (_t.perf_counter() - w0), n
+    return 100.0 * (_t.process_time() - cpu0) / max(k, 1) * 200.0, n, k
 
 
 def foxglove_figures(seconds: float, rounds: int) -> None:
@@ -232,9 +234,9 @@ def foxglove_figures(seconds: float, rounds: int) -> None:
         res: dict[str, list[float]] = {"no client": [], "client": []}
         print(f"station CPU at the full message rate, {seconds:g} s phases (% of one core):")
         for _ in range(rounds):
-            cpu, n = _fed_phase(node, gen, seconds)
+            cpu, n, k = _fed_phase(node, gen, seconds)
             res["no client"].append(cpu)
-            print(f"  no client: {cpu:5.1f} %  ({n / seconds:.0f} messages/s in)")
+            print(f"  no client: {cpu:5.1f} %  ({n / k * 200:.0f} messages/s in)")
             client = subprocess.Popen([sys.executable, "-c", CLIENT, node.live.url], stdout=subprocess.PIPE, text=True)
             # the client subscribes after a second of advertisements: keep feeding meanwhile
             while True:
@@ -245,24 +247,24 @@ def foxglove_figures(seconds: float, rounds: int) -> None:
                 if client.poll() is not None:
                     raise SystemExit("bench: the client exited before subscribing")
             sent0 = sum(node.live.sent.values())
-            cpu, n = _fed_phase(node, gen, seconds)
+            cpu, n, k = _fed_phase(node, gen, seconds)
             sent = sum(node.live.sent.values()) - sent0
             res["client"].append(cpu)
             client.terminate()  # (its count is of no use once killed; the server's count of sent is)
             client.wait(10)
-            print(f"  client:    {cpu:5.1f} %  ({sent / seconds:.0f} messages/s out to the client, "
+            print(f"  client:    {cpu:5.1f} %  ({n / k * 200:.0f} messages/s in, {sent / k * 200:.0f} out to the client, "
                   f"{len(chans)} channels)")
         node.finish()
-    a, b = float(np.mean(res["no client"])), float(np.mean(res["client"]))
-    print(f"mean: no client {a:.1f} %, client {b:.1f} %: +{b - a:.1f} % of a core, ratio {b / a:.2f}")
+    a, b = float(np.median(res["no client"])), float(np.median(res["client"]))
+    print(f"median: no client {a:.1f} %, client {b:.1f} %: +{b - a:.1f} % of a core, ratio {b / a:.2f}")
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=5000, help="calls per round")
     ap.add_argument("--foxglove", action="store_true", help="only the Foxglove server's CPU, without and with a client")
-    ap.add_argument("--seconds", type=float, default=10.0, help="--foxglove: seconds per phase (default 10)")
-    ap.add_argument("--rounds", type=int, default=2, help="--foxglove: phases of each kind (default 2)")
+    ap.add_argument("--seconds", type=float, default=6.0, help="--foxglove: seconds per phase (default 6)")
+    ap.add_argument("--rounds", type=int, default=5, help="--foxglove: phases of each kind (default 5)")
     args = ap.parse_args()
     if args.foxglove:
         foxglove_figures(args.seconds, args.rounds)

@@ -225,7 +225,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
         specs.append(("smoother", ["--rig", rig, "--mode", "client", "--connect", hub, "--estimators", "smoother",
                                    "--name", "rover-smoother", *cal, *common]))
     specs += [
-        ("station", ["--out", str(live_dir), "--mode", "client", "--connect", hub,
+        ("station", ["--out", str(live_dir), "--rig", rig, "--mode", "client", "--connect", hub,
                      "--view", "tty" if live else "none", *common]),
         ("frontend", ["--rig", rig, "--mode", "client", "--connect", hub, "--local", local, *common]),
         ("play", [str(rec_dir), "--rate", repr(rate), "--local", local, "--mode", "client", "--connect", hub,

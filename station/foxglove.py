@@ -37,6 +37,7 @@ from __future__ import annotations
 import logging
 import math
 import struct
+import time
 import zlib
 from base64 import b64encode
 from typing import Any, Callable
@@ -58,6 +59,12 @@ SERIES_HZ = 20.0  # estimator samples, camera clock
 SEEN_S = 0.5  # an LED counts as seen when an NVBM window of the last this many seconds found it
 FRUSTUM_DEPTH_M = 1.0
 DEFAULT_HOST = "127.0.0.1"
+#: the live view of each received stream (IMU, tracks, estimates, their poses...: the recording keeps
+#: every message): at most this many a second, enough for a plot and a quarter of the 200 Hz streams'
+#: messages through the server (``bench/station.py --foxglove``)
+LIVE_STREAM_HZ = 50.0
+FLUSH_S = 0.05  # the live messages go to the server in batches this far apart (wall clock)
+MAX_PENDING = 4096  # ... or when this many wait
 
 TF_TOPIC = "/tf"
 SCENE_TOPIC = "/scene"
@@ -433,11 +440,25 @@ def parse_bind(value: str) -> tuple[str, int]:
     return host, int(port)
 
 
+class _LiveChannel:
+    __slots__ = ("ch", "topic", "min_ns", "last_ns")
+
+    def __init__(self, ch, topic: str, max_hz: float | None):
+        self.ch, self.topic = ch, topic
+        self.min_ns = int(1e9 / max_hz * (1.0 - 1e-6)) if max_hz else 0
+        self.last_ns: int | None = None
+
+    def has_sinks(self) -> bool:
+        """Whether a client subscribes to the channel now."""
+        return self.ch.has_sinks()
+
+
 class LiveServer:
     """The Foxglove WebSocket server (``foxglove-sdk``) in a context of its own: channels are made as
     the station's recorder registers them (:meth:`channel`), and :meth:`log` hands a message's JSON
-    bytes to the channel only while a client subscribes to it. The SDK's own threads serve the
-    clients and keep at most ``backlog`` messages for each (the oldest dropped), so neither a slow
+    bytes to the channel only while a client subscribes to it (the received streams' at most
+    :data:`LIVE_STREAM_HZ`; the view's own channels have their bounded rates already). The SDK's own
+    threads serve the clients and keep at most ``backlog`` messages for each (the oldest dropped), so neither a slow
     nor a bad client holds up the station; a failure of the server is logged, not raised."""
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = 8765, *, name: str = "nvbm station", backlog: int = 1024):
@@ -457,31 +478,54 @@ class LiveServer:
         self._log = RateLimitedLog(log)
         self.failures = 0
         self.sent: dict[str, int] = {}  # messages handed to the server, by topic (while a client subscribed)
+        self._pending: list = []
+        self._flushed = time.monotonic()
 
     @property
     def url(self) -> str:
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"ws://{host}:{self.port}"
 
-    def channel(self, topic: str, title: str, schema: dict | bytes):
+    def channel(self, topic: str, title: str, schema: dict | bytes, max_hz: float | None = None):
+        """A server channel for ``topic`` (None if the server refused it); ``max_hz``: at most this
+        many messages a second of it go out (log time), the rest are left out of the live view only."""
         import json
 
         data = schema if isinstance(schema, bytes) else json.dumps(schema).encode()
         try:
-            return self._fg.Channel(topic, schema=self._fg.Schema(name=title, encoding="jsonschema", data=data),
-                                    message_encoding="json", context=self.context)
+            ch = self._fg.Channel(topic, schema=self._fg.Schema(name=title, encoding="jsonschema", data=data),
+                                  message_encoding="json", context=self.context)
         except Exception as exc:
             self._failed(topic, exc)
             return None
+        return _LiveChannel(ch, topic, max_hz)
 
-    def log(self, ch, data: bytes, log_ns: int) -> None:
+    def log(self, lc: "_LiveChannel", data: bytes, log_ns: int) -> None:
+        """Queue ``data`` for the server when a client subscribes to the channel (and its rate allows);
+        the queue goes to the server every :data:`FLUSH_S` (:meth:`flush`)."""
         try:
-            if ch.has_sinks():
-                ch.log(data, log_time=int(log_ns))
-                topic = ch.topic()
-                self.sent[topic] = self.sent.get(topic, 0) + 1
+            if lc.min_ns and lc.last_ns is not None and 0 <= log_ns - lc.last_ns < lc.min_ns:
+                return
+            if not lc.ch.has_sinks():
+                return
+            lc.last_ns = log_ns
+            self._pending.append((lc, data, log_ns))
+            if time.monotonic() - self._flushed >= FLUSH_S or len(self._pending) >= MAX_PENDING:
+                self.flush()
         except Exception as exc:
-            self._failed(ch.topic(), exc)
+            self._failed(lc.topic, exc)
+
+    def flush(self) -> None:
+        """Hand the queued messages to the server at once: its threads then send them in one wake-up
+        (one message at a time costs a wake-up of its sender each: ``bench/station.py --foxglove``)."""
+        pending, self._pending = self._pending, []
+        self._flushed = time.monotonic()
+        for lc, data, log_ns in pending:
+            try:
+                lc.ch.log(data, log_time=int(log_ns))
+                self.sent[lc.topic] = self.sent.get(lc.topic, 0) + 1
+            except Exception as exc:
+                self._failed(lc.topic, exc)
 
     def _failed(self, topic: str, exc: Exception) -> None:
         self.failures += 1
@@ -489,6 +533,7 @@ class LiveServer:
                           self.failures)
 
     def close(self) -> None:
+        self.flush()
         try:
             self.server.stop()
         except Exception as exc:

@@ -123,6 +123,8 @@ class StationNode:
                     self.state.on_rx_error(stream, s.rx_errors)
                 if self.foxglove is not None and not self._finished:
                     self.foxglove.tick(time.time_ns(), self.state)
+                    if self.live is not None:
+                        self.live.flush()
                 snap = self.state.snapshot() if self.view is not None else None
             if snap is not None:
                 self.view(render(snap))

@@ -40,6 +40,8 @@ import msgspec
 from nvbm.messages.outdir import OutputError, check_parent_writable, partial_path
 from nvbm.messages.wire import Message, to_builtins
 
+from .foxglove import LIVE_STREAM_HZ
+
 #: JSON bytes of a builtins tree: msgspec's encoder, several times cheaper a message than
 #: ``json.dumps`` (the station writes ~1000 a second; ``bench/station.py``), and a NaN or infinity
 #: becomes ``null``: JSON has no such numbers, and ``json.dumps`` writes a bare ``NaN``, which a
@@ -170,10 +172,10 @@ class McapRecorder:
             self._indexes = self._w._Writer__chunk_indices = _SpilledChunkIndexes(self.path.parent)
         self._w.start(profile="", library="nvbm")
 
-    def _channel(self, topic: str, title: str, schema: dict | Callable[[], dict]) -> int:
+    def _channel(self, topic: str, title: str, schema: dict | Callable[[], dict], live_hz: float | None = None) -> int:
         """The channel id of ``topic``, registered on first use with ``schema`` -- a dict, or a function
         returning it that is only called then (building a schema costs far more than a message:
-        ``bench/station.py``)."""
+        ``bench/station.py``); ``live_hz``: the live server's cap on the channel's rate."""
         ch = self._channels.get(topic)
         if ch is None:
             data = self._schema_bytes.get(title)
@@ -188,7 +190,7 @@ class McapRecorder:
                 mcap_ch = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             ch = len(self._mcap_ch)
             self._mcap_ch.append(mcap_ch)
-            self._live_ch.append(self._live.channel(topic, title, data) if self._live is not None else None)
+            self._live_ch.append(self._live.channel(topic, title, data, live_hz) if self._live is not None else None)
             self._channels[topic] = ch
             self._titles[topic] = title
         return ch
@@ -216,15 +218,15 @@ class McapRecorder:
     def write(self, topic: str, msg: Message, recv_ns: int) -> None:
         """Record one message received on ``topic`` (plus its Foxglove pose view when it has one)."""
         cls = type(msg)
-        ch = self._channel(topic, cls.SCHEMA, lambda: json_schema(cls))
+        ch = self._channel(topic, cls.SCHEMA, lambda: json_schema(cls), LIVE_STREAM_HZ)
         stamp = getattr(msg, "stamp_ns", recv_ns)
         self._add(ch, recv_ns, stamp, to_builtins(msg))
         source = getattr(msg, "source", None)
         if source is not None and hasattr(msg, "p_LB"):
-            pc = self._channel(f"/{source}/pose", "foxglove.PoseInFrame", lambda: POSE_IN_FRAME_SCHEMA)
+            pc = self._channel(f"/{source}/pose", "foxglove.PoseInFrame", lambda: POSE_IN_FRAME_SCHEMA, LIVE_STREAM_HZ)
             self._add(pc, recv_ns, stamp, pose_in_frame(msg.t_s, msg.p_LB, msg.q_xyzw))
         elif cls.SCHEMA == "nvbm.TruthBatch" and msg.t:
-            pc = self._channel("/truth/pose", "foxglove.PoseInFrame", lambda: POSE_IN_FRAME_SCHEMA)
+            pc = self._channel("/truth/pose", "foxglove.PoseInFrame", lambda: POSE_IN_FRAME_SCHEMA, LIVE_STREAM_HZ)
             self._add(pc, recv_ns, stamp, pose_in_frame(msg.t[-1], msg.p[-1], msg.q_xyzw[-1]))
 
     def link_event(self, role: str, name: str, alive: bool, recv_ns: int) -> None:

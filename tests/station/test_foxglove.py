@@ -250,7 +250,7 @@ def test_live_channels_decode_with_their_schemas_and_carry_what_was_fed(tmp_path
         node._on_alive("backend", "rover", False)
         flight.feed(node, 600, 820, client)
         sent = {t: n - sent0.get(t, 0) for t, n in node.live.sent.items()}
-        assert sum(sent.values()) > 2000
+        assert sum(sent.values()) > 1500
         time.sleep(0.2)  # nothing more arrives
         assert len(client.frames) == sum(sent.values())
     finally:
@@ -274,6 +274,11 @@ def test_live_channels_decode_with_their_schemas_and_carry_what_was_fed(tmp_path
         got.setdefault(c["topic"], []).append((log_ns, obj, payload))
     assert set(got) == set(adv)
     assert {t: len(v) for t, v in got.items()} == {t: n for t, n in sent.items() if n}
+
+    # the received streams go out at most LIVE_STREAM_HZ (the recording keeps them all, below)
+    span_s = 520 * 0.005
+    for key in (Keys().imu, Keys().tracks, Keys().estimate("tdkf"), "/tdkf/pose"):
+        assert 0.9 * span_s * fx.LIVE_STREAM_HZ <= len(got[key]) <= span_s * fx.LIVE_STREAM_HZ + 1, key
 
     # transforms: each estimator's and the truth's pose, as fed; the camera on the filter's UAV
     tfs = [(ns, o) for ns, o, _ in got[fx.TF_TOPIC]]
@@ -349,6 +354,7 @@ def test_live_channels_decode_with_their_schemas_and_carry_what_was_fed(tmp_path
     assert {t: (c[0], c[1], c[2], c[3]) for t, c in chans.items()} == {
         t: (c["schemaName"], c["schemaEncoding"], json.loads(c["schema"]), c["encoding"]) for t, c in adv.items()}
     recorded = {(t, ns, data) for t, ns, data in msgs}
+    assert sum(1 for t, _ns, _d in msgs if t == Keys().imu) == 820
     for topic, rows in got.items():
         for ns, _o, payload in rows:
             assert (topic, ns, payload) in recorded, topic
