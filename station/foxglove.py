@@ -29,7 +29,9 @@ estimator has it, ``uav_truth``, ``camera`` the camera on the filter's UAV):
 Without a rig (``--rig``) there are no LEDs, frustum, calibration or canvas; the rest is the same.
 The view never stops the station: it runs in the station's message handler at the bounded rates
 above, and :class:`LiveServer` only hands bytes to the SDK's server, whose threads send them (a slow
-client's oldest messages are dropped; a failing server is logged and left).
+client's oldest messages are dropped; a failing server is logged and left). Live, each received
+stream (IMU, tracks, estimates, ...: the recording keeps every message) goes out at most
+:data:`LIVE_STREAM_HZ`, and the messages reach the server in batches every :data:`FLUSH_S`.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ SCENE_HZ = 5.0  # the LEDs and the frustum, wall clock
 CAMERA_EVERY_S = 1.0  # calibration, canvas, rates and link state
 ANNOTATION_HZ = 20.0  # NVBM pixels, camera clock
 SERIES_HZ = 20.0  # estimator samples, camera clock
+ERROR_ROWS = 64  # an estimator's newest rows searched for the time of a truth sample
 SEEN_S = 0.5  # an LED counts as seen when an NVBM window of the last this many seconds found it
 FRUSTUM_DEPTH_M = 1.0
 DEFAULT_HOST = "127.0.0.1"
@@ -264,6 +267,7 @@ class FoxgloveView:
         self._series: dict[str, _Every] = {}
         self._scene_every = _Every(1e9 / SCENE_HZ)
         self._slow_every = _Every(CAMERA_EVERY_S * 1e9)
+        self._due_ns = -math.inf  # no wall-clock output is due before this (ns)
         self._annot_every = _Every(1.0 / ANNOTATION_HZ)
         self._seen_t: dict[int, float] = {}  # landmark id -> camera time of the newest window that found it
         self._t_nvbm = -math.inf
@@ -297,10 +301,15 @@ class FoxgloveView:
             self._log.warning("foxglove", "station: the Foxglove view failed (%s)", exc)
 
     def _periodic(self, ns: int, state) -> None:
+        due = self._due_ns
+        if due - 2e9 <= ns < due:  # one comparison a message until the next is due (a clock that went back: see)
+            return
         if self._scene_every(ns):
             self._emit_scene(ns)
         if self._slow_every(ns):
             self._emit_slow(ns, state)
+        sc, sl = self._scene_every, self._slow_every
+        self._due_ns = min(sc.last + sc.period, sl.last + sl.period)
 
     def _on_estimate(self, msg: Estimate, recv_ns: int, state) -> None:
         src = msg.source
@@ -341,10 +350,17 @@ class FoxgloveView:
             j = int(np.searchsorted(t_gt, float(last["t"]), side="right")) - 1  # the newest truth sample it covers
             if j < 0:
                 continue
-            rows = src.rows.since(float(t_gt[j]) - 0.2)
-            if rows.shape[0] < 1 or rows["t"][0] > t_gt[j]:
-                continue
-            p = np.array([np.interp(t_gt[j], rows["t"], rows[k]) for k in ("px", "py", "pz")])
+            rows = src.rows.newest(ERROR_ROWS)
+            i = int(np.searchsorted(rows["t"], t_gt[j]))  # rows[i - 1] < t <= rows[i]
+            if i >= rows.shape[0] or (i == 0 and rows["t"][0] != t_gt[j]):
+                continue  # not covered by the rows in memory
+            r1 = rows[i]
+            if r1["t"] == t_gt[j] or i == 0:
+                p = np.array([r1["px"], r1["py"], r1["pz"]])
+            else:
+                r0 = rows[i - 1]
+                w = (t_gt[j] - r0["t"]) / (r1["t"] - r0["t"])
+                p = np.array([r0[k] + w * (r1[k] - r0[k]) for k in ("px", "py", "pz")])
             d = p - p_gt[j]
             self._write(error_topic(name), "nvbm.PositionError", POSITION_ERROR, recv_ns,
                         {"t_s": float(t_gt[j]), "err_m": float(np.linalg.norm(d)), "dx_m": float(d[0]),
@@ -457,9 +473,10 @@ class LiveServer:
     """The Foxglove WebSocket server (``foxglove-sdk``) in a context of its own: channels are made as
     the station's recorder registers them (:meth:`channel`), and :meth:`log` hands a message's JSON
     bytes to the channel only while a client subscribes to it (the received streams' at most
-    :data:`LIVE_STREAM_HZ`; the view's own channels have their bounded rates already). The SDK's own
-    threads serve the clients and keep at most ``backlog`` messages for each (the oldest dropped), so neither a slow
-    nor a bad client holds up the station; a failure of the server is logged, not raised."""
+    :data:`LIVE_STREAM_HZ`; the view's own channels have their bounded rates already), in batches
+    every :data:`FLUSH_S`. The SDK's own threads serve the clients and keep at most ``backlog``
+    messages for each (the oldest dropped), so neither a slow nor a bad client holds up the
+    station; a failure of the server is logged, not raised."""
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = 8765, *, name: str = "nvbm station", backlog: int = 1024):
         try:

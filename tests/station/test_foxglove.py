@@ -472,3 +472,25 @@ def test_saved_layout_is_the_generated_one_and_reads_only_station_channels():
             assert p["value"].split(".")[0] in fx.layout_topics(), (panel, p["value"])
     for t in fx.layout_topics():
         assert t in text
+
+
+def test_error_interpolates_the_estimates_at_the_truth_sample(tmp_path):
+    from nvbm.station.live import StationState
+
+    st = StationState(spill_dir=tmp_path)
+    out = []
+    view = fx.FoxgloveView(lambda topic, title, schema, ns, obj: out.append((topic, obj)))
+    q = (0.0, 0.0, 0.0, 1.0)
+    for k in range(20):  # p = (100 t, 0, 200 t) at t = 0.01 k
+        t = 0.01 * k
+        st.on_estimate(Estimate(k + 1, 0, "tdkf", t, (100 * t, 0.0, 200 * t), q, (0.0,) * 3, [0.0] * 9, 2, 4, 0.1, 0),
+                       1000 + k)
+    assert st.sources["tdkf"].rows.n >= 10
+    tb = TruthBatch(1, 0, [0.0725, 0.0775, 0.5], [(9.0, 9.0, 9.0), (7.5, 0.3, 15.5), (9.0, 9.0, 9.0)], [q] * 3)
+    view.on_message(tb, 2000, st)
+    (err,) = [o for t, o in out if t == fx.error_topic("tdkf")]
+    # the newest truth sample the estimates cover is 0.0775 s (0.5 s is past them): p = (7.75, 0, 15.5)
+    assert err["t_s"] == 0.0775
+    assert [err["dx_m"], err["dy_m"], err["dz_m"]] == pytest.approx([0.25, -0.3, 0.0])
+    assert err["err_m"] == pytest.approx(float(np.hypot(0.25, 0.3)))
+    st.close()
