@@ -334,6 +334,11 @@ def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None
     ensure_dir(out, kind="station")  # a bad --out fails here, before any session opens
     keys = _keys(prefix, uav, rover)
     cfg = _link_config(zenoh, _options(mode, listen, connect, no_shm), pki, "station", name, keys)
+    live = None
+    if bind is not None:  # a port in use fails here too
+        from nvbm.station.foxglove import LiveServer
+
+        live = LiveServer(*bind)
     stop = _stop_event()
     show = None
     if view == "tty" or (view == "auto" and sys.stdout.isatty()):
@@ -345,7 +350,7 @@ def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None
             print(text + "\n", flush=True)
     with open_session(cfg) as s:
         io = NodeIO(s, keys, "station", name)
-        node = StationNode(keys, io, out, record=record, view=show, rig=rig_obj, foxglove=bind)
+        node = StationNode(keys, io, out, record=record, view=show, rig=rig_obj, foxglove=live)
         if node.live is not None:
             print(f"nvbm station: Foxglove live view on {node.live.url}", file=sys.stderr, flush=True)
         settle()

@@ -47,12 +47,14 @@ log = logging.getLogger(__name__)
 
 class StationNode:
     def __init__(self, keys: Keys, io: NodeIO, out_dir: str | Path, *, record: bool = True,
-                 view: Callable[[str], None] | None = None, rig=None, foxglove: tuple[str, int] | None = None):
+                 view: Callable[[str], None] | None = None, rig=None,
+                 foxglove: tuple[str, int] | LiveServer | None = None):
         """``rig``: the vehicle pair's rig (the scene's LEDs and camera; none without it);
-        ``foxglove``: (host, port) of the live Foxglove server (port 0: any free one, see ``self.live.port``)."""
+        ``foxglove``: the live Foxglove server, or (host, port) to start one on (port 0: any free one,
+        see ``self.live.port``); the node stops it in :meth:`finish`."""
         self.keys, self.io = keys, io
         self.out = ensure_dir(out_dir, kind="station")
-        self.live = LiveServer(*foxglove) if foxglove is not None else None
+        self.live = foxglove if isinstance(foxglove, LiveServer) or foxglove is None else LiveServer(*foxglove)
         self.state = StationState(spill_dir=self.out)
         self.recorder = None
         if record or self.live is not None:

@@ -454,12 +454,19 @@ def test_foxglove_flag_errors(tmp_path, rig):
         with pytest.raises(NvbmError, match=r"--foxglove 127\.0\.0\.1:\d+: cannot serve there"):
             fx.LiveServer("127.0.0.1", s.getsockname()[1])
     # the CLI: exit 2 and the message, before any session opens
-    for args, msg in ((["--foxglove", "nope", "--rig", "x.toml"], "PORT 'nope' is not a port"),
-                      (["--foxglove", "8765"], "--foxglove needs --rig RIG")):
-        p = subprocess.run([sys.executable, "-m", "nvbm.cli", "station", "--out", str(tmp_path / "o"), *args],
-                           capture_output=True, text=True, timeout=120, cwd=REPO)
-        assert p.returncode == 2, p.stderr
-        assert "nvbm: error:" in p.stderr and msg in p.stderr
+    rig.save(tmp_path / "rig.toml")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        busy = f"127.0.0.1:{s.getsockname()[1]}"
+        cases = ((["--foxglove", "nope", "--rig", "x.toml"], "PORT 'nope' is not a port"),
+                 (["--foxglove", "8765"], "--foxglove needs --rig RIG"),
+                 (["--foxglove", busy, "--rig", str(tmp_path / "rig.toml")], f"--foxglove {busy}: cannot serve there"))
+        for args, msg in cases:
+            p = subprocess.run([sys.executable, "-m", "nvbm.cli", "station", "--out", str(tmp_path / "o"), *args],
+                               capture_output=True, text=True, timeout=120, cwd=REPO)
+            assert p.returncode == 2, p.stderr
+            assert "nvbm: error:" in p.stderr and msg in p.stderr
 
 
 def test_saved_layout_is_the_generated_one_and_reads_only_station_channels():
