@@ -75,7 +75,8 @@ from .clustering import MIXTURE_FITS
 from .gyro import GyroIntegral
 from .identify import LandmarkIdentifier
 from .ltkf import Ltkf, LtkfConfig, pixel_motion
-from .transitions import TRANSITION_DTYPE, TransitionDetector
+from .roi import RoiGate, blob_moments
+from .transitions import TRANSITION_DTYPE, TransitionDetector, catch_up
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,14 @@ class FrontEndConfig:
     BIC kept (:func:`~nvbm.frontend.clustering.fit_gmm_bic_sklearn`): orders of magnitude slower
     (``bench/clustering.py``), far from real time, so for checking the fast fit offline rather than
     for flight. Both identify the same landmarks (tests/frontend/test_identify.py).
+
+    ``roi_gating`` (default on) drops the events outside small boxes around the tracked and
+    expected landmarks before the transition detector (:mod:`nvbm.frontend.roi`, which says how the
+    boxes are made and when a window is full-frame): ``full_frame_every`` (one window in N is
+    full-frame), ``roi_preroll_s`` (the dropped events a full-frame window replays first),
+    ``roi_sigmas``, ``roi_margin_px``, ``roi_min_px``, ``roi_max_px`` (a track's box radius),
+    ``roi_entry_px`` (the box of an entering or unconfirmed landmark). Off, every event of every
+    window goes through the detector (``nvbm run --no-roi``).
     """
 
     tau_s: float = 1.0 / DEFAULT_FD_HZ  # max period considered (paper: 10 ms, f_d = 100 Hz)
@@ -113,8 +122,32 @@ class FrontEndConfig:
     gyro_model_span: int = 3
     gyro_model_tol: float = 0.1
     ltkf: LtkfConfig = field(default_factory=LtkfConfig)
+    roi_gating: bool = True
+    full_frame_every: int = 5
+    roi_preroll_s: float = 0.01
+    roi_sigmas: float = 4.0
+    roi_margin_px: float = 4.0
+    roi_min_px: float = 6.0
+    roi_max_px: float = 40.0
+    roi_entry_px: float = 24.0
 
     def __post_init__(self) -> None:
+        if not isinstance(self.roi_gating, bool):
+            raise ValueError(f"FrontEndConfig.roi_gating must be a bool, got {self.roi_gating!r}")
+        v = self.full_frame_every
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 10_000:
+            raise ValueError(f"FrontEndConfig.full_frame_every must be an integer in 1..10000 windows, got {v!r}")
+        for name in ("roi_preroll_s", "roi_sigmas", "roi_margin_px"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"FrontEndConfig.{name} must be a finite number >= 0, got {v!r}")
+        for name in ("roi_min_px", "roi_max_px", "roi_entry_px"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 < v <= 10_000):
+                raise ValueError(f"FrontEndConfig.{name} must be in (0, 10000] px, got {v!r}")
+        if self.roi_min_px > self.roi_max_px:
+            raise ValueError(f"FrontEndConfig.roi_min_px ({self.roi_min_px}) must not exceed roi_max_px "
+                             f"({self.roi_max_px})")
         if not (0 < self.window_s <= 1.0):
             raise ValueError(f"FrontEndConfig.window_s must be in (0, 1] s, got {self.window_s}")
         if not (0 < self.tau_s <= 1.0):
@@ -170,6 +203,23 @@ class FrontEnd:
         self.last_window_freqs: np.ndarray | None = None  # ... and its transition frequencies
         self.stats = {"windows": 0, "windows_with_nvbm": 0, "nvbms": 0, "unconfirmed": 0, "transitions": 0, "events": 0,
                       "imu": 0, "gyro_only_imu": 0}
+        # region-of-interest gating (frontend/roi.py): the events not yet through the detector, as
+        # (events, contiguous times) pieces; the gated windows' pieces a full-frame window replays
+        self._gate = RoiGate(cam.width, cam.height) if self.config.roi_gating else None
+        self._raw: list[tuple[np.ndarray, np.ndarray]] = []
+        self._raw_t_prev = -np.inf
+        self._history: list[list[tuple[np.ndarray, np.ndarray]]] = []
+        self._preroll_windows = int(math.ceil(self.config.roi_preroll_s / self.config.window_s - 1e-9))
+        self._since_full = 0  # windows since the last full-frame one
+        self._reacquire = False  # a landmark predicted in view was not found: next window full-frame
+        self._searched: set[int] = set()  # missing landmarks a full-frame pass has looked for since
+        self._expected: set[int] = set()  # landmarks the current window's plan expects in view
+        self._seen: dict[int, tuple[float, float, float]] = {}  # id -> (t, u, v raw px) last identified
+        self._blob_half: dict[int, float] = {}  # id -> transition blob half-extent (px), last measured
+        self._shed_level = 0
+        self._shed_phase = False
+        self.roi_stats = {"events_in": 0, "events_kept": 0, "full_frame_windows": 0, "gated_windows": 0,
+                          "shed_windows": 0, "reacquisitions": 0, "events_replayed": 0}
 
     def _use_rig(self, rig: Rig) -> None:
         """The camera, extrinsic and map the LTKF and the centroids use."""
@@ -180,6 +230,8 @@ class FrontEnd:
         self._t_BC = -self._R_CB.T @ self._t_CB  # camera centre in B
         self._lever_C = self._R_CB @ self._t_BC  # ... relative to B's origin, in C (= -t_CB)
         self._positions = {lm.id: lm.position for lm in rig.landmarks}
+        self._map_ids = [lm.id for lm in rig.landmarks]
+        self._map_X = np.array([lm.position for lm in rig.landmarks], dtype=np.float64).reshape(-1, 3)
 
     def set_calibration(self, cal) -> bool:
         """Use calibration ``cal`` (:class:`~nvbm.messages.calibration.Calibration`, the back end's
@@ -203,6 +255,19 @@ class FrontEnd:
         """Hand the back end's latest estimate to the LTKF (``None`` forgets it)."""
         self._feedback = feedback
 
+    def set_shed_level(self, level: int) -> None:
+        """How much to shed under overload (a live node that cannot keep up; offline: 0).
+
+        0: normal. 1: no periodic full-frame passes; a window is full-frame only to re-acquire (nothing
+        tracked, or a landmark predicted in view not found), otherwise only the events in the boxes
+        are processed. 2: as 1, and every other window is dropped whole (no identification, centroids
+        or LTKF correction; its box events still go through the detector, so the next window's pixels
+        have their history; ``status["roi"]["shed_windows"]`` counts them). Without gating, 1 is 0.
+        """
+        if isinstance(level, bool) or not isinstance(level, (int, np.integer)) or not 0 <= int(level) <= 2:
+            raise ValueError(f"FrontEnd.set_shed_level: level must be 0, 1 or 2, got {level!r}")
+        self._shed_level = int(level)
+
     def process_events(self, events: np.ndarray, *, close_windows: bool = True) -> FrontEndOutput:
         """Feed a time-ordered ``EVENT_DTYPE`` batch (camera clock).
 
@@ -215,11 +280,16 @@ class FrontEnd:
         if self._window_start is None:
             w = self.config.window_s
             self._window_start = float(np.floor(events["t"][0] / w) * w)
-        with self._profile("transitions"):
-            tr = self.detector(events)
-        if tr.shape[0]:
-            self._pending.append(tr)
-            self.stats["transitions"] += int(tr.shape[0])
+        if self._gate is not None:  # detected window by window, once the window's boxes are known
+            self._raw.append((events, np.ascontiguousarray(events["t"])))
+        else:
+            with self._profile("transitions"):
+                tr = self.detector(events)
+            self.roi_stats["events_in"] += int(events.shape[0])
+            self.roi_stats["events_kept"] += int(events.shape[0])
+            if tr.shape[0]:
+                self._pending.append(tr)
+                self.stats["transitions"] += int(tr.shape[0])
         if not close_windows:
             return FrontEndOutput(np.empty(0, NVBM_DTYPE), np.empty(0, TRACK_DTYPE))
         t_close = float(events["t"][-1])
@@ -269,7 +339,13 @@ class FrontEnd:
 
     @property
     def status(self) -> dict:
-        return {"ltkf_mode": self.ltkf.mode, "tracks": sorted(self.ltkf.tracks), **self.stats}
+        """The LTKF's mode and tracks, :attr:`stats`, and ``"roi"``: the gating's counters
+        (``events_in``: events of the windows processed so far; ``events_kept``: those the detector
+        saw; ``full_frame_windows``, ``gated_windows``, ``shed_windows``; ``reacquisitions``: the
+        full-frame windows asked for by a missing landmark; ``events_replayed``: the dropped events
+        full-frame windows replayed, see :mod:`nvbm.frontend.roi`)."""
+        return {"ltkf_mode": self.ltkf.mode, "tracks": sorted(self.ltkf.tracks), **self.stats,
+                "roi": dict(self.roi_stats), "shed_level": self._shed_level}
 
     def _fresh_feedback(self, t_cam: float) -> BackendFeedback | None:
         fb = self._feedback
@@ -357,13 +433,191 @@ class FrontEnd:
         return GyroIntegral(t_hist, w_hist, c.gyro_lookahead, c.gyro_ar_order, c.gyro_ar_fit,
                                    c.gyro_model_span, c.gyro_model_tol)
 
+    # ------------------------------------------------------------------ region-of-interest gating
+
+    def _take_raw(self, t1: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The buffered (events, times) pieces before ``t1`` (views, in time order)."""
+        out = []
+        while self._raw:
+            ev, t = self._raw[0]
+            k = int(np.searchsorted(t, t1, side="left"))
+            if k == t.shape[0]:
+                out.append((ev, t))
+                del self._raw[0]
+                continue
+            if k:
+                out.append((ev[:k], t[:k]))
+                self._raw[0] = (ev[k:], t[k:])
+            break
+        return out
+
+    def _roi_plan(self, t1: float) -> np.ndarray | None:
+        """The boxes (K, 4) raw px of window ``[., t1)``, or ``None`` for a full-frame window; sets
+        :attr:`_expected` (the landmarks predicted well inside the image). See :mod:`nvbm.frontend.roi`."""
+        c = self.config
+        cam = self.rig.camera
+        W, H = cam.width, cam.height
+        max_unseen = c.ltkf.max_unseen_s
+        for i in [i for i, s in self._seen.items() if t1 - s[0] > max_unseen]:
+            del self._seen[i]
+        tracks = self.ltkf.tracks
+        expected: set[int] = set()
+        centres, radii, ids = [], [], []
+        t_f = self.ltkf.t_s
+        for i, tr in tracks.items():
+            x0, x1 = tr.x.tolist()
+            a0, a1 = tr.x_anchor.tolist()
+            ta = tr.t_anchor_s
+            e0, e1 = x0, x1
+            if t_f is not None and ta is not None and t_f > ta and t1 > t_f:
+                k = min((t1 - t_f) / (t_f - ta), 1.0)
+                e0, e1 = x0 + k * (x0 - a0), x1 + k * (x1 - a1)
+            (p00, _), (_, p11) = tr.P.tolist()
+            half = self._blob_half.get(i, c.roi_min_px)
+            r = c.roi_sigmas * math.sqrt(max(p00, p11)) + half + c.roi_margin_px
+            r = min(max(r, c.roi_min_px), c.roi_max_px)
+            centres += [(a0, a1), (x0, x1), (e0, e1)]
+            radii.append(r)
+            ids.append(i)
+        boxes = np.empty((0, 4))
+        if centres:
+            P = np.array(centres, dtype=np.float64)
+            if self._cam_distorted:
+                P = distort_pixels(cam, P)
+            P = P.reshape(-1, 3, 2)
+            r = np.array(radii)
+            lo, hi = P.min(axis=1), P.max(axis=1)
+            boxes = np.column_stack([lo[:, 0] - r, lo[:, 1] - r, hi[:, 0] + r, hi[:, 1] + r])
+            # a track "predicted in view": its current prediction inside the image by its blob and margin
+            m = np.array([self._blob_half.get(i, c.roi_min_px) for i in ids]) + c.roi_margin_px
+            u, v = P[:, 1, 0], P[:, 1, 1]
+            inside = (u >= m - 0.5) & (u <= W - 0.5 - m) & (v >= m - 0.5) & (v <= H - 0.5 - m)
+            expected.update(i for i, ok in zip(ids, inside.tolist()) if ok)
+        extra = []
+        E = c.roi_entry_px
+        for i, (_t, u, v) in self._seen.items():  # identified lately, no track yet (entering, unconfirmed)
+            if i not in tracks:
+                extra.append((u - E, v - E, u + E, v + E))
+        fb = self._fresh_feedback(t1)
+        if fb is not None and self._map_X.shape[0]:
+            # the rig's map through the back end's pose (extrapolated to t1 with its velocity)
+            R_CL = self._R_CB @ fb.R_LB.T
+            p_cam = fb.p_LB + fb.v_L * (t1 - fb.t_s) + fb.R_LB @ self._t_BC
+            Xc = (self._map_X - p_cam) @ R_CL.T
+            front = Xc[:, 2] > 0.05
+            if front.any():
+                z = np.where(front, Xc[:, 2], 1.0)
+                uv = np.column_stack([cam.fx * Xc[:, 0] / z + cam.cx, cam.fy * Xc[:, 1] / z + cam.cy])
+                if self._cam_distorted:
+                    uv = distort_pixels(cam, uv)
+                m = c.roi_margin_px
+                for k, i in enumerate(self._map_ids):
+                    if not front[k] or i in tracks:
+                        continue
+                    u, v = float(uv[k, 0]), float(uv[k, 1])
+                    if not (-E - 0.5 <= u <= W - 0.5 + E and -E - 0.5 <= v <= H - 0.5 + E):
+                        continue
+                    if i not in self._seen:
+                        extra.append((u - E, v - E, u + E, v + E))
+                    if m - 0.5 <= u <= W - 0.5 - m and m - 0.5 <= v <= H - 0.5 - m:
+                        expected.add(i)
+        self._expected = expected
+        if extra:
+            boxes = np.vstack([boxes, np.array(extra, dtype=np.float64)])
+        if not tracks and not self._seen:
+            return None  # nothing tracked yet, or all lost: every window full-frame
+        if self._reacquire:
+            return None
+        if self._shed_level == 0 and self._since_full + 1 >= c.full_frame_every:
+            return None  # the periodic full-frame pass
+        return boxes
+
+    def _detect_window(self, t1: float, shed: bool) -> tuple[np.ndarray, bool]:
+        """The window's transitions through the gate (or full-frame), and whether it was full-frame."""
+        pieces = self._take_raw(t1)
+        n_in = sum(p[0].shape[0] for p in pieces)
+        self.roi_stats["events_in"] += n_in
+        boxes = self._roi_plan(t1)
+        det = self.detector
+        out = []
+        full = boxes is None
+        if full and shed:  # nothing to gate with, and no time for a full frame: the events are dropped
+            self._history.clear()
+            return np.empty(0, TRANSITION_DTYPE), False
+        if full and self._reacquire and (self.ltkf.tracks or self._seen):
+            self.roi_stats["reacquisitions"] += 1
+        with self._profile("transitions"):
+            if full:
+                if self._history:  # the dropped events of the last gated windows: the pixels' history
+                    hist = [p for w in self._history for p in w]
+                    ev = hist[0][0] if len(hist) == 1 else np.concatenate([p[0] for p in hist])
+                    self.roi_stats["events_replayed"] += catch_up(det, ev)
+                    self._history.clear()
+                for ev, t in pieces:
+                    if ev.shape[0]:
+                        out.append(det(ev))
+                        self._raw_t_prev = float(t[-1])
+                self.roi_stats["events_kept"] += n_in
+            else:
+                self._gate.set_boxes(boxes)
+                kept_n = 0
+                for ev, t in pieces:
+                    if not ev.shape[0]:
+                        continue
+                    kept, ok = self._gate.filter(ev, t, self._raw_t_prev)
+                    if not ok:
+                        det._check(t, ev["x"], ev["y"])  # raises, saying what is wrong
+                        raise ValueError("FrontEnd: events must be time-ordered within and across batches")
+                    self._raw_t_prev = float(t[-1])
+                    kept_n += kept.shape[0]
+                    if kept.shape[0]:
+                        out.append(det(kept))
+                self.roi_stats["events_kept"] += kept_n
+                if self._preroll_windows:
+                    self._history.append(pieces)
+                    del self._history[: -self._preroll_windows]
+        tr = _cat(out, TRANSITION_DTYPE)
+        self.stats["transitions"] += int(tr.shape[0])
+        return tr, full
+
+    def _after_window(self, found: set[int], full: bool) -> None:
+        """Re-acquisition: a landmark expected in view and not found asks for one full-frame pass."""
+        self._searched -= found
+        missing = self._expected - found
+        if full:
+            self._since_full = 0
+            self._reacquire = False
+            self._searched |= missing
+        else:
+            self._since_full += 1
+            if missing - self._searched:
+                self._reacquire = True
+
+    # ------------------------------------------------------------------ windows
+
     def _process_window(self, t0: float, t1: float) -> np.ndarray:
         self.stats["windows"] += 1
-        tr = self._take(t1)
+        shed = False
+        if self._shed_level >= 2:
+            self._shed_phase = not self._shed_phase
+            shed = self._shed_phase
+        if self._gate is not None:
+            tr, full = self._detect_window(t1, shed)
+        else:
+            tr, full = self._take(t1), True
+        if shed:
+            self.roi_stats["shed_windows"] += 1
+            return np.empty(0, NVBM_DTYPE)
+        self.roi_stats["full_frame_windows" if full else "gated_windows"] += 1
         if tr.shape[0] == 0:
+            if self._gate is not None:
+                self._after_window(set(), full)
             return np.empty(0, NVBM_DTYPE)
         with self._profile("clustering"):
             ids = self.identifier(tr)
+        if self._gate is not None:
+            self._note_seen(ids, tr, t1)
+            self._after_window({i.landmark_id for i in ids}, full)
         if ids and math.isfinite(self.config.confirm_freq_std_hz):
             n_all = len(ids)
             ids = [i for i in ids if self.identifier.tracked_std(i.landmark_id) <= self.config.confirm_freq_std_hz]
@@ -416,6 +670,20 @@ class FrontEnd:
             self.stats["windows_with_nvbm"] += 1
             self.stats["nvbms"] += len(out)
         return np.array(out, dtype=NVBM_DTYPE)
+
+
+    def _note_seen(self, ids, tr: np.ndarray, t1: float) -> None:
+        """Each identified landmark's blob (centre, raw px, and half-extent) for the next boxes."""
+        if not ids:
+            return
+        x64, y64 = tr["x"].astype(np.int64), tr["y"].astype(np.int64)
+        for ident in ids:
+            idx = ident.index if ident.index is not None else np.flatnonzero(ident.member)
+            if idx.size == 0:
+                continue
+            u, v, h = blob_moments(idx, x64, y64)
+            self._seen[ident.landmark_id] = (t1, u, v)
+            self._blob_half[ident.landmark_id] = h
 
 
 def _period_mean_theta(integral, tr: np.ndarray, t_end: float) -> np.ndarray:

@@ -268,3 +268,49 @@ def _detect(
         r1_t[q] = te
         r1_p[q] = rp
     return m
+
+
+def catch_up(detector: TransitionDetector, events: np.ndarray) -> int:
+    """Bring ``detector``'s pixels up to date with ``events`` it has not seen (the region-of-interest
+    gate's dropped events, :mod:`nvbm.frontend.roi`), older than the detector's last batch.
+
+    ``events``: time-ordered ``EVENT_DTYPE`` already filtered out of earlier batches. Per pixel, only
+    the events later than the pixel's last processed event are run through the detector's pass
+    (so each pixel still sees its events in time order, and an event the detector has already seen
+    is not seen twice); their transitions are discarded (they belong to windows already closed) and
+    the detector's end time is kept. Returns how many events were replayed.
+    """
+    n = events.shape[0]
+    if n == 0:
+        return 0
+    t = np.ascontiguousarray(events["t"])
+    sel = np.empty(n, dtype=np.int64)
+    m = _newer(t, events["x"], events["y"], int(detector.width), int(detector.height), detector._last_t, sel)
+    if m == 0:
+        return 0
+    idx = sel[:m]
+    pix = events["y"][idx].astype(np.int64) * int(detector.width) + events["x"][idx]
+    kept = np.empty(m, dtype=np.int64)
+    f = np.empty(m)
+    f_half = np.empty(m)
+    periods = np.empty(m, dtype=np.uint8)
+    d = detector
+    _detect(
+        t[idx], pix, np.ascontiguousarray(events["p"][idx]).view(np.int8), d.tau_s, d.run_gap_s, d.period_ratio_tol,
+        d.periods_max, d._last_pol, d._last_t, d._r1_t, d._r1_p, d._r2_t, d._r2_p, d._hist_t, d._hist_ok,
+        d._hist_ok0, kept, f, f_half, periods,
+    )
+    return m
+
+
+@njit(cache=True)
+def _newer(t, x, y, width, height, last_t, sel):  # pragma: no cover (compiled)
+    """Indices into ``sel`` of the (n,) events on the sensor later than their pixel's ``last_t``; their number."""
+    m = 0
+    for i in range(t.size):
+        xi = np.int64(x[i])
+        yi = np.int64(y[i])
+        if xi < width and yi < height and t[i] > last_t[yi * width + xi]:
+            sel[m] = i
+            m += 1
+    return m

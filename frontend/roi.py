@@ -1,0 +1,161 @@
+"""Region-of-interest gating: the front end's cost follows the landmarks, not the scene.
+
+A moving camera over texture (terrain, the rover's body, shadows) fires tens of Mev/s that are not
+LED events; the transition detector's per-event pass over them is what made the front end's cost
+grow with the scene. Once landmarks are tracked, their positions in the coming window are known to
+a few pixels: :class:`RoiGate` keeps a pixel mask of small boxes around them and drops every event
+outside it in one compiled (numba) pass before the transition detector (:func:`_gate`, O(1) per
+event: one mask lookup). The policy (which boxes, which windows are full-frame) lives in
+:class:`~nvbm.frontend.pipeline.FrontEnd`; see its ``_roi_plan``.
+
+The boxes of a window ``[t0, t1)``:
+
+- every LTKF track: the box spanning its last corrected state (``x_anchor``, at or before ``t0``),
+  its current prediction (the gyro-integrated mean at the filter's time, inside the window) and that
+  motion extrapolated to ``t1``, grown by ``r = roi_sigmas * sigma + blob + roi_margin_px``
+  (``sigma``: the track's predicted std, ``blob``: the landmark's transition blob half-extent, as
+  last measured), ``r`` bounded to ``[roi_min_px, roi_max_px]``;
+- every landmark identified in the last ``max_unseen_s`` without a track yet (entering, not yet
+  confirmed): a box of ``roi_entry_px`` around its last centroid;
+- with the back end's pose (fresh :class:`~nvbm.messages.feedback.BackendFeedback`, extrapolated
+  with its velocity to ``t1``), every landmark of the rig's map that is neither tracked nor seen and
+  projects inside the image or within ``roi_entry_px`` of its border: a box of ``roi_entry_px``
+  around its projection, clipped to the sensor. This is where a landmark entering the view (or
+  coming back from an occlusion) is found: its events are kept from its first pixel on, and it is
+  identified as fast as without gating.
+
+Full-frame windows (every event kept): every window while nothing is tracked; one window in
+``full_frame_every`` (the periodic pass, bounded rate); and the window after a gated window in which
+a landmark predicted in view (a track well inside the image, or a pose projection) was not found (a
+re-acquisition pass, once per loss: a landmark still missing after one full-frame pass waits for
+the periodic passes and its box). A pixel outside the mask has no history in the detector, and the
+detector needs about five periods of a pixel's events (its chain of valid periods) before it emits
+transitions measured over >= 3 periods: a full-frame window therefore first replays the dropped
+events of the preceding ``roi_preroll_s`` (:func:`~nvbm.frontend.transitions.catch_up`, default
+25 ms: five periods at 200 Hz), so that it finds what an ungated front end finds in that window.
+
+How long finding a landmark takes, then: with the pose, an entering landmark is in a box from its
+first event (no delay beyond the ungated front end's one or two windows); without it (no back end,
+gyro-only) and for a landmark lost away from its prediction, at most ``full_frame_every`` windows
+until the next full-frame pass, which identifies it (with its pre-roll) as the ungated front end
+would, then its confirmation (``confirm_freq_std_hz``) as without gating. ``bench/frontend.py``
+and tests/frontend/test_roi.py measure it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+class RoiGate:
+    """A pixel mask over a ``width`` x ``height`` sensor made of boxes, and the per-event filter.
+
+    :meth:`set_boxes` replaces the boxes (``(K, 4)`` int ``x0, y0, x1, y1``, inclusive, clipped to
+    the sensor); :meth:`filter` keeps the events inside them.
+    """
+
+    def __init__(self, width: int, height: int):
+        self.width = int(width)
+        self.height = int(height)
+        self._mask = np.zeros(self.width * self.height, dtype=np.uint8)
+        self._boxes = np.empty((0, 4), dtype=np.int64)
+
+    @property
+    def boxes(self) -> np.ndarray:
+        """The current boxes, ``(K, 4)`` int64 ``x0, y0, x1, y1`` (inclusive pixels)."""
+        return self._boxes
+
+    def set_boxes(self, boxes: np.ndarray) -> None:
+        b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        ok = np.isfinite(b).all(axis=1)
+        b = b[ok]
+        clipped = np.empty(b.shape, dtype=np.int64)
+        clipped[:, 0] = np.clip(np.floor(b[:, 0]), 0, self.width - 1)
+        clipped[:, 1] = np.clip(np.floor(b[:, 1]), 0, self.height - 1)
+        clipped[:, 2] = np.clip(np.ceil(b[:, 2]), 0, self.width - 1)
+        clipped[:, 3] = np.clip(np.ceil(b[:, 3]), 0, self.height - 1)
+        keep = (clipped[:, 2] >= clipped[:, 0]) & (clipped[:, 3] >= clipped[:, 1])
+        # a box wholly off the sensor clips to its edge row/column: drop those
+        inside = (b[:, 2] >= -0.5) & (b[:, 0] <= self.width - 0.5) & (b[:, 3] >= -0.5) & (b[:, 1] <= self.height - 0.5)
+        clipped = np.ascontiguousarray(clipped[keep & inside])
+        _paint(self._mask, self.width, self._boxes, np.uint8(0))
+        _paint(self._mask, self.width, clipped, np.uint8(1))
+        self._boxes = clipped
+
+    def area_px(self) -> int:
+        """Pixels inside the mask."""
+        return int(self._mask.sum())
+
+    def filter(self, events: np.ndarray, t: np.ndarray | None = None, t_prev: float = -np.inf) -> tuple[np.ndarray, bool]:
+        """``(kept, ok)``: the (time-ordered ``EVENT_DTYPE``) events inside the mask, and whether the
+        batch was time-ordered from ``t_prev`` on; ``t``: the events' times as a contiguous array, if
+        at hand. Events off the sensor are kept, so that the detector behind says what is wrong with
+        them."""
+        n = events.shape[0]
+        if n == 0:
+            return events, True
+        if t is None:
+            t = np.ascontiguousarray(events["t"])
+        idx = np.empty(n, dtype=np.int64)
+        m, ok = _gate(t, events["x"], events["y"], self._mask, self.width, self.height, float(t_prev), idx)
+        return events[idx[:m]], bool(ok)
+
+
+@njit(cache=True)
+def _paint(mask, width, boxes, value):  # pragma: no cover (compiled)
+    """Set the mask's pixels inside each of the (K, 4) inclusive boxes to ``value``."""
+    for k in range(boxes.shape[0]):
+        x0, y0, x1, y1 = boxes[k, 0], boxes[k, 1], boxes[k, 2], boxes[k, 3]
+        for yy in range(y0, y1 + 1):
+            base = yy * width
+            for xx in range(x0, x1 + 1):
+                mask[base + xx] = value
+
+
+@njit(cache=True)
+def _gate(t, x, y, mask, width, height, t_prev, idx):  # pragma: no cover (compiled)
+    """Indices (into ``idx``) of the (n,) events whose pixel is in ``mask`` (flat, ``y * width + x``)
+    or off the sensor; their number, and whether ``t`` is non-decreasing from ``t_prev``."""
+    m = 0
+    ok = t[0] >= t_prev
+    for i in range(t.size):
+        if i > 0 and not t[i] >= t[i - 1]:
+            ok = False
+        xi = np.int64(x[i])
+        yi = np.int64(y[i])
+        if xi >= width or yi >= height or mask[yi * width + xi] != 0:
+            idx[m] = i
+            m += 1
+    return m, ok
+
+
+@njit(cache=True)
+def blob_moments(idx, x, y):  # pragma: no cover (compiled)
+    """Mean ``(u, v)`` (px) of the (n >= 1,) points ``idx`` of int64 ``x, y`` (N,) (exact integer
+    sums, as :func:`~nvbm.frontend.centroids.blob_centroid`'s moments) and their half-extent, the
+    largest ``|x - u|`` or ``|y - v|`` (px): the blob size the gate's boxes are grown by."""
+    sx = np.int64(0)
+    sy = np.int64(0)
+    xmin = x[idx[0]]
+    xmax = xmin
+    ymin = y[idx[0]]
+    ymax = ymin
+    for i in idx:
+        xi = x[i]
+        yi = y[i]
+        sx += xi
+        sy += yi
+        if xi < xmin:
+            xmin = xi
+        if xi > xmax:
+            xmax = xi
+        if yi < ymin:
+            ymin = yi
+        if yi > ymax:
+            ymax = yi
+    n = idx.size
+    u = float(sx) / n
+    v = float(sy) / n
+    h = max(max(u - xmin, xmax - u), max(v - ymin, ymax - v))
+    return u, v, h
