@@ -123,13 +123,14 @@ class FrontEndConfig:
     gyro_model_tol: float = 0.1
     ltkf: LtkfConfig = field(default_factory=LtkfConfig)
     roi_gating: bool = True
-    full_frame_every: int = 5
-    roi_preroll_s: float = 0.01
+    full_frame_every: int = 10
+    roi_preroll_s: float = 0.03
     roi_sigmas: float = 4.0
     roi_margin_px: float = 4.0
     roi_min_px: float = 6.0
     roi_max_px: float = 40.0
     roi_entry_px: float = 24.0
+    roi_entry_windows: int = 3
 
     def __post_init__(self) -> None:
         if not isinstance(self.roi_gating, bool):
@@ -145,6 +146,9 @@ class FrontEndConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 < v <= 10_000):
                 raise ValueError(f"FrontEndConfig.{name} must be in (0, 10000] px, got {v!r}")
+        v = self.roi_entry_windows
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 100:
+            raise ValueError(f"FrontEndConfig.roi_entry_windows must be an integer in 1..100, got {v!r}")
         if self.roi_min_px > self.roi_max_px:
             raise ValueError(f"FrontEndConfig.roi_min_px ({self.roi_min_px}) must not exceed roi_max_px "
                              f"({self.roi_max_px})")
@@ -216,6 +220,7 @@ class FrontEnd:
         self._expected: set[int] = set()  # landmarks the current window's plan expects in view
         self._seen: dict[int, tuple[float, float, float]] = {}  # id -> (t, u, v raw px) last identified
         self._blob_half: dict[int, float] = {}  # id -> transition blob half-extent (px), last measured
+        self._seen_run: dict[int, int] = {}  # id -> windows in a row it was identified in, up to the last
         self._shed_level = 0
         self._shed_phase = False
         self.roi_stats = {"events_in": 0, "events_kept": 0, "full_frame_windows": 0, "gated_windows": 0,
@@ -462,38 +467,33 @@ class FrontEnd:
             del self._seen[i]
         tracks = self.ltkf.tracks
         expected: set[int] = set()
-        centres, radii, ids = [], [], []
+        boxes: list[tuple[float, float, float, float]] = []
         t_f = self.ltkf.t_s
+        pts, rad, halves, ids = [], [], [], []
         for i, tr in tracks.items():
             x0, x1 = tr.x.tolist()
             a0, a1 = tr.x_anchor.tolist()
             ta = tr.t_anchor_s
             e0, e1 = x0, x1
             if t_f is not None and ta is not None and t_f > ta and t1 > t_f:
-                k = min((t1 - t_f) / (t_f - ta), 1.0)
+                k = min((t1 - t_f) / (t_f - ta), 1.0)  # the motion since the anchor, carried on to t1
                 e0, e1 = x0 + k * (x0 - a0), x1 + k * (x1 - a1)
             (p00, _), (_, p11) = tr.P.tolist()
             half = self._blob_half.get(i, c.roi_min_px)
             r = c.roi_sigmas * math.sqrt(max(p00, p11)) + half + c.roi_margin_px
-            r = min(max(r, c.roi_min_px), c.roi_max_px)
-            centres += [(a0, a1), (x0, x1), (e0, e1)]
-            radii.append(r)
+            pts.append((a0, a1, x0, x1, e0, e1))
+            rad.append(min(max(r, c.roi_min_px), c.roi_max_px))
+            halves.append(half + c.roi_margin_px)
             ids.append(i)
-        boxes = np.empty((0, 4))
-        if centres:
-            P = np.array(centres, dtype=np.float64)
-            if self._cam_distorted:
-                P = distort_pixels(cam, P)
-            P = P.reshape(-1, 3, 2)
-            r = np.array(radii)
-            lo, hi = P.min(axis=1), P.max(axis=1)
-            boxes = np.column_stack([lo[:, 0] - r, lo[:, 1] - r, hi[:, 0] + r, hi[:, 1] + r])
-            # a track "predicted in view": its current prediction inside the image by its blob and margin
-            m = np.array([self._blob_half.get(i, c.roi_min_px) for i in ids]) + c.roi_margin_px
-            u, v = P[:, 1, 0], P[:, 1, 1]
-            inside = (u >= m - 0.5) & (u <= W - 0.5 - m) & (v >= m - 0.5) & (v <= H - 0.5 - m)
-            expected.update(i for i, ok in zip(ids, inside.tolist()) if ok)
-        extra = []
+        if pts and self._cam_distorted:
+            d = distort_pixels(cam, np.array(pts, dtype=np.float64).reshape(-1, 2)).reshape(-1, 6)
+            pts = [tuple(row) for row in d.tolist()]
+        for (a0, a1, x0, x1, e0, e1), r, m, i in zip(pts, rad, halves, ids):
+            boxes.append((min(a0, x0, e0) - r, min(a1, x1, e1) - r, max(a0, x0, e0) + r, max(a1, x1, e1) + r))
+            # "predicted in view": the current prediction inside the image by the blob and the margin
+            if m - 0.5 <= x0 <= W - 0.5 - m and m - 0.5 <= x1 <= H - 0.5 - m:
+                expected.add(i)
+        extra = boxes
         E = c.roi_entry_px
         for i, (_t, u, v) in self._seen.items():  # identified lately, no track yet (entering, unconfirmed)
             if i not in tracks:
@@ -522,15 +522,13 @@ class FrontEnd:
                     if m - 0.5 <= u <= W - 0.5 - m and m - 0.5 <= v <= H - 0.5 - m:
                         expected.add(i)
         self._expected = expected
-        if extra:
-            boxes = np.vstack([boxes, np.array(extra, dtype=np.float64)])
         if not tracks and not self._seen:
             return None  # nothing tracked yet, or all lost: every window full-frame
         if self._reacquire:
             return None
         if self._shed_level == 0 and self._since_full + 1 >= c.full_frame_every:
             return None  # the periodic full-frame pass
-        return boxes
+        return np.array(boxes, dtype=np.float64).reshape(-1, 4)
 
     def _detect_window(self, t1: float, shed: bool) -> tuple[np.ndarray, bool]:
         """The window's transitions through the gate (or full-frame), and whether it was full-frame."""
@@ -564,14 +562,15 @@ class FrontEnd:
                 for ev, t in pieces:
                     if not ev.shape[0]:
                         continue
-                    kept, ok = self._gate.filter(ev, t, self._raw_t_prev)
+                    kt, kx, ky, kp, ok = self._gate.filter(t, ev["x"], ev["y"], ev["p"], self._raw_t_prev)
                     if not ok:
                         det._check(t, ev["x"], ev["y"])  # raises, saying what is wrong
-                        raise ValueError("FrontEnd: events must be time-ordered within and across batches")
+                        raise ValueError("FrontEnd: events must be time-ordered within and across batches "
+                                         f"(a batch from {float(t[0])!r} s after {self._raw_t_prev!r} s)")
                     self._raw_t_prev = float(t[-1])
-                    kept_n += kept.shape[0]
-                    if kept.shape[0]:
-                        out.append(det(kept))
+                    kept_n += kt.shape[0]
+                    if kt.shape[0]:
+                        out.append(det.detect(kt, kx, ky, kp))
                 self.roi_stats["events_kept"] += kept_n
                 if self._preroll_windows:
                     self._history.append(pieces)
@@ -611,16 +610,26 @@ class FrontEnd:
         self.roi_stats["full_frame_windows" if full else "gated_windows"] += 1
         if tr.shape[0] == 0:
             if self._gate is not None:
+                self._seen_run = {}
                 self._after_window(set(), full)
             return np.empty(0, NVBM_DTYPE)
         with self._profile("clustering"):
             ids = self.identifier(tr)
+        held: set[int] = set()
         if self._gate is not None:
-            self._note_seen(ids, tr, t1)
+            # a landmark without a track identified in a gated window (inside its entry box): the gate
+            # took the clutter that keeps an ungated fit from seeing it yet, so it is found a window
+            # or two earlier, while still entering, its entry bias largest (module docstring,
+            # "Confirmation"); its NVBMs wait until it has been identified roi_entry_windows in a row
+            self._note_seen(ids, tr, t0, t1)
+            if not full:
+                held = {i.landmark_id for i in ids if i.landmark_id not in self.ltkf.tracks
+                        and self._seen_run.get(i.landmark_id, 0) < self.config.roi_entry_windows}
             self._after_window({i.landmark_id for i in ids}, full)
-        if ids and math.isfinite(self.config.confirm_freq_std_hz):
+        if ids and (held or math.isfinite(self.config.confirm_freq_std_hz)):
             n_all = len(ids)
-            ids = [i for i in ids if self.identifier.tracked_std(i.landmark_id) <= self.config.confirm_freq_std_hz]
+            std_max = self.config.confirm_freq_std_hz
+            ids = [i for i in ids if i.landmark_id not in held and self.identifier.tracked_std(i.landmark_id) <= std_max]
             self.stats["unconfirmed"] += n_all - len(ids)
         self.last_fit = getattr(self.identifier, "last_fit", None)
         self.last_window_freqs = tr["f"]
@@ -672,8 +681,15 @@ class FrontEnd:
         return np.array(out, dtype=NVBM_DTYPE)
 
 
-    def _note_seen(self, ids, tr: np.ndarray, t1: float) -> None:
-        """Each identified landmark's blob (centre, raw px, and half-extent) for the next boxes."""
+    def _note_seen(self, ids, tr: np.ndarray, t0: float, t1: float) -> None:
+        """Each identified landmark's blob (centre, raw px, and half-extent) for the next boxes, and
+        in how many windows in a row it has been identified."""
+        run = {}
+        for ident in ids:
+            i = ident.landmark_id
+            prev = self._seen.get(i)
+            run[i] = self._seen_run.get(i, 0) + 1 if prev is not None and prev[0] >= t0 - 1e-9 else 1
+        self._seen_run = run
         if not ids:
             return
         x64, y64 = tr["x"].astype(np.int64), tr["y"].astype(np.int64)

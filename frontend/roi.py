@@ -67,39 +67,47 @@ class RoiGate:
         return self._boxes
 
     def set_boxes(self, boxes: np.ndarray) -> None:
-        b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-        ok = np.isfinite(b).all(axis=1)
-        b = b[ok]
-        clipped = np.empty(b.shape, dtype=np.int64)
-        clipped[:, 0] = np.clip(np.floor(b[:, 0]), 0, self.width - 1)
-        clipped[:, 1] = np.clip(np.floor(b[:, 1]), 0, self.height - 1)
-        clipped[:, 2] = np.clip(np.ceil(b[:, 2]), 0, self.width - 1)
-        clipped[:, 3] = np.clip(np.ceil(b[:, 3]), 0, self.height - 1)
-        keep = (clipped[:, 2] >= clipped[:, 0]) & (clipped[:, 3] >= clipped[:, 1])
-        # a box wholly off the sensor clips to its edge row/column: drop those
-        inside = (b[:, 2] >= -0.5) & (b[:, 0] <= self.width - 0.5) & (b[:, 3] >= -0.5) & (b[:, 1] <= self.height - 0.5)
-        clipped = np.ascontiguousarray(clipped[keep & inside])
+        """Replace the boxes: ``(K, 4)`` float ``x0, y0, x1, y1`` (px, inclusive; rounded outwards,
+        clipped to the sensor; a box wholly off the sensor or not finite is dropped)."""
+        b = np.ascontiguousarray(boxes, dtype=np.float64).reshape(-1, 4)
         _paint(self._mask, self.width, self._boxes, np.uint8(0))
-        _paint(self._mask, self.width, clipped, np.uint8(1))
-        self._boxes = clipped
+        self._boxes = _clip_paint(self._mask, self.width, self.height, b)
 
     def area_px(self) -> int:
         """Pixels inside the mask."""
         return int(self._mask.sum())
 
-    def filter(self, events: np.ndarray, t: np.ndarray | None = None, t_prev: float = -np.inf) -> tuple[np.ndarray, bool]:
-        """``(kept, ok)``: the (time-ordered ``EVENT_DTYPE``) events inside the mask, and whether the
-        batch was time-ordered from ``t_prev`` on; ``t``: the events' times as a contiguous array, if
-        at hand. Events off the sensor are kept, so that the detector behind says what is wrong with
-        them."""
-        n = events.shape[0]
-        if n == 0:
-            return events, True
-        if t is None:
-            t = np.ascontiguousarray(events["t"])
-        idx = np.empty(n, dtype=np.int64)
-        m, ok = _gate(t, events["x"], events["y"], self._mask, self.width, self.height, float(t_prev), idx)
-        return events[idx[:m]], bool(ok)
+    def filter(self, t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray, t_prev: float = -np.inf):
+        """The events (``t`` contiguous float64, ``x, y`` uint16, ``p`` uint8, (n,) each, time-ordered)
+        inside the mask, as ``(t, x, y, p, ok)`` contiguous arrays; ``ok``: the batch was time-ordered
+        from ``t_prev`` on. Events off the sensor are kept, so that the detector behind says what is
+        wrong with them."""
+        n = t.shape[0]
+        to, xo, yo, po = np.empty(n), np.empty(n, np.uint16), np.empty(n, np.uint16), np.empty(n, np.uint8)
+        m, ok = _gate(t, x, y, p, self._mask, self.width, self.height, float(t_prev), to, xo, yo, po)
+        return to[:m], xo[:m], yo[:m], po[:m], bool(ok)
+
+
+@njit(cache=True)
+def _clip_paint(mask, width, height, b):  # pragma: no cover (compiled)
+    """(K', 4) int64 boxes: the finite (K, 4) float boxes ``b`` rounded outwards and clipped to the
+    sensor (those wholly off it dropped), painted into ``mask``."""
+    out = np.empty((b.shape[0], 4), dtype=np.int64)
+    m = 0
+    for k in range(b.shape[0]):
+        x0, y0, x1, y1 = b[k, 0], b[k, 1], b[k, 2], b[k, 3]
+        if not (np.isfinite(x0) and np.isfinite(y0) and np.isfinite(x1) and np.isfinite(y1)):
+            continue
+        if x1 < -0.5 or y1 < -0.5 or x0 > width - 0.5 or y0 > height - 0.5 or x1 < x0 or y1 < y0:
+            continue
+        out[m, 0] = max(int(np.floor(x0)), 0)
+        out[m, 1] = max(int(np.floor(y0)), 0)
+        out[m, 2] = min(int(np.ceil(x1)), width - 1)
+        out[m, 3] = min(int(np.ceil(y1)), height - 1)
+        m += 1
+    out = out[:m]
+    _paint(mask, width, out, np.uint8(1))
+    return out
 
 
 @njit(cache=True)
@@ -114,18 +122,21 @@ def _paint(mask, width, boxes, value):  # pragma: no cover (compiled)
 
 
 @njit(cache=True)
-def _gate(t, x, y, mask, width, height, t_prev, idx):  # pragma: no cover (compiled)
-    """Indices (into ``idx``) of the (n,) events whose pixel is in ``mask`` (flat, ``y * width + x``)
-    or off the sensor; their number, and whether ``t`` is non-decreasing from ``t_prev``."""
+def _gate(t, x, y, p, mask, width, height, t_prev, to, xo, yo, po):  # pragma: no cover (compiled)
+    """The (n,) events whose pixel is in ``mask`` (flat, ``y * width + x``) or off the sensor, copied
+    to ``to, xo, yo, po``; their number, and whether ``t`` is non-decreasing from ``t_prev``."""
     m = 0
-    ok = t[0] >= t_prev
+    ok = t.size == 0 or t[0] >= t_prev
     for i in range(t.size):
         if i > 0 and not t[i] >= t[i - 1]:
             ok = False
         xi = np.int64(x[i])
         yi = np.int64(y[i])
         if xi >= width or yi >= height or mask[yi * width + xi] != 0:
-            idx[m] = i
+            to[m] = t[i]
+            xo[m] = x[i]
+            yo[m] = y[i]
+            po[m] = p[i]
             m += 1
     return m, ok
 

@@ -141,12 +141,17 @@ class TransitionDetector:
 
     def __call__(self, events: np.ndarray) -> np.ndarray:
         """Transitions closed by ``events`` (time-ordered ``EVENT_DTYPE``, any length), in time order."""
-        n = events.shape[0]
+        if events.shape[0] == 0:
+            return np.empty(0, TRANSITION_DTYPE)
+        # a field of a structured array is strided: gather the times once
+        return self.detect(np.ascontiguousarray(events["t"]), events["x"], events["y"], events["p"])
+
+    def detect(self, t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """:meth:`__call__` on the events' fields: ``t`` contiguous float64 (s), ``x, y`` pixel
+        columns and rows, ``p`` uint8 polarities 0/1, (n,) each."""
+        n = t.shape[0]
         if n == 0:
             return np.empty(0, TRANSITION_DTYPE)
-        t = np.ascontiguousarray(events["t"])  # a field of a structured array is strided: gather once
-        x = events["x"]
-        y = events["y"]
         pix = np.empty(n, dtype=np.int64)
         if not _pixels(t, x, y, int(self.width), int(self.height), float(self._t_end), pix):
             self._check(t, x, y)  # raises, saying what is wrong
@@ -155,7 +160,7 @@ class TransitionDetector:
         f_half = np.empty(n)
         periods = np.empty(n, dtype=np.uint8)
         m = _detect(
-            t, pix, np.ascontiguousarray(events["p"]).view(np.int8), self.tau_s, self.run_gap_s,
+            t, pix, np.ascontiguousarray(p).view(np.int8), self.tau_s, self.run_gap_s,
             self.period_ratio_tol, self.periods_max, self._last_pol, self._last_t, self._r1_t, self._r1_p,
             self._r2_t, self._r2_p, self._hist_t, self._hist_ok, self._hist_ok0, kept, f, f_half, periods,
         )
