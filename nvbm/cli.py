@@ -79,10 +79,11 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
 def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: str | None = None,
             plots: bool = True, events_topic: str | None = None, imu_topic: str | None = None,
             progress: bool = True, force: bool = False, allow_gaps: bool = False, calibration: str | None = None,
-            rover_imu_topic: str | None = None, rover_model: str | None = None) -> int:
+            rover_imu_topic: str | None = None, rover_model: str | None = None, roi: bool = True) -> int:
     """``nvbm run``: the offline pipeline over a recording (any readable format); ``force`` replaces
     an earlier nvbm output in ``out``; ``calibration``: ``fixed``, ``online`` or ``None`` (online when
-    the rig declares ``[uncertainty]``)."""
+    the rig declares ``[uncertainty]``); ``roi=False`` (``--no-roi``): no region-of-interest gating."""
+    from nvbm.frontend.pipeline import FrontEndConfig
     from nvbm.messages.formats import open_any
     from nvbm.messages.outdir import check_disjoint, check_out_dir
 
@@ -99,7 +100,7 @@ def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: 
     try:
         res = run_offline(rec, out, estimators=est, progress=update, plots=plots, overwrite=force,
                           allow_gaps=allow_gaps, calibration=calibration_mode(calibration, rec.rig),
-                          rover_model=rover_model)
+                          rover_model=rover_model, frontend_config=None if roi else FrontEndConfig(roi_gating=False))
     finally:
         close()
     print(_summary(res))
@@ -269,6 +270,9 @@ def cmd_compile(rig: Path | None = None) -> int:
 # ----------------------------------------------------------------------------- argparse
 
 
+NO_ROI_HELP = ("no region-of-interest gating: every event of every window goes through the transition detector "
+               "(default: gated, only the events near the tracked and expected landmarks, with a full-frame window at a "
+               "bounded rate and to re-acquire)")
 FORCE_HELP = ("replace an earlier nvbm output there (without it a non-empty output folder is refused; a folder "
               "nvbm did not write, always)")
 
@@ -347,9 +351,10 @@ def add_node_commands(sub) -> None:
                    help="back-end estimates older than this are not used: gyro-only LTKF (default 0.25 s)")
     p.add_argument("--sync-s", type=float, default=0.01,
                    help="wait this long for the back end's answer to the previous IMU sample (default 0.01 s)")
+    p.add_argument("--no-roi", action="store_true", help=NO_ROI_HELP)
     _link_args(p)
     p.set_defaults(func=prioritised(lambda a: cmd_frontend(rig=a.rig, local=a.local, stale_s=a.stale_s,
-                                                            sync_s=a.sync_s, **_link_kw(a))))
+                                                            sync_s=a.sync_s, roi=not a.no_roi, **_link_kw(a))))
 
     p = sub.add_parser("backend", help="rover back end: PnP/Madgwick/TDKF and the fixed-lag smoother")
     p.add_argument("--rig", type=Path, required=True)
@@ -468,6 +473,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "own IMU: relative rate, gravity in L, relative acceleration), constant-velocity (no rover IMU: its "
                         "rate from PnP and the UAV gyro, held constant). "
                         "Default: imu when the recording has a rover IMU and the rig [rover_imu], else static")
+    r.add_argument("--no-roi", action="store_true", help=NO_ROI_HELP)
     r.add_argument("--force", action="store_true", help=FORCE_HELP)
     r.add_argument("--allow-gaps", action="store_true",
                    help="accept gaps over 60 s between events or IMU samples (default: an error saying where)")
@@ -532,7 +538,7 @@ def main(argv: list[str] | None = None) -> int:
                            plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,
                            progress=progress, force=args.force, allow_gaps=args.allow_gaps,
                            calibration=args.calibration, rover_imu_topic=args.rover_imu_topic,
-                           rover_model=args.rover_model)
+                           rover_model=args.rover_model, roi=not args.no_roi)
         if args.command == "calibrate":
             return cmd_calibrate(args.recording, args.out, rig=args.rig, start_s=args.start_s,
                                  duration_s=args.duration_s, plots=not args.no_plots, events_topic=args.events_topic,

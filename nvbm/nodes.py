@@ -247,8 +247,9 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
                  sync_s: float = 0.01,
                  mode: str | None = None,
                  connect: str | None = None, listen: str | None = None, no_shm: bool = False, prefix: str = "nvbm",
-                 uav: str = "uav", rover: str = "rover", pki: Path | None = None) -> int:
-    """``nvbm frontend``: the UAV's front end (local bus in, NVBMs / tracks / IMU to the rover)."""
+                 uav: str = "uav", rover: str = "rover", pki: Path | None = None, roi: bool = True) -> int:
+    """``nvbm frontend``: the UAV's front end (local bus in, NVBMs / tracks / IMU to the rover);
+    ``roi=False`` (``--no-roi``): no region-of-interest gating."""
     from nvbm.frontend.ltkf import LtkfConfig
     from nvbm.frontend.node import FrontendNode
     from nvbm.frontend.pipeline import FrontEndConfig
@@ -263,7 +264,7 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
     with open_session(link_cfg) as ks, open_session(_local_config(local, listen=True)) as ls:
         kio = NodeIO(ks, keys, "frontend", uav)
         lio = NodeIO(ls, keys, "frontend", uav, bus="local")
-        node = FrontendNode(r, keys, lio, kio, FrontEndConfig(ltkf=LtkfConfig(stale_s=stale_s)),
+        node = FrontendNode(r, keys, lio, kio, FrontEndConfig(ltkf=LtkfConfig(stale_s=stale_s), roi_gating=roi),
                             sync_s=sync_s)
         try:
             node.warm_up()  # before announcing: the player waits for the token, not for the first window
