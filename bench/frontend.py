@@ -20,7 +20,7 @@ median over the entries the run sees), and the gating's counters. ``--feedback t
 front end the true pose and velocity at every IMU sample (as the back end's feedback would),
 which the gating uses to expect entering landmarks.
 
-    NUMBA_NUM_THREADS=1 .venv/bin/python bench/frontend.py [--duration 14] [--dense-start 11.5]
+    NUMBA_NUM_THREADS=1 .venv/bin/python bench/frontend.py [--duration 14] [--dense-start 11.8]
         [--dense-duration 2] [--rates 0.5,2,5,10,20] [--clutter standin|texture] [--feedback none|truth]
         [--profile]
 """
@@ -208,8 +208,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=14.0, help="paper-square seconds simulated (default 14)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--dense-start", type=float, default=11.5,
-                    help="the dense scenes' slice starts here (s; default 11.5: landmark 6 comes back from its "
+    ap.add_argument("--dense-start", type=float, default=11.8,
+                    help="the dense scenes' slice starts here (s; default 11.8: landmark 6 comes back from its "
                          "occlusion at 13.5 s)")
     ap.add_argument("--dense-duration", type=float, default=2.5, help="seconds per dense scene (default 2.5)")
     ap.add_argument("--rates", default="0.5,2,5,10,20", help="total scene rates, Mev/s (comma list)")

@@ -221,6 +221,7 @@ class FrontEnd:
         self._seen: dict[int, tuple[float, float, float]] = {}  # id -> (t, u, v raw px) last identified
         self._blob_half: dict[int, float] = {}  # id -> transition blob half-extent (px), last measured
         self._seen_run: dict[int, int] = {}  # id -> windows in a row it was identified in, up to the last
+        self._last_t1 = -np.inf  # the end of the last window processed (not shed)
         self._shed_level = 0
         self._shed_phase = False
         self.roi_stats = {"events_in": 0, "events_kept": 0, "full_frame_windows": 0, "gated_windows": 0,
@@ -539,8 +540,10 @@ class FrontEnd:
         det = self.detector
         out = []
         full = boxes is None
-        if full and shed:  # nothing to gate with, and no time for a full frame: the events are dropped
-            self._history.clear()
+        if full and shed:  # nothing to gate with, and no time for a full frame: the next full-frame
+            # window replays these events (its pre-roll) with the others it has to
+            self._history.append(pieces)
+            del self._history[: -max(self._preroll_windows, 1)]
             return np.empty(0, TRANSITION_DTYPE), False
         if full and self._reacquire and (self.ltkf.tracks or self._seen):
             self.roi_stats["reacquisitions"] += 1
@@ -611,6 +614,7 @@ class FrontEnd:
         if tr.shape[0] == 0:
             if self._gate is not None:
                 self._seen_run = {}
+                self._last_t1 = t1
                 self._after_window(set(), full)
             return np.empty(0, NVBM_DTYPE)
         with self._profile("clustering"):
@@ -621,8 +625,9 @@ class FrontEnd:
             # took the clutter that keeps an ungated fit from seeing it yet, so it is found a window
             # or two earlier, while still entering, its entry bias largest (module docstring,
             # "Confirmation"); its NVBMs wait until it has been identified roi_entry_windows in a row
+            # (part of the confirmation: off with it)
             self._note_seen(ids, tr, t0, t1)
-            if not full:
+            if not full and math.isfinite(self.config.confirm_freq_std_hz):
                 held = {i.landmark_id for i in ids if i.landmark_id not in self.ltkf.tracks
                         and self._seen_run.get(i.landmark_id, 0) < self.config.roi_entry_windows}
             self._after_window({i.landmark_id for i in ids}, full)
@@ -688,8 +693,10 @@ class FrontEnd:
         for ident in ids:
             i = ident.landmark_id
             prev = self._seen.get(i)
-            run[i] = self._seen_run.get(i, 0) + 1 if prev is not None and prev[0] >= t0 - 1e-9 else 1
+            # in a row: in the previous processed window (a shed window in between does not count)
+            run[i] = self._seen_run.get(i, 0) + 1 if prev is not None and prev[0] >= self._last_t1 - 1e-9 else 1
         self._seen_run = run
+        self._last_t1 = t1
         if not ids:
             return
         x64, y64 = tr["x"].astype(np.int64), tr["y"].astype(np.int64)

@@ -32,14 +32,28 @@ the periodic passes and its box). A pixel outside the mask has no history in the
 detector needs about five periods of a pixel's events (its chain of valid periods) before it emits
 transitions measured over >= 3 periods: a full-frame window therefore first replays the dropped
 events of the preceding ``roi_preroll_s`` (:func:`~nvbm.frontend.transitions.catch_up`, default
-25 ms: five periods at 200 Hz), so that it finds what an ungated front end finds in that window.
+30 ms: the detector's chain of ``periods_max`` periods and the one before it at 200 Hz), so that it
+finds what an ungated front end finds in that window. Its cost is the full frame's plus the
+pre-roll's events through the detector, once in ``full_frame_every`` windows: that, not the boxes,
+sets the gated front end's cost per scene event.
+
+A landmark without a track identified in a gated window (in its entry box) has its NVBMs held until
+it has been identified in ``roi_entry_windows`` processed windows in a row (with the confirmation,
+``confirm_freq_std_hz``; off with it): the box removes the clutter that keeps an ungated fit from
+seeing an entering landmark in its first windows, when its frequency is still biased (the
+pipeline's "Confirmation").
 
 How long finding a landmark takes, then: with the pose, an entering landmark is in a box from its
-first event (no delay beyond the ungated front end's one or two windows); without it (no back end,
-gyro-only) and for a landmark lost away from its prediction, at most ``full_frame_every`` windows
-until the next full-frame pass, which identifies it (with its pre-roll) as the ungated front end
-would, then its confirmation (``confirm_freq_std_hz``) as without gating. ``bench/frontend.py``
-and tests/frontend/test_roi.py measure it.
+first event, identified when the ungated front end would identify it (or earlier) and emitted after
+``roi_entry_windows`` windows; without it (no back end, gyro-only) and for a landmark lost away from
+its prediction, at most ``full_frame_every`` windows until the next full-frame pass, which
+identifies it (with its pre-roll) as the ungated front end would, then ``roi_entry_windows``: the
+bound is ``full_frame_every + roi_entry_windows`` windows plus the ungated front end's own delay.
+``bench/frontend.py`` measures it (entry latency), tests/frontend/test_roi.py bounds it.
+
+Shedding (:meth:`~nvbm.frontend.pipeline.FrontEnd.set_shed_level`): level 1 drops the periodic
+full-frame windows, level 2 also every other window (its box events still go through the detector,
+so the pixels keep their history; with no boxes the next full-frame window replays them).
 """
 
 from __future__ import annotations
