@@ -549,11 +549,13 @@ class FrontEnd:
             self.roi_stats["reacquisitions"] += 1
         with self._profile("transitions"):
             if full:
-                if self._history:  # the dropped events of the last gated windows: the pixels' history
-                    hist = [p for w in self._history for p in w]
+                # the dropped events of the last gated windows: the pixels' history (a shed window with
+                # no events leaves an empty entry)
+                hist = [p for w in self._history for p in w]
+                if hist:
                     ev = hist[0][0] if len(hist) == 1 else np.concatenate([p[0] for p in hist])
                     self.roi_stats["events_replayed"] += catch_up(det, ev)
-                    self._history.clear()
+                self._history.clear()
                 for ev, t in pieces:
                     if ev.shape[0]:
                         out.append(det(ev))
