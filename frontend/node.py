@@ -169,6 +169,7 @@ class FrontendNode:
         self.keys = keys
         self.local, self.link = local, link
         self.stats = FrontendStats()
+        self.source = None  # a live source's supervisor (``--source``): its counters join the status
         self._feedback: BackendFeedback | None = None
         self._fb_lock = threading.Lock()
         self._fb_cond = threading.Condition(self._fb_lock)
@@ -353,7 +354,8 @@ class FrontendNode:
                 "errors": s.errors, "ltkf_full": float(self.fe.ltkf.mode == "full"),
                 "calibration_rx": s.calibration_rx, "calibration_changes": s.calibration_changes,
                 "calibration_version": float(self.fe.calibration_version),
-                **{f"time_dropped.{k}": v for k, v in s.time_dropped.items()}, **self.clock.counters()}
+                **{f"time_dropped.{k}": v for k, v in s.time_dropped.items()}, **self.clock.counters(),
+                **(self.source.counters() if self.source is not None else {})}
 
     def run(self, stop: threading.Event, hold_s: float = 0.05) -> None:
         """Process the local inbox until ``stop`` is set; heartbeats once a second.

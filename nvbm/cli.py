@@ -347,9 +347,17 @@ def add_node_commands(sub) -> None:
                    help="back-end estimates older than this are not used: gyro-only LTKF (default 0.25 s)")
     p.add_argument("--sync-s", type=float, default=0.01,
                    help="wait this long for the back end's answer to the previous IMU sample (default 0.01 s)")
+    p.add_argument("--source", default=None, metavar="dv[:SERIAL]|dvnet://HOST:PORT[?imu=PORT]",
+                   help="read a live source in a child process instead of the local bus's player: a DV camera "
+                        "(DVXplorer/DAVIS; its IMU too) or DV network streams (events on PORT, IMU on ?imu=PORT); "
+                        "reconnected with back-off, its state in the status (source.*)")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="with --source: keep the raw events and IMU on this host, one ECD recording folder per "
+                        "connection (DIR/part-NNN; nvbm play reads each)")
     _link_args(p)
     p.set_defaults(func=prioritised(lambda a: cmd_frontend(rig=a.rig, local=a.local, stale_s=a.stale_s,
-                                                            sync_s=a.sync_s, **_link_kw(a))))
+                                                            sync_s=a.sync_s, source=a.source, record=a.record,
+                                                            **_link_kw(a))))
 
     p = sub.add_parser("backend", help="rover back end: PnP/Madgwick/TDKF and the fixed-lag smoother")
     p.add_argument("--rig", type=Path, required=True)

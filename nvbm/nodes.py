@@ -247,8 +247,14 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
                  sync_s: float = 0.01,
                  mode: str | None = None,
                  connect: str | None = None, listen: str | None = None, no_shm: bool = False, prefix: str = "nvbm",
-                 uav: str = "uav", rover: str = "rover", pki: Path | None = None) -> int:
-    """``nvbm frontend``: the UAV's front end (local bus in, NVBMs / tracks / IMU to the rover)."""
+                 uav: str = "uav", rover: str = "rover", pki: Path | None = None, source: str | None = None,
+                 record: Path | None = None) -> int:
+    """``nvbm frontend``: the UAV's front end (local bus in, NVBMs / tracks / IMU to the rover).
+
+    ``source``: a live input read by a child process that publishes on the local bus
+    (:mod:`nvbm.frontend.livesource`: ``dv[:SERIAL]``, ``dvnet://HOST:PORT[?imu=PORT]``); None: the local
+    bus's own publishers (``nvbm play``). ``record``: with ``source``, the raw input also goes to
+    ``record/part-NNN`` (ECD folders)."""
     from nvbm.frontend.ltkf import LtkfConfig
     from nvbm.frontend.node import FrontendNode
     from nvbm.frontend.pipeline import FrontEndConfig
@@ -258,6 +264,7 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
     check_seconds("--sync-s", sync_s, zero=True)
     r = _load_rig(rig)
     keys = _keys(prefix, uav, rover)
+    live = _live_source(source, record, r, Path(rig), local, prefix, uav, rover)
     stop = _stop_event()
     link_cfg = _link_config(zenoh, _options(mode, listen, connect, no_shm), pki, "frontend", uav, keys)
     with open_session(link_cfg) as ks, open_session(_local_config(local, listen=True)) as ls:
@@ -272,17 +279,51 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
         settle()
         kio.announce()
         lio.announce()
+        if live is not None:
+            node.source = live
+            live.start()
         try:
             node.run(stop)
         finally:
+            if live is not None:
+                live.stop()
             print(json.dumps({"frontend": node.counters() | {"rx_errors": lio.rx_errors() + kio.rx_errors()},
-                              "status": node.fe.status, "hops_ms": node.hops.summary()}, default=str), flush=True)
+                              "status": node.fe.status, "hops_ms": node.hops.summary(),
+                              **({"source": live.status()} if live is not None else {})}, default=str), flush=True)
             guard = _exit_if_closing_hangs()
             kio.heartbeat("stopping", 0.0, node.counters())
             lio.close()
             kio.close()
     guard.cancel()
     return 0
+
+
+def _live_source(source: str | None, record: Path | None, rig, rig_path: Path, local: str, prefix: str, uav: str,
+                 rover: str):
+    """The :class:`~nvbm.frontend.livesource.SourceSupervisor` of ``--source`` (None without one), checked
+    before any session opens: the spec, a DV camera's presence (``discover()``), ``--record``'s folder."""
+    if source is None:
+        if record is not None:
+            raise FlagError("--record: only with --source (a replay's input is already on disk)")
+        return None
+    from nvbm.frontend.livesource import (SourceSupervisor, check_camera, check_record_dir, child_argv, clock_note,
+                                          parse_source)
+
+    spec = parse_source(source)
+    if spec.kind == "dv":
+        log.info("frontend: camera %s found", check_camera(spec))
+    note = clock_note(spec, rig.camera_imu.time_offset_s)
+    if note:
+        log.warning("frontend: %s", note)
+    if record is not None:
+        check_record_dir(record)
+
+    def on_change(status: dict) -> None:
+        print(json.dumps({"source": status}, default=str), flush=True)
+
+    return SourceSupervisor(lambda gen: child_argv(spec, rig=rig_path.resolve(), local=local, generation=gen,
+                                                   prefix=prefix, uav=uav, rover=rover, record=record),
+                            on_change=on_change)
 
 
 def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str = "tdkf,smoother",
