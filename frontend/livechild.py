@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import signal
 import sys
 import threading
@@ -157,23 +158,35 @@ def pump(inp, spec: SourceSpec, rig, pub: Publisher, stop: threading.Event, stal
     now = time.monotonic()
     last = {"events": now, **({"imu": now} if spec.has_imu else {})}
     t_stats = now
+    try:
+        return _pump(inp, merger, pub, stop, stall_s, recorder, idle_s, last, t_stats)
+    finally:
+        say("source_stats", {"events": pub.events, "imu": pub.n_imu, "imu_held_out": merger.held_out})
+
+
+def _pump(inp, merger, pub, stop, stall_s, recorder, idle_s, last, t_stats) -> int:
     while not stop.is_set():
-        ev_b, imu_b = inp.poll()
-        now = time.monotonic()
         got = False
-        if ev_b is not None and ev_b.size():
-            ev = events_from_dv(ev_b.numpy())
-            merger.push_events(ev)
-            if recorder is not None:
-                recorder.write_events(ev)
-            last["events"] = now
-            got = True
-        if imu_b is not None and len(imu_b):
-            imu = imu_from_dv(imu_b)
-            merger.push_imu(imu, now)
-            if recorder is not None:
-                recorder.write_imu(imu)
-            last["imu"] = now
+        for _ in range(64):  # what the reader holds, before ordering and publishing (bounded: keep publishing)
+            ev_b, imu_b = inp.poll()
+            now = time.monotonic()
+            more = False
+            if ev_b is not None and ev_b.size():
+                ev = events_from_dv(ev_b.numpy())
+                merger.push_events(ev)
+                if recorder is not None:
+                    recorder.write_events(ev)
+                last["events"] = now
+                more = True
+            if imu_b is not None and len(imu_b):
+                imu = imu_from_dv(imu_b)
+                merger.push_imu(imu, now)
+                if recorder is not None:
+                    recorder.write_imu(imu)
+                last["imu"] = now
+                more = True
+            if not more:
+                break
             got = True
         for kind, data in merger.pop(now):
             pub.put(kind, data)
@@ -183,12 +196,13 @@ def pump(inp, spec: SourceSpec, rig, pub: Publisher, stop: threading.Event, stal
         if got:
             continue
         if not inp.running():
+            for kind, data in merger.pop(math.inf):  # what the stream sent before it ended goes out
+                pub.put(kind, data)
             raise _Exit(EXIT_ENDED, f"{inp.where}: the stream stopped (isRunning() is false)")
         silent = [k for k, t in last.items() if now - t > stall_s]
         if silent:
             raise _Exit(EXIT_ENDED, f"{inp.where}: no {' or '.join(silent)} for {stall_s:g} s (the stream stalled)")
         stop.wait(idle_s)
-    say("source_stats", {"events": pub.events, "imu": pub.n_imu, "imu_held_out": merger.held_out})
     return EXIT_STOPPED
 
 
@@ -216,9 +230,9 @@ def run(a: argparse.Namespace, stop: threading.Event) -> int:
             return pump(inp, spec, rig, pub, stop, a.stall_s, recorder)
         finally:
             if recorder is not None:
-                path = recorder.close()
-                say("source_recorded", {"path": str(path), "events": recorder.events, "imu": recorder.imu,
-                                        "dropped": recorder.dropped})
+                parts = recorder.close()
+                say("source_recorded", {"parts": [str(p) for p in parts], "events": recorder.events,
+                                        "imu": recorder.imu, "dropped": recorder.dropped})
             io.close()
 
 

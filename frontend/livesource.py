@@ -40,11 +40,11 @@ forward). No axis remapping is applied; the rig of a DV camera must therefore co
 camera-IMU calibration of that camera with its own IMU as dv-processing delivers it (Kalibr's
 ``T_cam_imu`` gives ``R_CB``, ``t_CB``), not from a data sheet's nominal axes.
 
-``--record DIR`` (:class:`LiveRecorder`): the raw input is kept on the UAV -- one ECD recording folder
-per connection, ``DIR/part-NNN`` (numbered in order) (``rig.toml``, ``events.txt``, ``imu.txt``; ``nvbm play`` reads each),
-written as ``DIR/part-NNN.partial`` and renamed at the connection's clean end (the rule of
-:mod:`nvbm.messages.outdir` for long-lived streams). Every batch is flushed as it is written, so a
-killed process leaves a ``.partial`` folder readable up to its last line.
+``--record DIR`` (:class:`LiveRecorder`): the raw input is kept on the UAV -- ECD recording folders
+``DIR/part-NNN``, numbered in order, one per connection and every 10 s of camera time (``rig.toml``,
+``events.npz``, ``imu.txt``; ``nvbm play`` reads each), each written as ``DIR/part-NNN.partial`` and
+renamed when complete (the rule of :mod:`nvbm.messages.outdir` for long-lived streams), so an
+interrupted run keeps every part but the open one.
 """
 
 from __future__ import annotations
@@ -323,41 +323,62 @@ class Merger:
 
 
 class LiveRecorder:
-    """One connection's raw input as an ECD recording folder ``DIR/part-NNN`` (see the module
-    docstring): ``rig.toml`` first, then events (the project's :class:`EventsTxtWriter`) and IMU
-    (``imu.txt`` lines as :func:`~nvbm.messages.formats.ecd.write_imu_txt` writes them) appended and
-    flushed batch by batch into ``part-NNN.partial``, renamed by :meth:`close`. Samples that go back
-    in time (which the ECD format refuses) are counted in ``dropped`` and not written."""
+    """The raw input as ECD recording folders ``DIR/part-NNN`` (see the module docstring): ``rig.toml``,
+    ``events.npz`` (the project's :class:`~nvbm.messages.formats.npz.EventsNpzWriter`: each batch is a
+    copy of its columns, cheap enough for the reader's loop at Mev/s, where formatting text is not)
+    and ``imu.txt`` (lines as :func:`~nvbm.messages.formats.ecd.write_imu_txt` writes them, flushed
+    batch by batch). A part is written as ``part-NNN.partial`` and renamed when it is closed: at the
+    connection's end, and every ``part_s`` seconds of camera time (so an interrupted run loses at most
+    the open part; the events of a part become readable when it is closed, the npz being assembled
+    then -- in a thread, not to stall the reader). Samples that go back in time (which the formats
+    refuse) are counted in ``dropped`` and not written."""
 
-    def __init__(self, folder: str | Path, rig):
-        from nvbm.messages.formats.ecd import EventsTxtWriter
+    def __init__(self, folder: str | Path, rig, part_s: float = 10.0):
+        self.folder, self.rig, self.part_s = Path(folder), rig, part_s
+        self.events = self.imu = self.dropped = 0
+        self.parts: list[Path] = []
+        self._t_ev = -math.inf
+        self._t_imu = -math.inf
+        self._t_part = None  # camera time the open part began
+        self._closing: list[threading.Thread] = []
+        self._open()
+
+    def _open(self) -> None:
+        from nvbm.messages.formats.npz import EventsNpzWriter
         from nvbm.messages.outdir import OutputError, partial_path
 
-        folder = Path(folder)
+        folder = self.folder
         try:
             folder.mkdir(parents=True, exist_ok=True)
             used = [int(p.name[5:8]) for p in folder.glob("part-[0-9][0-9][0-9]*") if p.name[5:8].isdigit()]
             self.final = folder / f"part-{max(used, default=-1) + 1:03d}"
             self.path = partial_path(self.final)
             self.path.mkdir()
-            rig.save(self.path / "rig.toml")
+            self.rig.save(self.path / "rig.toml")
             self._imu = open(self.path / "imu.txt", "w", encoding="ascii", newline="\n")
         except OSError as exc:
             raise OutputError(f"--record {folder}: cannot write {self.final} ({exc.strerror})") from None
-        self._events = EventsTxtWriter(self.path / "events.txt")
-        self._t_ev = -math.inf
-        self._t_imu = -math.inf
-        self.events = self.imu = self.dropped = 0
+        self._events = EventsNpzWriter(self.path / "events.npz")
+        self._n_imu_part = 0
+        self._t_part = None
+
+    def _roll(self, t: float) -> None:
+        if self._t_part is None:
+            self._t_part = t
+        elif t - self._t_part >= self.part_s:
+            self._close_part(background=True)
+            self._open()
+            self._t_part = t
 
     def write_events(self, ev: np.ndarray) -> None:
         if ev.shape[0] == 0:
             return
-        bad = ev["t"] < self._t_ev
-        if bad.any() or np.any(np.diff(ev["t"]) < 0):
+        if ev["t"][0] < self._t_ev or np.any(np.diff(ev["t"]) < 0):
             keep = ev["t"] >= np.maximum.accumulate(np.concatenate(([self._t_ev], ev["t"])))[:-1]
             self.dropped += int((~keep).sum())
             ev = ev[keep]
         if ev.shape[0]:
+            self._roll(float(ev["t"][0]))
             self._events.write(ev)
             self._t_ev = float(ev["t"][-1])
             self.events += int(ev.shape[0])
@@ -375,18 +396,38 @@ class LiveRecorder:
             self._imu.write("".join(lines))
             self._imu.flush()
             self.imu += len(lines)
+            self._n_imu_part += len(lines)
 
-    def close(self) -> Path:
-        """Close the files and rename the folder into place; returns the final path."""
-        self._events.close()
-        self._imu.close()
-        if self.imu == 0:  # events only (an external IMU): no imu.txt rather than an empty one
-            (self.path / "imu.txt").unlink()
-        from nvbm.messages.outdir import write_marker
+    def _close_part(self, background: bool) -> None:
+        events, imu, path, final, n_imu = self._events, self._imu, self.path, self.final, self._n_imu_part
+        imu.close()
+        if n_imu == 0:  # events only (an external IMU): no imu.txt rather than an empty one
+            (path / "imu.txt").unlink()
+        self.parts.append(final)
 
-        write_marker(self.path, "recording")
-        os.rename(self.path, self.final)
-        return self.final
+        def finish() -> None:
+            from nvbm.messages.outdir import write_marker
+
+            try:
+                events.close()  # assembles events.npz
+                write_marker(path, "recording")
+                os.rename(path, final)
+            except Exception:
+                log.exception("record: could not finish %s", final)
+
+        if background:
+            th = threading.Thread(target=finish, name="record-close", daemon=False)
+            th.start()
+            self._closing.append(th)
+        else:
+            finish()
+
+    def close(self) -> list[Path]:
+        """Close the open part (and wait for the earlier ones); returns every part written."""
+        self._close_part(background=False)
+        for th in self._closing:
+            th.join()
+        return self.parts
 
 
 def check_record_dir(folder: str | Path) -> Path:

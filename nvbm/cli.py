@@ -352,8 +352,8 @@ def add_node_commands(sub) -> None:
                         "(DVXplorer/DAVIS; its IMU too) or DV network streams (events on PORT, IMU on ?imu=PORT); "
                         "reconnected with back-off, its state in the status (source.*)")
     p.add_argument("--record", type=Path, default=None, metavar="DIR",
-                   help="with --source: keep the raw events and IMU on this host, one ECD recording folder per "
-                        "connection (DIR/part-NNN; nvbm play reads each)")
+                   help="with --source: keep the raw events and IMU on this host, ECD recording folders "
+                        "DIR/part-NNN (one per connection and per 10 s; nvbm play reads each)")
     _link_args(p)
     p.set_defaults(func=prioritised(lambda a: cmd_frontend(rig=a.rig, local=a.local, stale_s=a.stale_s,
                                                             sync_s=a.sync_s, source=a.source, record=a.record,

@@ -254,7 +254,7 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
     ``source``: a live input read by a child process that publishes on the local bus
     (:mod:`nvbm.frontend.livesource`: ``dv[:SERIAL]``, ``dvnet://HOST:PORT[?imu=PORT]``); None: the local
     bus's own publishers (``nvbm play``). ``record``: with ``source``, the raw input also goes to
-    ``record/part-NNN`` (ECD folders)."""
+    ``record/part-NNN`` (ECD folders, one per connection and per 10 s)."""
     from nvbm.frontend.ltkf import LtkfConfig
     from nvbm.frontend.node import FrontendNode
     from nvbm.frontend.pipeline import FrontEndConfig

@@ -11,7 +11,7 @@ event: seconds for a million events), then sent once a client is connected to bo
 real time x ``--rate``: the IMU sample at camera time ``t`` at wall ``t0 + (t - t_first) / rate``, the
 events up to ``t`` just before it, as ``nvbm play`` paces them.
 
-At the end (``T1`` or the recording's end) it waits for the queues to drain, prints ``{"dv_stream":
+At the end (``T1`` or the recording's end) it waits for the queues to drain (``--drain-s``), prints ``{"dv_stream":
 {...}}`` and leaves with ``os._exit``: the servers close with the process, as when DV is stopped
 (dv-processing 2.1's ``NetworkWriter`` destructor does not return once a client has been connected).
 """
@@ -37,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--until-s", type=float, default=np.inf)
     p.add_argument("--rate", type=float, default=1.0)
     p.add_argument("--wait-s", type=float, default=240.0, help="for the clients")
+    p.add_argument("--drain-s", type=float, default=300.0, help="at the end, for the queues to drain")
     a = p.parse_args(argv)
 
     import dv_processing as dv
@@ -93,11 +94,12 @@ def main(argv: list[str] | None = None) -> int:
         v = dv.IMUPacket().elements
         v.append(samples[j])
         w_imu.writeImu(v)
-    t_end = time.monotonic() + 10.0
+    t_end = time.monotonic() + a.drain_s  # a loaded host's client can lag seconds behind real time
     while (w_ev.getQueuedPacketCount() or w_imu.getQueuedPacketCount()) and time.monotonic() < t_end:
         time.sleep(0.01)
+    queued = w_ev.getQueuedPacketCount() + w_imu.getQueuedPacketCount()
     time.sleep(0.3)
-    print(json.dumps({"dv_stream": {"events": len(t_us), "imu": len(samples), "late_ms_max": round(late * 1e3, 1),
+    print(json.dumps({"dv_stream": {"events": len(t_us), "imu": len(samples), "late_ms_max": round(late * 1e3, 1), "queued_at_exit": queued,
                                     "t_first": t0, "t_last": float(tc[-1])}}), flush=True)
     os._exit(0)
 

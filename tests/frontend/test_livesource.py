@@ -217,31 +217,34 @@ def test_merger_without_imu_and_with_a_stalled_imu():
 # ----------------------------------------------------------------------------- recording
 
 
-def test_live_recorder_writes_ecd_parts_readable_while_partial_and_after(tmp_path):
+def test_live_recorder_writes_ecd_parts_per_connection_and_per_part_s(tmp_path):
     from nvbm.messages.recording import open_recording
     from nvbm.sim.scenarios import get_scenario
 
     rig = get_scenario("tiny").rig
     out = check_record_dir(tmp_path / "flight")
-    r = LiveRecorder(out, rig)
+    r = LiveRecorder(out, rig, part_s=1.0)
     assert r.path.name == "part-000.partial"
     r.write_events(_ev([0.001, 0.002]))
     r.write_events(_ev([0.0015, 0.003]))  # 0.0015 went back: dropped, counted
     r.write_imu(_imu([0.005, 0.010]))
     r.write_imu(_imu([0.010, 0.015]))  # a repeated time: dropped
     assert r.dropped == 2
-    # a killed process leaves the .partial folder: what was written is readable
-    got = open_recording(r.path)
-    assert np.concatenate(list(got.events()))["t"].tolist() == [0.001, 0.002, 0.003]
-    assert got.imu()["t"].tolist() == [0.005, 0.010, 0.015]
-    final = r.close()
-    assert final == out / "part-000" and not r.path.exists()
-    again = open_recording(final)
-    assert again.imu().shape[0] == 3
+    assert (r.path / "imu.txt").read_text().count("\n") == 3  # flushed as written
+    r.write_events(_ev([1.5, 1.6]))  # a second of camera time later: part-000 is closed, part-001 opened
+    r.write_imu(_imu([1.55]))
+    parts = r.close()
+    assert [p.name for p in parts] == ["part-000", "part-001"]
+    assert sorted(p.name for p in out.iterdir()) == [".nvbm", "part-000", "part-001"]
+    first, second = (open_recording(p) for p in parts)
+    assert np.concatenate(list(first.events()))["t"].tolist() == [0.001, 0.002, 0.003]
+    assert first.imu()["t"].tolist() == [0.005, 0.010, 0.015]
+    assert np.concatenate(list(second.events()))["t"].tolist() == [1.5, 1.6] and second.imu()["t"].tolist() == [1.55]
+    assert (r.events, r.imu) == (5, 4)
     r2 = LiveRecorder(check_record_dir(out), rig)  # a restarted front end adds the next part
-    assert r2.final.name == "part-001"
+    assert r2.final.name == "part-002"
     r2.write_events(_ev([5.0]))
-    assert r2.close().name == "part-001" and not (out / "part-001" / "imu.txt").exists()
+    assert [p.name for p in r2.close()] == ["part-002"] and not (out / "part-002" / "imu.txt").exists()
 
 
 def test_record_dir_refuses_a_folder_of_other_files(tmp_path):
