@@ -165,6 +165,7 @@ def pump(inp, spec: SourceSpec, rig, pub: Publisher, stop: threading.Event, stal
 
 
 def _pump(inp, merger, pub, stop, stall_s, recorder, idle_s, last, t_stats) -> int:
+    ended = False
     while not stop.is_set():
         got = False
         for _ in range(64):  # what the reader holds, before ordering and publishing (bounded: keep publishing)
@@ -196,6 +197,10 @@ def _pump(inp, merger, pub, stop, stall_s, recorder, idle_s, last, t_stats) -> i
         if got:
             continue
         if not inp.running():
+            if not ended:  # what the reader's thread still parses after the end: one more round
+                ended = True
+                stop.wait(0.2)
+                continue
             for kind, data in merger.pop(math.inf):  # what the stream sent before it ended goes out
                 pub.put(kind, data)
             raise _Exit(EXIT_ENDED, f"{inp.where}: the stream stopped (isRunning() is false)")

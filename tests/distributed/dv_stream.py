@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     while (w_ev.getQueuedPacketCount() or w_imu.getQueuedPacketCount()) and time.monotonic() < t_end:
         time.sleep(0.01)
     queued = w_ev.getQueuedPacketCount() + w_imu.getQueuedPacketCount()
-    time.sleep(0.3)
+    time.sleep(1.0)  # the last packets leave the sockets
     print(json.dumps({"dv_stream": {"events": len(t_us), "imu": len(samples), "late_ms_max": round(late * 1e3, 1), "queued_at_exit": queued,
                                     "t_first": t0, "t_last": float(tc[-1])}}), flush=True)
     os._exit(0)
