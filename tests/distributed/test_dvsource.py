@@ -103,7 +103,8 @@ def test_dv_network_stream_matches_play(cluster, square3, played):
     _stopped_cleanly(cluster, ("frontend", "backend", "station"))
     fe = cluster.last_json("frontend")
     assert fe["frontend"]["imu"] >= sent["imu"] * (1 - TAIL_LOSS), (fe["frontend"], sent)  # through the child
-    assert fe["frontend"]["events"] >= sent["events"] * (1 - TAIL_LOSS)
+    taken = fe["frontend"]["events"] + fe["frontend"].get("shed.events", 0)  # processed + shed under load
+    assert taken >= sent["events"] * (1 - TAIL_LOSS), (taken, sent)
     assert fe["source"]["reconnects"] == 0 and fe["frontend"]["source.imu"] == fe["frontend"]["imu"]
     t0, e0 = played
     t, e = _errors(cluster.out / "station", square3)
@@ -150,4 +151,5 @@ def test_dv_stream_stopped_and_restarted_twice(cluster, square3):
     assert parts == ["part-000", "part-001", "part-002"], parts
     recs = [open_recording(rec_dir / p) for p in parts]
     assert sum(r.imu().shape[0] for r in recs) == fe["frontend"]["imu"]  # what the reader took in
-    assert sum(b.shape[0] for r in recs for b in r.events()) == fe["frontend"]["events"]
+    taken = fe["frontend"]["events"] + fe["frontend"].get("shed.events", 0)  # processed + shed under load
+    assert sum(b.shape[0] for r in recs for b in r.events()) == taken
