@@ -314,6 +314,7 @@ class FrontendNode:
         self.keys = keys
         self.local, self.link = local, link
         self.stats = FrontendStats()
+        self.source = None  # a live source's supervisor (``--source``): its counters join the status
         self._feedback: BackendFeedback | None = None
         self._fb_lock = threading.Lock()
         self._fb_cond = threading.Condition(self._fb_lock)
@@ -502,7 +503,7 @@ class FrontendNode:
                 "calibration_rx": s.calibration_rx, "calibration_changes": s.calibration_changes,
                 "calibration_version": float(self.fe.calibration_version),
                 **{f"time_dropped.{k}": v for k, v in s.time_dropped.items()}, **self.clock.counters(),
-                **self.shed_counters()}
+                **self.shed_counters(), **(self.source.counters() if self.source is not None else {})}
 
     def shed_counters(self) -> dict[str, float]:
         """The overload counters (module docstring): the level now and at most, what was shed, the inbox."""

@@ -352,9 +352,17 @@ def add_node_commands(sub) -> None:
     p.add_argument("--sync-s", type=float, default=0.01,
                    help="wait this long for the back end's answer to the previous IMU sample (default 0.01 s)")
     p.add_argument("--no-roi", action="store_true", help=NO_ROI_HELP)
+    p.add_argument("--source", default=None, metavar="dv[:SERIAL]|dvnet://HOST:PORT[?imu=PORT]",
+                   help="read a live source in a child process instead of the local bus's player: a DV camera "
+                        "(DVXplorer/DAVIS; its IMU too) or DV network streams (events on PORT, IMU on ?imu=PORT); "
+                        "reconnected with back-off, its state in the status (source.*)")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="with --source: keep the raw events and IMU on this host, ECD recording folders "
+                        "DIR/part-NNN (one per connection and per 10 s; nvbm play reads each)")
     _link_args(p)
     p.set_defaults(func=prioritised(lambda a: cmd_frontend(rig=a.rig, local=a.local, stale_s=a.stale_s,
-                                                            sync_s=a.sync_s, roi=not a.no_roi, **_link_kw(a))))
+                                                            sync_s=a.sync_s, roi=not a.no_roi, source=a.source,
+                                                            record=a.record, **_link_kw(a))))
 
     p = sub.add_parser("backend", help="rover back end: PnP/Madgwick/TDKF and the fixed-lag smoother")
     p.add_argument("--rig", type=Path, required=True)
