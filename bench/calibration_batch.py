@@ -9,16 +9,21 @@ given rig's camera and the IMU put on its clock, as the runner does.
 
     .venv/bin/python bench/calibration_batch.py REC [REC ...] --seeds 1 2 3 [--cases exact declared mis mis-fixed]
         [--only focal pp mount lever clock leds] [--floor] [--single-stage] [--focal on|off] [--correlation-s S]
+        [--imu-noise-scale K] [--rig-sigma]
 
 Prints per case: mean per-axis position error (mm, % of the mean range), and the calibration
 errors (focal %, R_CB deg, clock ms, principal point px, lever arm mm, map rms mm, map shape mm:
-rms after the best similarity). ``--only``: the mis cases get only these errors (an error budget,
+rms after the best similarity), and where the position error lies (:func:`error_split`: its
+mean along the line of sight as % of range -- the focal length's signature -- and what is left
+after removing the estimated map's frame error; the focal length's posterior sigma). ``--only``: the mis cases get only these errors (an error budget,
 one at a time; the draws are the same as all at once). ``--floor``: per seed, the survey's shape
 error and the position error its frame error alone implies along the flight (the best rigid or
 similarity transform of the true LEDs onto the surveyed ones, 6-DOF or yaw-only, applied to the
 true trajectory): what an estimator that learns the map's shape perfectly still has.
 ``--single-stage``, ``--focal``, ``--correlation-s``: the batch form's one-graph calibration,
-``ESTIMATE_FOCAL``, ``MAP_CORRELATION_S``, for comparison.
+``ESTIMATE_FOCAL``, ``MAP_CORRELATION_S``, for comparison; ``--imu-noise-scale``: the smoother's
+``imu_noise_scale`` (the IMU's information on metric scale, hence on the focal length);
+``--rig-sigma``: the recording's own LED sigmas instead of 3 mm.
 """
 
 from __future__ import annotations
@@ -146,6 +151,27 @@ def position_error(data: dict, est) -> tuple[float, float]:
     return e, 100.0 * e / float(np.mean(m["range_m"]))
 
 
+def error_split(data: dict, est, cal, truth: Rig) -> dict:
+    """Where the position error lies: ``radial_pct`` -- the mean error along the line of sight
+    from L's origin, as % of range (a focal-length error is a range bias: ``r ∝ f`` for a given
+    image); ``map_aligned_mm`` -- the mean per-axis error after moving the estimate by the rigid
+    transform that best maps the estimated map onto the true one (what is left without the map's
+    frame error, which the survey sets); ``map_vs_survey_mdeg`` -- the rotation between the
+    estimated map and the survey it was given (the map's gauge follows the survey when ~0)."""
+    te = np.array([e.t_s for e in est])
+    pe = np.array([e.p_LB for e in est])
+    gt = data["gt"]
+    keep = te >= gt["t"][0] + 1.0  # as position_error: after the first second
+    te, pe = te[keep], pe[keep]
+    pg = np.stack([np.interp(te, gt["t"], gt[k]) for k in ("px", "py", "pz")], -1)
+    r = np.linalg.norm(pg, axis=1)
+    d = pe - pg
+    o = np.argsort(truth.landmark_ids)
+    _, R, t = align_points(cal.landmark_positions, truth.landmark_positions[o], scale=False)
+    return {"radial_pct": 100.0 * float(np.mean(np.sum(d * pg, 1) / r ** 2)),
+            "map_aligned_mm": 1e3 * float(np.mean(np.abs(pe @ R.T + t - pg)))}
+
+
 def calibration_errors(cal, truth: Rig) -> dict:
     """Errors of a Calibration against the true rig."""
     cam, tc = cal.camera, truth.camera
@@ -177,6 +203,8 @@ def main(argv=None) -> int:
                     help="the batch form's one-graph calibration (MAP_TWO_STAGE off), for comparison")
     ap.add_argument("--focal", choices=("on", "off"), help="override calibration.ESTIMATE_FOCAL")
     ap.add_argument("--correlation-s", type=float, help="override calibration.MAP_CORRELATION_S")
+    ap.add_argument("--imu-noise-scale", type=float, help="override SmootherConfig.imu_noise_scale")
+    ap.add_argument("--rig-sigma", action="store_true", help="keep the recording's LED sigmas (default 3 mm)")
     args = ap.parse_args(argv)
     from nvbm.backend.smoother import batch, calibration
 
@@ -190,7 +218,7 @@ def main(argv=None) -> int:
 
     for rec in args.recordings:
         data = frontend_cache(rec)
-        truth = with_sigma(load_rig(rec / "rig.toml"))
+        truth = load_rig(rec / "rig.toml") if args.rig_sigma else with_sigma(load_rig(rec / "rig.toml"))
         if args.floor:
             o = np.argsort(truth.landmark_ids)
             for seed in args.seeds:
@@ -211,9 +239,14 @@ def main(argv=None) -> int:
                 else:
                     rig, mode = miscalibrate(truth, seed, tuple(args.only)), ("fixed" if case == "mis-fixed" else "online")
                 t0 = time.perf_counter()
-                est, sm = run_batch(data, rig, calibration=mode)
+                extra = {} if args.imu_noise_scale is None else {"imu_noise_scale": args.imu_noise_scale}
+                est, sm = run_batch(data, rig, calibration=mode, **extra)
                 e, pct = position_error(data, est)
-                errs = calibration_errors(sm.calibration(), truth)
+                cal = sm.calibration()
+                errs = calibration_errors(cal, truth)
+                errs.update(error_split(data, est, cal, truth))
+                if cal.sigma.focal_rel is not None:
+                    errs["focal_sigma_pct"] = 100.0 * float(cal.sigma.focal_rel)
                 print(f"{rec.name} {case:9s} seed={seed} pos={1e3 * e:6.2f} mm {pct:6.4f} % "
                       + " ".join(f"{k}={v:+.3f}" for k, v in errs.items())
                       + f" obs={','.join(sm.calibration().observed)} ({time.perf_counter() - t0:.0f} s)", flush=True)
