@@ -26,6 +26,14 @@ from .factors import (
 )
 from .timing import Timed
 
+#: The pose stage's landmark priors (two-stage solve): the survey's (False) or the map the
+#: calibration stage learned, at its posterior sigmas (True). The learned map's shape is better
+#: than a 2 mm survey's, but the pose stage placed on it was worse on an exact survey (its shape
+#: is then only the centroids' correlated errors) and on one of two miscalibrated draws
+#: (simulated 10 s paper-square flights, docs/measurements.md); the refined intrinsics, mount and
+#: clock are used either way, and :meth:`BatchSmoother.calibration` reports the learned map.
+POSE_STAGE_LEARNED_MAP = False
+
 
 class BatchSmoother:
     """Offline smoother: the fixed-lag factors over a whole recording, solved by Levenberg-Marquardt.
@@ -40,7 +48,7 @@ class BatchSmoother:
     ``MAP_STRIDE_S`` apart, each projection counted as ``1 / MAP_CORRELATION_S`` independent views
     per second (the centroid errors' correlation), the clock offset by its profile -- then the
     pose solve, the fixed form's graph on the rig the first stage refined (its trajectory the
-    initial one). :meth:`calibration` reads the calibration solve's posterior; the estimates are
+    initial one; the survey's landmarks unless ``POSE_STAGE_LEARNED_MAP``). :meth:`calibration` reads the calibration solve's posterior; the estimates are
     the pose solve's. With ``MAP_TWO_STAGE`` off, one graph holds everything at the full rate.
     """
 
@@ -237,6 +245,8 @@ class BatchSmoother:
         tilt = self.rig.uncertainty.gravity_tilt_deg if self._f.estimate_gravity else None
         rig2 = replace(cal1.apply(self.rig, with_sigmas=True), imu=self.rig.imu,
                        uncertainty=Uncertainty(gravity_tilt_deg=tilt))
+        if not POSE_STAGE_LEARNED_MAP:
+            rig2 = replace(rig2, landmarks=self.rig.landmarks)
         f2 = Factors(rig2, replace(cfg, calibration="fixed" if tilt is None else "online"))
         if cal.distorted:
             uv2 = [undistort_pixels(rig2.camera, z) for z in zs]

@@ -40,7 +40,8 @@ L are the states and landmarks):
   (on an exact survey the pose error grows, and a free focal length goes confidently wrong with
   it). The batch form therefore solves in two stages (:data:`MAP_TWO_STAGE`): the calibration
   variables and the map on decimated keyframes with each projection's information divided by
-  the correlation length, then the poses with the fixed form's graph on the refined rig.
+  the correlation length, then the poses with the fixed form's graph on the refined rig (its
+  intrinsics, mount and clock; the landmarks the survey's: ``batch.POSE_STAGE_LEARNED_MAP``).
 
 A component the rig does not declare (say the focal length when only ``principal_px`` is, or the
 lever arm when only the mount is) is held by a prior of :data:`HELD_SIGMA` of its unit: the

@@ -223,9 +223,9 @@ def _calibration_errors(cal, truth):
 
 def test_exact_rig_with_declared_uncertainty_is_no_worse(calibration_flight):
     """An exact rig with the table declared: the calibration stays near the truth (the declared
-    focal length and lever arm at their priors). The position error grows, though boundedly: the
-    persistent map learns a shape from the data where the survey was exact (issue 16's 5 % target
-    is not met by the batch form; the 0.5 s landmark segments meet it but do not learn the map)."""
+    focal length and lever arm at their priors), and the position error is within issue 16's 5 %
+    of the fixed rig's (1.0 % here): the pose stage stands on the survey, not on the map the
+    calibration stage learned from the centroids' errors (POSE_STAGE_LEARNED_MAP)."""
     flight, (exact, _) = calibration_flight
     ests, sm = run(flight, replace(flight.rig, uncertainty=DECLARED))
     cal = sm.calibration()
@@ -233,17 +233,19 @@ def test_exact_rig_with_declared_uncertainty_is_no_worse(calibration_flight):
     assert focal < 1e-8 and cal.sigma.focal_rel == DECLARED.focal_rel and "focal_rel" not in cal.observed
     assert mount < 0.5 * 0.15 and clock < 0.5 * DECLARED.time_offset_s
     e0, e1 = errors(flight, exact)[0].mean(), errors(flight, ests)[0].mean()
-    assert e1 < 2.0 * e0, (e0, e1)
+    assert e1 < 1.05 * e0, (e0, e1)
 
 
 @pytest.fixture
 def white_noise(monkeypatch):
     """The batch form's calibration solve told the truth about these flights' centroid errors:
-    white (correlated over one keyframe), every keyframe used (MAP_STRIDE_S, MAP_CORRELATION_S)."""
+    white (correlated over one keyframe), every keyframe used (MAP_STRIDE_S, MAP_CORRELATION_S);
+    with white errors the learned map is worth placing the poses on (POSE_STAGE_LEARNED_MAP)."""
     from nvbm.backend.smoother import batch
 
     monkeypatch.setattr(batch, "MAP_STRIDE_S", 0.01)
     monkeypatch.setattr(batch, "MAP_CORRELATION_S", 0.01)
+    monkeypatch.setattr(batch, "POSE_STAGE_LEARNED_MAP", True)
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
