@@ -45,6 +45,27 @@ extrinsic, lever arm and map; gravity), also after a restart or a gap reset. Tra
 with another version than the TDKF's (the front end switches at its own pace) are carried to the
 TDKF's camera through their raw pixels (``tracks_recalibrated``; an unknown version is used as
 it is and counted in ``tracks_calibration_unknown``).
+
+Moving rover (``options.rover_model``, :mod:`nvbm.backend.rover_live`): the TDKF host subscribes
+the rover's own IMU (``nvbm/<rover>/rover_imu``, the rover's bus, put by its IMU driver or ``nvbm
+play --role rover``) and hands it to a :class:`~nvbm.backend.rover_live.LiveRover` that the
+filter holds as its ``rover`` (the offline runner's relative kinematics, fed sample by sample).
+Default (``None``): ``static`` until a rover IMU is heard, then ``imu`` as soon as its first
+``tilt_init_s`` (0.5 s) give gravity's direction -- the node never waits for it at start. A stream
+silent for more than ``rover_stale_s`` (wall time of arrival, checked by the loop at least every
+50 ms) is ``stale``: logged once, the filter falls back to the constant-velocity model with the
+rover's last rate and gravity direction carried over, and returns to ``imu`` when samples come
+again. Each change is put at once in an extra heartbeat (``rover_imu.state``, ``rover_model``:
+indices of :data:`~nvbm.messages.feedback.ROVER_IMU_STATES` / ``ROVER_MODEL_CODES``), so the
+station sees it within a loop period and a transit. Every TDKF estimate carries the rover's rate in
+L (``Estimate.rover_w_L``) for the front end's LTKF.
+
+Clocks (:mod:`nvbm.messages.clocksync`): the TDKF host puts a clock-sync request on
+``<rover>/clock/ping`` every ``clock_ping_s``; the front end answers on ``<uav>/clock/pong``; the
+estimate of ``clock_UAV - clock_rover`` (offset and drift, heartbeat ``clock.*``) is added to the
+rig's ``[rover_imu] time_offset_s`` to put the rover IMU's stamps on the camera clock.
+``clock_offset_s`` shifts this node's clock for the exchange (a test hook: two "computers" on one
+host; ``nvbm play --role rover --clock-offset-s`` shifts the rover IMU's stamps by the same).
 """
 
 from __future__ import annotations
@@ -58,6 +79,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nvbm.messages.calibration import Calibration
+from nvbm.messages.clocksync import ClockSyncEstimator, NodeClock
 from nvbm.messages.camera import distort_pixels, undistort_pixels
 from nvbm.messages.events import ESTIMATE_DTYPE, STATUS_OK
 from nvbm.messages.keys import Keys
@@ -65,10 +87,11 @@ from nvbm.messages.ratelimit import RateLimitedLog
 from nvbm.messages.rig import Rig
 from nvbm.messages.streamclock import JUMP, RESTART, ClockConfig, StreamClock
 from nvbm.messages.transport import HopLog, NodeIO, Received
-from nvbm.messages.wire import (CalibrationMsg, ImuBatch, NvbmBatch, TrackSet, WireLimits, calibration_msg,
+from nvbm.messages.wire import (CalibrationMsg, ClockSync, ImuBatch, NvbmBatch, TrackSet, WireLimits, calibration_msg,
                                 estimate_from_row)
 
 from .pipeline import BackEnd, BackEndConfig
+from .rover_live import LiveRover
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +110,10 @@ class BackendNodeOptions:
     clock: ClockConfig = ClockConfig()  # the input boundary (messages/streamclock.py)
     calibration: str = "fixed"  # "online": publish and use the smoother's calibration (module docstring)
     calibration_period_s: float = 1.0  # the calibration is re-published this often (and at each new version)
+    rover_model: str | None = None  # --rover-model: None (auto), static, constant-velocity, imu (module docstring)
+    rover_stale_s: float = 0.3  # the rover IMU is stale after this long without a sample (wall time)
+    clock_ping_s: float = 0.2  # clock-sync requests this often
+    clock_offset_s: float = 0.0  # this node's clock offset for the exchange (a test hook; module docstring)
 
     def __post_init__(self) -> None:
         bad = [e for e in self.estimators if e not in ESTIMATORS]
@@ -98,6 +125,9 @@ class BackendNodeOptions:
                              f"{self.calibration!r}")
         if not (self.calibration_period_s > 0):
             raise ValueError(f"BackendNodeOptions.calibration_period_s: expected > 0, got {self.calibration_period_s!r}")
+        for name in ("rover_stale_s", "clock_ping_s"):
+            if not (getattr(self, name) > 0):
+                raise ValueError(f"BackendNodeOptions.{name}: expected > 0, got {getattr(self, name)!r}")
 
 
 class RigCalibration:
@@ -133,6 +163,16 @@ class BackendNode:
         self._cal_last_put = -np.inf  # monotonic time of the last put
         self._cal_last_version = -1
         self.be = BackEnd(rig, config) if "tdkf" in options.estimators else None
+        # the rover's model and its IMU stream's state (the TDKF's; the smoother keeps the static model)
+        self.rover = LiveRover(rig, options.rover_model, stale_s=options.rover_stale_s,
+                               accel_bias_random_walk=(config or BackEndConfig()).accel_bias_random_walk) \
+            if self.be is not None else None
+        self._attach_rover(self.be)
+        self._beat_now = False  # a rover IMU change: the loop puts a heartbeat at once
+        self.node_clock = NodeClock(options.clock_offset_s)
+        self.clock_sync = ClockSyncEstimator()
+        self._pings: deque = deque(maxlen=64)  # t1_ns of the newest requests (an answer to another's is ignored)
+        self._ping_seq = 0
         self.smoother = self._new_smoother() if "smoother" in options.estimators else None
         # the smoother lives in the loop's thread only: a restart (in a callback thread) raises _sm_gen, and
         # the loop builds a fresh smoother and drops the input of older generations (_sm_built)
@@ -183,6 +223,14 @@ class BackendNode:
             self.put_calibration = io.publisher("calibration", keys.calibration, drop=True, priority="data_low")
         if self.online and self.be is not None:
             io.subscribe("calibration", keys.calibration, CalibrationMsg, callback=self._on_calibration, limits=limits)
+        self.put_ping = None
+        if self.be is not None:
+            self.rover_clock = StreamClock(options.clock)  # the rover IMU's data clock, its own boundary
+            self.counters["time_dropped.rover_imu"] = 0
+            io.subscribe("rover_imu", keys.rover_imu, ImuBatch, callback=self._on_rover_imu,
+                         limits=WireLimits.for_rover_imu(rig))
+            self.put_ping = io.publisher("clock_ping", keys.clock_ping, drop=True, priority="interactive_high")
+            io.subscribe("clock_pong", keys.clock_pong, ClockSync, callback=self._on_pong, limits=limits)
 
     def _new_smoother(self):
         from dataclasses import fields, replace
@@ -199,7 +247,61 @@ class BackendNode:
         be = BackEnd(self.rig, self._config)
         if self.calibration is not None:
             be.set_calibration(self.calibration)
+        if self.rover is not None:
+            self.rover.reset()
+        self._attach_rover(be)
         return be
+
+    # ------------------------------------------------------------------ the rover's IMU and the clocks
+    def _attach_rover(self, be: BackEnd | None) -> None:
+        """The filter reads the rover model in use (``None`` for static) with its bias random walk."""
+        if be is None or self.rover is None:
+            return
+        be.rover = self.rover if self.rover.model != "static" else None
+        rw = self.rover.tdkf_random_walk()
+        if be.tdkf.accel_bias_random_walk != rw:
+            be.tdkf.accel_bias_random_walk = rw
+            be.tdkf._dt_cached = None  # (its matrices are rebuilt at the next step)
+
+    def _rover_changed(self, what: str | None) -> None:
+        """A change of the rover IMU's state or of the model (the caller holds ``_filter_lock``)."""
+        if what is None:
+            return
+        (log.warning if self.rover.state == "stale" else log.info)("backend: %s [rover IMU %s, model %s]", what,
+                                                                    self.rover.state, self.rover.model)
+        self._attach_rover(self.be)
+        self._beat_now = True
+
+    def _on_rover_imu(self, r: Received) -> None:
+        """Rover IMU samples (Zenoh's thread): through their clock, into the rover model."""
+        s = r.msg.samples()
+        now, wall = time.monotonic(), time.time()
+        with self._filter_lock:
+            ok = []
+            for j, t in enumerate(s["t"].tolist()):
+                a = self.rover_clock.check(t, j)
+                self.counters["time_dropped.rover_imu"] += len(a.dropped)
+                ok.extend(a.accepted)
+            if ok:
+                self._rover_changed(self.rover.add(s[ok], now, wall))
+
+    def step_clock(self) -> None:
+        """A clock-sync request (the loop, every ``clock_ping_s``)."""
+        t1 = self.node_clock.now_ns()
+        self._ping_seq += 1
+        self._pings.append(t1)
+        self.put_ping(ClockSync(self._ping_seq, t1, t1))
+
+    def _on_pong(self, r: Received) -> None:
+        """The front end's answer (Zenoh's thread): one exchange for the estimate, which the rover model takes."""
+        t4 = self.node_clock.now_ns()
+        m: ClockSync = r.msg
+        if m.t1_ns not in self._pings:
+            self.counters["clock_foreign"] = self.counters.get("clock_foreign", 0) + 1
+            return
+        with self._filter_lock:
+            if self.clock_sync.add(m.t1_ns * 1e-9, m.t2_ns * 1e-9, m.t3_ns * 1e-9, t4 * 1e-9):
+                self.rover.set_clock_offset(self.clock_sync.offset_s(t4 * 1e-9))
 
     # ------------------------------------------------------------------ calibration
     def calibration_source(self):
@@ -365,7 +467,7 @@ class BackendNode:
             return
         fb = self.be.feedback()
         self._publish("tdkf", row[-1:], compute_ms, origin_ns, hops, feedback=fb is not None,
-                      gyro_bias_B=None if fb is None else fb.gyro_bias_B)
+                      gyro_bias_B=None if fb is None else fb.gyro_bias_B, rover_w_L=self.be.rover_rate_L())
         self.counters["tdkf_ms_max"] = max(self.counters["tdkf_ms_max"], compute_ms)
 
     def on_tracks(self, msg: TrackSet, recv_ns: int = 0, picked_ns: int = 0) -> None:
@@ -486,6 +588,8 @@ class BackendNode:
         c.update(self.clock.counters())
         if self.be is not None:
             c.update({f"tdkf.{k}": v for k, v in self.be.stats.items()})
+            c.update(self.rover.counters())
+            c.update(self.clock_sync.counters())
         if self.smoother is not None:
             c.update({f"smoother.{k}": v for k, v in self.smoother.stats.items() if isinstance(v, (int, float))})
         return c
@@ -510,7 +614,7 @@ class BackendNode:
         import queue
 
         inbox = self.io.inbox
-        last_hb = last_cal = 0.0
+        last_hb = last_cal = last_ping = 0.0
         hold_poll = max(self.options.hold_s / 4, 0.001)
         while not stop.is_set():
             # the smoother's waits are short; the filter's loop part is only its hold_s timeout
@@ -530,6 +634,15 @@ class BackendNode:
             if self.smoother is not None and inbox.empty():
                 self._safely(self.step_smoother, time.time_ns())
             now = time.monotonic()
+            if self.rover is not None:
+                with self._filter_lock:
+                    self._safely(lambda: self._rover_changed(self.rover.check(now)))
+                if self.put_ping is not None and now - last_ping >= self.options.clock_ping_s:
+                    last_ping = now
+                    self._safely(self.step_clock)
+            if self._beat_now:
+                self._beat_now = False
+                last_hb = 0.0  # the change goes out now, not at the next second
             if self.put_calibration is not None and now - last_cal >= 0.1:  # polled at 10 Hz, put at 1 Hz or new
                 last_cal = now
                 self._safely(self.step_calibration, now)

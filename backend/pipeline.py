@@ -301,7 +301,14 @@ class BackEnd:
         if np.sqrt(np.max(np.diag(P)[3:6])) > self.config.feedback_max_vel_std_mps:
             return None
         return BackendFeedback(self.t_s, self.madgwick.R_LB, self.tdkf.position.copy(), self.tdkf.velocity.copy(),
-                               self.madgwick.gyro_bias_B.copy())
+                               self.madgwick.gyro_bias_B.copy(), self.rover_rate_L())
+
+    def rover_rate_L(self) -> np.ndarray | None:
+        """The rover's angular rate in L at the newest sample (what the front end's LTKF needs of the
+        rover's motion, :meth:`relative_gyro`); ``None`` for a static rover or before the first fix."""
+        if self.rover is None or not self.initialised or self.t_s is None:
+            return None
+        return np.array(self.rover.at(self.t_s)[0], dtype=np.float64)
 
 
 def _gravity_input(rig: Rig):

@@ -58,8 +58,8 @@ from nvbm.messages.ratelimit import RateLimitedLog
 from nvbm.messages.rig import Rig
 from nvbm.messages.streamclock import RESTART, ClockConfig, StreamClock
 from nvbm.messages.transport import HopLog, NodeIO, Received, drain
-from nvbm.messages.wire import (CalibrationMsg, Estimate, EventPacket, ImuBatch, WireLimits, imu_batch, nvbm_batch,
-                                track_set)
+from nvbm.messages.wire import (CalibrationMsg, ClockSync, Estimate, EventPacket, ImuBatch, WireLimits, imu_batch,
+                                nvbm_batch, track_set)
 
 from .pipeline import FrontEnd, FrontEndConfig
 
@@ -74,7 +74,8 @@ def feedback_from_estimate(est: Estimate) -> BackendFeedback | None:
     R_LB = est.R_LB()
     bias = None if est.gyro_bias_B is None else np.asarray(est.gyro_bias_B, dtype=np.float64)
     return BackendFeedback(est.t_s, R_LB, np.asarray(est.p_LB, dtype=np.float64),
-                           np.asarray(est.v_L, dtype=np.float64), bias)
+                           np.asarray(est.v_L, dtype=np.float64), bias,
+                           None if est.rover_w_L is None else np.asarray(est.rover_w_L, dtype=np.float64))
 
 
 def warm_up_data(rig: Rig, duration_s: float = 0.06, blob_px: int = 5) -> tuple[np.ndarray, np.ndarray]:
@@ -193,6 +194,12 @@ class FrontendNode:
         local.subscribe("imu", keys.imu, ImuBatch, limits=limits)
         link.subscribe("tdkf", keys.estimate("tdkf"), Estimate, callback=self._on_estimate, limits=limits)
         link.subscribe("calibration", keys.calibration, CalibrationMsg, callback=self._on_calibration, limits=limits)
+        # the back end's clock-sync requests, answered at once (messages/clocksync.py)
+        self.put_pong = link.publisher("clock_pong", keys.clock_pong, drop=True, priority="interactive_high")
+        link.subscribe("clock_ping", keys.clock_ping, ClockSync, callback=self._on_ping, limits=limits)
+        self._pong_seq = 0
+        # (t_s, R_LB, w_L) of the newest estimate with the rover's rate: the LTKF's relative gyro
+        self._rover_rate: tuple | None = None
         self._calibration = None  # the newest calibration received (applied by the loop before the next sample)
         link.watch_alive(self._on_alive)
 
@@ -207,12 +214,35 @@ class FrontendNode:
                           else "behind" if self.clock.t is not None else "unsettled")
             return
         fb = feedback_from_estimate(r.msg)
+        w = r.msg.rover_w_L
+        rate = None if w is None else (r.msg.t_s, r.msg.R_LB(), np.asarray(w, dtype=np.float64))
         with self._fb_cond:
             self._feedback = fb
+            self._rover_rate = rate
             self._answered_t = max(self._answered_t, r.msg.t_s)
             self._answered_wall = time.monotonic()
             self._fb_cond.notify_all()
         self.stats.feedback_rx += 1
+
+    def _on_ping(self, r: Received) -> None:
+        """A clock-sync request (Zenoh's thread): answered with its arrival and the answer's time."""
+        t2 = time.time_ns()
+        self._pong_seq += 1
+        self.put_pong(ClockSync(self._pong_seq, t2, r.msg.t1_ns, t2, time.time_ns()))
+
+    def _relative_gyro(self, s: np.ndarray, t_cam: float) -> np.ndarray:
+        """The sample with B's rate relative to the moving L, ``w_B - R_LB^T w_L`` (the offline runner's
+        ``BackEnd.relative_gyro``), from the newest estimate that carries the rover's rate and is no older
+        than the LTKF's ``stale_s``; the sample itself otherwise (a static rover)."""
+        with self._fb_lock:
+            rate = self._rover_rate
+        if rate is None or abs(t_cam - rate[0]) > self.fe.config.ltkf.stale_s:
+            return s
+        _t, R_LB, w_L = rate
+        out = s.copy()
+        w = np.array([out["gx"][0], out["gy"][0], out["gz"][0]]) - R_LB.T @ w_L
+        out["gx"], out["gy"], out["gz"] = w
+        return out
 
     def _on_calibration(self, r: Received) -> None:
         """A calibration message (Zenoh's thread): kept if newer than the one kept."""
@@ -302,6 +332,7 @@ class FrontendNode:
         self._last_t = None
         with self._fb_cond:
             self._feedback = None
+            self._rover_rate = None
             self._answered_t = -float("inf")
         self._done = {s: max((r.msg.seq for st, _t, r, _d in run if st == s), default=0) for s in ("events", "imu")}
 
@@ -325,7 +356,7 @@ class FrontendNode:
         self._take_calibration()
         self.fe.set_estimate(fb)
         self._last_t = float(s["t"][0]) + offset
-        out = self.fe.process_imu(s)
+        out = self.fe.process_imu(self._relative_gyro(s, self._last_t))
         stamp = time.time_ns()
         self.stats.imu += 1
         if self.fe.ltkf.mode != "full":

@@ -9,6 +9,8 @@
 <prefix>/<rover>/estimate/smoother    smoother estimates
 <prefix>/<rover>/calibration          the back end's current calibration (low rate; version changes)
 <prefix>/<rover>/rover_imu            the rover's own IMU (rover bus; rover IMU clock, frame R)
+<prefix>/<rover>/clock/ping           the back end's clock-sync requests (messages/clocksync.py)
+<prefix>/<uav>/clock/pong             the front end's answers
 <prefix>/truth/<uav>                  ground truth (a player of a recording that has it)
 <prefix>/status/<role>/<name>         heartbeats
 <prefix>/alive/<role>/<name>          liveliness tokens
@@ -101,6 +103,16 @@ class Keys:
         return f"{self.prefix}/{self.rover}/rover_imu"
 
     @property
+    def clock_ping(self) -> str:
+        """The back end's clock-sync requests (:class:`~nvbm.messages.wire.ClockSync`)."""
+        return f"{self.prefix}/{self.rover}/clock/ping"
+
+    @property
+    def clock_pong(self) -> str:
+        """The front end's answers to them."""
+        return f"{self.prefix}/{self.uav}/clock/pong"
+
+    @property
     def truth(self) -> str:
         return f"{self.prefix}/truth/{self.uav}"
 
@@ -140,6 +152,8 @@ class Keys:
             return "events"
         if key == self.rover_imu:
             return "rover_imu"
+        if key in (self.clock_ping, self.clock_pong):
+            return "clock_ping" if key == self.clock_ping else "clock_pong"
         if key.startswith(f"{self.prefix}/status/"):
             return "status"
         return "?"
@@ -158,16 +172,16 @@ VEHICLE_ROLES: dict[str, tuple[str, ...]] = {"uav": ("play", "frontend"), "rover
 #: (:mod:`nvbm.secure`) allows exactly this, so neither can drift from the other.
 LINK_PUTS: dict[str, tuple[str, ...]] = {
     "play": ("truth",),
-    "frontend": ("imu", "nvbm", "tracks"),
-    "backend": ("tdkf", "smoother", "calibration"),
+    "frontend": ("imu", "nvbm", "tracks", "clock_pong"),
+    "backend": ("tdkf", "smoother", "calibration", "clock_ping"),
     "rover_play": ("rover_imu",),
     "station": (),
 }
 #: Per node role, the streams it subscribes on the vehicle link; every role also watches ``alive/**``.
 LINK_SUBS: dict[str, tuple[str, ...]] = {
     "play": (),
-    "frontend": ("tdkf", "calibration"),
-    "backend": ("imu", "tracks", "nvbm", "calibration", "rover_imu"),
+    "frontend": ("tdkf", "calibration", "clock_ping"),
+    "backend": ("imu", "tracks", "nvbm", "calibration", "rover_imu", "clock_pong"),
     "rover_play": (),
     "station": ("imu", "nvbm", "tracks", "tdkf", "smoother", "truth", "calibration", "status", "rover_imu"),
 }
@@ -180,7 +194,8 @@ def link_key(keys: Keys, stream: str) -> str:
     """The key expression of a stream name of :data:`LINK_PUTS` / :data:`LINK_SUBS` (``status``: every
     node's heartbeat, a wildcard; ``calibration``: the rover's published calibration)."""
     special = {"calibration": f"{keys.prefix}/{keys.rover}/calibration", "status": keys.all_status,
-               "events": keys.events, "rover_imu": keys.rover_imu}
+               "events": keys.events, "rover_imu": keys.rover_imu, "clock_ping": keys.clock_ping,
+               "clock_pong": keys.clock_pong}
     if stream in special:
         return special[stream]
     streams = keys.link_streams()

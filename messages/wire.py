@@ -58,6 +58,7 @@ __all__ = [
     "WireError", "Message", "EventPacket", "ImuBatch", "NvbmBatch", "TrackSet", "Estimate", "TruthBatch",
     "Status", "CalibrationMsg", "calibration_msg", "encode", "decode", "SCHEMAS", "imu_batch", "event_packet", "nvbm_batch", "track_set",
     "truth_batch", "estimate_from_row", "ESTIMATE_SOURCES", "WireLimits", "MAX_EVENTS", "rover_imu_batch",
+    "ClockSync",
 ]
 
 _EVENT_LE = EVENT_DTYPE.newbyteorder("<")
@@ -234,6 +235,9 @@ class Estimate(Message, frozen=True):
     feedback: bool = False
     gyro_bias_B: tuple[float, float, float] | None = None
     cov_pose: list[float] | None = None
+    # the rover's angular rate in L (rad/s) at t_s, from its own IMU (or the constant-velocity model): the
+    # front end's LTKF turns the UAV gyro into B's rate relative to L with it; None: a static rover
+    rover_w_L: tuple[float, float, float] | None = None
 
     def R_LB(self) -> np.ndarray:
         """The rotation matrix (3, 3) of ``q_xyzw`` (normalised here; the closed form of
@@ -315,8 +319,22 @@ class CalibrationMsg(Message, frozen=True):
         return Calibration.from_dict(_json.loads(self.data), where=f"{self.SCHEMA} data")
 
 
+class ClockSync(Message, frozen=True):
+    """One clock-sync exchange (:mod:`nvbm.messages.clocksync`): the back end's request
+    (``<rover>/clock/ping``: ``t1_ns`` its clock, ``t2_ns = t3_ns = 0``) and the front end's answer
+    (``<uav>/clock/pong``: ``t1_ns`` echoed, ``t2_ns``/``t3_ns`` its arrival and its answer, UAV clock)."""
+
+    SCHEMA: ClassVar[str] = "nvbm.ClockSync"
+    seq: Int64
+    stamp_ns: Int64
+    t1_ns: Int64
+    t2_ns: Int64 = 0
+    t3_ns: Int64 = 0
+
+
 SCHEMAS: dict[str, type[Message]] = {
-    c.SCHEMA: c for c in (EventPacket, ImuBatch, NvbmBatch, TrackSet, Estimate, TruthBatch, Status, CalibrationMsg)
+    c.SCHEMA: c for c in (EventPacket, ImuBatch, NvbmBatch, TrackSet, Estimate, TruthBatch, Status, CalibrationMsg,
+                          ClockSync)
 }
 
 _encoder = msgspec.msgpack.Encoder()
@@ -391,6 +409,8 @@ def _validate(msg: Message, limits: WireLimits) -> None:
             raise ValueError(f"cov_p_m2 has {len(msg.cov_p_m2)} entries: expected 9 (3x3 row-major)")
         if msg.cov_pose is not None and len(msg.cov_pose) != 36:
             raise ValueError(f"cov_pose has {len(msg.cov_pose)} entries: expected 36 (6x6 row-major) or nil")
+        if msg.rover_w_L is not None and not all(map(math.isfinite, msg.rover_w_L)):
+            raise ValueError(f"rover_w_L = {msg.rover_w_L}: expected a finite rate (rad/s) or nil")
     elif isinstance(msg, TruthBatch):
         _lengths(limits.rows, t=msg.t, p=msg.p, q_xyzw=msg.q_xyzw)
         if not all(map(math.isfinite, msg.t)):
@@ -506,7 +526,8 @@ def truth_batch(poses: np.ndarray, seq: int, stamp_ns: int) -> TruthBatch:
 
 def estimate_from_row(row: np.ndarray, source: str, seq: int, stamp_ns: int, *, compute_ms: float,
                       origin_stamp_ns: int, feedback: bool = False, gyro_bias_B: np.ndarray | None = None,
-                      cov_pose: np.ndarray | None = None, cov_p_m2: np.ndarray | None = None) -> Estimate:
+                      cov_pose: np.ndarray | None = None, cov_p_m2: np.ndarray | None = None,
+                      rover_w_L: np.ndarray | None = None) -> Estimate:
     """An :class:`Estimate` from one ``ESTIMATE_DTYPE`` row (its variances fill a diagonal ``cov_p_m2``
     unless a full (3, 3) ``cov_p_m2`` is given)."""
     r = row.reshape(-1)[0]
@@ -521,4 +542,5 @@ def estimate_from_row(row: np.ndarray, source: str, seq: int, stamp_ns: int, *, 
         float(compute_ms), int(origin_stamp_ns), bool(feedback),
         None if gyro_bias_B is None else tuple(float(x) for x in np.asarray(gyro_bias_B).reshape(3)),
         None if cov_pose is None else np.asarray(cov_pose, dtype=np.float64).reshape(36).tolist(),
+        None if rover_w_L is None else tuple(float(x) for x in np.asarray(rover_w_L).reshape(3)),
     )

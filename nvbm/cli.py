@@ -280,6 +280,11 @@ CALIBRATION_HELP = ("fixed: the rig file as it is; online: the smoother estimate
                     "the front end use it (default: online when the rig declares [uncertainty], fixed otherwise)")
 
 
+LIVE_ROVER_MODEL_HELP = ("the TDKF's rover model: static (L inertial, the paper's), imu (the rover's own IMU from "
+                         "nvbm/<rover>/rover_imu; constant-velocity while it is absent or stale), constant-velocity "
+                         "(no rover IMU). Default: static until a rover IMU is heard, then imu")
+
+
 def _link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh", type=Path, default=None,
                    help="zenoh JSON5 config (deploy/*.json5; `nvbm deploy-dir` prints the installed folder)")
@@ -329,6 +334,9 @@ def add_node_commands(sub) -> None:
     p.add_argument("--events-topic", default=None, help="ROS bags: the dvs_msgs/EventArray topic (default: by type)")
     p.add_argument("--imu-topic", default=None, help="ROS bags: the sensor_msgs/Imu topic (default: by type)")
     p.add_argument("--rover-imu-topic", default=None, help="with --role rover: " + ROVER_IMU_TOPIC_HELP)
+    p.add_argument("--clock-offset-s", type=float, default=0.0, metavar="S",
+                   help="with --role rover: shift the rover IMU's times and stamps by S (a rover clock S ahead of "
+                        "the UAV's; a test/demo hook for the back end's clock sync: give it the same flag)")
     p.add_argument("--loop", action="store_true",
                    help="replay the recording again and again with continuous time (each pass shifted by the "
                         "recording's span plus one IMU interval: no node sees a restart), until stopped")
@@ -338,7 +346,8 @@ def add_node_commands(sub) -> None:
     p.set_defaults(func=prioritised(lambda a: cmd_play(a.recording, rate=a.rate, local=a.local, rig=a.rig,
                                                   wait_for=a.wait_for, wait_s=a.wait_s, events_topic=a.events_topic,
                                                   imu_topic=a.imu_topic, loop=a.loop, loop_s=a.loop_s,
-                                                  role=a.role, rover_imu_topic=a.rover_imu_topic, **_link_kw(a))))
+                                                  role=a.role, rover_imu_topic=a.rover_imu_topic,
+                                                  clock_offset_s=a.clock_offset_s, **_link_kw(a))))
 
     p = sub.add_parser("frontend", help="UAV front end: events -> NVBMs and LTKF tracks, to the rover")
     p.add_argument("--rig", type=Path, required=True)
@@ -356,9 +365,14 @@ def add_node_commands(sub) -> None:
     p.add_argument("--estimators", default="tdkf,smoother", help="comma list (default tdkf,smoother)")
     p.add_argument("--calibration", default=None, metavar="fixed|online", help=CALIBRATION_HELP)
     p.add_argument("--name", default=None, help="node name in its liveliness token (default: the rover's)")
+    p.add_argument("--rover-model", default=None, metavar="static|constant-velocity|imu", help=LIVE_ROVER_MODEL_HELP)
+    p.add_argument("--clock-offset-s", type=float, default=0.0, metavar="S",
+                   help="this node's clock S ahead of the host's for the clock sync (a test/demo hook: with nvbm "
+                        "play --role rover --clock-offset-s S, a rover computer whose clock disagrees with the UAV's)")
     _link_args(p)
     p.set_defaults(func=prioritised(lambda a: cmd_backend(rig=a.rig, estimators=a.estimators, name=a.name,
-                                                           calibration=a.calibration, **_link_kw(a))))
+                                                           calibration=a.calibration, rover_model=a.rover_model,
+                                                           clock_offset_s=a.clock_offset_s, **_link_kw(a))))
 
     p = sub.add_parser("station", help="ground station: live view, MCAP recording, TUM files and report")
     p.add_argument("--out", type=Path, required=True)
@@ -394,12 +408,16 @@ def add_node_commands(sub) -> None:
     p.add_argument("--secure", action="store_true",
                    help="TLS links with mutual authentication and the rover's access control, with a throwaway "
                         "PKI in OUT/pki (0700; never in the recordings)")
+    p.add_argument("--rover-model", default=None, metavar="static|constant-velocity|imu", help=LIVE_ROVER_MODEL_HELP
+                   + "; with a rover IMU in the recording, nvbm up also starts the rover-side player (nvbm play "
+                   "--role rover)")
     p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.set_defaults(func=lambda a: cmd_up(a.recording, a.out, rate=a.rate, seed=a.seed, duration_s=a.duration,
                                          estimators=a.estimators, offline=not a.no_offline, live=a.live,
                                          realtime=a.realtime, smoother_realtime=a.smoother_realtime,
                                          nice=parse_nice(a.nice), loop_s=a.loop_s,
-                                         calibration=a.calibration, force=a.force, secure=a.secure))
+                                         calibration=a.calibration, force=a.force, secure=a.secure,
+                                         rover_model=a.rover_model))
 
 
 def add_pki_commands(sub) -> None:

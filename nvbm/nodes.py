@@ -30,7 +30,8 @@ from pathlib import Path
 
 from nvbm.messages.errors import NvbmError
 
-from .flags import FlagError, calibration_mode, check_calibration, check_rate, check_seconds, parse_estimators, parse_roles
+from .flags import (FlagError, calibration_mode, check_calibration, check_rate, check_rover_model, check_seconds,
+                    parse_estimators, parse_roles)
 from .scheduling import settle
 
 log = logging.getLogger(__name__)
@@ -129,7 +130,7 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
              rig: Path | None = None, prefix: str = "nvbm", uav: str = "uav", rover: str = "rover",
              wait_for: str | None = None, wait_s: float = 180.0, events_topic: str | None = None,
              imu_topic: str | None = None, loop: bool = False, loop_s: float | None = None, role: str = "uav",
-             rover_imu_topic: str | None = None, pki: Path | None = None) -> int:
+             rover_imu_topic: str | None = None, pki: Path | None = None, clock_offset_s: float = 0.0) -> int:
     """``nvbm play``: replay a recording of any readable format (events + IMU on the local bus, truth on the link).
 
     ``loop``: pass after pass with continuous time (:mod:`nvbm.play`), until stopped or, with
@@ -142,7 +143,10 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
         return cmd_play_rover(recording, rate=rate, zenoh=zenoh, mode=mode, connect=connect, listen=listen,
                               no_shm=no_shm, rig=rig, prefix=prefix, uav=uav, rover=rover,
                               wait_for="backend" if wait_for is None else wait_for, wait_s=wait_s,
-                              rover_imu_topic=rover_imu_topic, loop=loop or loop_s is not None, pki=pki)
+                              rover_imu_topic=rover_imu_topic, loop=loop or loop_s is not None, pki=pki,
+                              clock_offset_s=clock_offset_s)
+    if clock_offset_s:
+        raise FlagError("--clock-offset-s: only with --role rover (it shifts the rover IMU's clock)")
     if rover_imu_topic is not None:
         raise FlagError("--rover-imu-topic: only with --role rover (the UAV's player never publishes the rover's IMU)")
     if wait_for is None:
@@ -202,7 +206,7 @@ def cmd_play_rover(recording: Path, *, rate: float = 1.0, zenoh: Path | None = N
                    connect: str | None = None, listen: str | None = None, no_shm: bool = False,
                    rig: Path | None = None, prefix: str = "nvbm", uav: str = "uav", rover: str = "rover",
                    wait_for: str = "backend", wait_s: float = 180.0, rover_imu_topic: str | None = None,
-                   loop: bool = False, pki: Path | None = None) -> int:
+                   loop: bool = False, pki: Path | None = None, clock_offset_s: float = 0.0) -> int:
     """``nvbm play --role rover``: the rover-side player -- the recording's rover IMU on ``<rover>/rover_imu``
     (the rover's bus: ``--zenoh``/``--connect`` as for the back end), paced like the UAV's player
     (:func:`nvbm.play.play_rover`); its node role is ``rover_play`` under the rover's name (a rover
@@ -214,6 +218,7 @@ def cmd_play_rover(recording: Path, *, rate: float = 1.0, zenoh: Path | None = N
 
     check_rate(rate)
     check_seconds("--wait-s", wait_s, zero=True)
+    _check_clock_offset(clock_offset_s)
     if loop:
         raise FlagError("--loop: not with --role rover (the rover player replays the recording once)")
     roles = parse_roles(wait_for)
@@ -235,7 +240,7 @@ def cmd_play_rover(recording: Path, *, rate: float = 1.0, zenoh: Path | None = N
         io.watch_alive(lambda r, n, a: seen.__setitem__((r, n), a))
         settle()
         io.announce()
-        res = play_rover(rec, io, keys, opts, stop, seen, started)
+        res = play_rover(rec, io, keys, opts, stop, seen, started, clock_offset_s=clock_offset_s)
         time.sleep(0.2)  # let the last messages leave before the session closes
         io.close()
     print(json.dumps({"play": {"role": "rover", "rover_imu": res.rover_imu, "wall_s": round(res.wall_s, 3),
@@ -287,16 +292,22 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
 
 def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str = "tdkf,smoother",
                 calibration: str | None = None, name: str | None = None, mode: str | None = None, connect: str | None = None, listen: str | None = None, no_shm: bool = False,
-                prefix: str = "nvbm", uav: str = "uav", rover: str = "rover", pki: Path | None = None) -> int:
+                prefix: str = "nvbm", uav: str = "uav", rover: str = "rover", pki: Path | None = None,
+                rover_model: str | None = None, clock_offset_s: float = 0.0) -> int:
     """``nvbm backend``: the rover's estimators (TDKF and/or fixed-lag smoother); the Zenoh hub."""
     from nvbm.backend.node import BackendNode, BackendNodeOptions
     from nvbm.messages.transport import NodeIO, make_config, open_session
 
     est = parse_estimators(estimators)
     check_calibration(calibration)
+    _check_clock_offset(clock_offset_s)
+    check_rover_model(rover_model)
     r = _load_rig(rig)
+    from nvbm.backend.rover_live import live_rover_model
+
     keys = _keys(prefix, uav, rover)
-    opts = BackendNodeOptions(estimators=est, calibration=calibration_mode(calibration, r))
+    opts = BackendNodeOptions(estimators=est, calibration=calibration_mode(calibration, r),
+                              rover_model=live_rover_model(rover_model, r), clock_offset_s=clock_offset_s)
     log.info("backend: calibration %s", opts.calibration)
     cfg = _link_config(zenoh, _options(mode, listen, connect, no_shm), pki, "backend", name or rover, keys)
     stop = _stop_event()
@@ -314,6 +325,13 @@ def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str 
             io.close()
     guard.cancel()
     return 0
+
+
+def _check_clock_offset(v: float) -> None:
+    import math
+
+    if not (isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 1e6):
+        raise FlagError(f"--clock-offset-s {v!r}: expected a finite number of seconds")
 
 
 def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None, connect: str | None = None,

@@ -263,8 +263,13 @@ def play_start_time(rec: Recording) -> float:
 
 
 def play_rover(rec: Recording, io, keys: Keys, options: PlayOptions, stop: threading.Event, seen: dict,
-               on_start=None) -> RoverPlayResult:
+               on_start=None, clock_offset_s: float = 0.0) -> RoverPlayResult:
     """Replay the rover IMU of ``rec`` on ``keys.rover_imu`` (see the module docstring).
+
+    ``clock_offset_s`` (``--clock-offset-s``): the rover computer's clock runs this far ahead of the
+    recording's -- its samples' times and stamps are shifted by it (pacing unchanged), as a rover whose
+    clock disagrees with the UAV's would stamp them; the back end's clock sync is to find it (a test
+    and demo hook; give the back end the same ``--clock-offset-s``).
 
     ``io``: a :class:`messages.transport.NodeIO` on the rover's bus; ``seen``: liveliness state kept by the
     caller (``options.wait_for`` roles are waited for). Raises ValueError when the recording has no rover
@@ -273,6 +278,7 @@ def play_rover(rec: Recording, io, keys: Keys, options: PlayOptions, stop: threa
     if rover is None or rec.rig.rover_imu is None:
         raise ValueError(f"play --role rover: {rec.path} has no rover IMU (rover_imu.txt and the rig's [rover_imu])")
     res = RoverPlayResult()
+    shift_ns = int(round(float(clock_offset_s) * 1e9))
     t_cam = rover["t"] + rec.rig.rover_imu.time_offset_s
     t_start = play_start_time(rec)
     put = io.publisher("rover_imu", keys.rover_imu)
@@ -294,7 +300,11 @@ def play_rover(rec: Recording, io, keys: Keys, options: PlayOptions, stop: threa
             stop.wait(delay)
         else:
             res.late_ms_max = max(res.late_ms_max, -delay * 1e3)
-        put(rover_imu_batch(rover[j : j + 1], j + 1, time.time_ns()))
+        row = rover[j : j + 1]
+        if shift_ns:
+            row = row.copy()
+            row["t"] += clock_offset_s
+        put(rover_imu_batch(row, j + 1, time.time_ns() + shift_ns))
         res.rover_imu += 1
         t_sent = float(t_cam[j])
         now = time.monotonic()

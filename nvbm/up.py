@@ -160,7 +160,8 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
            estimators: str = "tdkf,smoother", offline: bool = True, live: bool = False,
            timeout_s: float | None = None, nice: dict[str, int] | None = None,
            realtime: int = UP_REALTIME, smoother_realtime: int | None = None, loop_s: float | None = None,
-           force: bool = False, calibration: str | None = None, secure: bool = False) -> int:
+           force: bool = False, calibration: str | None = None, secure: bool = False,
+           rover_model: str | None = None) -> int:
     """``nvbm up``: play, front end, back end and station as separate processes on localhost.
 
     ``secure`` (``--secure``): every link is TLS with mutual authentication and the back end's router
@@ -176,7 +177,10 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     ``loop_s``: the player replays the recording in a loop (``nvbm play --loop-s``) for that many
     seconds of replayed time. ``calibration``: ``fixed``, ``online`` or ``None`` (online when the
     recording's rig declares ``[uncertainty]``), for the back end, the smoother and the offline
-    run. ``force`` (``--force``): replace an earlier ``nvbm up`` folder ``out``;
+    run. ``rover_model`` (``--rover-model``): the back end's and the offline run's (default: imu
+    with a rover IMU, static otherwise); a recording with a rover IMU (``rover-drive``) also gets
+    the rover-side player (``nvbm play --role rover``, started with the UAV's and waiting for the same
+    nodes, so the two replay in step). ``force`` (``--force``): replace an earlier ``nvbm up`` folder ``out``;
     without it a non-empty ``out`` is refused (:func:`~nvbm.messages.outdir.check_out_dir`). Every
     argument, ``out`` included, is checked before anything is simulated or started.
     """
@@ -185,6 +189,9 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     check_seconds("--loop-s", loop_s)
     check_seconds("timeout_s", timeout_s)
     check_calibration(calibration)
+    from .flags import check_rover_model
+
+    check_rover_model(rover_model)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise FlagError(f"--seed {seed}: expected an integer >= 0")
     est = list(parse_estimators(estimators))
@@ -220,7 +227,13 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     live_dir = out / "live"
     common = ["--no-shm", "--prefix", "nvbm", *pki_args]
     cal = ["--calibration", cal_mode]
-    specs = [("backend", ["--rig", rig, "--mode", "router", "--listen", hub, "--estimators", "tdkf", *cal, *common])]
+    from nvbm.backend.rover_live import live_rover_model
+
+    live_rover_model(rover_model, rec.rig)  # (imu without [rover_imu]: one error before anything starts)
+    rover_args = ["--rover-model", rover_model] if rover_model is not None else []
+    rover_play = rec.rig.rover_imu is not None and getattr(rec, "rover_imu", lambda: None)() is not None
+    specs = [("backend", ["--rig", rig, "--mode", "router", "--listen", hub, "--estimators", "tdkf", *cal,
+                          *rover_args, *common])]
     if "smoother" in est:  # its own process: a GTSAM update holds the GIL and would delay the filter
         specs.append(("smoother", ["--rig", rig, "--mode", "client", "--connect", hub, "--estimators", "smoother",
                                    "--name", "rover-smoother", *cal, *common]))
@@ -228,6 +241,12 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
         ("station", ["--out", str(live_dir), "--mode", "client", "--connect", hub,
                      "--view", "tty" if live else "none", *common]),
         ("frontend", ["--rig", rig, "--mode", "client", "--connect", hub, "--local", local, *common]),
+    ]
+    if rover_play:  # the rover's own IMU, from the rover's side (never the UAV's player)
+        specs.append(("rover-play", [str(rec_dir), "--role", "rover", "--rate", repr(rate), "--mode", "client",
+                                     "--connect", hub, "--wait-for", "frontend,backend,station", "--wait-s",
+                                     str(UP_WAIT_S), *common]))
+    specs += [
         ("play", [str(rec_dir), "--rate", repr(rate), "--local", local, "--mode", "client", "--connect", hub,
                   "--wait-for", "frontend,backend,station", "--wait-s", str(UP_WAIT_S), *common,
                   *(["--loop-s", repr(loop_s)] if loop_s is not None else [])]),
@@ -246,7 +265,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
             f = open(logs / f"{name}.log", "w")
             files.append(f)
             stdout = None if (live and name == "station") else f
-            role = "backend" if name == "smoother" else name
+            role = "backend" if name == "smoother" else "play" if name == "rover-play" else name
             procs.append((name, subprocess.Popen(node_command(role, *args), stdout=stdout, stderr=f, env=env,
                                                  stdin=subprocess.DEVNULL)))
             if name == "backend":  # the hub first: the others connect to it
@@ -260,7 +279,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
             if p.poll() is not None:
                 raise UpError(f"nvbm up: {name} exited early with code {p.returncode} (see {logs / (name + '.log')})")
         time.sleep(1.0)  # drain: the last windows, estimates and smoother keyframes
-        order = ["frontend", "backend"] + (["smoother"] if "smoother" in est else []) + ["station"]
+        order = (["rover-play"] if rover_play else []) + ["frontend", "backend"] + (["smoother"] if "smoother" in est else []) + ["station"]
         codes = stop_processes([next(x for x in procs if x[0] == n) for n in order])
         codes["play"] = play_rc
     finally:
@@ -277,7 +296,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
         from .runner import ESTIMATORS, run_offline
 
         res = run_offline(rec, out / "offline", estimators=tuple(e for e in ESTIMATORS),
-                          overwrite=True, calibration=cal_mode)  # an earlier up's offline run is replaced
+                          overwrite=True, calibration=cal_mode, rover_model=rover_model)  # an earlier up's offline run is replaced
         off = res.report
     prio = "no real-time class"
     if rt:

@@ -228,6 +228,10 @@ class StationState:
         self.calibration_rows: list[dict] = []
         self.calibration_last: dict | None = None
         self.calibration_rx = 0
+        # the back end's rover IMU state and rover model (its heartbeat; a change comes in an extra one at
+        # once): the newest, and every change with the station's receive time
+        self.rover_imu: dict | None = None
+        self.rover_imu_changes: list[dict] = []
 
     # ------------------------------------------------------------------ inputs
     def on_stream(self, stream: str, size: int, recv_ns: int) -> None:
@@ -308,8 +312,32 @@ class StationState:
         self.link_events.append({"t_wall_s": (recv_ns - self.t0_ns) * 1e-9, "role": role, "name": name,
                                  "alive": alive})
 
-    def on_status(self, msg: Status) -> None:
+    def on_status(self, msg: Status, recv_ns: int | None = None) -> None:
         self.nodes[f"{msg.role}/{msg.name}"] = {"state": msg.state, "t_s": msg.t_s, **msg.counters}
+        if msg.role == "backend" and "rover_imu.state" in msg.counters:
+            self._on_rover_imu_state(msg, time.time_ns() if recv_ns is None else recv_ns)
+
+    def _on_rover_imu_state(self, msg: Status, recv_ns: int) -> None:
+        from nvbm.messages.feedback import ROVER_IMU_STATES, ROVER_MODEL_CODES
+
+        c = msg.counters
+
+        def name(table, v):
+            i = int(v) if v == v else -1
+            return table[i] if 0 <= i < len(table) else "?"
+
+        now = {"state": name(ROVER_IMU_STATES, c["rover_imu.state"]),
+               "model": name(ROVER_MODEL_CODES, c.get("rover_model", -1)),
+               "clock_offset_ms": c.get("clock.offset_ms"), "clock_drift_ppm": c.get("clock.drift_ppm")}
+        old = self.rover_imu
+        self.rover_imu = {"node": f"{msg.role}/{msg.name}", **now}
+        if old is None or (old["state"], old["model"]) != (now["state"], now["model"]):
+            self.rover_imu_changes.append({"recv_wall_s": recv_ns * 1e-9, "t_wall_s": (recv_ns - self.t0_ns) * 1e-9,
+                                           "node": f"{msg.role}/{msg.name}", "state": now["state"],
+                                           "model": now["model"], "t_s": msg.t_s,
+                                           "last_rx_wall_s": c.get("rover_imu.last_rx_wall_s")})
+            log.log(logging.WARNING if now["state"] == "stale" else logging.INFO,
+                    "station: rover IMU %s, rover model %s (%s/%s)", now["state"], now["model"], msg.role, msg.name)
 
     def on_calibration(self, msg, recv_ns: int) -> None:
         """A calibration message: a new version is one more row of the series."""
@@ -388,6 +416,7 @@ class StationState:
                 "silent_s": (now_ns - src.last_recv_ns) * 1e-9 if src.last_recv_ns is not None else None,
             }
         return {"uptime_s": (now_ns - self.t0_ns) * 1e-9, "streams": streams, "sources": sources,
+                "rover_imu": self.rover_imu,
                 "alive": sorted(f"{r}/{n}" for (r, n), a in self.alive.items() if a),
                 "gone": sorted(f"{r}/{n}" for (r, n), a in self.alive.items() if not a)}
 
@@ -433,6 +462,8 @@ class StationState:
         spans = [(v.first()["t"], v.last()["t"]) for v in [self.truth] + [s.rows for s in self.sources.values()] if v.n]
         rep["duration_s"] = float(max(b for _a, b in spans) - min(a for a, _b in spans)) if spans else 0.0
         rep["estimators"] = sorted(self.sources)
+        if self.rover_imu is not None:
+            rep["rover_imu"] = {**self.rover_imu, "changes": self.rover_imu_changes}
         if self.calibration_rx:
             rep["calibration"] = {"received": self.calibration_rx, "series": self.calibration_rows,
                                   "last": self.calibration_last}
@@ -456,4 +487,9 @@ def render(snap: dict) -> str:
         lines.append(f"{name:10s} {s['n']:7d} {('SILENT' if silent else s['status']):>8s} "
                      f"{_f(s['latency_p50_ms'], '8.2f'):>8s} {_f(s['latency_p99_ms'], '7.2f'):>7s} "
                      f"{_f(s['err_rms_2s_mm'], '10.2f'):>10s}")
+    r = snap.get("rover_imu")
+    if r is not None:
+        off = r.get("clock_offset_ms")
+        lines.append(f"rover IMU {('STALE' if r['state'] == 'stale' else r['state']):>6s}   rover model {r['model']}"
+                     + ("" if off is None or off != off else f"   clock offset {off:+.2f} ms"))
     return "\n".join(lines)

@@ -87,7 +87,7 @@ class StationNode:
             elif isinstance(r.msg, TruthBatch):
                 st.on_truth(r.msg)
             elif isinstance(r.msg, Status):
-                st.on_status(r.msg)
+                st.on_status(r.msg, r.recv_ns)
             elif isinstance(r.msg, CalibrationMsg):
                 st.on_calibration(r.msg, r.recv_ns)
             if self.recorder is not None:

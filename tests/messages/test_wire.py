@@ -40,6 +40,9 @@ def test_every_message_round_trips_with_schema_and_version():
         wire.truth_batch(gt, 6, 15),
         wire.Status(7, 16, "backend", "rover", "running", 1.0, {"imu": 3.0}),
         wire.calibration_msg(Calibration.from_rig(get_scenario("tiny").rig, version=2), 8, 17),
+        wire.ClockSync(9, 18, 100, 200, 300),
+        wire.estimate_from_row(est, "tdkf", 10, 19, compute_ms=0.5, origin_stamp_ns=9,
+                               rover_w_L=np.array([0.0, 0.1, -0.5])),
     ]
     assert {type(m) for m in msgs} == set(wire.SCHEMAS.values())
     for m in msgs:
