@@ -18,8 +18,9 @@ state machine of the rover IMU stream:
 - the model in use: ``--rover-model static`` and ``constant-velocity`` stay as asked. ``imu`` runs
   :class:`LiveRoverMotion` while the stream is ``ok`` and falls back to the constant-velocity model
   (:class:`~nvbm.backend.rover.ConstantRateRover`) while it is ``absent`` or ``stale``. The default
-  (``None``: auto) is ``static`` until a rover IMU is first heard (the paper's model, as offline
-  without one), then as ``imu``.
+  (``None``: auto) is ``static`` (the paper's model, as offline without a rover IMU) until the rover
+  IMU model can first run (a rover IMU heard and its first ``tilt_init_s`` in), then as ``imu``;
+  ``imu`` asked for runs the constant-velocity model until then.
 - fallback: the constant-velocity model runs in the background all along (its rate estimate from
   the PnP attitudes and the UAV gyro stays warm); at the switch it takes the rover IMU's last rate
   and gravity direction (the state carried over), the TDKF's acceleration-bias random walk goes to
@@ -129,8 +130,11 @@ class LiveRoverMotion(RoverMotion):
             n_win = m if m % 2 else m - 1
         if n_win < 3:
             return
-        self._table[n - m:, 3:6] = savgol_filter(self._table[n - m:, 0:3], n_win, 2, deriv=1, delta=dt, axis=0,
-                                                 mode="interp")
+        alpha = savgol_filter(self._table[n - m:, 0:3], n_win, 2, deriv=1, delta=dt, axis=0, mode="interp")
+        # the tail's first half-window has the start fit: those rows keep their centred values (except at the
+        # stream's start, where the start fit is the offline one too)
+        k = 0 if m == n else n_win // 2
+        self._table[n - m + k:, 3:6] = alpha[k:]
 
     def _trim(self) -> None:
         k = int(np.searchsorted(self.t, self.t[-1] - self.keep_s))
@@ -164,6 +168,7 @@ class LiveRover:
         self.rw_default = float(accel_bias_random_walk)
         self.state = "absent"
         self.heard = False
+        self.was_ready = False  # the IMU model has run (auto: static before)
         self.cv = ConstantRateRover(rig.imu.gravity_L)
         self.imu: LiveRoverMotion | None = None
         self.offset_s = 0.0  # the clock-sync correction (clock_UAV - clock_rover), on top of the rig's
@@ -179,7 +184,7 @@ class LiveRover:
         req = self.requested
         if req in ("static", "constant-velocity"):
             return req
-        if req is None and not self.heard:
+        if req is None and not self.was_ready:  # auto: the paper's model until the IMU model can run
             return "static"
         if self.cfg is None:  # heard, but no [rover_imu] to use it with (auto): the paper's model
             return "static"
@@ -237,6 +242,7 @@ class LiveRover:
                 self.rejected += 1
         self.last_rx_s, self.last_rx_wall_s = now_s, wall_s
         self.state = "ok"
+        self.was_ready = self.was_ready or self.imu.ready
         return self._update("the rover IMU is back" if resumed else None)
 
     def check(self, now_s: float) -> str | None:
@@ -244,8 +250,6 @@ class LiveRover:
         if self.state == "ok" and self.last_rx_s is not None and now_s - self.last_rx_s > self.stale_s:
             self.state = "stale"
             return self._update(f"no rover IMU sample for {now_s - self.last_rx_s:.2f} s (> {self.stale_s:g} s)")
-        if self.model == "constant-velocity" and self.imu is not None and self.imu.ready and self.state == "ok":
-            return self._update(None)  # the IMU model got gravity's direction (tilt_init_s) since the last sample
         return None
 
     def _update(self, why: str | None) -> str | None:
