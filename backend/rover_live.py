@@ -64,15 +64,18 @@ class LiveRoverMotion(RoverMotion):
     """:class:`RoverMotion` built sample by sample (module docstring); ``at(t)`` on the camera clock."""
 
     def __init__(self, cfg: RoverImu, *, gravity: float, alpha_window_s: float = 0.1, tilt_init_s: float = 0.5,
-                 keep_s: float = 2.0, g_L0: np.ndarray | None = None):
+                 keep_s: float = 30.0, g_L0: np.ndarray | None = None):
         self.cfg = cfg
         self.gravity = float(gravity)
         self.alpha_window_s = float(alpha_window_s)
         self.tilt_init_s = float(tilt_init_s)
         self.keep_s = float(keep_s)
         self.offset_s = float(cfg.time_offset_s)  # rover IMU clock -> camera clock (nominal + clock sync)
-        self.t = np.empty(0)  # rover IMU clock
-        self._table = np.empty((0, 12))
+        # the rows in a buffer that grows by doubling, [self._i0, self._n) in use: an append costs no copy
+        self._bt = np.empty(1024)  # rover IMU clock
+        self._btab = np.empty((1024, 12))
+        self._i0 = self._n = 0
+        self._coef = None  # (window, half, centred coefficients, end-fit coefficients) of alpha_L
         self._g_seed = None if g_L0 is None else np.asarray(g_L0, dtype=np.float64).copy()
         self.ready = False  # gravity's direction known (tilt_init_s of samples, or a seed)
         self.n = 0
@@ -88,9 +91,11 @@ class LiveRoverMotion(RoverMotion):
             return False
         R = self.cfg.R_LR
         w_L, f_L = R @ w_R, R @ f_R
-        row = np.concatenate([w_L, np.zeros(3), f_L, np.full(3, np.nan)])
-        self.t = np.append(self.t, t_rover)
-        self._table = np.vstack([self._table, row])
+        if self._n == self._bt.shape[0]:
+            self._grow()
+        self._bt[self._n] = t_rover
+        self._btab[self._n] = np.concatenate([w_L, np.zeros(3), f_L, np.full(3, np.nan)])
+        self._n += 1
         self.n += 1
         if self.ready:
             self._integrate_gravity(self.t.shape[0] - 1)
@@ -111,35 +116,73 @@ class LiveRoverMotion(RoverMotion):
         return True
 
     def _integrate_gravity(self, k: int) -> None:
-        from scipy.spatial.transform import Rotation
-
+        """``g_L(k) = Exp(phi)^T g_L(k-1)``, ``phi`` the mid-step rate times the step (RoverMotion's, by
+        Rodrigues' formula: a sample's worth, without building a rotation object)."""
         tab, dt = self._table, self.t[k] - self.t[k - 1]
-        step = Rotation.from_rotvec(0.5 * (tab[k, 0:3] + tab[k - 1, 0:3]) * dt).as_matrix()
-        tab[k, 9:12] = step.T @ tab[k - 1, 9:12]
+        phi = 0.5 * (tab[k, 0:3] + tab[k - 1, 0:3]) * dt
+        g = tab[k - 1, 9:12]
+        th = math.sqrt(float(phi @ phi))
+        if th < 1e-12:
+            tab[k, 9:12] = g
+            return
+        u = phi / th
+        c, s = math.cos(th), math.sin(th)
+        ux, uy, uz = u.tolist()
+        gx, gy, gz = g.tolist()
+        cross = np.array((uy * gz - uz * gy, uz * gx - ux * gz, ux * gy - uy * gx))
+        tab[k, 9:12] = g * c - s * cross + (1.0 - c) * (ux * gx + uy * gy + uz * gz) * u
 
     def _alpha_tail(self) -> None:
-        from scipy.signal import savgol_filter
-
+        """``alpha_L`` of the newest rows: ``savgol_filter(..., mode="interp")``'s values as offline, by its
+        coefficients (a 21x3 product a sample, not a refit): the row half a window old gets the centred
+        derivative (its final value), the newer ones the fit of the last window at their positions (and,
+        once, the first rows the fit of the first window)."""
         n = self.t.shape[0]
-        if n < 5:
+        if self._coef is None:
+            if n < 5:
+                return
+            self._set_coefficients()
+        n_win, half, centre, edge = self._coef
+        if n < n_win:
             return
-        dt = float(np.median(np.diff(self.t[-min(n, 50):])))
+        tab = self._table
+        w = tab[n - n_win :, 0:3]
+        if n == n_win and self.n == n_win:  # the stream's first window: its start fit, as offline
+            tab[:half, 3:6] = self._coef_start @ w
+        tab[n - 1 - half, 3:6] = centre @ w
+        tab[n - half :, 3:6] = edge @ w
+
+    def _set_coefficients(self) -> None:
+        from scipy.signal import savgol_coeffs
+
+        dt = float(np.median(np.diff(self.t[: min(self.t.shape[0], 50)])))
         n_win = max(5, int(round(self.alpha_window_s / dt)) | 1)
-        m = min(n, 2 * n_win)
-        if n_win > m:
-            n_win = m if m % 2 else m - 1
-        if n_win < 3:
-            return
-        alpha = savgol_filter(self._table[n - m:, 0:3], n_win, 2, deriv=1, delta=dt, axis=0, mode="interp")
-        # the tail's first half-window has the start fit: those rows keep their centred values (except at the
-        # stream's start, where the start fit is the offline one too)
-        k = 0 if m == n else n_win // 2
-        self._table[n - m + k:, 3:6] = alpha[k:]
+        half = n_win // 2
+        c = [savgol_coeffs(n_win, 2, deriv=1, delta=dt, pos=p, use="dot") for p in range(n_win)]
+        self._coef = (n_win, half, c[half], np.array(c[n_win - half :]))
+        self._coef_start = np.array(c[:half])
+
+    @property
+    def t(self) -> np.ndarray:
+        return self._bt[self._i0 : self._n]
+
+    @property
+    def _table(self) -> np.ndarray:
+        return self._btab[self._i0 : self._n]
+
+    def _grow(self) -> None:
+        """Room for more rows: the rows in use moved to the front, the buffer doubled if they fill half."""
+        m = self._n - self._i0
+        cap = self._bt.shape[0] * (2 if m > self._bt.shape[0] // 2 else 1)
+        bt, btab = np.empty(cap), np.empty((cap, 12))
+        bt[:m], btab[:m] = self._bt[self._i0 : self._n], self._btab[self._i0 : self._n]
+        self._bt, self._btab, self._i0, self._n = bt, btab, 0, m
 
     def _trim(self) -> None:
+        """Forget rows older than ``keep_s`` (the back end may read that far behind the newest: a UAV
+        stream that lags the rover's)."""
         k = int(np.searchsorted(self.t, self.t[-1] - self.keep_s))
-        if k > 64:  # trim in steps, not at every sample
-            self.t, self._table = self.t[k:], self._table[k:]
+        self._i0 += k
 
     def at(self, t: float):
         return RoverMotion.at(self, float(t) - self.offset_s)
@@ -166,6 +209,8 @@ class LiveRover:
         self.requested = live_rover_model(requested, rig)
         self.stale_s = float(stale_s)
         self.rw_default = float(accel_bias_random_walk)
+        if self.cfg is not None:
+            import scipy.signal  # noqa: F401  (its first import takes seconds: at start, not at the first sample)
         self.state = "absent"
         self.heard = False
         self.was_ready = False  # the IMU model has run (auto: static before)
