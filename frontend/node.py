@@ -200,6 +200,7 @@ class FrontendNode:
         self._pong_seq = 0
         # (t_s, R_LB, w_L) of the newest estimate with the rover's rate: the LTKF's relative gyro
         self._rover_rate: tuple | None = None
+        self.relative_gyro_imu = 0  # samples the LTKF took with B's rate relative to the moving L
         self._calibration = None  # the newest calibration received (applied by the loop before the next sample)
         link.watch_alive(self._on_alive)
 
@@ -239,6 +240,7 @@ class FrontendNode:
         if rate is None or abs(t_cam - rate[0]) > self.fe.config.ltkf.stale_s:
             return s
         _t, R_LB, w_L = rate
+        self.relative_gyro_imu += 1
         out = s.copy()
         w = np.array([out["gx"][0], out["gy"][0], out["gz"][0]]) - R_LB.T @ w_L
         out["gx"], out["gy"], out["gz"] = w
@@ -383,7 +385,7 @@ class FrontendNode:
                 "unordered": s.unordered, "sync_timeouts": s.sync_timeouts, "sync_behind": s.sync_behind,
                 "errors": s.errors, "ltkf_full": float(self.fe.ltkf.mode == "full"),
                 "calibration_rx": s.calibration_rx, "calibration_changes": s.calibration_changes,
-                "calibration_version": float(self.fe.calibration_version),
+                "calibration_version": float(self.fe.calibration_version), "relative_gyro_imu": self.relative_gyro_imu,
                 **{f"time_dropped.{k}": v for k, v in s.time_dropped.items()}, **self.clock.counters()}
 
     def run(self, stop: threading.Event, hold_s: float = 0.05) -> None:

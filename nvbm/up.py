@@ -276,7 +276,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
         except subprocess.TimeoutExpired:
             raise UpError(f"nvbm up: the player did not finish within {budget:.0f} s (see {logs})") from None
         for name, p in procs[:-1]:
-            if p.poll() is not None:
+            if p.poll() is not None and not (name == "rover-play" and p.returncode == 0):  # (it may end first)
                 raise UpError(f"nvbm up: {name} exited early with code {p.returncode} (see {logs / (name + '.log')})")
         time.sleep(1.0)  # drain: the last windows, estimates and smoother keyframes
         order = (["rover-play"] if rover_play else []) + ["frontend", "backend"] + (["smoother"] if "smoother" in est else []) + ["station"]
