@@ -130,19 +130,21 @@ def test_access_control_is_the_role_tables():
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert _allowed(acl, "uav/uav", "put", "ingress") == {
         "nvbm/uav/imu", "nvbm/uav/nvbm", "nvbm/uav/tracks", "nvbm/truth/uav", "nvbm/status/play/uav",
-        "nvbm/status/frontend/uav"}
+        "nvbm/status/frontend/uav", "nvbm/uav/clock/pong"}
     assert _allowed(acl, "uav/uav2", "put", "ingress") == {
         "nvbm/uav2/imu", "nvbm/uav2/nvbm", "nvbm/uav2/tracks", "nvbm/truth/uav2", "nvbm/status/play/uav2",
-        "nvbm/status/frontend/uav2"}
+        "nvbm/status/frontend/uav2", "nvbm/uav2/clock/pong"}
     assert _allowed(acl, "uav/uav", "declare_subscriber", "ingress") == {"nvbm/rover/estimate/tdkf",
-                                                                         "nvbm/rover/calibration"}
+                                                                         "nvbm/rover/calibration",
+                                                                         "nvbm/rover/clock/ping"}
     assert _allowed(acl, "uav/uav", "liveliness_token", "ingress") == {"nvbm/alive/play/uav",
                                                                        "nvbm/alive/frontend/uav"}
     assert _allowed(acl, "rover/rover", "put", "ingress") == {
         "nvbm/rover/estimate/tdkf", "nvbm/rover/estimate/smoother", "nvbm/rover/calibration",
-        "nvbm/status/backend/rover", "nvbm/rover/rover_imu", "nvbm/status/rover_play/rover"}
+        "nvbm/status/backend/rover", "nvbm/rover/rover_imu", "nvbm/status/rover_play/rover", "nvbm/rover/clock/ping"}
     assert _allowed(acl, "rover/rover", "declare_subscriber", "ingress") == {
-        "nvbm/uav/imu", "nvbm/uav/tracks", "nvbm/uav/nvbm", "nvbm/rover/calibration", "nvbm/rover/rover_imu"}
+        "nvbm/uav/imu", "nvbm/uav/tracks", "nvbm/uav/nvbm", "nvbm/rover/calibration", "nvbm/rover/rover_imu",
+        "nvbm/uav/clock/pong"}
     assert "nvbm/rover/rover_imu" not in _allowed(acl, "uav/uav", "put", "ingress")  # never the UAV
     assert _allowed(acl, "ground/ground", "put", "ingress") == {"nvbm/status/station/ground"}
     assert "nvbm/status/**" in _allowed(acl, "ground/ground", "put", "egress")
