@@ -73,7 +73,8 @@ def test_filter_publishes_in_the_callback_as_soon_as_both_inputs_are_in(steps):
     rec, st = steps
     io = FakeIO()
     node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("tdkf",), clock=FIRST_SETS_CLOCK))
-    assert set(io.callbacks) == {"imu", "tracks"} and all(io.callbacks.values())  # no inbox on the filter's path
+    # (rover_imu, clock_pong: the rover model and the clock sync, callbacks too)
+    assert set(io.callbacks) == {"imu", "tracks", "rover_imu", "clock_pong"} and all(io.callbacks.values())  # no inbox on the filter's path
     assert io.priorities["tdkf"] == "interactive_high"
     ref, ref_rows = BackEnd(rec.rig), []
     for j, (s, tr, t) in enumerate(st):
