@@ -99,3 +99,32 @@ def test_rover_imu_model_live_then_the_rover_imu_stops(cluster, drive):
     print("rover IMU live: mean |e| %.1f mm under the IMU model, %.1f mm after the fallback; stale %.2f s after the "
           "last sample" % (1e3 * np.mean(e[during]), 1e3 * np.mean(e[after]), late))
     assert float(np.mean(e[during])) < 0.02, float(np.mean(e[during]))
+
+
+def test_rover_flags_refused_with_one_line(tmp_path, capsys):
+    """Bad --rover-model / --clock-offset-s: one error line and exit 2, before a session opens."""
+    from nvbm.cli import main
+    from nvbm.messages.events import make_events, make_imu
+    from nvbm.messages.recording import write_recording
+    from nvbm.sim.scenarios import get_scenario
+
+    rng = np.random.default_rng(0)
+    rec = write_recording(tmp_path / "plain", get_scenario("tiny").rig,
+                          make_events(np.sort(rng.uniform(0, 0.1, 20)), rng.integers(0, 300, 20),
+                                      rng.integers(0, 200, 20), rng.integers(0, 2, 20)),
+                          make_imu(np.arange(20) * 0.005, rng.normal(size=(20, 3)), rng.normal(size=(20, 3))), None)
+    rig = str(Path(rec) / "rig.toml")
+    cases = [
+        (["backend", "--rig", rig, "--rover-model", "imu"], "--rover-model imu: the rig"),
+        (["backend", "--rig", rig, "--rover-model", "moving"], "--rover-model 'moving': expected static, constant-velocity or imu"),
+        (["backend", "--rig", rig, "--clock-offset-s", "nan"], "--clock-offset-s nan: expected a finite number"),
+        (["play", str(rec), "--clock-offset-s", "0.1"], "--clock-offset-s: only with --role rover"),
+        (["play", str(rec), "--role", "rover", "--clock-offset-s", "inf"], "--clock-offset-s inf: expected a finite"),
+        (["up", "tiny", "--out", str(tmp_path / "up"), "--rover-model", "moving"], "--rover-model 'moving'"),
+    ]
+    for argv, msg in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert "nvbm: error: " in err and msg in err, (argv, err)
+        assert err.count("\n") == 1, err
+    assert not (tmp_path / "up").exists()
