@@ -287,19 +287,20 @@ class BackendNode:
 
     def step_clock(self) -> None:
         """A clock-sync request (the loop, every ``clock_ping_s``)."""
-        t1 = self.node_clock.now_ns()
-        self._ping_seq += 1
-        self._pings.append(t1)
+        with self._filter_lock:  # (the answers' callback reads _pings)
+            t1 = self.node_clock.now_ns()
+            self._ping_seq += 1
+            self._pings.append(t1)
         self.put_ping(ClockSync(self._ping_seq, t1, t1))
 
     def _on_pong(self, r: Received) -> None:
         """The front end's answer (Zenoh's thread): one exchange for the estimate, which the rover model takes."""
         t4 = self.node_clock.now_ns()
         m: ClockSync = r.msg
-        if m.t1_ns not in self._pings:
-            self.counters["clock_foreign"] = self.counters.get("clock_foreign", 0) + 1
-            return
         with self._filter_lock:
+            if m.t1_ns not in self._pings:
+                self.counters["clock_foreign"] = self.counters.get("clock_foreign", 0) + 1
+                return
             if self.clock_sync.add(m.t1_ns * 1e-9, m.t2_ns * 1e-9, m.t3_ns * 1e-9, t4 * 1e-9):
                 self.rover.set_clock_offset(self.clock_sync.offset_s(t4 * 1e-9))
 
