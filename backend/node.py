@@ -269,6 +269,12 @@ class BackendNode:
             return
         (log.warning if self.rover.state == "stale" else log.info)("backend: %s [rover IMU %s, model %s]", what,
                                                                     self.rover.state, self.rover.model)
+        be, old, new = self.be, self.rover.last_model, self.rover.model
+        if be is not None and be.initialised and be.t_s is not None and old != new:
+            # the TDKF's input steps by the difference of the two models' terms: its bias takes the step
+            p, v = be.tdkf.position, be.tdkf.velocity
+            if {old, new} == {"imu", "constant-velocity"}:  # (from static: its bias never tracked the rover)
+                be.tdkf.shift_input(self.rover.model_input(new, be.t_s, p, v) - self.rover.model_input(old, be.t_s, p, v))
         self._attach_rover(self.be)
         self._beat_now = True
 

@@ -21,9 +21,14 @@ state machine of the rover IMU stream:
   (``None``: auto) is ``static`` (the paper's model, as offline without a rover IMU) until the rover
   IMU model can first run (a rover IMU heard and its first ``tilt_init_s`` in), then as ``imu``;
   ``imu`` asked for runs the constant-velocity model until then.
+- a stream that stops while the UAV's data lags it (a loaded host; a rover player that ended first):
+  its samples still reach the filter's time, so the model stays ``imu`` (state ``stale``) until the
+  UAV's data passes the last one.
 - fallback: the constant-velocity model runs in the background all along (its rate estimate from
   the PnP attitudes and the UAV gyro stays warm); at the switch it takes the rover IMU's last rate
-  and gravity direction (the state carried over), the TDKF's acceleration-bias random walk goes to
+  and gravity direction (the state carried over), the TDKF's bias state takes the step of its input
+  (the rover's linear acceleration and lever-arm terms the IMU model had, :meth:`model_input`, so the
+  filter's acceleration carries on), its random walk goes to
   :data:`~nvbm.backend.rover.CV_ACCEL_BIAS_RANDOM_WALK`; when the stream resumes, the IMU model
   restarts from the constant-velocity model's gravity direction (no ``tilt_init_s`` wait) and the
   random walk goes back.
@@ -217,6 +222,8 @@ class LiveRover:
         self.cv = ConstantRateRover(rig.imu.gravity_L)
         self.imu: LiveRoverMotion | None = None
         self.offset_s = 0.0  # the clock-sync correction (clock_UAV - clock_rover), on top of the rig's
+        self.t_uav: float | None = None  # the filter's newest time (camera clock)
+        self.last_model = "static"  # the model before the newest change
         self.last_rx_s: float | None = None  # monotonic s of the newest sample
         self.last_rx_wall_s: float | None = None  # wall s (time.time()) of the newest sample
         self.samples = 0
@@ -233,7 +240,8 @@ class LiveRover:
             return "static"
         if self.cfg is None:  # heard, but no [rover_imu] to use it with (auto): the paper's model
             return "static"
-        return "imu" if self.state == "ok" and self.imu is not None and self.imu.ready else "constant-velocity"
+        ok = self.state == "ok" or (self.state == "stale" and self.covered())
+        return "imu" if ok and self.imu is not None and self.imu.ready else "constant-velocity"
 
     @property
     def active(self):
@@ -244,7 +252,26 @@ class LiveRover:
 
     # ------------------------------------------------------------ BackEnd's rover interface
     def at(self, t: float):
+        self.t_uav = t  # the filter's newest time (camera clock): how far the rover IMU's samples still reach
         return self.active.at(t)
+
+    def covered(self) -> bool:
+        """The rover IMU's samples still reach the filter's time (a stream that stopped while the UAV's data
+        lags it: its samples serve until the UAV's data passes the last one)."""
+        last = None if self.imu is None else self.imu.t_cam_last
+        return last is not None and self.t_uav is not None and self.t_uav <= last + 0.02
+
+    def model_input(self, model: str, t: float, p_L, v_L) -> np.ndarray:
+        """The TDKF input of ``model`` at ``t`` without the UAV's own term ``R_LB f_B`` (the same in every
+        model): the difference of two is the input's step at a switch (:meth:`Tdkf.shift_input`)."""
+        from .rover import relative_accel_L
+
+        if model == "static":
+            return np.asarray(self.rig.imu.gravity_L, dtype=np.float64)
+        obj = self.imu if model == "imu" else self.cv
+        w, alpha, f, _g = obj.at(t)
+        t_LR = self.cfg.t_LR if model == "imu" else self.cv.t_LR
+        return relative_accel_L(np.eye(3), np.zeros(3), f, w, alpha, p_L, v_L, t_LR)
 
     def propagate(self, dt: float, gyro_B) -> None:
         self.cv.propagate(dt, gyro_B)  # in the background too: a warm rate estimate for a fallback
@@ -294,7 +321,13 @@ class LiveRover:
         """The staleness check (monotonic ``now_s``); a description of the change, or ``None``."""
         if self.state == "ok" and self.last_rx_s is not None and now_s - self.last_rx_s > self.stale_s:
             self.state = "stale"
-            return self._update(f"no rover IMU sample for {now_s - self.last_rx_s:.2f} s (> {self.stale_s:g} s)")
+            why = f"no rover IMU sample for {now_s - self.last_rx_s:.2f} s (> {self.stale_s:g} s)"
+            if self.model == "imu" and self.covered():
+                why += (f"; its samples reach t = {self.imu.t_cam_last:.3f} s, {self.imu.t_cam_last - self.t_uav:.2f} s "
+                        "past the UAV's data: the IMU model goes on until then")
+            return self._update(why)
+        if self.state == "stale" and self.model == "imu" and not self.covered():
+            return self._update("the UAV's data passed the rover IMU's last sample")
         return None
 
     def _update(self, why: str | None) -> str | None:
@@ -303,6 +336,7 @@ class LiveRover:
         if self.model == old and why is None:
             return None
         self.changes += 1
+        self.last_model = old
         if old == "imu" and self.model == "constant-velocity" and self.imu is not None:
             w_L, _a, _f, g_L = self.imu.at(self.imu.t_cam_last)
             self.cv.w_L, self.cv.g_L = np.array(w_L), np.array(g_L)  # the state carried over
