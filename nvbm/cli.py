@@ -47,9 +47,10 @@ def _progress_bar(desc: str, enabled: bool = True):
 def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s: float | None = None,
             fmt: str = "txt", list_only: bool = False, overwrite: bool = False, progress: bool = True,
             miscalibrate: bool = False, calibration_seed: int | None = None,
-            calibration_scale: float | None = None) -> int:
+            calibration_scale: float | None = None, texture_rate_mevs: float | None = None) -> int:
     """``nvbm sim``: write a simulated recording (or list the scenarios); ``overwrite`` is ``--force``;
-    ``miscalibrate`` writes rig.toml with seeded calibration errors and the truth as rig_true.toml."""
+    ``miscalibrate`` writes rig.toml with seeded calibration errors and the truth as rig_true.toml;
+    ``texture_rate_mevs`` (``--texture-rate``) overrides the scenario's textured-ground event rate."""
     from nvbm.sim import list_scenarios, run_sim
 
     from .flags import check_calibration_flags
@@ -68,7 +69,7 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
         path = run_sim(scenario, out, seed=seed, duration_s=duration_s, fmt=fmt,
                        progress=(lambda f: update(f, 1.0)) if update else False, overwrite=overwrite,
                        miscalibrate=miscalibrate, calibration_seed=calibration_seed,
-                       calibration_scale=calibration_scale)
+                       calibration_scale=calibration_scale, texture_rate_mevs=texture_rate_mevs)
     finally:
         close()
     files = sorted(p.name for p in Path(path).iterdir() if not p.name.startswith("."))
@@ -449,6 +450,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seed of the calibration errors (default: --seed)")
     s.add_argument("--calibration-scale", type=float, default=None, metavar="S",
                    help="multiply every calibration error by S (default 1; 0: the exact rig with [uncertainty])")
+    s.add_argument("--texture-rate", type=float, default=None, metavar="MEVS",
+                   help="a textured ground under the rover making MEVS Mev/s of events on average (0: none; default: "
+                        "the scenario's); scenario.json's texture.achieved_mevs says what it made")
     s.add_argument("--force", action="store_true", help=FORCE_HELP)
 
     r = sub.add_parser("run", help="run the pipeline offline over a recording")
@@ -526,7 +530,7 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_sim(args.scenario, args.out, seed=args.seed, duration_s=args.duration, fmt=args.format,
                            list_only=args.list, overwrite=args.force, progress=progress,
                            miscalibrate=args.miscalibrate, calibration_seed=args.calibration_seed,
-                           calibration_scale=args.calibration_scale)
+                           calibration_scale=args.calibration_scale, texture_rate_mevs=args.texture_rate)
         if args.command == "run":
             return cmd_run(args.recording, args.out, rig=args.rig, estimators=args.estimators,
                            plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,

@@ -7,8 +7,11 @@ and the truth beside it as ``rig_true.toml``). The simulation always runs on the
 (``Scenario.true_rig``: the scenario's rig with the physics' gravity direction, e.g. a rover on a
 slope). A driving rover (``Scenario.rover``, :mod:`sim.rover`: ``rover-drive``, ``rover-creep``)
 moves in the world with the UAV following it; ``T_LB = T_WL^-1 T_WB`` and the rover's own IMU is
-recorded too. Realism numbers the front end faces are in :mod:`sim.physics`; the scenarios in
-:mod:`sim.scenarios`.
+recorded too. A textured ground (``Physics.texture_rate_mevs`` > 0, :mod:`sim.texture`;
+``paper-square-textured``, ``paper-square-dense``, ``nvbm sim --texture-rate MEVS``) adds the
+background events a moving camera sees over terrain, at a calibrated mean rate. Realism numbers
+the front end faces are in :mod:`sim.physics`, with what is not modelled (among it the rover's
+body and any texture but the ground's); the scenarios in :mod:`sim.scenarios`.
 """
 
 if __name__ != "nvbm.sim":  # a bare `import sim` from a checkout would cache numba kernels under that name

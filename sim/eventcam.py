@@ -52,6 +52,7 @@ from .trajectory import Trajectory
 SRC_NOISE = -1
 SRC_HOT = -2
 SRC_LAMP = -3
+SRC_TEXTURE = -4  # the textured ground (sim.texture)
 
 _MIN_Z_M = 0.1
 _MAX_RISE_RATIO = 0.95  # caps the photoreceptor rise term at -ln(0.05) = 3 tau
@@ -426,7 +427,7 @@ class EventChunk:
     t0: float
     t1: float
     events: np.ndarray  # EVENT_DTYPE (n,)
-    source: np.ndarray  # int64 (n,): landmark id, SRC_NOISE, SRC_HOT or SRC_LAMP
+    source: np.ndarray  # int64 (n,): landmark id, SRC_NOISE, SRC_HOT, SRC_LAMP or SRC_TEXTURE
 
 
 class EventStream:
@@ -434,6 +435,9 @@ class EventStream:
 
     Args:
         occlusions: ``(landmark_id, t_start_s, t_end_s)`` intervals with no light from that LED.
+        texture: the calibrated ground texture (:mod:`sim.texture`), or None for none. With one,
+            chunks are shortened to bound the texture events per chunk (:meth:`GroundTexture.chunk_s`)
+            and the texture's events join the others before the refractory period and the sort.
     """
 
     def __init__(
@@ -445,10 +449,12 @@ class EventStream:
         maps: SensorMaps,
         occlusions: tuple[tuple[int, float, float], ...],
         seed: int,
+        texture=None,
     ):
         self.traj, self.rig, self.physics, self.leds, self.maps = traj, rig, physics, leds, maps
         self.occlusions = occlusions if physics.occlusions else ()
         self.seed = seed
+        self.texture = texture
 
     def occluded(self, led_i: np.ndarray, t: np.ndarray) -> np.ndarray:
         """(E,) bool: LED (by index into the rig) hidden at time t."""
@@ -462,6 +468,12 @@ class EventStream:
         W, H = self.maps.width, self.maps.height
         last_t = np.full(W * H, -np.inf)
         carry = (np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(0, np.int64))
+        tex_state = None
+        if self.texture is not None:
+            from .texture import TextureState
+
+            chunk_s = self.texture.chunk_s(chunk_s)
+            tex_state = TextureState(self.texture, self.maps.threshold, self.seed, self.traj)
         n_chunks = max(int(np.ceil(duration_s / chunk_s - 1e-9)), 1)
         ph = self.physics
         for ci in range(n_chunks):
@@ -479,6 +491,8 @@ class EventStream:
                 hot_pixel_events(self.maps, t0, t1, rng[3]),
                 lamp_events(self.maps, ph, t0, t1, rng[4]),
             ]
+            if tex_state is not None:
+                parts.append(self._texture_events(tex_state, t1, ci == n_chunks - 1, ci))
             t, pix, pol, src = (np.concatenate([p[i] for p in parts]) for i in range(4))
             t = apply_refractory(t, pix, last_t, ph.refractory_s)
             order = np.argsort(t, kind="stable")
@@ -491,3 +505,26 @@ class EventStream:
             ev = np.empty(len(t), dtype=EVENT_DTYPE)
             ev["t"], ev["x"], ev["y"], ev["p"] = t, pix % W, pix // W, pol
             yield EventChunk(t0, t1, ev, src)
+
+    def _texture_events(self, state, t1: float, last: bool, ci: int):
+        """The ground texture's events up to t1 (:mod:`sim.texture`): crossings outside the lit LED
+        spots, with the pixels' latency and jitter; (t, pix, pol, src) unsorted."""
+        from .texture import STEP_S, led_spot_mask
+
+        t0 = state.k_done * STEP_S
+        t, pix, pol = state.events(self.traj, t1, last)
+        if len(t):
+            ts = np.arange(t0, t1 + 0.5 * STEP_S, STEP_S)
+            P = self.leds.positions_L
+            p_C = camera_points(self.traj, self.rig, ts, P)  # (S, N, 3)
+            u, v, _, _, front = project(self.rig, p_C)
+            rng_m = np.linalg.norm(p_C, axis=-1)
+            radius = 3.5 * (self.physics.psf_sigma_px + self.physics.defocus_px_m / rng_m) + 0.5
+            lit = front & in_sensor(self.rig, u, v, margin_px=_MAX_SPOT_RADIUS)
+            for j in range(len(P)):
+                lit[:, j] &= ~self.occluded(np.full(len(ts), j), ts)
+            keep = ~led_spot_mask(t, pix, self.maps.width, ts, np.nan_to_num(u), np.nan_to_num(v), radius, lit)
+            t, pix, pol = t[keep], pix[keep], pol[keep]
+        rng = np.random.default_rng([self.seed, _STREAM_CHUNK, ci, 5])
+        t = _burst_times(t, pix, None, pol == 0, self.maps, self.physics, rng)
+        return t, pix, pol, np.full(len(t), SRC_TEXTURE, dtype=np.int64)

@@ -21,7 +21,10 @@ DIR/scenario.json           name, seed, duration, description, physics switches,
                             true LED frequencies/phases, IMU initial biases, sensor
                             nuisances (hot pixels, lamp, mains), event counts per source,
                             calibration_errors (rig.toml minus rig_true.toml, or null); a
-                            driving rover's drive spec and rover IMU initial biases ("rover")
+                            driving rover's drive spec and rover IMU initial biases ("rover");
+                            with a textured ground ("texture"): target_mevs, achieved_mevs (its
+                            events / duration), pilot_mevs (the calibration's estimate), contrast,
+                            total_mevs and the texture's fraction of the events
 ```
 
 Clocks: events, ground truth and projections are on the camera clock; ``imu`` is on the IMU
@@ -53,6 +56,7 @@ from .eventcam import (
     SRC_HOT,
     SRC_LAMP,
     SRC_NOISE,
+    SRC_TEXTURE,
     EventChunk,
     EventStream,
     LedSet,
@@ -66,6 +70,7 @@ from .eventcam import (
 from .imu import simulate_imu
 from .rover import RelativeTrajectory, RoverPath, build_follow, build_rover, simulate_rover_imu
 from .scenarios import Scenario, get_scenario, list_scenarios
+from .texture import GroundTexture, calibrate, make_texture
 from .trajectory import Trajectory, build_trajectory
 
 Progress = Callable[[float], None]
@@ -128,6 +133,7 @@ class SimResult:
     rover_imu: np.ndarray | None = None  # ROVER_IMU_DTYPE, rover IMU clock
     rover_imu_bias: np.ndarray | None = None  # (N, 6) its true accel then gyro bias
     rover_groundtruth: np.ndarray | None = None  # POSE_DTYPE T_WL at groundtruth_rate_hz, camera clock
+    texture: GroundTexture | None = None  # the calibrated ground texture (Physics.texture_rate_mevs > 0)
 
     @property
     def rig(self):
@@ -193,12 +199,27 @@ def min_duration_s(scenario: Scenario) -> float:
     return float(max(MIN_WINDOW_S, second_imu, 1.0 / scenario.groundtruth_rate_hz))
 
 
+#: The largest texture rate accepted, Mev/s (a DVXplorer reads out at most ~165 Mev/s; the simulator's
+#: chunks and tests are sized for the 0.5-20 Mev/s of real dense scenes).
+MAX_TEXTURE_MEVS = 100.0
+
+
+def check_texture_rate(rate) -> float:
+    """``rate`` as a texture rate in Mev/s, or a ``SimError`` saying what was expected."""
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or not (
+            0.0 <= rate <= MAX_TEXTURE_MEVS):
+        raise SimError(f"texture rate (--texture-rate, Physics.texture_rate_mevs) {rate!r}: expected Mev/s in "
+                       f"[0, {MAX_TEXTURE_MEVS:g}] (0 = no texture)")
+    return float(rate)
+
+
 def _check_run_args(scenario: Scenario, seed: int, duration_s: float | None) -> float:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise SimError(f"seed: expected an integer >= 0, got {seed!r}")
     d = scenario.duration_s if duration_s is None else duration_s
     if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) or d <= 0:
         raise SimError(f"duration_s: expected a finite number of seconds > 0, got {d!r}")
+    check_texture_rate(scenario.physics.texture_rate_mevs)
     d_min = min_duration_s(scenario)
     if d < d_min - 1e-12:
         raise SimError(f"duration {d!r} s is too short for scenario {scenario.name!r}; expected at least "
@@ -237,9 +258,14 @@ def simulate(
         moving["rover_groundtruth"] = moving["rover"].poses(gt["t"])
     leds = make_leds(rig, scn.physics, scn.led_intensity_mcd, seed)
     maps = make_sensor_maps(rig, scn.physics, seed)
-    stream = EventStream(traj, rig, scn.physics, leds, maps, scn.occlusions, seed)
+    texture = None
+    if scn.physics.texture_rate_mevs > 0:
+        texture = calibrate(make_texture(rig, seed), traj, maps.threshold, maps.width, maps.height, duration,
+                            scn.physics.texture_rate_mevs, seed)
+    stream = EventStream(traj, rig, scn.physics, leds, maps, scn.occlusions, seed, texture=texture)
     truth = _truth(scn, traj, stream, duration)
-    return SimResult(scn, seed, duration, traj, imu, bias, gt, truth, leds, maps, stream, progress, **moving)
+    return SimResult(scn, seed, duration, traj, imu, bias, gt, truth, leds, maps, stream, progress, **moving,
+                     texture=texture)
 
 
 def _driving(scn: Scenario, duration: float, seed: int) -> tuple[RelativeTrajectory, dict]:
@@ -271,6 +297,7 @@ def run_sim(
     miscalibrate: bool = False,
     calibration_seed: int | None = None,
     calibration_scale: float | None = None,
+    texture_rate_mevs: float | None = None,
 ) -> Path:
     """Simulate and write a recording folder (see the module docstring); returns its path.
 
@@ -285,12 +312,16 @@ def run_sim(
             ``scenario.json``'s ``calibration_errors``. The simulation runs on the truth either way.
         calibration_seed: the errors' seed (default ``seed``).
         calibration_scale: multiplies every drawn error (default 1; 0: the exact values, table declared).
+        texture_rate_mevs: the textured ground's target event rate, Mev/s (``Physics.texture_rate_mevs``;
+            0: none); None keeps the scenario's. ``scenario.json``'s ``texture`` gives the rate achieved.
     """
     if fmt not in ("txt", "npz"):
         raise SimError(f"fmt: expected 'txt' or 'npz', got {fmt!r}")
     from nvbm.messages.outdir import StagedDir
 
     scn = get_scenario(scenario) if isinstance(scenario, str) else scenario
+    if texture_rate_mevs is not None:
+        scn = scn.with_physics(texture_rate_mevs=check_texture_rate(texture_rate_mevs))
     _check_run_args(scn, seed, duration_s)  # before any folder is made
     rigs = written_rigs(scn, seed=seed, miscalibrate=miscalibrate, calibration_seed=calibration_seed,
                         calibration_scale=calibration_scale)  # bad errors too
@@ -358,6 +389,8 @@ def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | 
             counts["noise"] = counts.get("noise", 0) + int(np.count_nonzero(src == SRC_NOISE))
             counts["hot"] = counts.get("hot", 0) + int(np.count_nonzero(src == SRC_HOT))
             counts["lamp"] = counts.get("lamp", 0) + int(np.count_nonzero(src == SRC_LAMP))
+            if res.texture is not None:
+                counts["texture"] = counts.get("texture", 0) + int(np.count_nonzero(src == SRC_TEXTURE))
             for lid in ids:
                 key = f"led_{lid}"
                 counts[key] = counts.get(key, 0) + int(np.count_nonzero(src == lid))
@@ -414,6 +447,16 @@ def _write_sim(scenario: Scenario, out: Path, *, seed: int, duration_s: float | 
         "events": {"total": total, "rate_hz": total / res.duration_s, "by_source": counts},
         "calibration_errors": cal_errors,
     }
+    if res.texture is not None:
+        tex = res.texture
+        meta["texture"] = {
+            "target_mevs": tex.target_mevs,
+            "achieved_mevs": counts.get("texture", 0) / res.duration_s / 1e6,
+            "pilot_mevs": tex.pilot_mevs,
+            "contrast": tex.contrast,
+            "total_mevs": total / res.duration_s / 1e6,
+            "fraction_of_events": counts.get("texture", 0) / total if total else 0.0,
+        }
     if res.rover is not None:  # (a parked rover's scenario.json is as before)
         meta["rover"] = {
             "drive": asdict(scn.rover),

@@ -50,9 +50,16 @@ What the front end faces with the defaults (paper scenarios, 1300 mcd LEDs at 4-
   beside it then holds the truth. Way-points, the ground idle and the vertical take-off stay in L's
   coordinates (the UAV flies relative to the sloped rover, "up" being L's z).
 
-Not modelled (each is a known gap): events from the moving background texture, motion of the
-spot between edges, LED emission pattern (the LEDs radiate isotropically), ON/OFF threshold
-asymmetry, IMU scale factor/misalignment/saturation, readout bandwidth limits.
+- Textured ground (``texture_rate_mevs``, default 0 = none): L's z = 0 plane carries a seeded
+  procedural log radiance (:mod:`sim.texture`) whose events the camera's motion and vibration make
+  through the same per-pixel thresholds, latency, OFF delay, jitter and refractory period as the
+  LEDs'; its contrast is set so that the run's mean texture rate meets the target (within ~20 %;
+  ``scenario.json``'s ``texture.achieved_mevs``). The LEDs' spots occlude it.
+
+Not modelled (each is a known gap): the rover's body (the ground shows through it) and any
+texture above the ground (sky, horizon, shadows), a driving rover's ground (L's ground moves with
+it), motion of the spot between edges, LED emission pattern (the LEDs radiate isotropically),
+ON/OFF threshold asymmetry, IMU scale factor/misalignment/saturation, readout bandwidth limits.
 """
 
 from __future__ import annotations
@@ -132,6 +139,9 @@ class Physics:
 
     # --- scene -------------------------------------------------------------------------------
     occlusions: bool = True  # apply the scenario's occlusion intervals
+    #: target mean event rate of the textured ground (sim.texture), Mev/s; the generator sets the
+    #: texture's contrast to meet it (within ~20 %). 0 = no texture (the ground is flat).
+    texture_rate_mevs: float = 0.0
 
     # --- motion ------------------------------------------------------------------------------
     vibration_deg: float = 0.1  # attitude wobble amplitude per body axis, degrees (0 = none)

@@ -19,6 +19,9 @@ cx = 320, cy = 240) looks along body +x: ``R_CB = [[0,-1,0],[0,0,-1],[1,0,0]]``;
   (-4,-1.5) -> (-6.5,-1.5) -> (-6.5,1.5) -> (-4,1.5) at 1.5 m, 0.8 m/s^2 peak, 1.1-1.2 m/s peak, 1 s holds
   at the corners (legs 4.9-5.3 s, back at the start at ~28 s, then it repeats); range
   4.0-6.7 m; LED 500 Hz occluded 12.0-13.5 s. 30 s.
+- ``paper-square-textured``, ``paper-square-dense``: paper-square over a textured ground
+  (:mod:`sim.texture`; ``Physics.texture_rate_mevs`` 1.2 and 9.4 Mev/s of texture events: with
+  paper-square's own 0.61 Mev/s, ~1.8 and ~10 Mev/s in all, 66 % and 94 % of it texture). 30 s.
 - ``paper-slope``: paper-square's rover and flight, the rover parked on a slope of 8 deg roll
   (about L's x) and 5 deg pitch (about L's y): true gravity in L is 9.42 deg off L's -z
   (``g [-0.0872, 0.1386, -0.9865]``). The loop is a little wider, (-4,-2) -> (-7.5,-2) -> (-7.5,2)
@@ -191,6 +194,32 @@ def paper_square() -> Scenario:
     )
 
 
+#: Texture rates of the textured paper-square scenarios, Mev/s: paper-square's own events (LEDs, noise,
+#: hot pixels, lamp) average 0.61 Mev/s over its 30 s, so these make ~1.8 and ~10 Mev/s in all.
+TEXTURED_MEVS = 1.2
+DENSE_MEVS = 9.4
+
+
+def paper_square_textured() -> Scenario:
+    base = paper_square()
+    return replace(
+        base,
+        name="paper-square-textured",
+        description=f"paper-square over a textured ground: {TEXTURED_MEVS:g} Mev/s of texture events (30 s)",
+        physics=replace(base.physics, texture_rate_mevs=TEXTURED_MEVS),
+    )
+
+
+def paper_square_dense() -> Scenario:
+    base = paper_square()
+    return replace(
+        base,
+        name="paper-square-dense",
+        description=f"paper-square over a dense texture: {DENSE_MEVS:g} Mev/s of texture events (30 s)",
+        physics=replace(base.physics, texture_rate_mevs=DENSE_MEVS),
+    )
+
+
 #: paper-slope's slope: (roll about L's x, pitch about L's y), degrees.
 SLOPE_TILT_DEG = (8.0, 5.0)
 
@@ -295,6 +324,8 @@ SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "tiny": tiny,
     "rover-drive": rover_drive,
     "rover-creep": rover_creep,
+    "paper-square-textured": paper_square_textured,
+    "paper-square-dense": paper_square_dense,
 }
 
 
