@@ -66,7 +66,7 @@ _LATTICE = 256  # lattice cells per side: the finest octave repeats every 2 m, t
 # calibration: pilot windows and pixel subsampling
 _PILOT_WINDOWS = 12
 _PILOT_WINDOW_S = 0.025
-_PILOT_STRIDE = 4
+_PILOT_PIXELS = 25_000
 _CAL_ITER = 12
 _CAL_TOL = 0.01
 _MAX_CONTRAST = 50.0
@@ -377,18 +377,20 @@ def _count(Lu, contrast, thr, u0, n_warm):
 
 
 class Pilot:
-    """The calibration's sample of the run: every ``_PILOT_STRIDE``-th pixel (both axes) in
+    """The calibration's sample of the run: ``_PILOT_PIXELS`` pixels drawn at random (a regular
+    grid of pixels can alias with the scene and bias the estimate by 20 %) in
     ``_PILOT_WINDOWS`` windows of ``_PILOT_WINDOW_S`` spread evenly over the run, each preceded by
     :data:`WARMUP_S` whose crossings are not counted (as the stream's pixels start warm). The
     unit-contrast log radiance is rendered once; :meth:`rate_mevs` counts crossings at any contrast."""
 
     def __init__(self, tex: GroundTexture, traj, thresholds: np.ndarray, width: int, height: int,
                  duration_s: float, seed: int):
-        yy, xx = np.mgrid[1:height:_PILOT_STRIDE, 1:width:_PILOT_STRIDE]
-        pix = (yy * width + xx).ravel().astype(np.int64)
-        self.scale = width * height / len(pix)
+        rng = np.random.default_rng([seed, _STREAM_TEXTURE, 2])
+        n = width * height
+        pix = np.sort(rng.choice(n, size=min(_PILOT_PIXELS, n), replace=False)).astype(np.int64)
+        self.scale = n / len(pix)
         self.thr = np.ascontiguousarray(thresholds[pix], dtype=np.float64)
-        self.u0 = np.random.default_rng([seed, _STREAM_TEXTURE, 2]).uniform(-1.0, 1.0, len(pix))
+        self.u0 = rng.uniform(-1.0, 1.0, len(pix))
         win = min(_PILOT_WINDOW_S, duration_s / _PILOT_WINDOWS)
         self.n_steps = max(int(round(win / STEP_S)), 2)
         self.n_warm = int(round(WARMUP_S / STEP_S))
