@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from typing import Iterator
 
 import numpy as np
+from numba import njit
 from scipy.special import ndtr
 
 from nvbm.messages.camera import distort_normalized, undistort_normalized
@@ -420,6 +421,28 @@ def apply_refractory(t: np.ndarray, pix: np.ndarray, last_t: np.ndarray, refract
     return out
 
 
+@njit(cache=True)
+def _refractory_in_time_order(t, pix, order, last_t, refractory_s):
+    out = np.empty_like(t)
+    last = last_t.copy()
+    for i in order:
+        p = pix[i]
+        v = max(t[i], last[p] + refractory_s)
+        out[i] = v
+        last[p] = v
+    return out
+
+
+def apply_refractory_compiled(t: np.ndarray, pix: np.ndarray, last_t: np.ndarray, refractory_s: float) -> np.ndarray:
+    """:func:`apply_refractory` by one compiled pass over the events in time order (the same delays:
+    per pixel ``t_i' = max(t_i, t_{i-1}' + r)``; rounding may differ in the last bit): for the
+    textured ground's millions of events per chunk, where the lexsort dominates."""
+    if len(t) == 0:
+        return t
+    order = np.argsort(t, kind="stable")
+    return _refractory_in_time_order(t, pix.astype(np.int64), order, last_t, float(refractory_s))
+
+
 @dataclass
 class EventChunk:
     """One chunk of the stream: time-sorted events and the source of each."""
@@ -494,7 +517,10 @@ class EventStream:
             if tex_state is not None:
                 parts.append(self._texture_events(tex_state, t1, ci == n_chunks - 1, ci))
             t, pix, pol, src = (np.concatenate([p[i] for p in parts]) for i in range(4))
-            t = apply_refractory(t, pix, last_t, ph.refractory_s)
+            if tex_state is None:
+                t = apply_refractory(t, pix, last_t, ph.refractory_s)
+            else:
+                t = apply_refractory_compiled(t, pix, last_t, ph.refractory_s)
             order = np.argsort(t, kind="stable")
             t, pix, pol, src = t[order], pix[order], pol[order], src[order]
             cut = int(np.searchsorted(t, t1, side="left"))

@@ -126,3 +126,17 @@ def test_front_end_identifies_the_landmarks_over_the_textured_ground(tmp_path, c
                          t_range=(0.3, 1.5))
     assert m["wrong_identifications"] == 0
     assert m["identification_rate"] >= 0.9, m
+
+
+def test_the_compiled_refractory_pass_delays_as_the_vectorised_one():
+    from nvbm.sim.eventcam import apply_refractory, apply_refractory_compiled
+
+    rng = np.random.default_rng(0)
+    t = rng.uniform(0.0, 0.01, 50_000)
+    pix = rng.integers(0, 300, t.size)
+    last = np.full(300, -np.inf)
+    last[:100] = 0.005  # some pixels fired late in the previous chunk
+    a = apply_refractory(t, pix, last, 25e-6)
+    b = apply_refractory_compiled(t, pix, last, 25e-6)
+    np.testing.assert_allclose(b, a, rtol=0, atol=1e-12)
+    assert np.any(a > t)  # the case is not trivial: events were delayed
