@@ -33,6 +33,11 @@ clock (``t_camera = t_imu + time_offset_s``). Ground truth is ``T_LB`` at 200 Hz
 the UAV's IMU measures the UAV's world motion and the rover's IMU (its own clock,
 ``t_camera = t_rover + [rover_imu].time_offset_s``) the rover's.
 
+A textured ground (``Physics.texture_rate_mevs`` > 0, :mod:`sim.texture`): :func:`simulate`
+calibrates its contrast on a pilot sample of the run (random pixels in windows spread over the
+duration) so the mean texture rate meets the target; its events stream with the others, in
+chunks shortened to ~1.5 M texture events each.
+
 The folder is written under a temporary name beside ``DIR`` and renamed into place when complete
 (:class:`messages.outdir.StagedDir`), so an interrupted or failed simulation leaves no partial
 recording for ``nvbm run`` to accept; a non-empty ``DIR`` is replaced only with ``overwrite`` and
