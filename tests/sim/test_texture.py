@@ -41,7 +41,8 @@ def _check_stream(res, ev, src):
     assert gaps.min() >= res.scenario.physics.refractory_s - 1e-9
 
 
-@pytest.mark.parametrize("name,rate", [("tiny", 0.5), ("tiny", 5.0), ("paper-square", 20.0)])
+@pytest.mark.parametrize("name,rate", [("tiny", 0.5), ("tiny", 5.0),
+                                       pytest.param("paper-square", 20.0, marks=pytest.mark.slow)])
 def test_the_mean_texture_rate_meets_the_target(name, rate):
     """Within 20 % of the target over the run (0.3 s), on the 320 x 240 and the 640 x 480 sensor."""
     d = 0.3
@@ -108,6 +109,7 @@ def test_bad_texture_rate_in_physics_is_one_error():
         simulate(get_scenario("tiny").with_physics(texture_rate_mevs=500.0), duration_s=0.1)
 
 
+@pytest.mark.slow  # 1.5 s of a 640 x 480 textured scene simulated, then the front end and filter over it
 def test_front_end_identifies_the_landmarks_over_the_textured_ground(tmp_path, closed_loop):
     """paper-square-textured, 1.5 s (idle on the ground, then the take-off): 0 wrong identifications and
     most (window, landmark in view) pairs identified, as without the texture."""
