@@ -140,6 +140,7 @@ class _Estimators:
         self.calibration_versions: list[int] = []  # the versions the TDKF and front end switched to, in order
         self._cal_poll_t = -np.inf
         self.tdkf = self.smoother = self.batch = None
+        self.smoother_rover_models = ("static", "static")
         if "tdkf" in names:
             from nvbm.backend.pipeline import BackEnd
 
@@ -150,10 +151,14 @@ class _Estimators:
             cfg = smoother_config or SmootherConfig()
             if smoother_config is None and "calibration" in {f.name for f in fields(cfg)}:
                 cfg = replace(cfg, calibration=calibration)  # the run's mode unless configured
+            from nvbm.backend.smoother.relative import smoother_rovers
+
+            # the rover model each form takes (relative.py): the fixed-lag's, the batch's
+            self.smoother_rover_models, (sm_rover, batch_rover) = smoother_rovers(rover, self.tdkf is not None)
             if "smoother" in names:
-                self.smoother = FixedLagSmoother(rig, cfg)
+                self.smoother = FixedLagSmoother(rig, cfg, rover=sm_rover)
             if "batch" in names:
-                self.batch = BatchSmoother(rig, cfg)
+                self.batch = BatchSmoother(rig, cfg, rover=batch_rover)
         self.rows = {"tdkf": [], "smoother": []}
         self.offset = rig.camera_imu.time_offset_s
 
@@ -428,8 +433,10 @@ def compute_run(
             gyro, the relative acceleration in the TDKF), ``"constant-velocity"`` (no rover IMU: the
             rover's rate estimated from PnP and the UAV gyro, :class:`~nvbm.backend.rover.ConstantRateRover`)
             or ``None``: ``imu`` when the recording has
-            a rover IMU and the rig a ``[rover_imu]`` table, else ``static``. The smoothers keep
-            the static model. ``report.json``'s ``rover_model`` says which one ran.
+            a rover IMU and the rig a ``[rover_imu]`` table, else ``static``. The smoothers take
+            it too (:mod:`nvbm.backend.smoother.relative`; ``constant-velocity`` the fixed-lag
+            form only, and only beside the TDKF, whose model it is). ``report.json``'s
+            ``rover_model`` says which one each estimator ran.
 
     Returns:
         the estimates, the front end's outputs (in ``sink``) and the report dict (``report.json``).
@@ -548,7 +555,8 @@ def compute_run(
         "estimators": list(estimators),
         "rover_model": {"model": rover_mode, "tdkf": rover_mode if est.tdkf is not None else None,
                         "frontend": rover_mode if relative_gyro else "static",
-                        "smoother": "static" if (est.smoother is not None or est.batch is not None) else None},
+                        "smoother": est.smoother_rover_models[0] if est.smoother is not None else None,
+                        "batch": est.smoother_rover_models[1] if est.batch is not None else None},
     }
     if est.tdkf is not None:
         report["backend"] = dict(est.tdkf.stats)

@@ -20,6 +20,7 @@ from nvbm.messages.rig import Rig, Uncertainty
 
 from .calibration import MAP_CORRELATION_S, MAP_STRIDE_S, MAP_TWO_STAGE, calibration_variables, scaled_px_noise
 from .config import SmootherConfig, SmootherError, SmootherEstimate
+from .relative import BATCH_RELINEARISE, relative_imu
 from .factors import (
     GRAVITY_KEY, GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, Factors, check_imu, check_nvbm, common_parts, gravity_posterior,
     insert_state, to_estimate,
@@ -44,9 +45,12 @@ class BatchSmoother:
     the pose solve's. With ``MAP_TWO_STAGE`` off, one graph holds everything at the full rate.
     """
 
-    def __init__(self, rig: Rig, config: SmootherConfig = SmootherConfig(), *, profiler: Profiler | None = None):
+    def __init__(self, rig: Rig, config: SmootherConfig = SmootherConfig(), *, profiler: Profiler | None = None,
+                 rover=None):
         self.rig, self.config, self._f, self._pnp = common_parts("BatchSmoother", rig, config)
         self._profile = profiler or no_profile
+        # a moving rover (``relative.py``; None: a static rover, L inertial, the factors as they are)
+        self._rel = relative_imu(self._f, rover)
         self._cal = calibration_variables(self.rig, self.config.calibration, clock_variable=False)
         self._clock: tuple[float, float] | None = None  # (delta, sigma) of the clock profile
         self._posterior: tuple | None = None  # (graph, values) of the last solve, for calibration()
@@ -141,12 +145,14 @@ class BatchSmoother:
         zs = [cal.measurement(uv) for _, _, uv in kf] if cal is not None else None
 
         def build(delta: float, start: gtsam.Values | None, f=f, cal=cal, kf=kf, zs=zs, R0=R0, p0=p0, v0=v0,
-                  px_noise=None):
+                  px_noise=None, lin=None):
             """The graph (and initial values, ``start``'s when given) with the IMU on the rig's
             clock shifted by ``delta`` s (the clock-offset correction); ``f``, ``cal``: the
             factors and calibration variables (default: this smoother's), ``kf``, ``zs``, ``R0``,
             ``p0``, ``v0``: the keyframes, their measurements and initial states, ``px_noise``:
-            the projections' noise with calibration variables (default ``f.px_noise``)."""
+            the projections' noise with calibration variables (default ``f.px_noise``), ``lin``:
+            the trajectory ``(R, p, v)`` a moving rover's IMU factors are linearised at (default
+            the initial one)."""
             px_noise = f.px_noise if px_noise is None else px_noise
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
             shifted = imu_t if imu_t is None or delta == 0.0 else [x + delta for x in imu_t]
@@ -181,7 +187,12 @@ class BatchSmoother:
                 else:
                     lo = max(bisect.bisect_right(shifted, t_prev) - 1, 0)
                     hi = bisect.bisect_left(shifted, t) + 1
-                    f.integrate(pim, shifted[lo:hi], imu_a[lo:hi], imu_w[lo:hi], t_prev, t)
+                    if self._rel is not None:  # a moving rover (relative.py)
+                        Rl, pl, vl = (R0, p0, v0) if lin is None else lin
+                        pim = self._rel.pim(f.zero_bias, shifted[lo:hi], imu_a[lo:hi], imu_w[lo:hi], t_prev, t,
+                                            Rl[k - 1], pl[k - 1], vl[k - 1])
+                    else:
+                        f.integrate(pim, shifted[lo:hi], imu_a[lo:hi], imu_w[lo:hi], t_prev, t)
                 f.imu(graph, k - 1, k, pim)
             return graph, (values if start is None else start)
 
@@ -191,6 +202,10 @@ class BatchSmoother:
             graph, values = build(0.0, None)
             result, err, it = self._optimise(graph, values, progress)
             self.stats["error_initial"] = self._error_initial
+            if self._rel is not None:  # a moving rover: the IMU factors relinearised at the solution
+                for _ in range(BATCH_RELINEARISE):
+                    graph, _ = build(0.0, result, lin=_trajectory(result, n))
+                    result, err, it = self._optimise(graph, result, progress)
             self._clock = None
             if cal is not None and cal.clock:
                 graph, result, err, it = self._clock_profile(build, graph, result, err, progress)
@@ -398,6 +413,13 @@ class BatchSmoother:
         U, _, Vt = np.linalg.svd(R)
         R = U @ Vt
         return R, p, v
+
+
+def _trajectory(values: gtsam.Values, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keyframes ``0..n-1``'s ``(R_LB (n, 3, 3), p (n, 3), v (n, 3))`` in ``values``."""
+    poses = [values.atPose3(X(k)) for k in range(n)]
+    return (np.array([q.rotation().matrix() for q in poses]), np.array([np.asarray(q.translation()) for q in poses]),
+            np.array([np.asarray(values.atVector(V(k))) for k in range(n)]))
 
 
 def _local_slope(ts: np.ndarray, p: np.ndarray, have: np.ndarray, half_window_s: float) -> np.ndarray:

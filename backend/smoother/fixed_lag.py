@@ -55,6 +55,7 @@ from nvbm.messages.profiling import Profiler, no_profile
 from nvbm.messages.rig import Rig
 
 from .calibration import calibration_variables
+from .relative import relative_imu
 from .config import SmootherConfig, SmootherEstimate
 from .factors import (
     GRAVITY_KEY, GTSAM_ERRORS, KEYFRAME_DT_SLACK_S, check_imu, check_nvbm, common_parts, finite, gravity_posterior,
@@ -114,9 +115,12 @@ class FixedLagSmoother:
             ``maintain_ms_max``.
     """
 
-    def __init__(self, rig: Rig, config: SmootherConfig = SmootherConfig(), *, profiler: Profiler | None = None):
+    def __init__(self, rig: Rig, config: SmootherConfig = SmootherConfig(), *, profiler: Profiler | None = None,
+                 rover=None):
         self.rig, self.config, self._f, self._pnp = common_parts("FixedLagSmoother", rig, config)
         self._profile = profiler or no_profile
+        # a moving rover (``relative.py``; None: a static rover, L inertial, the factors as they are)
+        self._rel = relative_imu(self._f, rover)
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(config.relinearize_threshold)
         p.relinearizeSkip = config.relinearize_skip
@@ -286,6 +290,16 @@ class FixedLagSmoother:
         self._imu_t.append(t)
         self._imu_a.append(a)
         self._imu_w.append(w)
+        if self._rel is not None:  # a moving rover: the prediction from the buffer (relative.py)
+            self._cursor = max(self._cursor, t)
+            if not predict:
+                return None
+            pim = self._rel.pim_at(self._bias, self._imu_t, self._imu_a, self._imu_w, self._t_kf, self._cursor,
+                                   self._nav)
+            nav = pim.predict(self._nav, self._bias)
+            est = to_estimate(self._cursor, nav.pose(), nav.velocity(), self._bias, None, math.nan, False)
+            self._last = est
+            return est
         # Eager integration of the new segment [cursor, t] into the prediction preintegration.
         c = self._cursor
         if t > c:
@@ -576,6 +590,8 @@ class FixedLagSmoother:
         else:  # no IMU sample at all since start-up: bridge with a body at rest
             a, w = f.hover_sample(self._nav.attitude().matrix(), self._gravity_L())
             ts, acc, gyro = [self._t_kf], [a], [w]
+        if self._rel is not None:  # a moving rover (relative.py), linearised at the last keyframe
+            return self._rel.pim_at(self._bias, ts, acc, gyro, self._t_kf, t, self._nav)
         f.integrate(pim, ts, acc, gyro, self._t_kf, t)
         return pim
 
