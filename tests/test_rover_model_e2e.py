@@ -1,11 +1,12 @@
-"""``nvbm run --rover-model`` end to end on a driving rover (issue 17 item 3, the filter path).
+"""``nvbm run --rover-model`` end to end on a driving rover (issue 17 item 3: the filter and the smoothers).
 
-One 5 s ``rover-drive`` recording (seed 0), four TDKF runs: the default (``imu``: the recording has
+One 5 s ``rover-drive`` recording (seed 0), four runs: the default (``imu``: the recording has
 ``rover_imu.txt`` and the rig ``[rover_imu]``), ``static`` (the paper's model), ``constant-velocity``
 (the rover IMU unused), and the same recording
 without ``rover_imu.txt`` (the default is then ``static``: bit for bit the ``static`` run, the code path
-of a recording without a rover IMU). Bad ``--rover-model`` values are one error line before anything
-starts.
+of a recording without a rover IMU). The ``imu``, ``static`` and no-rover-IMU runs have the TDKF and both
+smoothers, the ``constant-velocity`` run the TDKF and the fixed-lag smoother. Bad ``--rover-model``
+values are one error line before anything starts.
 """
 
 from __future__ import annotations
@@ -39,11 +40,12 @@ def without_rover_imu(drive, tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def runs(drive, without_rover_imu):
+    every = ("tdkf", "smoother", "batch")
     return {
-        "imu": compute_run(open_any(drive), estimators=("tdkf",)),
-        "static": compute_run(open_any(drive), estimators=("tdkf",), rover_model="static"),
-        "cv": compute_run(open_any(drive), estimators=("tdkf",), rover_model="constant-velocity"),
-        "no_rover_imu": compute_run(open_any(without_rover_imu), estimators=("tdkf",)),
+        "imu": compute_run(open_any(drive), estimators=every),
+        "static": compute_run(open_any(drive), estimators=every, rover_model="static"),
+        "cv": compute_run(open_any(drive), estimators=("tdkf", "smoother"), rover_model="constant-velocity"),
+        "no_rover_imu": compute_run(open_any(without_rover_imu), estimators=every),
     }
 
 
@@ -77,18 +79,41 @@ def test_constant_velocity_is_between_static_and_the_rover_imu(runs):
     TDKF's bias state here)."""
     cv, static = runs["cv"].report, runs["static"].report
     assert cv["rover_model"] == {"model": "constant-velocity", "tdkf": "constant-velocity",
-                                 "frontend": "constant-velocity", "smoother": None}
+                                 "frontend": "constant-velocity", "smoother": "constant-velocity", "batch": None}
     assert cv["tdkf_metrics"]["position_max_axis_m"] < 0.3 * static["tdkf_metrics"]["position_max_axis_m"]
     assert _mean_axis_mm(runs["cv"]) < 0.75 * _mean_axis_mm(runs["static"])
     assert _mean_axis_mm(runs["cv"]) > 3 * _mean_axis_mm(runs["imu"])
     assert cv["frontend_metrics"]["wrong_identifications"] == 0
 
 
+def _smoother_mm(run, name: str) -> tuple[float, float]:
+    m = run.report[f"{name}_metrics"]
+    return 1e3 * m["position_mean_axis_m"], 1e3 * m["position_max_axis_m"]  # the worst axis
+
+
+def test_the_rover_imu_takes_the_smoothers_to_millimetres(runs):
+    """Both smoothers with the rover's IMU (``backend/smoother/relative.py``): after the metrics'
+    1 s the worst axis's mean error under 4 mm and the largest under 15 mm (fixed-lag 2.9 / 8.4 mm,
+    batch 2.2 / 6.3 mm measured; issue 17's targets, 1.5 / 1 mm, need the rover IMU's biases,
+    which these runs absorb in the UAV's), where the static model is off by tens of centimetres
+    (a hundred times more); the report says which model each ran."""
+    imu, static = runs["imu"], runs["static"]
+    assert imu.report["rover_model"] == {"model": "imu", "tdkf": "imu", "frontend": "imu", "smoother": "imu",
+                                         "batch": "imu"}
+    assert static.report["rover_model"]["smoother"] == "static" and static.report["rover_model"]["batch"] == "static"
+    assert "smoother imu, batch imu" in report_md(imu.report)
+    for name in ("smoother", "batch"):
+        mean, mx = _smoother_mm(imu, name)
+        assert mean < 4.0 and mx < 15.0, (name, mean, mx)
+        assert _smoother_mm(static, name)[0] > 100 * mean, name
+
+
 def test_no_rover_imu_is_the_static_code_path_bit_for_bit(runs):
-    a, b = runs["no_rover_imu"].estimates["tdkf"], runs["static"].estimates["tdkf"]
     assert runs["no_rover_imu"].report["rover_model"]["model"] == "static"
-    assert a.shape == b.shape and a.shape[0] > 500
-    assert a.tobytes() == b.tobytes()
+    for name in ("tdkf", "smoother", "batch"):
+        a, b = runs["no_rover_imu"].estimates[name], runs["static"].estimates[name]
+        assert a.shape == b.shape and a.shape[0] > 300, name
+        assert a.tobytes() == b.tobytes(), name
     ta, tb = runs["no_rover_imu"].frontend_outputs()[1], runs["static"].frontend_outputs()[1]
     assert ta.tobytes() == tb.tobytes()
 

@@ -76,6 +76,12 @@ from .factors import imu_segments
 
 __all__ = ["BATCH_RELINEARISE", "RelativeImu", "relative_imu", "rover_accel_L", "pseudo_gyro"]
 
+#: Random-walk densities added to the UAV's bias states on a moving rover (accelerometer m/s³/√Hz,
+#: gyro rad/s²/√Hz; the combined IMU factor's): the rover IMU's biases they absorb turn in B as the
+#: UAV turns relative to L (module docstring), at ``|b| |w_LB|``.
+ROVER_ACCEL_BIAS_WALK = 0.0
+ROVER_GYRO_BIAS_WALK = 0.0
+
 #: Extra batch solves with the rover terms relinearised at the previous solution (the first
 #: linearises at the initial trajectory: the TDKF's, or PnP).
 BATCH_RELINEARISE = 1
@@ -107,7 +113,11 @@ def relative_imu(factors, rover) -> "RelativeImu | None":
     if cfg is not None:  # the rover's IMU (RoverMotion)
         return RelativeImu(factors, rover, t_LR=cfg.t_LR, gyro_noise_density=cfg.gyro_noise_density,
                            accel_noise_density=cfg.accel_noise_density)
-    return RelativeImu(factors, rover, t_LR=getattr(rover, "t_LR", np.zeros(3)))
+    from nvbm.backend.rover import CV_ACCEL_BIAS_RANDOM_WALK
+
+    # the constant-rate model: the rover's linear acceleration is the accelerometer bias's to follow
+    return RelativeImu(factors, rover, t_LR=getattr(rover, "t_LR", np.zeros(3)),
+                       accel_bias_walk=CV_ACCEL_BIAS_RANDOM_WALK)
 
 
 def _exp(phi: np.ndarray) -> np.ndarray:
@@ -131,10 +141,13 @@ class RelativeImu:
         t_LR: the rover IMU's position in L (the rig's ``[rover_imu] t_LR``; zeros for the
             constant-rate model).
         gyro_noise_density, accel_noise_density: the rover IMU's (added to the preintegration's).
+        accel_bias_walk, gyro_bias_walk: added to the UAV bias states' random walks (the combined
+            factor's; default :data:`ROVER_ACCEL_BIAS_WALK`, :data:`ROVER_GYRO_BIAS_WALK`).
     """
 
     def __init__(self, factors, rover, *, t_LR=(0.0, 0.0, 0.0), gyro_noise_density: float = 0.0,
-                 accel_noise_density: float = 0.0):
+                 accel_noise_density: float = 0.0, accel_bias_walk: float | None = None,
+                 gyro_bias_walk: float | None = None):
         self.f = factors
         self.rover = rover
         self.t_LR = np.asarray(t_LR, dtype=np.float64).reshape(3)
@@ -144,8 +157,10 @@ class RelativeImu:
         self._int_cov = np.asarray(base.getIntegrationCovariance())
         self._combined = factors.combined
         if self._combined:
-            self._bias_acc_cov = np.asarray(base.getBiasAccCovariance())
-            self._bias_gyro_cov = np.asarray(base.getBiasOmegaCovariance())
+            qa = ROVER_ACCEL_BIAS_WALK if accel_bias_walk is None else accel_bias_walk
+            qg = ROVER_GYRO_BIAS_WALK if gyro_bias_walk is None else gyro_bias_walk
+            self._bias_acc_cov = np.asarray(base.getBiasAccCovariance()) + np.eye(3) * qa**2
+            self._bias_gyro_cov = np.asarray(base.getBiasOmegaCovariance()) + np.eye(3) * qg**2
 
     def params(self, n_gravity: np.ndarray):
         """Preintegration params with ``n_gravity`` (the interval's rover acceleration) and the noise."""

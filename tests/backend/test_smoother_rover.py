@@ -138,10 +138,11 @@ def test_a_rover_at_rest_gives_the_static_preintegration(drive, imus):
                      t_LR=(0.3, -0.2, 0.5))
     bias = gtsam.imuBias.ConstantBias(np.array([0.01, -0.02, 0.005]), np.array([1e-3, -2e-3, 5e-4]))
     t0, t1 = 5.0, 5.1
-    a = ri.pim(bias, ts, acc, gyro, t0, t1, np.eye(3), np.array([-5.0, 0.0, 1.5]), np.array([0.2, 0.0, 0.0]))
+    lin = (np.eye(3), np.array([-5.0, 0.0, 1.5]), np.array([0.2, 0.0, 0.0]))
+    a = ri.pim(bias, ts, acc, gyro, t0, t1, *lin)
     b = f.new_pim(bias)
     f.integrate(b, ts, acc, gyro, t0, t1)
-    np.testing.assert_allclose(np.asarray(a.params().n_gravity), rig.imu.gravity_L, atol=1e-12)
+    np.testing.assert_allclose(ri.segments(bias, ts, acc, gyro, t0, t1, *lin)[1], rig.imu.gravity_L, atol=1e-12)
     np.testing.assert_allclose(a.deltaRij().matrix(), b.deltaRij().matrix(), atol=1e-12)
     np.testing.assert_allclose(a.deltaPij(), b.deltaPij(), atol=1e-12)
     np.testing.assert_allclose(a.deltaVij(), b.deltaVij(), atol=1e-12)
