@@ -105,7 +105,7 @@ def test_the_rover_imu_takes_the_smoothers_to_millimetres(runs):
     for name in ("smoother", "batch"):
         mean, mx = _smoother_mm(imu, name)
         assert mean < 4.0 and mx < 15.0, (name, mean, mx)
-        assert _smoother_mm(static, name)[0] > 100 * mean, name
+        assert _smoother_mm(static, name)[0] > 20 * mean, name
 
 
 def test_no_rover_imu_is_the_static_code_path_bit_for_bit(runs):

@@ -24,8 +24,12 @@ model is ``R' = R [w - b_g]x``, ``p'' = R (a - b_a) + n_gravity``:
   pseudo rates within the interval);
 - accelerometer: the UAV's own ``f_B``, unchanged: the preintegration rotates it by the factor's
   own ``R_i ΔR_ik``, so ``R_LB f_B`` is exact in the attitude variable, as on a static rover;
-- ``n_gravity``: per interval, the mean of ``a_rov`` over it (one params object per IMU factor),
-  with ``p, v`` of the linearisation point (``p̂_i + v̂_i (t - t_i)``, ``v̂_i``).
+- ``n_gravity``: per interval, the mean ``ā`` of ``a_rov`` over it (one params object per IMU
+  factor), with ``p, v`` of the linearisation point propagated through the interval by the same
+  relative kinematics; ``a_rov - ā`` (the rover term's variation within the interval: the tilt
+  of gravity in L changes by metres per second cubed on uneven ground) goes into the accelerometer
+  pseudo-measurement, rotated by ``R̂_BL(t)``, so that the position gets its double integral and
+  not ``½ ā Δt²`` (5 cm off over 0.5 s on rover-drive without it).
 
 Why not rotate the rover's term into the accelerometer pseudo-measurement (``f_B - R̂_BL a_rov``,
 gravity zero)? ``a_rov`` holds ``-f_L`` ≈ ``-g_L``: an attitude error ``δθ`` of the linearisation
@@ -39,29 +43,38 @@ second order:
 - acceleration: ``alpha x δp + w x (w x δp) + 2 w x δv``: 1 mm and 10 mm/s off at 0.6 rad/s give
   ~1.2e-2 m/s² at most; the fixed-lag form linearises at the newest estimate (mm, mm/s off), the
   batch form relinearises at its own solution (:data:`BATCH_RELINEARISE` passes);
-- ``a_rov`` held at its mean over the interval: ``½ ā Δt²`` instead of its double integral, an
-  error of ``ȧ Δt³ / 12`` (1e-7 m at 10 ms keyframes; it grows with the cube of a long gap).
+- the variation ``a_rov - ā`` rotated by ``R̂_BL``: ``δθ`` times it (``ȧ Δt / 2``, mm/s² at 10 ms
+  keyframes): negligible.
+
+On noise-free samples of the simulator's rover-drive the preintegration predicts the true relative
+state to 1 um over 10 ms and 0.1 mm over 100 ms (``tests/backend/test_smoother_rover.py``; the
+rest is the Savitzky-Golay derivative ``alpha``).
 
 Noise: the pseudo gyro adds the rover gyro's white noise (``R_BL`` rotates an isotropic density
 into itself) and ``n_gravity`` the rover accelerometer's: both densities are added to the
 preintegration's (unscaled: ``imu_noise_scale`` is the UAV's vibration, the rover's IMU has none).
 
-Biases: the rover IMU's are absorbed, not estimated. Its gyro bias ``b_gR`` enters the pseudo gyro as
-``-R_BL R_LR b_gR`` and its accelerometer bias as ``-R_LR b_aR`` in ``n_gravity``: both constant
-in L, so the UAV's bias states (in B) take them exactly while ``R_LB`` holds, and follow them
-(their random walk, ``bias_rw_scale``) as the UAV turns relative to L -- an error of ``|b| 2
-sin(Δψ/2)`` for a relative turn ``Δψ`` faster than the bias walk can follow. A second bias
-variable in R would cost a custom factor (GTSAM's IMU factors take neither a time-varying nor a
-variable ``n_gravity``; a Python ``CustomFactor`` is most of an update's cost, ``fixed_lag.py``)
-and is measured as not worth it (``bench/rover.py --true-rover-bias``: the rover IMU with its true
-biases removed).
+Biases: the rover IMU's are absorbed, not estimated. Its gyro bias ``b_gR`` enters the pseudo
+gyro as ``-R_BL R_LR b_gR`` (and the centripetal and Coriolis terms through ``w``), its
+accelerometer bias as ``-R_LR b_aR`` in ``n_gravity``: both constant in L, so the UAV's bias
+states (in B) take them while ``R_LB`` holds; as the UAV turns relative to L (the rover weaves
+under a UAV heading at it) the absorbed part turns in B at ``|b| |w_LB|``, which the bias states
+follow only with a faster random walk: :data:`ROVER_ACCEL_BIAS_WALK` and
+:data:`ROVER_GYRO_BIAS_WALK` are added to their densities (the combined factor's; the
+``imu+between`` form keeps the rig's). What absorbing costs is measured by ``bench/rover.py
+--true-rover-bias`` (the recording's rover IMU with its true initial biases removed). A second
+bias variable (in R or L) would estimate them instead; GTSAM's IMU factors take neither a
+time-varying nor a variable ``n_gravity``, so it needs a custom factor (a Python ``CustomFactor``
+is slow in the fixed-lag's update, ``fixed_lag.py``) -- not done here.
 
 ``--rover-model constant-velocity`` (no rover IMU): :class:`~nvbm.backend.rover.ConstantRateRover`
 gives ``w`` (held, from the PnP attitudes and the UAV gyro), ``alpha = 0`` and ``f_L = -g_L``
 (gravity in L turned by ``-w``); the rover's linear acceleration is unmodelled and left to the
-accelerometer-bias state. Only the fixed-lag form uses it (causally: the model is the TDKF's,
-driven by the filter as it runs); the batch form needs the rover's rate over the whole recording,
-which that model does not keep, and keeps the static model.
+accelerometer-bias state, whose random walk is then the TDKF's constant-velocity one
+(``CV_ACCEL_BIAS_RANDOM_WALK``). Only the fixed-lag form uses it, and only beside the TDKF (the
+model is the filter's, driven by it as it runs: the smoother reads its rate at each keyframe); the
+batch form would need the rover's rate over the whole recording, which that model does not keep,
+and keeps the static model.
 """
 
 from __future__ import annotations
@@ -79,8 +92,8 @@ __all__ = ["BATCH_RELINEARISE", "RelativeImu", "relative_imu", "rover_accel_L", 
 #: Random-walk densities added to the UAV's bias states on a moving rover (accelerometer m/s³/√Hz,
 #: gyro rad/s²/√Hz; the combined IMU factor's): the rover IMU's biases they absorb turn in B as the
 #: UAV turns relative to L (module docstring), at ``|b| |w_LB|``.
-ROVER_ACCEL_BIAS_WALK = 0.0
-ROVER_GYRO_BIAS_WALK = 0.0
+ROVER_ACCEL_BIAS_WALK = 0.015
+ROVER_GYRO_BIAS_WALK = 1e-3
 
 #: Extra batch solves with the rover terms relinearised at the previous solution (the first
 #: linearises at the initial trajectory: the TDKF's, or PnP).
