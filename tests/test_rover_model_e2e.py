@@ -104,6 +104,7 @@ def test_the_rover_imu_takes_the_smoothers_to_millimetres(runs):
     assert "smoother imu, batch imu" in report_md(imu.report)
     for name in ("smoother", "batch"):
         mean, mx = _smoother_mm(imu, name)
+        print(f"{name}: imu {mean:.3f} / {mx:.2f} mm, static {_smoother_mm(static, name)}")
         assert mean < 4.0 and mx < 15.0, (name, mean, mx)
         assert _smoother_mm(static, name)[0] > 20 * mean, name
 

@@ -92,8 +92,8 @@ __all__ = ["BATCH_RELINEARISE", "RelativeImu", "relative_imu", "rover_accel_L", 
 #: Random-walk densities added to the UAV's bias states on a moving rover (accelerometer m/s³/√Hz,
 #: gyro rad/s²/√Hz; the combined IMU factor's): the rover IMU's biases they absorb turn in B as the
 #: UAV turns relative to L (module docstring), at ``|b| |w_LB|``.
-ROVER_ACCEL_BIAS_WALK = 0.015
-ROVER_GYRO_BIAS_WALK = 1e-3
+ROVER_ACCEL_BIAS_WALK = 0.03
+ROVER_GYRO_BIAS_WALK = 2e-3
 
 #: Extra batch solves with the rover terms relinearised at the previous solution (the first
 #: linearises at the initial trajectory: the TDKF's, or PnP).
