@@ -69,7 +69,7 @@ def test_the_rover_imu_takes_the_tdkf_to_millimetres(runs):
     assert imu["frontend_metrics"]["wrong_identifications"] == 0
     assert imu["frontend_metrics"]["centroid_error_mean_px"] < 0.5
     assert static["frontend_metrics"]["centroid_error_mean_px"] > 2 * imu["frontend_metrics"]["centroid_error_mean_px"]
-    assert "Rover model: imu (tdkf imu, frontend imu)." in report_md(imu)
+    assert "Rover model: imu (tdkf imu, frontend imu, smoother imu, batch imu)." in report_md(imu)
 
 
 def test_constant_velocity_is_between_static_and_the_rover_imu(runs):
@@ -101,7 +101,6 @@ def test_the_rover_imu_takes_the_smoothers_to_millimetres(runs):
     assert imu.report["rover_model"] == {"model": "imu", "tdkf": "imu", "frontend": "imu", "smoother": "imu",
                                          "batch": "imu"}
     assert static.report["rover_model"]["smoother"] == "static" and static.report["rover_model"]["batch"] == "static"
-    assert "smoother imu, batch imu" in report_md(imu.report)
     for name in ("smoother", "batch"):
         mean, mx = _smoother_mm(imu, name)
         print(f"{name}: imu {mean:.3f} / {mx:.2f} mm, static {_smoother_mm(static, name)}")
