@@ -93,10 +93,10 @@ def _smoother_mm(run, name: str) -> tuple[float, float]:
 
 def test_the_rover_imu_takes_the_smoothers_to_millimetres(runs):
     """Both smoothers with the rover's IMU (``backend/smoother/relative.py``): after the metrics'
-    1 s the worst axis's mean error under 4 mm and the largest under 15 mm (fixed-lag 2.9 / 8.4 mm,
-    batch 2.2 / 6.3 mm measured; issue 17's targets, 1.5 / 1 mm, need the rover IMU's biases,
-    which these runs absorb in the UAV's), where the static model is off by tens of centimetres
-    (a hundred times more); the report says which model each ran."""
+    1 s the worst axis's mean error under 4 mm and the largest under 15 mm (a bound for this short
+    run, 4 s after convergence with the rover still speeding up; on 12 s the fixed-lag measured
+    0.75-1.34 mm and the batch 0.74-0.92 mm, bench/rover.py), where the static model is off by
+    more than twenty times that (tens of centimetres); the report says which model each ran."""
     imu, static = runs["imu"], runs["static"]
     assert imu.report["rover_model"] == {"model": "imu", "tdkf": "imu", "frontend": "imu", "smoother": "imu",
                                          "batch": "imu"}
