@@ -94,7 +94,8 @@ def _smoother_mm(run, name: str) -> tuple[float, float]:
 def test_the_rover_imu_takes_the_smoothers_to_millimetres(runs):
     """Both smoothers with the rover's IMU (``backend/smoother/relative.py``): after the metrics'
     1 s the worst axis's mean error under 4 mm and the largest under 15 mm (a bound for this short
-    run, 4 s after convergence with the rover still speeding up; on 12 s the fixed-lag measured
+    run, 4 s after convergence with the rover still speeding up: fixed-lag 1.64 / 8.6 mm, batch
+    1.24 / 2.9 mm measured, static 1.56 / 0.81 m; on 12 s the fixed-lag measured
     0.75-1.34 mm and the batch 0.74-0.92 mm, bench/rover.py), where the static model is off by
     more than twenty times that (tens of centimetres); the report says which model each ran."""
     imu, static = runs["imu"], runs["static"]
@@ -103,7 +104,6 @@ def test_the_rover_imu_takes_the_smoothers_to_millimetres(runs):
     assert static.report["rover_model"]["smoother"] == "static" and static.report["rover_model"]["batch"] == "static"
     for name in ("smoother", "batch"):
         mean, mx = _smoother_mm(imu, name)
-        print(f"{name}: imu {mean:.3f} / {mx:.2f} mm, static {_smoother_mm(static, name)}")
         assert mean < 4.0 and mx < 15.0, (name, mean, mx)
         assert _smoother_mm(static, name)[0] > 20 * mean, name
 
