@@ -47,7 +47,7 @@ measurable, every other packet would not). A level goes up after the inbox has b
 (older than ``behind_s``) for ``up_s``, and down after it has been caught up (younger than
 ``clear_s``) for ``down_s``: the hysteresis that keeps it from flapping. At any level a packet
 older than ``max_age_s`` is dropped the same way (a burst the levels have not caught up with
-yet), and once shedding an IMU sample never waits more than ``behind_s`` for its event packets:
+yet), and at level 3 an IMU sample never waits more than ``behind_s`` for its event packets:
 they are dropped, so that the IMU, the tracks and the back end's estimates keep flowing at their
 rate whatever the events do. Without ``set_shed_level`` (a front end without region-of-interest
 gating) levels 1 and 2 do nothing and are skipped. Every shed is counted (``shed.events``,
@@ -97,17 +97,17 @@ class ShedConfig:
     """The thresholds of :class:`ShedController` (seconds of inbox age: now minus a message's publish time).
 
     ``behind_s``: the inbox is behind real time when its oldest message is older than this; at level 3
-    an event packet this old is dropped, and once shedding an IMU sample waits no longer for its
+    an event packet this old is dropped, and at level 3 an IMU sample waits no longer for its
     events. ``clear_s``: caught up. ``up_s`` / ``down_s``: how long it must stay behind / caught up
     (since the last change) before the level goes one up / down. ``max_age_s``: a packet this old is
     dropped at any level. ``enabled=False``: nothing is ever shed (the inbox is still measured).
     """
 
-    behind_s: float = 0.1
-    clear_s: float = 0.02
-    up_s: float = 0.2
-    down_s: float = 1.0
-    max_age_s: float = 0.5
+    behind_s: float = 0.25
+    clear_s: float = 0.05
+    up_s: float = 1.0
+    down_s: float = 2.0
+    max_age_s: float = 1.0
     enabled: bool = True
 
     def __post_init__(self) -> None:
@@ -198,8 +198,10 @@ class ShedController:
         return k
 
     def imu_waits(self, age_s: float) -> bool:
-        """Whether an IMU sample of this age may still wait for its event packets."""
-        return not (self.config.enabled and self.level >= 1 and age_s > self.config.behind_s)
+        """Whether an IMU sample of this age may still wait for its event packets (not at level 3: there
+        whole packets go, and those it waited for longer than ``behind_s`` with them; at levels 1 and 2 the
+        front end sheds inside itself and every packet it is given is processed)."""
+        return not (self.config.enabled and self.level >= 3 and age_s > self.config.behind_s)
 
 
 def feedback_from_estimate(est: Estimate) -> BackendFeedback | None:
@@ -614,7 +616,7 @@ class FrontendNode:
 
     def _watch_inbox(self, q: dict[str, deque], now_ns: int) -> None:
         """Measure the inbox (age of its oldest message, depth), update the shed level and shed: event
-        packets the level drops, and -- once shedding -- those an IMU sample has waited for too long."""
+        packets the level drops, and -- at level 3 -- those an IMU sample has waited for too long."""
         heads = [q[s][0] for s in ("events", "imu") if q[s]]
         if not heads:
             with self.local.inbox.mutex:

@@ -253,16 +253,17 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
                  mode: str | None = None,
                  connect: str | None = None, listen: str | None = None, no_shm: bool = False, prefix: str = "nvbm",
                  uav: str = "uav", rover: str = "rover", pki: Path | None = None, roi: bool = True,
-                 source: str | None = None, record: Path | None = None) -> int:
+                 source: str | None = None, record: Path | None = None, shed: bool = True) -> int:
     """``nvbm frontend``: the UAV's front end (local bus in, NVBMs / tracks / IMU to the rover).
 
     ``roi=False`` (``--no-roi``): no region-of-interest gating. ``source``: a live input read by a
     child process that publishes on the local bus (:mod:`nvbm.frontend.livesource`: ``dv[:SERIAL]``,
     ``dvnet://HOST:PORT[?imu=PORT]``); None: the local bus's own publishers (``nvbm play``).
     ``record``: with ``source``, the raw input also goes to ``record/part-NNN`` (ECD folders, one per
-    connection and per 10 s)."""
+    connection and per 10 s). ``shed=False`` (``--no-shed``): never shed load (the inbox is still
+    measured): the node falls behind real time rather than drop events."""
     from nvbm.frontend.ltkf import LtkfConfig
-    from nvbm.frontend.node import FrontendNode
+    from nvbm.frontend.node import FrontendNode, ShedConfig
     from nvbm.frontend.pipeline import FrontEndConfig
     from nvbm.messages.transport import NodeIO, make_config, open_session
 
@@ -277,7 +278,7 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
         kio = NodeIO(ks, keys, "frontend", uav)
         lio = NodeIO(ls, keys, "frontend", uav, bus="local")
         node = FrontendNode(r, keys, lio, kio, FrontEndConfig(ltkf=LtkfConfig(stale_s=stale_s), roi_gating=roi),
-                            sync_s=sync_s)
+                            sync_s=sync_s, shed=ShedConfig(enabled=shed))
         try:
             node.warm_up()  # before announcing: the player waits for the token, not for the first window
         except Exception:  # an odd rig must not stop the node; the first live window then pays instead

@@ -73,6 +73,18 @@ class Cluster:
             p.wait()
             pytest.fail(f"{name} did not stop within {timeout_s} s after signal {sig}")
 
+    def start_nodes(self, rec: Path, hub: str, local: str, *frontend_args: str) -> None:
+        """Back end (the router on ``hub``, TDKF), station and front end (its local bus ``local``) of
+        ``rec``'s rig, without a player: so that a test can choose what comes on the local bus."""
+        rig = str(rec / "rig.toml")
+        self.start("backend", "backend", "--rig", rig, "--mode", "router", "--listen", hub, "--estimators", "tdkf",
+                   "--no-shm")
+        wait_port(hub)
+        self.start("station", "station", "--out", str(self.out / "station"), "--mode", "client", "--connect", hub,
+                   "--view", "none", "--no-shm")
+        self.start("frontend", "frontend", "--rig", rig, "--mode", "client", "--connect", hub, "--local", local,
+                   "--no-shm", *frontend_args)
+
     def wait(self, name: str, timeout_s: float) -> int:
         try:
             return self.procs[name].wait(timeout=timeout_s)

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from . import inject_bad
-from .conftest import Cluster, free_port, position_errors, wait_port
+from .conftest import Cluster, free_port, position_errors
 
 pytestmark = pytest.mark.slow
 
@@ -34,14 +34,7 @@ TAIL_LOSS = 0.02
 
 
 def _start_nodes(cluster: Cluster, rec: Path, hub: str, local: str, *frontend_args: str) -> None:
-    rig = str(rec / "rig.toml")
-    cluster.start("backend", "backend", "--rig", rig, "--mode", "router", "--listen", hub, "--estimators", "tdkf",
-                  "--no-shm")
-    wait_port(hub)
-    cluster.start("station", "station", "--out", str(cluster.out / "station"), "--mode", "client", "--connect", hub,
-                  "--view", "none", "--no-shm")
-    cluster.start("frontend", "frontend", "--rig", rig, "--mode", "client", "--connect", hub, "--local", local,
-                  "--no-shm", *frontend_args)
+    cluster.start_nodes(rec, hub, local, *frontend_args)
 
 
 def _stream(cluster: Cluster, name: str, rec: Path, port: int, imu_port: int, *args: str) -> subprocess.Popen:

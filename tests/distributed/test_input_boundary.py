@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .conftest import free_port, position_errors, wait_port
+from .conftest import free_port, position_errors
 from .inject_bad import drain, sent, start
 from .test_faults_local import _start_all
 
@@ -18,15 +18,12 @@ FLOOR = 0.9
 
 
 def _start_nodes(cluster, rec: Path, hub: str, local: str) -> None:
-    """_start_all without the player: the nodes, so that bad input can come before the first good sample."""
-    rig = str(rec / "rig.toml")
-    cluster.start("backend", "backend", "--rig", rig, "--mode", "router", "--listen", hub, "--estimators", "tdkf",
-                  "--no-shm")
-    wait_port(hub)
-    cluster.start("station", "station", "--out", str(cluster.out / "station"), "--mode", "client", "--connect", hub,
-                  "--view", "none", "--no-shm")
-    cluster.start("frontend", "frontend", "--rig", rig, "--mode", "client", "--connect", hub, "--local", local,
-                  "--no-shm")
+    """_start_all without the player: the nodes, so that bad input can come before the first good sample.
+
+    The front end runs with ``--no-shed``: poisoned first IMU samples hold its stream clock unsettled for a
+    second or two, and the events queued meanwhile would be shed as a backlog (tests/distributed/test_overload.py
+    is where shedding is tested); here every sample must go through, as in a clean run."""
+    cluster.start_nodes(rec, hub, local, "--no-shed")
 
 
 def _play(cluster, name: str, rec: Path, hub: str, local: str) -> None:

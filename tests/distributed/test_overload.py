@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from .conftest import REPO, free_port, wait_port
+from .conftest import REPO, free_port
 
 FLOOD_S = 6.0
 X = 3.0
@@ -62,14 +62,7 @@ class _Heartbeats:
 
 def test_at_three_times_the_capacity_the_inbox_stays_bounded_and_estimates_keep_coming(cluster, square3):
     hub, local = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
-    rig = str(square3 / "rig.toml")
-    cluster.start("backend", "backend", "--rig", rig, "--mode", "router", "--listen", hub, "--estimators", "tdkf",
-                  "--no-shm")
-    wait_port(hub)
-    cluster.start("station", "station", "--out", str(cluster.out / "station"), "--mode", "client", "--connect", hub,
-                  "--view", "none", "--no-shm")
-    cluster.start("frontend", "frontend", "--rig", rig, "--mode", "client", "--connect", hub, "--local", local,
-                  "--no-shm")
+    cluster.start_nodes(square3, hub, local)
     f = open(cluster.out / "logs" / "flood.log", "w")
     cluster._files.append(f)
     cluster.procs["flood"] = subprocess.Popen(

@@ -54,7 +54,7 @@ def simulate(ctl: ShedController, phases, seed: int = 0, dt: float = 1e-3, cost_
 
 
 def test_twice_the_capacity_raises_the_level_sheds_and_recovers_when_the_load_drops():
-    ctl = ShedController(ShedConfig())
+    ctl = ShedController(FAST)
     cap = 100.0  # packets/s at level 0 (cost 10 ms)
     rows, shed, served = simulate(ctl, [(1.0, 0.5 * cap), (4.0, 2.0 * cap), (6.0, 0.5 * cap)])
     t, level, age, depth = rows.T
@@ -66,11 +66,11 @@ def test_twice_the_capacity_raises_the_level_sheds_and_recovers_when_the_load_dr
     assert shed > 0 and ctl.level_max == 3
     # never behind real time: the oldest queued packet is at most max_age_s old (+ one step), the
     # queue bounded by what arrives in that time
-    assert age.max() <= ShedConfig().max_age_s + 2e-3
-    assert depth[over].max() <= 2.0 * cap * ShedConfig().max_age_s * 1.5
+    assert age.max() <= FAST.max_age_s + 2e-3
+    assert depth[over].max() <= 2.0 * cap * FAST.max_age_s * 1.5
     # past the first second of overload the level's drops hold the age near behind_s
     settled = over & (t >= 2.0)
-    assert age[settled].max() <= ShedConfig().behind_s + 0.02
+    assert age[settled].max() <= FAST.behind_s + 0.02
     # the load drops: one level down per down_s of caught-up inbox, back to 0
     assert level[-1] == 0 and level[after & (t > 10.0)].max() == 0
     assert ctl.changes >= 6  # 0 -> 3 and back down
@@ -96,7 +96,7 @@ def test_the_level_holds_between_the_thresholds_and_a_short_spike_does_not_raise
 
 
 def test_without_set_shed_level_the_level_goes_straight_to_dropping_packets():
-    ctl = ShedController(ShedConfig(), soft=False)
+    ctl = ShedController(FAST, soft=False)
     rows, shed, _ = simulate(ctl, [(2.0, 200.0), (3.0, 20.0)], level_cost=(1.0, 1.0, 1.0, 1.0))
     assert set(np.unique(rows[:, 1]).astype(int)) == {0, 3}
     assert shed > 0 and rows[-1, 1] == 0
@@ -117,7 +117,7 @@ def test_disabled_sheds_nothing_but_still_measures():
     assert shed == 0 and rows[:, 1].max() == 0 and rows[:, 2].max() > 0.5
 
 
-@pytest.mark.parametrize("bad", [dict(behind_s=0.0), dict(clear_s=0.2), dict(max_age_s=0.05), dict(up_s=np.nan)])
+@pytest.mark.parametrize("bad", [dict(behind_s=0.0), dict(clear_s=0.3), dict(max_age_s=0.05), dict(up_s=np.nan)])
 def test_bad_shed_config_is_refused_naming_the_field(bad):
     with pytest.raises(ValueError, match="ShedConfig"):
         ShedConfig(**bad)
@@ -167,8 +167,24 @@ class SheddingFrontEnd:
         return getattr(self._fe, k)
 
 
+#: The thresholds these tests were written for (quicker than the node's defaults, so that a test takes seconds).
+FAST = ShedConfig(behind_s=0.1, clear_s=0.02, up_s=0.2, down_s=1.0, max_age_s=0.5)
+
+
+class _WithoutShedding:
+    """A front end as it was before region-of-interest gating: everything but ``set_shed_level``."""
+
+    def __init__(self, fe):
+        self._fe = fe
+
+    def __getattr__(self, name):
+        if name == "set_shed_level":
+            raise AttributeError(name)
+        return getattr(self._fe, name)
+
+
 def _node(shedding_fe: bool = True) -> FrontendNode:
-    node = FrontendNode(get_scenario("paper-square").rig, Keys(), FakeIO(), FakeIO(), sync_s=0.0)
+    node = FrontendNode(get_scenario("paper-square").rig, Keys(), FakeIO(), FakeIO(), sync_s=0.0, shed=FAST)
     if shedding_fe:
         node.fe = SheddingFrontEnd(node.fe)
         node.shed.soft = True
@@ -221,9 +237,16 @@ def test_node_raises_the_front_ends_level_drops_old_packets_and_counts_them():
     assert node.shed.level == 0 and node.fe.levels == [1, 2, 1, 0]
 
 
-def test_once_shedding_an_imu_sample_does_not_wait_behind_its_event_backlog():
+def test_at_level_3_an_imu_sample_does_not_wait_behind_its_event_backlog():
     node = _node()
-    node.shed.level = 1
+    node.shed.level = 1  # levels 1 and 2 shed inside the front end: the sample waits for its packets
+    now = time.time_ns()
+    old = now - int(2 * node.shed.config.behind_s * 1e9)
+    q = {"events": deque([_packet(1, old), _packet(2, old)]), "imu": deque([_imu(1, old, 2)])}
+    node._watch_inbox(q, now)
+    assert len(q["events"]) == 2 and node.stats.shed_packets == 0
+    node = _node()
+    node.shed.level = 3
     now = time.time_ns()
     old = now - int(2 * node.shed.config.behind_s * 1e9)
     q = {"events": deque([_packet(1, old), _packet(2, old), _packet(3, now)]), "imu": deque([_imu(1, old, 2)])}
@@ -242,9 +265,9 @@ def test_once_shedding_an_imu_sample_does_not_wait_behind_its_event_backlog():
 
 def test_node_without_a_shedding_front_end_skips_to_dropping_packets():
     node = _node(shedding_fe=False)
-    if callable(getattr(node.fe, "set_shed_level", None)):
-        pytest.skip("this front end has set_shed_level: covered by the tests above")
-    assert node.shed.soft is False
+    node.fe = _WithoutShedding(node.fe)  # a front end without region-of-interest shedding
+    node.shed.soft = False  # what the node sets up for such a front end
+    assert not callable(getattr(node.fe, "set_shed_level", None))
     now = time.time_ns()
     q = {"events": deque(), "imu": deque()}
     for k in range(8):
@@ -258,7 +281,7 @@ def test_loop_under_a_flood_keeps_the_inbox_bounded_and_the_tracks_coming():
     processed in a calibration phase (count-based: what it took per second, not an absolute rate)."""
     import threading
 
-    node = FrontendNode(get_scenario("paper-square").rig, Keys(), FakeIO(), FakeIO(), sync_s=0.0)
+    node = FrontendNode(get_scenario("paper-square").rig, Keys(), FakeIO(), FakeIO(), sync_s=0.0, shed=FAST)
     rng = np.random.default_rng(3)
     w, h = node.rig.camera.width, node.rig.camera.height
 
