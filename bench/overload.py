@@ -122,11 +122,17 @@ def square_recording(out: Path, seconds: float = 3.0) -> Path:
     return p
 
 
+#: The front end's region-of-interest gating in the rates measured here (``--no-roi``: off, as the node's
+#: ``nvbm frontend --no-roi``; a gated front end drops uniform background cheaply, so a flood of it
+#: overloads mostly the bus).
+ROI = True
+
+
 def frontend_rate(scene: Scene, n_samples: int = 200, skip: int = 20) -> float:
     """Events per second the front end takes on ``scene``'s packets (in-process, after ``skip`` samples)."""
-    from nvbm.frontend.pipeline import FrontEnd
+    from nvbm.frontend.pipeline import FrontEnd, FrontEndConfig
 
-    fe = FrontEnd(scene.rig)
+    fe = FrontEnd(scene.rig, FrontEndConfig(roi_gating=ROI))
     n_ev, dts = [], []
     for j in range(n_samples + skip):
         imu, ev = scene.packet(j)
@@ -427,8 +433,12 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=10.0, help="live: seconds of flood")
     p.add_argument("--background", type=float, default=None, help="live/flood: background Mev/s instead of --x")
     p.add_argument("--local", help="flood: the front end's local bus endpoint")
+    p.add_argument("--no-roi", action="store_true",
+                   help="the front end's rates (and the flood's calibration) without region-of-interest gating")
     p.add_argument("--rec", type=Path, help="flood/live: the recording (default: 3 s of paper-square, simulated)")
     a = p.parse_args(argv)
+    global ROI
+    ROI = not a.no_roi
     if a.part == "flood":
         flood(a.local, a.rec, a.x, a.seconds, a.background)
         return 0

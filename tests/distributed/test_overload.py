@@ -62,12 +62,15 @@ class _Heartbeats:
 
 def test_at_three_times_the_capacity_the_inbox_stays_bounded_and_estimates_keep_coming(cluster, square3):
     hub, local = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
-    cluster.start_nodes(square3, hub, local)
+    # ungated (--no-roi, the flood calibrated on the same): the gated front end drops the flood's uniform
+    # background at the gate for little cost, so that the publisher, not the front end, is what the flood
+    # overloads (a 3x flood of a gated node's capacity is ~80 Mev/s, more than one publisher sends here)
+    cluster.start_nodes(square3, hub, local, "--no-roi")
     f = open(cluster.out / "logs" / "flood.log", "w")
     cluster._files.append(f)
     cluster.procs["flood"] = subprocess.Popen(
         [sys.executable, str(REPO / "bench" / "overload.py"), "flood", "--local", local, "--rec", str(square3),
-         "--x", str(X), "--seconds", str(FLOOD_S)], stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+         "--x", str(X), "--seconds", str(FLOOD_S), "--no-roi"], stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
         cwd=str(REPO))
     with _Heartbeats(hub) as hb:
         assert cluster.wait("flood", 400) == 0, cluster.log("flood")[-3000:]
