@@ -215,11 +215,13 @@ def feedback_from_estimate(est: Estimate) -> BackendFeedback | None:
                            None if est.rover_w_L is None else np.asarray(est.rover_w_L, dtype=np.float64))
 
 
-def warm_up_data(rig: Rig, duration_s: float = 0.06, blob_px: int = 5) -> tuple[np.ndarray, np.ndarray]:
+def warm_up_data(rig: Rig, duration_s: float = 0.15, blob_px: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """Synthetic input that runs every stage of the front end once: each landmark's LED as a
     ``blob_px`` x ``blob_px`` pixel blob on a grid over the image, toggling at its frequency for
     ``duration_s`` s (``EVENT_DTYPE``, camera clock), and IMU samples at rest at 200 Hz (``IMU_DTYPE``,
-    IMU clock). Used by :meth:`FrontendNode.warm_up`; not a model of a real scene.
+    IMU clock). Used by :meth:`FrontendNode.warm_up`; not a model of a real scene. 0.15 s reaches past the
+    region-of-interest gating's first periodic full-frame window (its replay of the dropped events has a
+    kernel of its own) and its entry hold, so that every landmark gives NVBMs through the gated path too.
     """
     cam = rig.camera
     n = len(rig.landmarks)

@@ -362,9 +362,11 @@ def add_node_commands(sub) -> None:
     p.add_argument("--sync-s", type=float, default=0.01,
                    help="wait this long for the back end's answer to the previous IMU sample (default 0.01 s)")
     p.add_argument("--no-roi", action="store_true", help=NO_ROI_HELP)
-    p.add_argument("--no-shed", action="store_true",
-                   help="never shed load when events come faster than they can be processed: fall behind real "
-                        "time instead (the inbox is still measured and reported)")
+    p.add_argument("--shed", action="store_true",
+                   help="shed load (events outside the regions of interest, then whole windows, then whole event "
+                        "packets) when events come faster than they can be processed, so as never to fall behind "
+                        "real time; counted and shown at the station (off: fall behind instead; the inbox is "
+                        "measured and reported either way)")
     p.add_argument("--source", default=None, metavar="dv[:SERIAL]|dvnet://HOST:PORT[?imu=PORT]",
                    help="read a live source in a child process instead of the local bus's player: a DV camera "
                         "(DVXplorer/DAVIS; its IMU too) or DV network streams (events on PORT, IMU on ?imu=PORT); "
@@ -375,7 +377,7 @@ def add_node_commands(sub) -> None:
     _link_args(p)
     p.set_defaults(func=prioritised(lambda a: cmd_frontend(rig=a.rig, local=a.local, stale_s=a.stale_s,
                                                             sync_s=a.sync_s, roi=not a.no_roi, source=a.source,
-                                                            record=a.record, shed=not a.no_shed, **_link_kw(a))))
+                                                            record=a.record, shed=a.shed, **_link_kw(a))))
 
     p = sub.add_parser("backend", help="rover back end: PnP/Madgwick/TDKF and the fixed-lag smoother")
     p.add_argument("--rig", type=Path, required=True)

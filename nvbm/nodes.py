@@ -253,15 +253,16 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
                  mode: str | None = None,
                  connect: str | None = None, listen: str | None = None, no_shm: bool = False, prefix: str = "nvbm",
                  uav: str = "uav", rover: str = "rover", pki: Path | None = None, roi: bool = True,
-                 source: str | None = None, record: Path | None = None, shed: bool = True) -> int:
+                 source: str | None = None, record: Path | None = None, shed: bool = False) -> int:
     """``nvbm frontend``: the UAV's front end (local bus in, NVBMs / tracks / IMU to the rover).
 
     ``roi=False`` (``--no-roi``): no region-of-interest gating. ``source``: a live input read by a
     child process that publishes on the local bus (:mod:`nvbm.frontend.livesource`: ``dv[:SERIAL]``,
     ``dvnet://HOST:PORT[?imu=PORT]``); None: the local bus's own publishers (``nvbm play``).
     ``record``: with ``source``, the raw input also goes to ``record/part-NNN`` (ECD folders, one per
-    connection and per 10 s). ``shed=False`` (``--no-shed``): never shed load (the inbox is still
-    measured): the node falls behind real time rather than drop events."""
+    connection and per 10 s). ``shed=True`` (``--shed``): shed load when events come faster than
+    they can be processed (:class:`~nvbm.frontend.node.ShedController`); off, the node falls behind real
+    time rather than drop events (the inbox is measured and reported either way)."""
     from nvbm.frontend.ltkf import LtkfConfig
     from nvbm.frontend.node import FrontendNode, ShedConfig
     from nvbm.frontend.pipeline import FrontEndConfig

@@ -18,12 +18,8 @@ FLOOR = 0.9
 
 
 def _start_nodes(cluster, rec: Path, hub: str, local: str) -> None:
-    """_start_all without the player: the nodes, so that bad input can come before the first good sample.
-
-    The front end runs with ``--no-shed``: poisoned first IMU samples hold its stream clock unsettled for a
-    second or two, and the events queued meanwhile would be shed as a backlog (tests/distributed/test_overload.py
-    is where shedding is tested); here every sample must go through, as in a clean run."""
-    cluster.start_nodes(rec, hub, local, "--no-shed")
+    """_start_all without the player: the nodes, so that bad input can come before the first good sample."""
+    cluster.start_nodes(rec, hub, local)
 
 
 def _play(cluster, name: str, rec: Path, hub: str, local: str) -> None:

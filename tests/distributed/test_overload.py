@@ -65,7 +65,7 @@ def test_at_three_times_the_capacity_the_inbox_stays_bounded_and_estimates_keep_
     # ungated (--no-roi, the flood calibrated on the same): the gated front end drops the flood's uniform
     # background at the gate for little cost, so that the publisher, not the front end, is what the flood
     # overloads (a 3x flood of a gated node's capacity is ~80 Mev/s, more than one publisher sends here)
-    cluster.start_nodes(square3, hub, local, "--no-roi")
+    cluster.start_nodes(square3, hub, local, "--no-roi", "--shed")
     f = open(cluster.out / "logs" / "flood.log", "w")
     cluster._files.append(f)
     cluster.procs["flood"] = subprocess.Popen(
