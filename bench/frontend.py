@@ -227,7 +227,7 @@ def main() -> int:
         imu = rec.imu()
         truth = Truth(Path(rec_dir), rec)
         fb = truth if args.feedback == "truth" else None
-        configs = (("gated", FrontEndConfig()), ("ungated", FrontEndConfig(roi_gating=False)))
+        configs = (("gated", FrontEndConfig(roi_gating=True)), ("ungated", FrontEndConfig(roi_gating=False)))
         # warm-up: every kernel compiled (and cached) before anything is timed
         for _, cfg in configs:
             run_front_end(rig, ev_all[ev_all["t"] < ev_all["t"][0] + 0.5], imu, cfg, fb)

@@ -122,7 +122,7 @@ class FrontEndConfig:
     gyro_model_span: int = 3
     gyro_model_tol: float = 0.1
     ltkf: LtkfConfig = field(default_factory=LtkfConfig)
-    roi_gating: bool = True
+    roi_gating: bool = False
     full_frame_every: int = 10
     roi_preroll_s: float = 0.03
     roi_sigmas: float = 4.0

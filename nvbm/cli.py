@@ -80,10 +80,10 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
 def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: str | None = None,
             plots: bool = True, events_topic: str | None = None, imu_topic: str | None = None,
             progress: bool = True, force: bool = False, allow_gaps: bool = False, calibration: str | None = None,
-            rover_imu_topic: str | None = None, rover_model: str | None = None, roi: bool = True) -> int:
+            rover_imu_topic: str | None = None, rover_model: str | None = None, roi: bool = False) -> int:
     """``nvbm run``: the offline pipeline over a recording (any readable format); ``force`` replaces
     an earlier nvbm output in ``out``; ``calibration``: ``fixed``, ``online`` or ``None`` (online when
-    the rig declares ``[uncertainty]``); ``roi=False`` (``--no-roi``): no region-of-interest gating."""
+    the rig declares ``[uncertainty]``); ``roi=True`` (``--roi``): region-of-interest gating."""
     from nvbm.frontend.pipeline import FrontEndConfig
     from nvbm.messages.formats import open_any
     from nvbm.messages.outdir import check_disjoint, check_out_dir
@@ -271,9 +271,11 @@ def cmd_compile(rig: Path | None = None) -> int:
 # ----------------------------------------------------------------------------- argparse
 
 
-NO_ROI_HELP = ("no region-of-interest gating: every event of every window goes through the transition detector "
-               "(default: gated, only the events near the tracked and expected landmarks, with a full-frame window at a "
-               "bounded rate and to re-acquire)")
+ROI_HELP = ("region-of-interest gating: drop the events outside small windows around the tracked and entering "
+            "landmarks before the transition detector (off by default: on a 4-LED scene it can hold a landmark "
+            "unconfirmed)")
+NO_ROI_HELP = ("no region-of-interest gating (the default; overrides --roi): every event of every window goes through "
+               "the transition detector")
 FORCE_HELP = ("replace an earlier nvbm output there (without it a non-empty output folder is refused; a folder "
               "nvbm did not write, always)")
 
@@ -361,6 +363,7 @@ def add_node_commands(sub) -> None:
                    help="back-end estimates older than this are not used: gyro-only LTKF (default 0.25 s)")
     p.add_argument("--sync-s", type=float, default=0.01,
                    help="wait this long for the back end's answer to the previous IMU sample (default 0.01 s)")
+    p.add_argument("--roi", action="store_true", help=ROI_HELP)
     p.add_argument("--no-roi", action="store_true", help=NO_ROI_HELP)
     p.add_argument("--shed", action="store_true",
                    help="shed load (events outside the regions of interest, then whole windows, then whole event "
@@ -376,7 +379,7 @@ def add_node_commands(sub) -> None:
                         "DIR/part-NNN (one per connection and per 10 s; nvbm play reads each)")
     _link_args(p)
     p.set_defaults(func=prioritised(lambda a: cmd_frontend(rig=a.rig, local=a.local, stale_s=a.stale_s,
-                                                            sync_s=a.sync_s, roi=not a.no_roi, source=a.source,
+                                                            sync_s=a.sync_s, roi=a.roi and not a.no_roi, source=a.source,
                                                             record=a.record, shed=a.shed, **_link_kw(a))))
 
     p = sub.add_parser("backend", help="rover back end: PnP/Madgwick/TDKF and the fixed-lag smoother")
@@ -515,6 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "own IMU: relative rate, gravity in L, relative acceleration), constant-velocity (no rover IMU: its "
                         "rate from PnP and the UAV gyro, held constant). "
                         "Default: imu when the recording has a rover IMU and the rig [rover_imu], else static")
+    r.add_argument("--roi", action="store_true", help=ROI_HELP)
     r.add_argument("--no-roi", action="store_true", help=NO_ROI_HELP)
     r.add_argument("--force", action="store_true", help=FORCE_HELP)
     r.add_argument("--allow-gaps", action="store_true",
@@ -580,7 +584,7 @@ def main(argv: list[str] | None = None) -> int:
                            plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,
                            progress=progress, force=args.force, allow_gaps=args.allow_gaps,
                            calibration=args.calibration, rover_imu_topic=args.rover_imu_topic,
-                           rover_model=args.rover_model, roi=not args.no_roi)
+                           rover_model=args.rover_model, roi=args.roi and not args.no_roi)
         if args.command == "calibrate":
             return cmd_calibrate(args.recording, args.out, rig=args.rig, start_s=args.start_s,
                                  duration_s=args.duration_s, plots=not args.no_plots, events_topic=args.events_topic,

@@ -121,7 +121,7 @@ def test_gated_front_end_under_clutter_identifies_as_ungated(square):
     t0 = float(ev["t"][0])
     ev = ev[ev["t"] < t0 + T1]
     noisy = _merge(ev, _clutter(float(ev["t"][0]), float(ev["t"][-1]), 3.0, seed=1))
-    fe, nv = _run(rec, noisy, FrontEndConfig())
+    fe, nv = _run(rec, noisy, FrontEndConfig(roi_gating=True))
     _fe0, nv0 = _run(rec, ev, FrontEndConfig(roi_gating=False))
     ident, wrong, cent = _score(truth, nv, t0 + 0.3, t0 + T1 - 0.02)
     ident0, wrong0, cent0 = _score(truth, nv0, t0 + 0.3, t0 + T1 - 0.02)
@@ -168,7 +168,7 @@ def test_a_landmark_that_disappears_and_comes_back_is_found_again(square, with_p
     t0 = float(ev["t"][0])
     lm, t_a, t_b = 1, t0 + 1.0, t0 + 1.3  # gone for 300 ms: its track is pruned (max_unseen_s 0.1 s)
     cut = _occluded(rec, ev[ev["t"] < t0 + T1], truth, lm, t_a, t_b)
-    cfg = FrontEndConfig()
+    cfg = FrontEndConfig(roi_gating=True)
     fe, nv = _run(rec, cut, cfg, feedback=_truth_feedback(rec) if with_pose else None)
     mine = nv[nv["landmark_id"] == lm]
     assert not ((mine["t"] > t_a + 0.011) & (mine["t"] < t_b)).any()
@@ -188,7 +188,7 @@ def test_a_missing_landmark_makes_the_next_window_full_frame(square):
     rec, ev, truth = square
     t0 = float(ev["t"][0])
     cut = _occluded(rec, ev[ev["t"] < t0 + 1.6], truth, 1, t0 + 1.0, t0 + 1.3)
-    fe = FrontEnd(rec.rig, FrontEndConfig())
+    fe = FrontEnd(rec.rig, FrontEndConfig(roi_gating=True))
     imu = rec.imu()
     t_imu = imu["t"] + rec.rig.camera_imu.time_offset_s
     fe.process_events(cut, close_windows=False)
@@ -214,9 +214,9 @@ def test_shed_levels(square):
     rec, ev, truth = square
     t0 = float(ev["t"][0])
     ev = ev[ev["t"] < t0 + 1.5]
-    fe0, nv0 = _run(rec, ev, FrontEndConfig())
-    fe1, nv1 = _run(rec, ev, FrontEndConfig(), shed_level=1)
-    fe2, nv2 = _run(rec, ev, FrontEndConfig(), shed_level=2)
+    fe0, nv0 = _run(rec, ev, FrontEndConfig(roi_gating=True))
+    fe1, nv1 = _run(rec, ev, FrontEndConfig(roi_gating=True), shed_level=1)
+    fe2, nv2 = _run(rec, ev, FrontEndConfig(roi_gating=True), shed_level=2)
     r0, r1, r2 = fe0.status["roi"], fe1.status["roi"], fe2.status["roi"]
     # 1: no periodic full frames, only those to (re-)acquire
     assert r1["full_frame_windows"] < r0["full_frame_windows"]
@@ -238,12 +238,12 @@ def test_gating_off_is_every_event_of_every_window(square):
     t0 = float(ev["t"][0])
     ev = ev[ev["t"] < t0 + 1.0]
     fe_off, nv_off = _run(rec, ev, FrontEndConfig(roi_gating=False))
-    fe_all, nv_all = _run(rec, ev, FrontEndConfig(full_frame_every=1))  # gated path, every window full-frame
+    fe_all, nv_all = _run(rec, ev, FrontEndConfig(roi_gating=True, full_frame_every=1))  # gated path, every window full-frame
     assert nv_off.shape == nv_all.shape and all(np.array_equal(nv_off[k], nv_all[k]) for k in nv_off.dtype.names)
     r = fe_off.status["roi"]
     assert r["events_in"] == r["events_kept"] == ev.shape[0] and r["gated_windows"] == 0
     assert r["full_frame_windows"] == fe_off.stats["windows"]
-    fe_on, nv_on = _run(rec, ev, FrontEndConfig())
+    fe_on, nv_on = _run(rec, ev, FrontEndConfig(roi_gating=True))
     assert fe_on.status["roi"]["gated_windows"] > 0 and fe_on.status["roi"]["events_kept"] < ev.shape[0]
 
 
