@@ -200,24 +200,19 @@ TEXTURED_MEVS = 1.2
 DENSE_MEVS = 9.4
 
 
-def paper_square_textured() -> Scenario:
+def _over_texture(name: str, what: str, mevs: float) -> Scenario:
+    """paper-square over a textured ground making ``mevs`` Mev/s of texture events."""
     base = paper_square()
-    return replace(
-        base,
-        name="paper-square-textured",
-        description=f"paper-square over a textured ground: {TEXTURED_MEVS:g} Mev/s of texture events (30 s)",
-        physics=replace(base.physics, texture_rate_mevs=TEXTURED_MEVS),
-    )
+    return replace(base, name=name, description=f"paper-square over {what}: {mevs:g} Mev/s of texture events (30 s)",
+                   physics=replace(base.physics, texture_rate_mevs=mevs))
+
+
+def paper_square_textured() -> Scenario:
+    return _over_texture("paper-square-textured", "a textured ground", TEXTURED_MEVS)
 
 
 def paper_square_dense() -> Scenario:
-    base = paper_square()
-    return replace(
-        base,
-        name="paper-square-dense",
-        description=f"paper-square over a dense texture: {DENSE_MEVS:g} Mev/s of texture events (30 s)",
-        physics=replace(base.physics, texture_rate_mevs=DENSE_MEVS),
-    )
+    return _over_texture("paper-square-dense", "a dense texture", DENSE_MEVS)
 
 
 #: paper-slope's slope: (roll about L's x, pitch about L's y), degrees.
