@@ -172,24 +172,33 @@ def test_rotate_while_the_rover_runs_then_revoke(cluster, square3, tmp_path):
         pub.undeclare()
         tok.undeclare()
 
-    with open_as(d / "ground" / "watch.crt") as watch:
-        subs = [watch.declare_subscriber(keys.imu, lambda smp: imu.append(decode(smp.payload.to_bytes(), ImuBatch).seq)),
+    def watching(watch) -> list:
+        return [watch.declare_subscriber(keys.imu, lambda smp: imu.append(decode(smp.payload.to_bytes(), ImuBatch).seq)),
                 watch.declare_subscriber(keys.all_status, lambda smp: status.append(str(smp.key_expr))),
                 watch.liveliness().declare_subscriber(keys.all_alive, lambda smp: tokens.append(str(smp.key_expr)),
                                                      history=True)]
+
+    with open_as(d / "ground" / "watch.crt") as watch:
+        subs = watching(watch)
         wait_alive(watch, ("backend",))
         t_end = time.monotonic() + 60
         with open_as(uav_pair / "uav.crt") as uav:  # the rotated certificate; the rover never restarted
             send_imu(uav, lambda k: len(imu) >= 20 or time.monotonic() > t_end)
         assert len(imu) >= 20 and "nvbm/alive/frontend/uav" in tokens, (imu, tokens)
-        # revoke: the rover's folder no longer lists the UAV; the rover restarts on the same port
-        assert cluster.stop("backend") == 0
-        (d / "uav" / "uav.crt").unlink()
-        (d / "uav" / "uav.key").unlink()
-        imu.clear()
-        tokens.clear()
-        cluster.start("backend2", "backend", *rover)
-        wait_alive(watch, ("backend",))  # the watcher's session found the restarted rover
+        for s in subs:
+            s.undeclare()
+    # revoke: the rover's folder no longer lists the UAV; the rover restarts on the same port
+    assert cluster.stop("backend") == 0
+    (d / "uav" / "uav.crt").unlink()
+    (d / "uav" / "uav.key").unlink()
+    imu.clear()
+    tokens.clear()
+    cluster.start("backend2", "backend", *rover)
+    wait_port(hub)
+    # a fresh watcher (a client's reconnection to a restarted router is not what is tested here)
+    with open_as(d / "ground" / "watch.crt") as watch:
+        subs = watching(watch)
+        wait_alive(watch, ("backend",))
         with open_as(uav_pair / "uav.crt") as uav:  # the handshake still succeeds: no CRL in Zenoh
             send_imu(uav, lambda k: k >= 20)
         with open_as(d / "ground" / "rogue.crt") as later:  # a valid vehicle, after the revoked one

@@ -23,9 +23,15 @@ def test_secure_run_equals_the_plain_run(square3, tmp_path):
         runs[name] = json.loads((out / "live" / "report.json").read_text())
     plain, sec = runs["plain"]["estimates"]["tdkf"], runs["secure"]["estimates"]["tdkf"]
     assert sec["ratio"] >= 0.95 and sec["received"] >= 0.95 * plain["received"], (sec, plain)
+    # Two live runs are never identical: the back end fuses a sample's tracks only if they come within
+    # its hold (20 ms) and the front end's LTKF takes the back end's pose whenever it arrives. Four runs
+    # here: 1.41-1.50 mm mean (0-11 of 600 samples' tracks missed their hold), plain and secure mixed.
+    # So: the tracks that missed stay few in both, and TLS costs at most 10 % on the mean error.
+    missed = {k: r["nodes"]["backend/rover"]["tracks_missing"] for k, r in runs.items()}
+    assert all(m <= 0.05 * plain["received"] for m in missed.values()), missed
     e_plain = runs["plain"]["tdkf_metrics"]["position_error_norm_mean_m"]
     e_sec = runs["secure"]["tdkf_metrics"]["position_error_norm_mean_m"]
-    assert e_sec <= 1.05 * e_plain, (e_sec, e_plain)
+    assert e_sec <= 1.10 * e_plain, (e_sec, e_plain, missed)
     assert all(v == 0 for v in runs["secure"]["rx_errors"].values())
     out = tmp_path / "secure"
     pki = out / PKI_DIR
