@@ -13,6 +13,7 @@ child; a back end and a station run as for ``nvbm play``.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -26,9 +27,10 @@ from .conftest import Cluster, free_port, position_errors
 pytestmark = pytest.mark.slow
 
 STREAM = Path(__file__).with_name("dv_stream.py")
-#: Both sources are paced at this known rate (real time x RATE): a loaded 2-core host cannot read, order and
-#: process ~0.5 Mev/s in real time, and a DV server drops a client that falls too far behind.
-RATE = "0.25"
+#: Both sources are paced at real time x RATE: 1, as a camera streams. A DV server drops a client that falls
+#: too far behind, so on a host too loaded to read, order and process ~0.5 Mev/s live, NVBM_DV_RATE=0.25
+#: runs the same checks slower.
+RATE = os.environ.get("NVBM_DV_RATE", "1.0")
 #: IMU samples that may be lost at a stream's end (in flight when the DV server process ends).
 TAIL_LOSS = 0.02
 
