@@ -152,7 +152,7 @@ def cmd_play(recording: Path, *, rate: float = 1.0, local: str = DEFAULT_LOCAL, 
     if wait_for is None:
         wait_for = "frontend"
     from nvbm.messages.formats import open_any
-    from nvbm.messages.transport import NodeIO, make_config, open_session
+    from nvbm.messages.transport import NodeIO, open_session
 
     from .play import PlayOptions, play
 
@@ -266,7 +266,7 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
     from nvbm.frontend.ltkf import LtkfConfig
     from nvbm.frontend.node import FrontendNode, ShedConfig
     from nvbm.frontend.pipeline import FrontEndConfig
-    from nvbm.messages.transport import NodeIO, make_config, open_session
+    from nvbm.messages.transport import NodeIO, open_session
 
     check_seconds("--stale-s", stale_s)
     check_seconds("--sync-s", sync_s, zero=True)
@@ -340,7 +340,7 @@ def cmd_backend(*, rig: Path | None, zenoh: Path | None = None, estimators: str 
                 rover_model: str | None = None, clock_offset_s: float = 0.0) -> int:
     """``nvbm backend``: the rover's estimators (TDKF and/or fixed-lag smoother); the Zenoh hub."""
     from nvbm.backend.node import BackendNode, BackendNodeOptions
-    from nvbm.messages.transport import NodeIO, make_config, open_session
+    from nvbm.messages.transport import NodeIO, open_session
 
     est = parse_estimators(estimators)
     check_calibration(calibration)
@@ -385,7 +385,7 @@ def cmd_station(out: Path, *, zenoh: Path | None = None, mode: str | None = None
     """``nvbm station``: the ground station (live view, MCAP recording, TUM files and report at the end;
     ``foxglove``: ``[HOST:]PORT`` of the live Foxglove server)."""
     from nvbm.messages.outdir import ensure_dir
-    from nvbm.messages.transport import NodeIO, make_config, open_session
+    from nvbm.messages.transport import NodeIO, open_session
     from nvbm.station.foxglove import parse_bind
     from nvbm.station.node import StationNode
 

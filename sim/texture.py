@@ -45,7 +45,6 @@ from nvbm.messages.camera import undistort_normalized
 from nvbm.messages.rig import Rig
 
 from .errors import SimError
-from .physics import Physics
 
 #: Time between two samples of the pixels' log intensity, seconds (~1 px of the fastest vibration).
 STEP_S = 1e-3

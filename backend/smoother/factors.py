@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import gtsam
 import numpy as np
@@ -43,6 +43,9 @@ from nvbm.messages.rig import Rig
 from ..pnp import PnpSolver
 from .calibration import OBSERVED_RATIO, calibration_online
 from .config import SmootherConfig, SmootherEstimate
+
+if TYPE_CHECKING:
+    from nvbm.messages.calibration import Calibration
 
 #: Slack on ``keyframe_min_dt_s`` so that NVBM windows exactly 10 ms apart are never skipped.
 KEYFRAME_DT_SLACK_S = 1e-4
