@@ -75,6 +75,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nvbm.messages.checks import require_positive
 from nvbm.messages.events import make_events, make_imu
 from nvbm.messages.feedback import BackendFeedback
 from nvbm.messages.keys import Keys
@@ -111,10 +112,8 @@ class ShedConfig:
     enabled: bool = True
 
     def __post_init__(self) -> None:
-        for k in ("behind_s", "clear_s", "up_s", "down_s", "max_age_s"):
-            v = getattr(self, k)
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"ShedConfig.{k} must be finite and > 0, got {v}")
+        require_positive("ShedConfig", **{k: getattr(self, k) for k in ("behind_s", "clear_s", "up_s", "down_s",
+                                                                          "max_age_s")})
         if not self.clear_s < self.behind_s <= self.max_age_s:
             raise ValueError(f"ShedConfig: expected clear_s < behind_s <= max_age_s, got {self.clear_s}, "
                              f"{self.behind_s}, {self.max_age_s}")
