@@ -42,7 +42,7 @@ import struct
 import time
 import zlib
 from base64 import b64encode
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
@@ -50,6 +50,15 @@ from nvbm.messages.errors import NvbmError
 from nvbm.messages.ratelimit import RateLimitedLog
 from nvbm.messages.rotations import quat_xyzw_from_R_3x3
 from nvbm.messages.wire import Estimate, NvbmBatch, TrackSet, TruthBatch
+
+# the channels (names, frames, schemas) and the layout live in their own modules; the names the view
+# uses are imported here, and the rest of the station and the tests read them from this module too
+from .foxglove_layout import FRUSTUM_DEPTH_M, layout, layout_topics  # noqa: F401
+from .foxglove_schema import (ANNOTATIONS_TOPIC, CALIBRATION_TOPIC, CAMERA_CALIBRATION, CAMERA_FRAME,  # noqa: F401
+                              COMPRESSED_IMAGE, ESTIMATOR_SAMPLE, FRAME_TRANSFORM, IMAGE_ANNOTATIONS, IMAGE_TOPIC,
+                              LINK_ROLES, LINK_STATE, LINK_TOPIC, POSITION_ERROR, RATE_STREAMS, RATES_TOPIC,
+                              ROOT_FRAME, SCENE_TOPIC, SCENE_UPDATE, STATION_RATES, TF_TOPIC, _COLOR, error_topic,
+                              estimator_topic, uav_frame)
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +69,6 @@ ANNOTATION_HZ = 20.0  # NVBM pixels, camera clock
 SERIES_HZ = 20.0  # estimator samples, camera clock
 ERROR_ROWS = 64  # an estimator's newest rows searched for the time of a truth sample
 SEEN_S = 0.5  # an LED counts as seen when an NVBM window of the last this many seconds found it
-FRUSTUM_DEPTH_M = 1.0
 DEFAULT_HOST = "127.0.0.1"
 #: the live view of each received stream (IMU, tracks, estimates, their poses...: the recording keeps
 #: every message): at most this many a second, enough for a plot and a quarter of the 200 Hz streams'
@@ -69,108 +77,11 @@ LIVE_STREAM_HZ = 50.0
 FLUSH_S = 0.05  # the live messages go to the server in batches this far apart (wall clock)
 MAX_PENDING = 4096  # ... or when this many wait
 
-TF_TOPIC = "/tf"
-SCENE_TOPIC = "/scene"
-CALIBRATION_TOPIC = "/camera/calibration"
-IMAGE_TOPIC = "/camera/image"
-ANNOTATIONS_TOPIC = "/camera/nvbm"
-RATES_TOPIC = "/nvbm/rates"
-LINK_TOPIC = "/nvbm/link_state"
-ROOT_FRAME = "L"
-CAMERA_FRAME = "camera"
-#: the streams of ``/nvbm/rates`` (a field each, 0 until it arrives) and the roles of ``/nvbm/link_state``
-RATE_STREAMS = ("imu", "nvbm", "tracks", "tdkf", "smoother", "truth", "status", "calibration")
-LINK_ROLES = ("play", "frontend", "backend", "rover_play")
-
 SEEN_RGBA = (0.1, 0.9, 0.2, 1.0)
 UNSEEN_RGBA = (0.55, 0.55, 0.55, 0.6)
 FRUSTUM_RGBA = (1.0, 0.8, 0.1, 1.0)
 TRACK_RGBA = (0.2, 0.7, 1.0, 1.0)
 
-
-def estimator_topic(source: str) -> str:
-    return f"/nvbm/estimator/{source}"
-
-
-def error_topic(source: str) -> str:
-    return f"/nvbm/error/{source}"
-
-
-def uav_frame(source: str) -> str:
-    return f"uav_{source}"
-
-
-# ---------------------------------------------------------------- JSON schemas (Foxglove's field names)
-def _num() -> dict:
-    return {"type": "number"}
-
-
-def _int() -> dict:
-    return {"type": "integer"}
-
-
-def _obj(props: dict, title: str | None = None, optional: tuple[str, ...] = ()) -> dict:
-    s = {"type": "object", "properties": props, "required": [k for k in props if k not in optional]}
-    if title:
-        s["title"] = title
-    return s
-
-
-def _arr(items: dict) -> dict:
-    return {"type": "array", "items": items}
-
-
-def _nullable_num() -> dict:
-    return {"anyOf": [{"type": "number"}, {"type": "null"}]}
-
-
-_TIME = _obj({"sec": _int(), "nsec": _int()}, "time")
-_VEC3 = _obj({k: _num() for k in "xyz"}, "foxglove.Vector3")
-_QUAT = _obj({k: _num() for k in "xyzw"}, "foxglove.Quaternion")
-_POSE = _obj({"position": _VEC3, "orientation": _QUAT}, "foxglove.Pose")
-_COLOR = _obj({k: _num() for k in "rgba"}, "foxglove.Color")
-_POINT2 = _obj({"x": _num(), "y": _num()}, "foxglove.Point2")
-_POINT3 = _obj({k: _num() for k in "xyz"}, "foxglove.Point3")
-_KV = _obj({"key": {"type": "string"}, "value": {"type": "string"}}, "foxglove.KeyValuePair")
-
-FRAME_TRANSFORM = _obj({"timestamp": _TIME, "parent_frame_id": {"type": "string"}, "child_frame_id": {"type": "string"},
-                        "translation": _VEC3, "rotation": _QUAT}, "foxglove.FrameTransform")
-_SPHERE = _obj({"pose": _POSE, "size": _VEC3, "color": _COLOR}, "foxglove.SpherePrimitive")
-_LINE = _obj({"type": {"type": "integer", "enum": [0, 1, 2]}, "pose": _POSE, "thickness": _num(),
-              "scale_invariant": {"type": "boolean"}, "points": _arr(_POINT3), "color": _COLOR, "colors": _arr(_COLOR),
-              "indices": _arr(_int())}, "foxglove.LinePrimitive")
-_TEXT3 = _obj({"pose": _POSE, "billboard": {"type": "boolean"}, "font_size": _num(), "scale_invariant": {"type": "boolean"},
-               "color": _COLOR, "text": {"type": "string"}}, "foxglove.TextPrimitive")
-_ENTITY = _obj({"timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"}, "lifetime": _TIME,
-                "frame_locked": {"type": "boolean"}, "metadata": _arr(_KV), "arrows": _arr({}), "cubes": _arr({}),
-                "spheres": _arr(_SPHERE), "cylinders": _arr({}), "lines": _arr(_LINE), "triangles": _arr({}),
-                "texts": _arr(_TEXT3), "models": _arr({})}, "foxglove.SceneEntity")
-SCENE_UPDATE = _obj({"deletions": _arr({}), "entities": _arr(_ENTITY)}, "foxglove.SceneUpdate")
-CAMERA_CALIBRATION = _obj({"timestamp": _TIME, "frame_id": {"type": "string"}, "width": _int(), "height": _int(),
-                           "distortion_model": {"type": "string"}, "D": _arr(_num()),
-                           "K": {**_arr(_num()), "minItems": 9, "maxItems": 9},
-                           "R": {**_arr(_num()), "minItems": 9, "maxItems": 9},
-                           "P": {**_arr(_num()), "minItems": 12, "maxItems": 12}}, "foxglove.CameraCalibration")
-COMPRESSED_IMAGE = _obj({"timestamp": _TIME, "frame_id": {"type": "string"},
-                         "data": {"type": "string", "contentEncoding": "base64"}, "format": {"type": "string"}},
-                        "foxglove.CompressedImage")
-_CIRCLE = _obj({"timestamp": _TIME, "position": _POINT2, "diameter": _num(), "thickness": _num(), "fill_color": _COLOR,
-                "outline_color": _COLOR}, "foxglove.CircleAnnotation")
-_POINTS = _obj({"timestamp": _TIME, "type": {"type": "integer", "enum": [0, 1, 2, 3, 4]}, "points": _arr(_POINT2),
-                "outline_color": _COLOR, "outline_colors": _arr(_COLOR), "fill_color": _COLOR, "thickness": _num()},
-               "foxglove.PointsAnnotation")
-_TEXT2 = _obj({"timestamp": _TIME, "position": _POINT2, "text": {"type": "string"}, "font_size": _num(),
-               "text_color": _COLOR, "background_color": _COLOR}, "foxglove.TextAnnotation")
-IMAGE_ANNOTATIONS = _obj({"circles": _arr(_CIRCLE), "points": _arr(_POINTS), "texts": _arr(_TEXT2)},
-                         "foxglove.ImageAnnotations")
-ESTIMATOR_SAMPLE = _obj({"t_s": _num(), "latency_ms": _num(), "to_publish_ms": _num(), "compute_ms": _num(),
-                         "n_landmarks": _int(), "status": _int()}, "nvbm.EstimatorSample")
-POSITION_ERROR = _obj({"t_s": _num(), "err_m": _num(), "dx_m": _num(), "dy_m": _num(), "dz_m": _num()},
-                      "nvbm.PositionError")
-STATION_RATES = _obj({k: _num() for k in RATE_STREAMS}, "nvbm.StationRates")
-LINK_STATE = _obj({**{k: _int() for k in LINK_ROLES},
-                   "nodes": _arr(_obj({"role": {"type": "string"}, "name": {"type": "string"},
-                                       "alive": {"type": "boolean"}}))}, "nvbm.LinkState")
 
 
 # ---------------------------------------------------------------- message builders
@@ -555,74 +466,6 @@ class LiveServer:
             self.server.stop()
         except Exception as exc:
             log.warning("station: Foxglove server did not stop cleanly (%s)", exc)
-
-
-# ---------------------------------------------------------------- the layout
-def layout_topics() -> set[str]:
-    """The topics :func:`layout` reads."""
-    return {TF_TOPIC, SCENE_TOPIC, CALIBRATION_TOPIC, IMAGE_TOPIC, ANNOTATIONS_TOPIC, RATES_TOPIC, LINK_TOPIC,
-            estimator_topic("tdkf"), estimator_topic("smoother"), error_topic("tdkf"), error_topic("smoother")}
-
-
-def layout() -> dict[str, Any]:
-    """The Foxglove layout of ``deploy/foxglove/nvbm-layout.json`` (Foxglove's import format:
-    ``configById``, ``layout``, ``globalVariables``, ``userNodes``): the 3D scene in L, the NVBM
-    pixels, plots of the errors, latencies and rates, and the link state."""
-    def plot(title: str, series: list[tuple[str, str]], ylabel: str) -> dict:
-        return {"title": title, "paths": [{"value": v, "enabled": True, "timestampMethod": "receiveTime", "label": lab}
-                                          for v, lab in series],
-                "showXAxisLabels": True, "showYAxisLabels": True, "showLegend": True, "legendDisplay": "floating",
-                "showPlotValuesInLegend": True, "isSynced": True, "xAxisVal": "timestamp", "followingViewWidth": 30,
-                "sidebarDimension": 240, "yAxisLabel": ylabel}
-
-    frames = {uav_frame("tdkf"): {"visible": True}, uav_frame("smoother"): {"visible": True},
-              uav_frame("truth"): {"visible": True}, CAMERA_FRAME: {"visible": True}, ROOT_FRAME: {"visible": True}}
-    config = {
-        "3D!nvbm": {"cameraState": {"distance": 14.0, "perspective": True, "phi": 55.0, "thetaOffset": 45.0,
-                                    "target": [0, 0, 1.5], "targetOffset": [0, 0, 0], "targetOrientation": [0, 0, 0, 1],
-                                    "fovy": 45, "near": 0.01, "far": 5000},
-                    "followMode": "follow-none", "followTf": ROOT_FRAME,
-                    "scene": {"transforms": {"showLabel": True, "axisScale": 1.0, "editable": False}},
-                    "transforms": {f"frame:{k}": v for k, v in frames.items()},
-                    "topics": {TF_TOPIC: {"visible": True}, SCENE_TOPIC: {"visible": True},
-                               CALIBRATION_TOPIC: {"visible": True, "distance": FRUSTUM_DEPTH_M, "color": "#ffcc1a"}},
-                    "layers": {"grid": {"visible": True, "frameId": ROOT_FRAME, "size": 20, "divisions": 20,
-                                        "lineWidth": 1, "color": "#248eff80", "position": [0, 0, 0],
-                                        "rotation": [0, 0, 0], "layerId": "foxglove.Grid", "order": 1}},
-                    "publish": {"type": "point", "poseTopic": "/move_base_simple/goal", "pointTopic": "/clicked_point",
-                                "poseEstimateTopic": "/initialpose", "poseEstimateXDeviation": 0.5,
-                                "poseEstimateYDeviation": 0.5, "poseEstimateThetaDeviation": 0.26179939},
-                    "imageMode": {}},
-        "Image!nvbm": {"cameraState": {"distance": 20, "perspective": True, "phi": 60, "target": [0, 0, 0],
-                                       "targetOffset": [0, 0, 0], "targetOrientation": [0, 0, 0, 1], "thetaOffset": 45,
-                                       "fovy": 45, "near": 0.5, "far": 5000},
-                       "followMode": "follow-pose", "scene": {}, "transforms": {}, "topics": {}, "layers": {},
-                       "publish": {"type": "point", "poseTopic": "/move_base_simple/goal",
-                                   "pointTopic": "/clicked_point", "poseEstimateTopic": "/initialpose",
-                                   "poseEstimateXDeviation": 0.5, "poseEstimateYDeviation": 0.5,
-                                   "poseEstimateThetaDeviation": 0.26179939},
-                       "imageMode": {"imageTopic": IMAGE_TOPIC, "calibrationTopic": CALIBRATION_TOPIC,
-                                     "annotations": {ANNOTATIONS_TOPIC: {"visible": True}}, "synchronize": False,
-                                     "rotation": 0, "flipHorizontal": False, "flipVertical": False}},
-        "Plot!errors": plot("position error vs truth (m)", [(f"{error_topic('tdkf')}.err_m", "filter (tdkf)"),
-                                                            (f"{error_topic('smoother')}.err_m", "smoother")], "m"),
-        "Plot!latency": plot("end-to-end latency (ms)", [(f"{estimator_topic('tdkf')}.latency_ms", "filter (tdkf)"),
-                                                         (f"{estimator_topic('smoother')}.latency_ms", "smoother")], "ms"),
-        "Plot!rates": plot("stream rates at the station (Hz)",
-                           [(f"{RATES_TOPIC}.{k}", k) for k in ("imu", "nvbm", "tracks", "tdkf", "smoother", "truth")],
-                           "Hz"),
-        "StateTransitions!links": {"paths": [{"value": f"{LINK_TOPIC}.{role}", "timestampMethod": "receiveTime",
-                                              "label": f"{role} nodes alive"} for role in ("play", "frontend", "backend")],
-                                   "isSynced": True, "showPoints": True},
-    }
-    tree = {"first": {"first": "3D!nvbm", "second": "Image!nvbm", "direction": "column", "splitPercentage": 62},
-            "second": {"first": {"first": "Plot!errors", "second": "Plot!latency", "direction": "column"},
-                       "second": {"first": "Plot!rates", "second": "StateTransitions!links", "direction": "column",
-                                  "splitPercentage": 60},
-                       "direction": "column"},
-            "direction": "row", "splitPercentage": 58}
-    return {"configById": config, "globalVariables": {}, "userNodes": {}, "playbackConfig": {"speed": 1.0},
-            "layout": tree}
 
 
 def main(argv: list[str] | None = None) -> int:
