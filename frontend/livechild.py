@@ -8,7 +8,7 @@ streams), then read, order (:class:`~nvbm.frontend.livesource.Merger`) and publi
 ``--stall-s`` -- or SIGTERM/SIGINT. It then says why on its stdout (``{"source_exit": ...}``) and
 exits with one of :data:`~nvbm.frontend.livesource.EXIT_REASONS`' codes; the supervisor decides
 what follows. ``--record DIR``: this connection's raw input also goes to ``DIR/part-NNN``
-(:class:`~nvbm.frontend.livesource.LiveRecorder`).
+(:class:`~nvbm.frontend.liverecord.LiveRecorder`).
 """
 
 from __future__ import annotations
