@@ -122,7 +122,7 @@ class FrontEndConfig:
     gyro_model_span: int = 3
     gyro_model_tol: float = 0.1
     ltkf: LtkfConfig = field(default_factory=LtkfConfig)
-    roi_gating: bool = False
+    roi_gating: bool = True
     full_frame_every: int = 10
     roi_preroll_s: float = 0.03
     roi_sigmas: float = 4.0
@@ -175,6 +175,7 @@ class FrontEndOutput(NamedTuple):
     tracks: np.ndarray  # TRACK_DTYPE
 
 
+POSE_MIN_TRACKS = 4  # the back end's PnP needs this many landmarks in one window (a pose: the gate's map boxes)
 _ZERO3 = np.zeros(3)  # read only by convention: never handed out to be modified
 _ZERO3.flags.writeable = False
 
@@ -238,6 +239,8 @@ class FrontEnd:
         self._positions = {lm.id: lm.position for lm in rig.landmarks}
         self._map_ids = [lm.id for lm in rig.landmarks]
         self._map_X = np.array([lm.position for lm in rig.landmarks], dtype=np.float64).reshape(-1, 3)
+        # tracks the gate needs without a pose: PnP's minimum (or every landmark of a smaller map)
+        self._pose_min = min(POSE_MIN_TRACKS, len(self._map_ids))
 
     def set_calibration(self, cal) -> bool:
         """Use calibration ``cal`` (:class:`~nvbm.messages.calibration.Calibration`, the back end's
@@ -496,9 +499,12 @@ class FrontEnd:
                 expected.add(i)
         extra = boxes
         E = c.roi_entry_px
+        m = c.roi_margin_px
         for i, (_t, u, v) in self._seen.items():  # identified lately, no track yet (entering, unconfirmed)
             if i not in tracks:
                 extra.append((u - E, v - E, u + E, v + E))
+                if m - 0.5 <= u <= W - 0.5 - m and m - 0.5 <= v <= H - 0.5 - m:
+                    expected.add(i)  # last seen inside the image: not found in its box, it is searched for
         fb = self._fresh_feedback(t1)
         if fb is not None and self._map_X.shape[0]:
             # the rig's map through the back end's pose (extrapolated to t1 with its velocity)
@@ -511,7 +517,6 @@ class FrontEnd:
                 uv = np.column_stack([cam.fx * Xc[:, 0] / z + cam.cx, cam.fy * Xc[:, 1] / z + cam.cy])
                 if self._cam_distorted:
                     uv = distort_pixels(cam, uv)
-                m = c.roi_margin_px
                 for k, i in enumerate(self._map_ids):
                     if not front[k] or i in tracks:
                         continue
@@ -523,6 +528,10 @@ class FrontEnd:
                     if m - 0.5 <= u <= W - 0.5 - m and m - 0.5 <= v <= H - 0.5 - m:
                         expected.add(i)
         self._expected = expected
+        if fb is None and len(tracks) < self._pose_min:
+            # no pose, and too few tracks to make one (PnP): nothing predicts where the other landmarks
+            # are, so every window is full-frame until there is (module roi, "Full-frame windows")
+            return None
         if not tracks and not self._seen:
             return None  # nothing tracked yet, or all lost: every window full-frame
         if self._reacquire:

@@ -24,11 +24,18 @@ The boxes of a window ``[t0, t1)``:
   coming back from an occlusion) is found: its events are kept from its first pixel on, and it is
   identified as fast as without gating.
 
-Full-frame windows (every event kept): every window while nothing is tracked; one window in
+Full-frame windows (every event kept): every window while nothing is tracked, and while there is
+no fresh pose and fewer landmarks are tracked than a pose needs (the back end's PnP: four, or every
+landmark of a smaller map) -- then nothing predicts where the others are, and gating would keep the
+pose from ever coming (the 4-LED ``tiny`` scene with three tracked: its fourth was found only in
+the periodic passes and the back end never got four in one window); one window in
 ``full_frame_every`` (the periodic pass, bounded rate); and the window after a gated window in which
-a landmark predicted in view (a track well inside the image, or a pose projection) was not found (a
-re-acquisition pass, once per loss: a landmark still missing after one full-frame pass waits for
-the periodic passes and its box). A pixel outside the mask has no history in the detector, and the
+a landmark predicted in view (a track well inside the image, a pose projection, or a landmark
+identified lately, not yet tracked, last seen inside the image) was not found (a re-acquisition
+pass, once per loss: a landmark still missing after one full-frame pass waits for the periodic
+passes and its box). A full-frame window does not hold an entering landmark (below), so one that
+any full-frame pass identifies is emitted: no map size or layout keeps a landmark unconfirmed
+longer than the ungated front end would (tests/frontend/test_roi_small_maps.py). A pixel outside the mask has no history in the detector, and the
 detector needs about five periods of a pixel's events (its chain of valid periods) before it emits
 transitions measured over >= 3 periods: a full-frame window therefore first replays the dropped
 events of the preceding ``roi_preroll_s`` (:func:`~nvbm.frontend.transitions.catch_up`, default

@@ -80,10 +80,10 @@ def cmd_sim(scenario: str | None, out: Path | None, *, seed: int = 0, duration_s
 def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: str | None = None,
             plots: bool = True, events_topic: str | None = None, imu_topic: str | None = None,
             progress: bool = True, force: bool = False, allow_gaps: bool = False, calibration: str | None = None,
-            rover_imu_topic: str | None = None, rover_model: str | None = None, roi: bool = False) -> int:
+            rover_imu_topic: str | None = None, rover_model: str | None = None, roi: bool = True) -> int:
     """``nvbm run``: the offline pipeline over a recording (any readable format); ``force`` replaces
     an earlier nvbm output in ``out``; ``calibration``: ``fixed``, ``online`` or ``None`` (online when
-    the rig declares ``[uncertainty]``); ``roi=True`` (``--roi``): region-of-interest gating."""
+    the rig declares ``[uncertainty]``); ``roi=False`` (``--no-roi``): no region-of-interest gating."""
     from nvbm.frontend.pipeline import FrontEndConfig
     from nvbm.messages.formats import open_any
     from nvbm.messages.outdir import check_disjoint, check_out_dir
@@ -101,7 +101,7 @@ def cmd_run(recording: Path, out: Path, *, rig: Path | None = None, estimators: 
     try:
         res = run_offline(rec, out, estimators=est, progress=update, plots=plots, overwrite=force,
                           allow_gaps=allow_gaps, calibration=calibration_mode(calibration, rec.rig),
-                          rover_model=rover_model, frontend_config=None if roi else FrontEndConfig(roi_gating=False))
+                          rover_model=rover_model, frontend_config=FrontEndConfig(roi_gating=roi))
     finally:
         close()
     print(_summary(res))
@@ -271,11 +271,11 @@ def cmd_compile(rig: Path | None = None) -> int:
 # ----------------------------------------------------------------------------- argparse
 
 
-ROI_HELP = ("region-of-interest gating: drop the events outside small windows around the tracked and entering "
-            "landmarks before the transition detector (off by default: on a 4-LED scene it can hold a landmark "
-            "unconfirmed)")
-NO_ROI_HELP = ("no region-of-interest gating (the default; overrides --roi): every event of every window goes through "
-               "the transition detector")
+ROI_HELP = ("region-of-interest gating (the default; accepted for older command lines): drop the events outside "
+            "small windows around the tracked and entering landmarks before the transition detector; every window is "
+            "full-frame while there is no pose and fewer than four landmarks are tracked")
+NO_ROI_HELP = ("no region-of-interest gating (overrides --roi): every event of every window goes through the transition "
+               "detector")
 FORCE_HELP = ("replace an earlier nvbm output there (without it a non-empty output folder is refused; a folder "
               "nvbm did not write, always)")
 
@@ -379,7 +379,7 @@ def add_node_commands(sub) -> None:
                         "DIR/part-NNN (one per connection and per 10 s; nvbm play reads each)")
     _link_args(p)
     p.set_defaults(func=prioritised(lambda a: cmd_frontend(rig=a.rig, local=a.local, stale_s=a.stale_s,
-                                                            sync_s=a.sync_s, roi=a.roi and not a.no_roi, source=a.source,
+                                                            sync_s=a.sync_s, roi=not a.no_roi, source=a.source,
                                                             record=a.record, shed=a.shed, **_link_kw(a))))
 
     p = sub.add_parser("backend", help="rover back end: PnP/Madgwick/TDKF and the fixed-lag smoother")
@@ -584,7 +584,7 @@ def main(argv: list[str] | None = None) -> int:
                            plots=not args.no_plots, events_topic=args.events_topic, imu_topic=args.imu_topic,
                            progress=progress, force=args.force, allow_gaps=args.allow_gaps,
                            calibration=args.calibration, rover_imu_topic=args.rover_imu_topic,
-                           rover_model=args.rover_model, roi=args.roi and not args.no_roi)
+                           rover_model=args.rover_model, roi=not args.no_roi)
         if args.command == "calibrate":
             return cmd_calibrate(args.recording, args.out, rig=args.rig, start_s=args.start_s,
                                  duration_s=args.duration_s, plots=not args.no_plots, events_topic=args.events_topic,

@@ -178,8 +178,11 @@ def test_a_landmark_that_disappears_and_comes_back_is_found_again(square, with_p
     # roi_entry_windows; without, the next periodic full-frame pass finds it
     bound = cfg.roi_entry_windows + 3 if with_pose else cfg.full_frame_every + cfg.roi_entry_windows + 2
     assert windows <= bound
-    # the missing landmark, predicted in view, asked for a full-frame window
-    assert fe.status["roi"]["reacquisitions"] >= 1
+    if with_pose:  # the missing landmark, predicted in view, asked for a full-frame window
+        assert fe.status["roi"]["reacquisitions"] >= 1
+    else:  # three of the four in view left, no pose: nothing predicts the fourth, every window full-frame
+        pruned = (t_b - t_a - cfg.ltkf.max_unseen_s) / cfg.window_s
+        assert fe.status["roi"]["full_frame_windows"] >= pruned
     ident, wrong, _ = _score(truth, nv, t0 + 0.3, t0 + T1 - 0.02, skip=(lm,))
     assert wrong == 0 and ident >= 0.95
 
@@ -191,11 +194,13 @@ def test_a_missing_landmark_makes_the_next_window_full_frame(square):
     fe = FrontEnd(rec.rig, FrontEndConfig(roi_gating=True))
     imu = rec.imu()
     t_imu = imu["t"] + rec.rig.camera_imu.time_offset_s
+    fb = _truth_feedback(rec)  # (without a pose, three tracks left gate nothing: every window full-frame)
     fe.process_events(cut, close_windows=False)
     reacq, full = [], []  # the IMU times that closed a re-acquisition window / any full-frame window
     for j in range(int(np.searchsorted(t_imu, float(cut["t"][-1])))):
         before = dict(fe.status["roi"])
         fe.process_imu(imu[j:j + 1])
+        fe.set_estimate(fb(float(t_imu[j])))
         after = fe.status["roi"]
         if after["reacquisitions"] > before["reacquisitions"]:
             reacq.append(float(t_imu[j]))
