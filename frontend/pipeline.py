@@ -96,7 +96,9 @@ class FrontEndConfig:
     boxes are made and when a window is full-frame): ``full_frame_every`` (one window in N is
     full-frame), ``roi_preroll_s`` (the dropped events a full-frame window replays first),
     ``roi_sigmas``, ``roi_margin_px``, ``roi_min_px``, ``roi_max_px`` (a track's box radius),
-    ``roi_entry_px`` (the box of an entering or unconfirmed landmark). Off, every event of every
+    ``roi_entry_px`` (the box of an entering or unconfirmed landmark), ``roi_entry_windows`` (an
+    entering landmark's hold), ``roi_max_share`` (a scene whose boxes hold more than this share of a
+    full-frame window's events is not gated: 1 gates every scene). Off, every event of every
     window goes through the detector (``nvbm run --no-roi``).
     """
 
@@ -131,6 +133,7 @@ class FrontEndConfig:
     roi_max_px: float = 40.0
     roi_entry_px: float = 24.0
     roi_entry_windows: int = 3
+    roi_max_share: float = 0.5
 
     def __post_init__(self) -> None:
         if not isinstance(self.roi_gating, bool):
@@ -149,6 +152,9 @@ class FrontEndConfig:
         v = self.roi_entry_windows
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 100:
             raise ValueError(f"FrontEndConfig.roi_entry_windows must be an integer in 1..100, got {v!r}")
+        v = self.roi_max_share
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+            raise ValueError(f"FrontEndConfig.roi_max_share must be a number in [0, 1], got {v!r}")
         if self.roi_min_px > self.roi_max_px:
             raise ValueError(f"FrontEndConfig.roi_min_px ({self.roi_min_px}) must not exceed roi_max_px "
                              f"({self.roi_max_px})")
@@ -216,6 +222,9 @@ class FrontEnd:
         self._history: list[list[tuple[np.ndarray, np.ndarray]]] = []
         self._preroll_windows = int(math.ceil(self.config.roi_preroll_s / self.config.window_s - 1e-9))
         self._since_full = 0  # windows since the last full-frame one
+        self._plan_boxes: np.ndarray | None = None  # the current window's boxes, full-frame or not
+        self._box_share = 0.0  # the share of the last full-frame window's events inside its boxes
+        self._since_share = 1 << 30  # windows since that share was measured (the first: at once)
         self._reacquire = False  # a landmark predicted in view was not found: next window full-frame
         self._searched: set[int] = set()  # missing landmarks a full-frame pass has looked for since
         self._expected: set[int] = set()  # landmarks the current window's plan expects in view
@@ -528,6 +537,8 @@ class FrontEnd:
                     if m - 0.5 <= u <= W - 0.5 - m and m - 0.5 <= v <= H - 0.5 - m:
                         expected.add(i)
         self._expected = expected
+        plan = np.array(boxes, dtype=np.float64).reshape(-1, 4)
+        self._plan_boxes = plan
         if fb is None and len(tracks) < self._pose_min:
             # no pose, and too few tracks to make one (PnP): nothing predicts where the other landmarks
             # are, so every window is full-frame until there is (module roi, "Full-frame windows")
@@ -538,7 +549,9 @@ class FrontEnd:
             return None
         if self._shed_level == 0 and self._since_full + 1 >= c.full_frame_every:
             return None  # the periodic full-frame pass
-        return np.array(boxes, dtype=np.float64).reshape(-1, 4)
+        if self._shed_level == 0 and self._box_share > c.roi_max_share:
+            return None  # a sparse scene: the boxes hold most events, the gate would cost more than it drops
+        return plan
 
     def _detect_window(self, t1: float, shed: bool) -> tuple[np.ndarray, bool]:
         """The window's transitions through the gate (or full-frame), and whether it was full-frame."""
@@ -546,6 +559,7 @@ class FrontEnd:
         n_in = sum(p[0].shape[0] for p in pieces)
         self.roi_stats["events_in"] += n_in
         boxes = self._roi_plan(t1)
+        self._since_share += 1
         det = self.detector
         out = []
         full = boxes is None
@@ -565,10 +579,23 @@ class FrontEnd:
                     ev = hist[0][0] if len(hist) == 1 else np.concatenate([p[0] for p in hist])
                     self.roi_stats["events_replayed"] += catch_up(det, ev)
                 self._history.clear()
+                # the share of the events inside the boxes: measured once in full_frame_every windows
+                # (a sparse scene's windows are all full-frame; the boxes' painting is not free)
+                plan = self._plan_boxes
+                if self._since_share < self.config.full_frame_every or not n_in or not plan.shape[0]:
+                    plan = None
+                else:
+                    self._gate.set_boxes(plan)
+                inside = 0
                 for ev, t in pieces:
                     if ev.shape[0]:
+                        if plan is not None:
+                            inside += self._gate.count(ev["x"], ev["y"])
                         out.append(det(ev))
                         self._raw_t_prev = float(t[-1])
+                if plan is not None:
+                    self._box_share = inside / n_in
+                    self._since_share = 0
                 self.roi_stats["events_kept"] += n_in
             else:
                 self._gate.set_boxes(boxes)

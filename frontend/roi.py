@@ -33,7 +33,11 @@ the periodic passes and the back end never got four in one window); one window i
 a landmark predicted in view (a track well inside the image, a pose projection, or a landmark
 identified lately, not yet tracked, last seen inside the image) was not found (a re-acquisition
 pass, once per loss: a landmark still missing after one full-frame pass waits for the periodic
-passes and its box). A full-frame window does not hold an entering landmark (below), so one that
+passes and its box). A sparse scene is not gated: while the boxes hold more than ``roi_max_share`` of the last
+full-frame window's events (counted in every full-frame window), every window is full-frame, as
+the ungated front end -- the gate would drop little and its full-frame passes' pre-roll would cost
+more than it saves; a denser scene is gated again from the next full-frame window on (at most
+``full_frame_every`` windows later). A full-frame window does not hold an entering landmark (below), so one that
 any full-frame pass identifies is emitted: no map size or layout keeps a landmark unconfirmed
 longer than the ungated front end would (tests/frontend/test_roi_small_maps.py). A pixel outside the mask has no history in the detector, and the
 detector needs about five periods of a pixel's events (its chain of valid periods) before it emits
@@ -98,6 +102,11 @@ class RoiGate:
         """Pixels inside the mask."""
         return int(self._mask.sum())
 
+    def count(self, x: np.ndarray, y: np.ndarray) -> int:
+        """How many of the events at pixels ``x, y`` ((n,) uint16 each) are inside the mask (events off
+        the sensor are not)."""
+        return int(_count(x, y, self._mask, self.width, self.height))
+
     def filter(self, t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray, t_prev: float = -np.inf):
         """The events (``t`` contiguous float64, ``x, y`` uint16, ``p`` uint8, (n,) each, time-ordered)
         inside the mask, as ``(t, x, y, p, ok)`` contiguous arrays; ``ok``: the batch was time-ordered
@@ -140,6 +149,18 @@ def _paint(mask, width, boxes, value):  # pragma: no cover (compiled)
             base = yy * width
             for xx in range(x0, x1 + 1):
                 mask[base + xx] = value
+
+
+@njit(cache=True)
+def _count(x, y, mask, width, height):  # pragma: no cover (compiled)
+    """The number of the (n,) pixels ``x, y`` on the sensor whose ``mask`` (flat) is set."""
+    m = 0
+    for i in range(x.size):
+        xi = np.int64(x[i])
+        yi = np.int64(y[i])
+        if xi < width and yi < height and mask[yi * width + xi] != 0:
+            m += 1
+    return m
 
 
 @njit(cache=True)

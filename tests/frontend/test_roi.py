@@ -16,6 +16,8 @@ from nvbm.messages.recording import open_recording
 from nvbm.sim.generate import run_sim
 
 T0, T1 = 0.0, 2.2  # the scored span (s from the first event); landmarks 3-5 enter after it
+# gated whatever the scene (the default leaves a scene ungated while its boxes hold most of its events)
+GATE_ALL = FrontEndConfig(roi_gating=True, roi_max_share=1.0)
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +123,7 @@ def test_gated_front_end_under_clutter_identifies_as_ungated(square):
     t0 = float(ev["t"][0])
     ev = ev[ev["t"] < t0 + T1]
     noisy = _merge(ev, _clutter(float(ev["t"][0]), float(ev["t"][-1]), 3.0, seed=1))
-    fe, nv = _run(rec, noisy, FrontEndConfig(roi_gating=True))
+    fe, nv = _run(rec, noisy, FrontEndConfig())  # the default: gated
     _fe0, nv0 = _run(rec, ev, FrontEndConfig(roi_gating=False))
     ident, wrong, cent = _score(truth, nv, t0 + 0.3, t0 + T1 - 0.02)
     ident0, wrong0, cent0 = _score(truth, nv0, t0 + 0.3, t0 + T1 - 0.02)
@@ -168,7 +170,7 @@ def test_a_landmark_that_disappears_and_comes_back_is_found_again(square, with_p
     t0 = float(ev["t"][0])
     lm, t_a, t_b = 1, t0 + 1.0, t0 + 1.3  # gone for 300 ms: its track is pruned (max_unseen_s 0.1 s)
     cut = _occluded(rec, ev[ev["t"] < t0 + T1], truth, lm, t_a, t_b)
-    cfg = FrontEndConfig(roi_gating=True)
+    cfg = GATE_ALL
     fe, nv = _run(rec, cut, cfg, feedback=_truth_feedback(rec) if with_pose else None)
     mine = nv[nv["landmark_id"] == lm]
     assert not ((mine["t"] > t_a + 0.011) & (mine["t"] < t_b)).any()
@@ -191,7 +193,7 @@ def test_a_missing_landmark_makes_the_next_window_full_frame(square):
     rec, ev, truth = square
     t0 = float(ev["t"][0])
     cut = _occluded(rec, ev[ev["t"] < t0 + 1.6], truth, 1, t0 + 1.0, t0 + 1.3)
-    fe = FrontEnd(rec.rig, FrontEndConfig(roi_gating=True))
+    fe = FrontEnd(rec.rig, GATE_ALL)
     imu = rec.imu()
     t_imu = imu["t"] + rec.rig.camera_imu.time_offset_s
     fb = _truth_feedback(rec)  # (without a pose, three tracks left gate nothing: every window full-frame)
@@ -219,9 +221,9 @@ def test_shed_levels(square):
     rec, ev, truth = square
     t0 = float(ev["t"][0])
     ev = ev[ev["t"] < t0 + 1.5]
-    fe0, nv0 = _run(rec, ev, FrontEndConfig(roi_gating=True))
-    fe1, nv1 = _run(rec, ev, FrontEndConfig(roi_gating=True), shed_level=1)
-    fe2, nv2 = _run(rec, ev, FrontEndConfig(roi_gating=True), shed_level=2)
+    fe0, nv0 = _run(rec, ev, GATE_ALL)
+    fe1, nv1 = _run(rec, ev, GATE_ALL, shed_level=1)
+    fe2, nv2 = _run(rec, ev, GATE_ALL, shed_level=2)
     r0, r1, r2 = fe0.status["roi"], fe1.status["roi"], fe2.status["roi"]
     # 1: no periodic full frames, only those to (re-)acquire
     assert r1["full_frame_windows"] < r0["full_frame_windows"]
@@ -248,12 +250,30 @@ def test_gating_off_is_every_event_of_every_window(square):
     r = fe_off.status["roi"]
     assert r["events_in"] == r["events_kept"] == ev.shape[0] and r["gated_windows"] == 0
     assert r["full_frame_windows"] == fe_off.stats["windows"]
-    fe_on, nv_on = _run(rec, ev, FrontEndConfig(roi_gating=True))
+    fe_on, nv_on = _run(rec, ev, GATE_ALL)
     assert fe_on.status["roi"]["gated_windows"] > 0 and fe_on.status["roi"]["events_kept"] < ev.shape[0]
 
 
+def test_a_sparse_scene_is_not_gated(square):
+    """No clutter: the boxes hold most of the events, so the default front end is the ungated one (the
+    gate would drop little, and its full-frame passes' pre-roll costs more); the share is measured once
+    in full_frame_every windows, and clutter gates the scene again (the clutter test above)."""
+    rec, ev, truth = square
+    t0 = float(ev["t"][0])
+    ev = ev[ev["t"] < t0 + T1]
+    fe, nv = _run(rec, ev, FrontEndConfig())
+    _fe0, nv0 = _run(rec, ev, FrontEndConfig(roi_gating=False))
+    r = fe.status["roi"]
+    assert fe._box_share > 0.5  # what kept it ungated
+    assert r["gated_windows"] <= 0.1 * fe.stats["windows"] and r["events_kept"] >= 0.97 * r["events_in"]
+    ident, wrong, cent = _score(truth, nv, t0 + 0.3, t0 + T1 - 0.02)
+    ident0, _wrong0, cent0 = _score(truth, nv0, t0 + 0.3, t0 + T1 - 0.02)
+    assert wrong == 0 and ident >= ident0 - 0.005 and abs(cent - cent0) <= 0.01
+
+
 @pytest.mark.parametrize("field, value", [("roi_gating", 1), ("full_frame_every", 0), ("roi_preroll_s", -1.0),
-                                          ("roi_min_px", 0.0), ("roi_entry_windows", 0)])
+                                          ("roi_min_px", 0.0), ("roi_entry_windows", 0),
+                                          ("roi_max_share", 1.5), ("roi_max_share", True)])
 def test_config_rejects_bad_gating_values(field, value):
     with pytest.raises(ValueError, match=f"FrontEndConfig.{field}"):
         FrontEndConfig(**{field: value})

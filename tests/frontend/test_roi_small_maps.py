@@ -72,7 +72,7 @@ def _windows_with_all(nv, n: int) -> int:
 
 def test_tiny_without_a_pose_is_the_ungated_front_end(tiny):
     rec, ev, truth = tiny
-    fe_g, nv_g = _run_live(rec.rig, rec, ev, FrontEndConfig(roi_gating=True))
+    fe_g, nv_g = _run_live(rec.rig, rec, ev, FrontEndConfig(roi_gating=True, roi_max_share=1.0))
     _fe_u, nv_u = _run_live(rec.rig, rec, ev, FrontEndConfig(roi_gating=False))
     # never four tracks at once here: every window full-frame, every NVBM the ungated one's
     assert np.array_equal(nv_g, nv_u)
@@ -84,7 +84,8 @@ def test_tiny_without_a_pose_is_the_ungated_front_end(tiny):
 def test_tiny_with_a_pose_finds_what_the_ungated_front_end_finds(tiny):
     rec, ev, truth = tiny
     fb = _truth_feedback(rec)
-    fe_g, nv_g = _run_live(rec.rig, rec, ev, FrontEndConfig(roi_gating=True), fb)
+    # (gated whatever the scene: by default this LED-only scene, whose boxes hold most events, is not)
+    fe_g, nv_g = _run_live(rec.rig, rec, ev, FrontEndConfig(roi_gating=True, roi_max_share=1.0), fb)
     _fe_u, nv_u = _run_live(rec.rig, rec, ev, FrontEndConfig(roi_gating=False), fb)
     assert fe_g.status["roi"]["gated_windows"] >= 0.5 * fe_g.stats["windows"]  # the pose lets it gate
     got, ref = _counts(nv_g), _counts(nv_u)
@@ -97,7 +98,7 @@ def test_tiny_with_a_pose_finds_what_the_ungated_front_end_finds(tiny):
 def test_maps_smaller_than_a_pose_needs_are_gated_and_keep_every_landmark(tiny, keep):
     rec, ev, truth = tiny
     rig = replace(rec.rig, landmarks=tuple(lm for lm in rec.rig.landmarks if lm.id in keep))
-    fe_g, nv_g = _run_live(rig, rec, ev, FrontEndConfig(roi_gating=True))
+    fe_g, nv_g = _run_live(rig, rec, ev, FrontEndConfig(roi_gating=True, roi_max_share=1.0))
     _fe_u, nv_u = _run_live(rig, rec, ev, FrontEndConfig(roi_gating=False))
     got, ref = _counts(nv_g), _counts(nv_u)
     assert set(got) == set(keep) == set(ref) and _wrong(truth, nv_g) == 0
