@@ -94,7 +94,8 @@ class FrontEndConfig:
     ``roi_gating`` (default on) drops the events outside small boxes around the tracked and
     expected landmarks before the transition detector (:mod:`nvbm.frontend.roi`, which says how the
     boxes are made and when a window is full-frame): ``full_frame_every`` (one window in N is
-    full-frame), ``roi_preroll_s`` (the dropped events a full-frame window replays first),
+    full-frame; ``full_frame_every_pose`` with a fresh back-end pose, whose boxes wait where every
+    landmark of the map is or enters), ``roi_preroll_s`` (the dropped events a full-frame window replays first),
     ``roi_sigmas``, ``roi_margin_px``, ``roi_min_px``, ``roi_max_px`` (a track's box radius),
     ``roi_entry_px`` (the box of an entering or unconfirmed landmark), ``roi_entry_windows`` (an
     entering landmark's hold), ``roi_max_share`` (a scene whose boxes hold more than this share of a
@@ -126,6 +127,7 @@ class FrontEndConfig:
     ltkf: LtkfConfig = field(default_factory=LtkfConfig)
     roi_gating: bool = True
     full_frame_every: int = 10
+    full_frame_every_pose: int = 50
     roi_preroll_s: float = 0.03
     roi_sigmas: float = 4.0
     roi_margin_px: float = 4.0
@@ -138,9 +140,10 @@ class FrontEndConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.roi_gating, bool):
             raise ValueError(f"FrontEndConfig.roi_gating must be a bool, got {self.roi_gating!r}")
-        v = self.full_frame_every
-        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 10_000:
-            raise ValueError(f"FrontEndConfig.full_frame_every must be an integer in 1..10000 windows, got {v!r}")
+        for name in ("full_frame_every", "full_frame_every_pose"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 10_000:
+                raise ValueError(f"FrontEndConfig.{name} must be an integer in 1..10000 windows, got {v!r}")
         for name in ("roi_preroll_s", "roi_sigmas", "roi_margin_px"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -547,7 +550,8 @@ class FrontEnd:
             return None  # nothing tracked yet, or all lost: every window full-frame
         if self._reacquire:
             return None
-        if self._shed_level == 0 and self._since_full + 1 >= c.full_frame_every:
+        every = c.full_frame_every if fb is None else c.full_frame_every_pose
+        if self._shed_level == 0 and self._since_full + 1 >= every:
             return None  # the periodic full-frame pass
         if self._shed_level == 0 and self._box_share > c.roi_max_share:
             return None  # a sparse scene: the boxes hold most events, the gate would cost more than it drops

@@ -29,7 +29,9 @@ no fresh pose and fewer landmarks are tracked than a pose needs (the back end's 
 landmark of a smaller map) -- then nothing predicts where the others are, and gating would keep the
 pose from ever coming (the 4-LED ``tiny`` scene with three tracked: its fourth was found only in
 the periodic passes and the back end never got four in one window); one window in
-``full_frame_every`` (the periodic pass, bounded rate); and the window after a gated window in which
+``full_frame_every`` (the periodic pass, bounded rate; one in ``full_frame_every_pose`` with a
+fresh pose: its boxes already wait wherever a landmark of the map is or enters, and one not found
+there asks for a pass itself, below); and the window after a gated window in which
 a landmark predicted in view (a track well inside the image, a pose projection, or a landmark
 identified lately, not yet tracked, last seen inside the image) was not found (a re-acquisition
 pass, once per loss: a landmark still missing after one full-frame pass waits for the periodic

@@ -271,7 +271,8 @@ def test_a_sparse_scene_is_not_gated(square):
     assert wrong == 0 and ident >= ident0 - 0.005 and abs(cent - cent0) <= 0.01
 
 
-@pytest.mark.parametrize("field, value", [("roi_gating", 1), ("full_frame_every", 0), ("roi_preroll_s", -1.0),
+@pytest.mark.parametrize("field, value", [("roi_gating", 1), ("full_frame_every", 0), ("full_frame_every_pose", 1.5),
+                                          ("roi_preroll_s", -1.0),
                                           ("roi_min_px", 0.0), ("roi_entry_windows", 0),
                                           ("roi_max_share", 1.5), ("roi_max_share", True)])
 def test_config_rejects_bad_gating_values(field, value):
