@@ -595,7 +595,7 @@ class FrontEnd:
                     if ev.shape[0]:
                         if plan is not None:
                             inside += self._gate.count(ev["x"], ev["y"])
-                        out.append(det(ev))
+                        out.append(det.detect(t, ev["x"], ev["y"], ev["p"]))  # (t: the piece's contiguous times)
                         self._raw_t_prev = float(t[-1])
                 if plan is not None:
                     self._box_share = inside / n_in
