@@ -288,3 +288,18 @@ def test_nvbm_run_no_roi(square, tmp_path):
                  "--no-roi"]) == 0
     st = json.loads((tmp_path / "off" / "report.json").read_text())["frontend"]
     assert st["roi"]["gated_windows"] == 0 and st["roi"]["events_kept"] == st["roi"]["events_in"]
+
+
+def test_nvbm_run_gates_by_default_and_with_roi(square, tmp_path):
+    """The default is gated, and ``--roi`` (kept for older command lines) is the same run (it once
+    handed the run the default configuration of the time, ungated)."""
+    from nvbm.cli import main
+
+    rec, _ev, _truth = square
+    reports = {}
+    for name, extra in (("default", []), ("roi", ["--roi"])):
+        assert main(["-q", "run", str(rec.path), "--out", str(tmp_path / name), "--no-plots", "--estimators", "none",
+                     *extra]) == 0
+        reports[name] = json.loads((tmp_path / name / "report.json").read_text())["frontend"]
+    assert reports["default"]["roi"] == reports["roi"]["roi"]
+    assert reports["default"]["roi"]["gated_windows"] > 0  # (a sparse scene: only until its share is measured)
