@@ -12,7 +12,9 @@ process): the front end alone (``FrontEnd``: transitions, identification, centro
   simulator's textured ground (``run_sim(..., texture_rate_mevs=X)``). A rate at or below the
   recording's own is the recording alone (the table says the actual rate).
 
-For each: Mev/s, real-time factor, identification (% of (window, landmark in view) pairs with a
+"gated" is the default configuration: a scene whose boxes hold most of its events is left ungated
+(``FrontEndConfig.roi_max_share``), and with ``--feedback truth`` the periodic full-frame pass runs
+one window in ``full_frame_every_pose``. For each: Mev/s, real-time factor, identification (% of (window, landmark in view) pairs with a
 correct NVBM; wrong: NVBMs > 5 px from their landmark's true pixel), the mean centroid error (px,
 against the simulator's 1 kHz raw pixel truth) and the entry latency (ms from a landmark's
 centre entering the view, or coming back from an occlusion, to its first correct NVBM: max and
