@@ -252,11 +252,11 @@ def cmd_frontend(*, rig: Path | None, zenoh: Path | None = None, local: str = DE
                  sync_s: float = 0.01,
                  mode: str | None = None,
                  connect: str | None = None, listen: str | None = None, no_shm: bool = False, prefix: str = "nvbm",
-                 uav: str = "uav", rover: str = "rover", pki: Path | None = None, roi: bool = False,
+                 uav: str = "uav", rover: str = "rover", pki: Path | None = None, roi: bool = True,
                  source: str | None = None, record: Path | None = None, shed: bool = False) -> int:
     """``nvbm frontend``: the UAV's front end (local bus in, NVBMs / tracks / IMU to the rover).
 
-    ``roi=True`` (``--roi``): region-of-interest gating. ``source``: a live input read by a
+    ``roi=False`` (``--no-roi``): no region-of-interest gating (on by default). ``source``: a live input read by a
     child process that publishes on the local bus (:mod:`nvbm.frontend.livesource`: ``dv[:SERIAL]``,
     ``dvnet://HOST:PORT[?imu=PORT]``); None: the local bus's own publishers (``nvbm play``).
     ``record``: with ``source``, the raw input also goes to ``record/part-NNN`` (ECD folders, one per
