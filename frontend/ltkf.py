@@ -42,8 +42,37 @@ is integrated step by step (zero-order hold), as in the paper.
 
 Gyro-only mode. The rotational columns of ``L_s`` do not depend on Z: when no back-end estimate is
 fresh (start-up, link loss, or older than ``stale_s``), the prediction uses ``w`` alone, the
-translational pixel motion is treated as process noise (``q_gyro_only_px2_per_s``), and
-:attr:`Ltkf.mode` says ``"gyro-only"``.
+translational pixel motion is carried by the residual velocity below, and :attr:`Ltkf.mode` says
+``"gyro-only"``.
+
+Residual pixel velocity. The control explains a landmark's pixel motion only as well as its inputs
+are known, and on a moving rover some of them are systematically off for seconds: the relative
+rate ``w_B - R_BL w_L`` carries the rover gyro's bias (nobody estimates it; ``backend/rover.py``)
+and the UAV gyro's residual bias, ~0.1-0.3 deg/s, i.e. 1-4 px/s at ``f`` = 772 px, a drift that a
+2-state filter corrected at 100 Hz turns into a steady lag of ``drift * (1 - K) / (K f_c)`` px, as
+large as the centroid noise; the back end's velocity is off by ~1-2 cm/s (~0.3 px/s/m of depth);
+and in gyro-only mode the whole translation (and, before the back end's first fix, the rover's own
+rotation) is missing: 100-400 px/s. Each track therefore carries, per axis, a second state ``r``,
+the pixel velocity not in the control, as a random walk (a nearly-constant-velocity model)::
+
+    c(t) = c(t_a) + [control displacement since t_a] + r (t - t_a),   r' = n_r
+    F = [[1, dt], [0, 1]],  Q(dt) = [[q_c dt + q_r dt^3/3, q_r dt^2/2], [q_r dt^2/2, q_r dt]],  H = [1, 0]
+
+(per axis; P, Q and R are isotropic, so the two axes are independent filters with the same gains).
+With the full control ``r`` is a slowly drifting bias, ``q_r = q_residual_px2_per_s3`` (20: a few
+px/s over a second, the rate of change of the rate's bias seen through the changing relative yaw and
+of the TDKF's velocity error); in gyro-only mode ``r`` is the translation's pixel rate, which
+changes with the UAV's relative acceleration ``f a / Z`` (~300 px/s^2 at 2 m/s^2, 5 m), sustained
+for ~1 s: ``q_r = A^2 tau`` ~ 1e5 px^2/s^3 (``q_residual_gyro_only_px2_per_s3``), and the position
+noise drops to ``q_gyro_only_px2_per_s`` = 50 (the translation is no longer noise). With ``q_r = 0``
+and a zero initial residual variance this is the paper's 2-state filter.
+
+Mode switches keep the predicted pixel velocity (control plus residual) continuous: on losing the
+translation, each track's last translational pixel velocity ``L_v(c, Z) v_cam`` moves into ``r``;
+on gaining it, it moves out of ``r``, and the full control's residual prior ``N(0,
+p0_residual_px2_per_s2)`` is applied as a pseudo-measurement of ``r`` (what ``r`` held beyond the
+translation, e.g. the rover's rotation before the relative rate was known, is mostly forgotten).
+A switch re-anchors the tracks at the last prediction.
 """
 
 from __future__ import annotations
@@ -55,7 +84,7 @@ import numpy as np
 from numba import njit
 
 from nvbm.messages.camera import distort_pixels, in_image, undistort_pixels
-from nvbm.messages.checks import require_positive
+from nvbm.messages.checks import require_non_negative, require_positive
 from nvbm.messages.rig import Camera
 
 
@@ -64,7 +93,13 @@ class LtkfConfig:
     """LTKF tuning. Units: pixels (undistorted) and seconds."""
 
     q_px2_per_s: float = 2.0  # process noise with full (v, w, Z) control: unmodelled jerk, vibration
-    q_gyro_only_px2_per_s: float = 500.0  # without translation: its pixel motion becomes noise
+    q_gyro_only_px2_per_s: float = 50.0  # without translation (the residual velocity takes it)
+    # the residual pixel velocity (module doc): its random walk with the full control (the rate's
+    # bias and the velocity's error drift slowly) and without translation (it is the translation)
+    q_residual_px2_per_s3: float = 20.0
+    q_residual_gyro_only_px2_per_s3: float = 1.0e5
+    p0_residual_px2_per_s2: float = 25.0  # its initial variance at creation ((5 px/s)^2) ...
+    p0_residual_gyro_only_px2_per_s2: float = 4.0e4  # ... and without translation ((200 px/s)^2)
     r_px2: float = 0.09  # centroid measurement variance (0.3 px)^2
     p0_px2: float = 1.0  # initial variance at creation (a single centroid)
     max_unseen_s: float = 0.1  # remove a track not corrected for this long
@@ -74,6 +109,9 @@ class LtkfConfig:
     def __post_init__(self) -> None:
         require_positive("LtkfConfig", **{n: getattr(self, n) for n in (
             "q_px2_per_s", "q_gyro_only_px2_per_s", "r_px2", "p0_px2", "max_unseen_s", "stale_s")})
+        require_non_negative("LtkfConfig", **{n: getattr(self, n) for n in (
+            "q_residual_px2_per_s3", "q_residual_gyro_only_px2_per_s3", "p0_residual_px2_per_s2",
+            "p0_residual_gyro_only_px2_per_s2")})
 
 
 def interaction_matrix(camera: Camera, uv: np.ndarray, Z: np.ndarray | None) -> np.ndarray:
@@ -165,6 +203,9 @@ class Track:
 
     ``x_anchor`` (2,) is the state at ``t_anchor_s``, the last correction (or, after a prediction
     without ``theta``, the last prediction): the mean is re-predicted from it (module doc).
+    ``r`` (2,) px/s is the residual pixel velocity, the motion the control does not explain; ``P``
+    is the position's (diagonal) covariance, ``p_cr`` and ``p_rr`` the per-axis cross- and
+    residual variances of the (position, residual) pair (module doc).
     """
 
     landmark_id: int
@@ -175,6 +216,9 @@ class Track:
     n_updates: int = 1
     x_anchor: np.ndarray | None = None
     t_anchor_s: float | None = None
+    r: np.ndarray = field(default_factory=lambda: np.zeros(2))  # residual pixel velocity (u, v), px/s
+    p_cr: np.ndarray = field(default_factory=lambda: np.zeros(2))  # cov(position, residual) per axis, px^2/s
+    p_rr: np.ndarray = field(default_factory=lambda: np.zeros(2))  # var(residual) per axis, px^2/s^2
 
     def __post_init__(self) -> None:
         if self.x_anchor is None:
@@ -182,6 +226,7 @@ class Track:
             self.t_anchor_s = self.t_updated_s
 
 
+_ZERO3 = (0.0, 0.0, 0.0)
 Theta = Callable[[np.ndarray], np.ndarray]  # (M,) times (s) -> (M, 3) integral of w_C (rad)
 
 
@@ -210,6 +255,8 @@ class Ltkf:
         self._u = _Control()
         self._dist_of: Camera | None = None  # the camera `_distorted` was decided for
         self._distorted = False
+        self._full: bool | None = None  # whether the last prediction's control had the translation
+        self._last_trans: tuple[np.ndarray, dict[int, float]] | None = None  # its (v_cam_C, depths)
 
     @property
     def mode(self) -> str:
@@ -258,17 +305,24 @@ class Ltkf:
         if self.t_s is None or t_s <= self.t_s:
             self.t_s = t_s if self.t_s is None else max(self.t_s, t_s)
             return
-        dt = t_s - self.t_s
+        t_prev, dt = self.t_s, t_s - self.t_s
         self.t_s = t_s
-        if not self.tracks:
-            return
         u = self._u
         tracks = list(self.tracks.values())
         full = u.v_C is not None and u.depths is not None
         if full:
             Z = [u.depths.get(tr.landmark_id, 0.0) for tr in tracks]
             full = all(z > 0.05 for z in Z)
-        q_dt = (self.config.q_px2_per_s if full else self.config.q_gyro_only_px2_per_s) * dt
+        if tracks and self._full is not None and full != self._full:
+            self._switch(tracks, full, Z if full else None, t_prev)
+        self._full = full
+        if full:
+            self._last_trans = (self._v_cam(), u.depths)
+        if not tracks:
+            return
+        c = self.config
+        qc = c.q_px2_per_s if full else c.q_gyro_only_px2_per_s
+        qr = c.q_residual_px2_per_s3 if full else c.q_residual_gyro_only_px2_per_s3
         # 2-vectors and 2x2 matrices as Python floats: numpy's per-call overhead on arrays this
         # small is ~10x the arithmetic
         if u.theta is not None:
@@ -279,13 +333,67 @@ class Ltkf:
             for k, tr in enumerate(tracks):
                 du, dv = pixel_motion(self.camera, tr.x, Z[k] if full else None, v, w)  # eq. 15
                 x0, x1 = tr.x.tolist()
-                tr.x = np.array([x0 + dt * du, x1 + dt * dv])  # x = F x + B u, F = I, B = dt I
+                r0, r1 = tr.r.tolist()
+                tr.x = np.array([x0 + dt * (du + r0), x1 + dt * (dv + r1)])  # x = F x + B u
                 tr.x_anchor, tr.t_anchor_s = tr.x, t_s
+        # P = F P F' + Q(dt) per axis, F = [[1, dt], [0, 1]] on (position, residual); Q of a white
+        # position noise qc and a random-walk residual qr: [[qc dt + qr dt^3/3, qr dt^2/2], [., qr dt]]
+        a_cc = qc * dt + qr * dt ** 3 / 3.0
+        a_cr = 0.5 * qr * dt * dt
+        a_rr = qr * dt
         for tr in tracks:
-            P = tr.P.copy()  # P = F P F' + Q dt
-            P[0, 0] += q_dt
-            P[1, 1] += q_dt
-            tr.P = P
+            (p00, _), (_, p11) = tr.P.tolist()
+            cr0, cr1 = tr.p_cr.tolist()
+            rr0, rr1 = tr.p_rr.tolist()
+            p00 += 2.0 * dt * cr0 + dt * dt * rr0 + a_cc
+            p11 += 2.0 * dt * cr1 + dt * dt * rr1 + a_cc
+            tr.P = np.array([[p00, 0.0], [0.0, p11]])
+            tr.p_cr = np.array([cr0 + dt * rr0 + a_cr, cr1 + dt * rr1 + a_cr])
+            tr.p_rr = np.array([rr0 + a_rr, rr1 + a_rr])
+
+    def _v_cam(self) -> np.ndarray:
+        """The held control's camera-centre velocity in C (m/s): ``v_C``, plus ``w_C x r_C`` with a lever arm."""
+        u = self._u
+        return u.v_C if u.lever_C is None else u.v_C + np.cross(u.w_C, u.lever_C)
+
+    def _switch(self, tracks: list[Track], full: bool, Z: list[float] | None, t_prev: float) -> None:
+        """The control gains (``full``) or loses the translation at ``t_prev`` (the tracks' time):
+        move its pixel velocity ``L_v(c, Z) v_cam`` out of (into) each track's residual, so that
+        control plus residual, the track's predicted pixel velocity, is unchanged by the switch;
+        on gaining it, the residual's prior in full mode is applied (module doc)."""
+        if full:
+            v, depths = self._v_cam(), {tr.landmark_id: z for tr, z in zip(tracks, Z)}
+            sign = -1.0
+        elif self._last_trans is not None:
+            (v, depths), sign = self._last_trans, 1.0
+        else:
+            return
+        vl = v.tolist()
+        p0 = self.config.p0_residual_px2_per_s2
+        for tr in tracks:
+            z = depths.get(tr.landmark_id, 0.0)
+            if z > 0.05:
+                du, dv = pixel_motion(self.camera, tr.x, z, vl, _ZERO3)  # the translational columns alone
+                r0, r1 = tr.r.tolist()
+                tr.r = np.array([r0 + sign * du, r1 + sign * dv])
+            if full:
+                # the full control's residual is small, N(0, p0_residual): a pseudo-measurement
+                # r = 0 with that variance, H = [0, 1] on (position, residual), per axis
+                x, r, P = tr.x.tolist(), tr.r.tolist(), [tr.P[0, 0], tr.P[1, 1]]
+                cr, rr = tr.p_cr.tolist(), tr.p_rr.tolist()
+                for k in range(2):
+                    s = rr[k] + p0
+                    if s <= 0.0:
+                        continue
+                    x[k] -= cr[k] / s * r[k]
+                    r[k] *= p0 / s
+                    P[k] -= cr[k] * cr[k] / s
+                    cr[k] *= p0 / s
+                    rr[k] *= p0 / s
+                tr.x, tr.r = np.array(x), np.array(r)
+                tr.P = np.array([[P[0], 0.0], [0.0, P[1]]])
+                tr.p_cr, tr.p_rr = np.array(cr), np.array(rr)
+            tr.x_anchor, tr.t_anchor_s = tr.x, t_prev  # re-predicted from here with the new control
 
     def _repredict(self, tracks: list[Track], t_s: float, Z: list[float] | None) -> None:
         """Mean at ``t_s`` from each track's anchor with the rate integral ``theta`` (module doc)."""
@@ -302,8 +410,8 @@ class Ltkf:
         v_C = u.v_C if full else np.zeros(3)
         lever = u.lever_C if (full and u.lever_C is not None) else np.zeros(3)
         x = _repredict_means(anchors, t_a, float(t_s), dth, z, v_C, lever, full, cam.fx, cam.fy, cam.cx, cam.cy)
-        for tr, xk in zip(tracks, x):
-            tr.x = xk
+        for tr, xk, ta in zip(tracks, x, t_a.tolist()):
+            tr.x = xk + tr.r * (t_s - ta)  # the residual velocity since the anchor
 
     def update(self, landmark_id: int, z_uv: np.ndarray | None, t_s: float, r_px2: float | None = None) -> Track | None:
         """Correct (or create) a track with a centroid ``z_uv`` (2,) undistorted px at ``t_s``.
@@ -319,27 +427,26 @@ class Ltkf:
         if tr is None:
             p0 = self.config.p0_px2
             tr = Track(landmark_id, np.array([z0, z1]), np.array([[p0, 0.0], [0.0, p0]]), t_s, t_s)
+            c = self.config
+            pr = c.p0_residual_px2_per_s2 if self._full else c.p0_residual_gyro_only_px2_per_s2
+            tr.p_rr = np.array([pr, pr])
             tr.t_anchor_s = self.t_s
             self.tracks[landmark_id] = tr
             return tr
-        (p00, p01), (p10, p11) = tr.P.tolist()
-        s00, s01, s10, s11 = p00 + r, p01, p10, p11 + r  # S = H P H' + R, H = I
-        det = s00 * s11 - s01 * s10
-        i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
-        k00 = p00 * i00 + p01 * i10  # K = P H' S^-1
-        k01 = p00 * i01 + p01 * i11
-        k10 = p10 * i00 + p11 * i10
-        k11 = p10 * i01 + p11 * i11
+        # per axis on (position, residual), H = [1, 0]: S = p_cc + r, K = (p_cc, p_cr) / S
+        (p00, _), (_, p11) = tr.P.tolist()
+        cr0, cr1 = tr.p_cr.tolist()
+        rr0, rr1 = tr.p_rr.tolist()
+        s0, s1 = p00 + r, p11 + r
         x0, x1 = tr.x.tolist()
         e0, e1 = z0 - x0, z1 - x1
-        tr.x = np.array([x0 + k00 * e0 + k01 * e1, x1 + k10 * e0 + k11 * e1])  # x = x + K (z - H x)
-        # P = (I - K H) P, symmetrised
-        n00 = (1.0 - k00) * p00 - k01 * p10
-        n01 = (1.0 - k00) * p01 - k01 * p11
-        n10 = -k10 * p00 + (1.0 - k11) * p10
-        n11 = -k10 * p01 + (1.0 - k11) * p11
-        off = 0.5 * (n01 + n10)
-        tr.P = np.array([[n00, off], [off, n11]])
+        tr.x = np.array([x0 + p00 / s0 * e0, x1 + p11 / s1 * e1])  # x = x + K (z - H x)
+        r0, r1 = tr.r.tolist()
+        tr.r = np.array([r0 + cr0 / s0 * e0, r1 + cr1 / s1 * e1])
+        # P = (I - K H) P
+        tr.P = np.array([[p00 * r / s0, 0.0], [0.0, p11 * r / s1]])
+        tr.p_cr = np.array([cr0 * r / s0, cr1 * r / s1])
+        tr.p_rr = np.array([rr0 - cr0 * cr0 / s0, rr1 - cr1 * cr1 / s1])
         tr.x_anchor, tr.t_anchor_s = tr.x, self.t_s  # the state is at the filter's time
         tr.t_updated_s = t_s
         tr.n_updates += 1
@@ -390,3 +497,5 @@ class Ltkf:
         self.tracks.clear()
         self.t_s = None
         self._u = _Control()
+        self._full = None
+        self._last_trans = None
