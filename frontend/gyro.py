@@ -421,3 +421,31 @@ def _ridge_solve(A: np.ndarray, y: np.ndarray, rel: float) -> np.ndarray:  # pra
     for i in range(p):
         G[i, i] += rel * tr / p + 1e-300
     return np.linalg.solve(G, At @ y)
+
+
+def extrapolate_rate(t: np.ndarray, w: np.ndarray, t_query: float, span_s: float = 0.04) -> np.ndarray:
+    """A rate (3,) at ``t_query`` from its recent samples ``t`` (N,) s and ``w`` (N, 3): the least-squares
+    line through the samples within ``span_s`` of the newest, evaluated at ``t_query``; the newest
+    sample itself with fewer than 3 samples there (or all at one time).
+
+    What for: the live front end learns the rover's rate ``w_L`` only from the back end's estimates,
+    each one up to ``LtkfConfig.stale_s`` old when a sample is processed (one sample, 5 ms, in lock
+    step; tens of ms behind real time). The rover's rate moves slowly (turns, weaving and bumps
+    below ~1 Hz) but not negligibly: its rate of change ``w'`` reaches ~1 rad/s^2, so holding the
+    newest value errs by ``w' * age`` (0.02 rad/s, 15 px/s at f = 772 px, after 20 ms). A line
+    removes that first-order term, leaving the curvature (``w'' age^2 / 2``, < 1e-3 rad/s) and the
+    fit's noise: the rover gyro's ~2.4e-3 rad/s per 200 Hz sample gives a slope of ~0.08 rad/s^2
+    std over 40 ms (8 samples), ~2e-3 rad/s at 20 ms ahead.
+    """
+    t = np.asarray(t, dtype=np.float64).reshape(-1)
+    w = np.asarray(w, dtype=np.float64).reshape(-1, 3)
+    if t.size == 0:
+        raise ValueError("extrapolate_rate: no samples")
+    t_new = float(t[-1])
+    sel = t >= t_new - span_s
+    ts, ws = t[sel] - t_new, w[sel]
+    if ts.size < 3 or float(np.ptp(ts)) <= 0.0:
+        return w[-1].copy()
+    X = np.column_stack([np.ones_like(ts), ts])
+    coef, *_ = np.linalg.lstsq(X, ws, rcond=None)
+    return coef[0] + coef[1] * (float(t_query) - t_new)

@@ -85,10 +85,12 @@ from nvbm.messages.transport import HopLog, NodeIO, Received, drain
 from nvbm.messages.wire import (CalibrationMsg, ClockSync, Estimate, EventPacket, ImuBatch, WireLimits, imu_batch,
                                 nvbm_batch, track_set)
 
+from .gyro import extrapolate_rate
 from .pipeline import FrontEnd, FrontEndConfig
 
 log = logging.getLogger(__name__)
 _WHAT = {"events": "an event packet", "imu": "an IMU sample", "tdkf": "a TDKF estimate"}
+_ROVER_RATE_HISTORY = 16  # estimates kept for the rover-rate line (80 ms at 200 Hz; extrapolate_rate fits 40 ms)
 SHED_LEVELS = ("none", "roi-only", "half-windows", "packets")  # what each shed level adds (module docstring)
 
 
@@ -348,8 +350,10 @@ class FrontendNode:
         self.put_pong = link.publisher("clock_pong", keys.clock_pong, drop=True, priority="interactive_high")
         link.subscribe("clock_ping", keys.clock_ping, ClockSync, callback=self._on_ping, limits=limits)
         self._pong_seq = 0
-        # (t_s, R_LB, w_L) of the newest estimate with the rover's rate: the LTKF's relative gyro
+        # (t_s, R_LB, w_L) of the newest estimate with the rover's rate: the LTKF's relative gyro;
+        # and the recent (t_s, w_L) of the estimates, to extrapolate the rate to each sample
         self._rover_rate: tuple | None = None
+        self._rover_rates: deque = deque(maxlen=_ROVER_RATE_HISTORY)
         self.relative_gyro_imu = 0  # samples the LTKF took with B's rate relative to the moving L
         self._calibration = None  # the newest calibration received (applied by the loop before the next sample)
         link.watch_alive(self._on_alive)
@@ -370,6 +374,13 @@ class FrontendNode:
         with self._fb_cond:
             self._feedback = fb
             self._rover_rate = rate
+            h = self._rover_rates
+            if rate is None or (h and rate[0] < h[-1][0]):
+                h.clear()  # no rate, or the clock went back: start the history again
+            elif h and rate[0] == h[-1][0]:
+                h.pop()  # a second answer for the same sample replaces the first
+            if rate is not None:
+                h.append((rate[0], rate[2]))
             self._answered_t = max(self._answered_t, r.msg.t_s)
             self._answered_wall = time.monotonic()
             self._fb_cond.notify_all()
@@ -384,12 +395,19 @@ class FrontendNode:
     def _relative_gyro(self, s: np.ndarray, t_cam: float) -> np.ndarray:
         """The sample with B's rate relative to the moving L, ``w_B - R_LB^T w_L`` (the offline runner's
         ``BackEnd.relative_gyro``), from the newest estimate that carries the rover's rate and is no older
-        than the LTKF's ``stale_s``; the sample itself otherwise (a static rover)."""
+        than the LTKF's ``stale_s``; the sample itself otherwise (a static rover). The rover's rate is
+        the line through the recent estimates' rates carried to the sample's time
+        (:func:`~nvbm.frontend.gyro.extrapolate_rate`: the estimate is a sample or more old, and the
+        rover's rate changes at up to ~1 rad/s^2); ``R_LB`` is the newest estimate's (the relative
+        rotation over that age moves ``R_LB^T w_L`` by well under the rate's own change)."""
         with self._fb_lock:
             rate = self._rover_rate
+            hist = list(self._rover_rates)
         if rate is None or abs(t_cam - rate[0]) > self.fe.config.ltkf.stale_s:
             return s
         _t, R_LB, w_L = rate
+        if len(hist) >= 3:
+            w_L = extrapolate_rate(np.array([h[0] for h in hist]), np.array([h[1] for h in hist]), t_cam)
         self.relative_gyro_imu += 1
         out = s.copy()
         w = np.array([out["gx"][0], out["gy"][0], out["gz"][0]]) - R_LB.T @ w_L
@@ -488,6 +506,7 @@ class FrontendNode:
         with self._fb_cond:
             self._feedback = None
             self._rover_rate = None
+            self._rover_rates.clear()
             self._answered_t = -float("inf")
         self._done = {s: max((r.msg.seq for st, _t, r, _d in run if st == s), default=0) for s in ("events", "imu")}
 
