@@ -1,7 +1,9 @@
 """Landmark tracking Kalman filter (LTKF), paper §IV-A, eq. 14-17.
 
-One 2-state filter per visible landmark, state ``c = (u, v)`` in *undistorted* pixels (pinhole K,
-no distortion). Prediction runs at the IMU rate with the control input ``u = L_s(u, v, Z, K) [v_C; w_C]``
+The paper's 2-state filter per visible landmark, state ``c = (u, v)`` in *undistorted* pixels
+(pinhole K, no distortion), here with a residual pixel velocity ``r`` beside it (below: the motion
+the control does not explain, a bias on a moving rover, the translation in gyro-only mode); the
+paper's form first. Prediction runs at the IMU rate with the control input ``u = L_s(u, v, Z, K) [v_C; w_C]``
 (the pixel velocity of a static point seen by a moving camera), correction with the blob centroid
 ``c_j`` at the NVBM rate (100 Hz)::
 
@@ -50,7 +52,7 @@ are known, and on a moving rover some of them are systematically off for seconds
 rate ``w_B - R_BL w_L`` carries the rover gyro's bias (nobody estimates it; ``backend/rover.py``)
 and the UAV gyro's residual bias, ~0.1-0.3 deg/s, i.e. 1-4 px/s at ``f`` = 772 px, a drift that a
 2-state filter corrected at 100 Hz turns into a steady lag of ``drift * (1 - K) / (K f_c)`` px, as
-large as the centroid noise; the back end's velocity is off by ~1-2 cm/s (~0.3 px/s/m of depth);
+large as the centroid noise; the back end's velocity is off by ~1-2 cm/s (~2 px/s at 5 m);
 and in gyro-only mode the whole translation (and, before the back end's first fix, the rover's own
 rotation) is missing: 100-400 px/s. Each track therefore carries, per axis, a second state ``r``,
 the pixel velocity not in the control, as a random walk (a nearly-constant-velocity model)::
@@ -64,8 +66,11 @@ px/s over a second, the rate of change of the rate's bias seen through the chang
 of the TDKF's velocity error); in gyro-only mode ``r`` is the translation's pixel rate, which
 changes with the UAV's relative acceleration ``f a / Z`` (~300 px/s^2 at 2 m/s^2, 5 m), sustained
 for ~1 s: ``q_r = A^2 tau`` ~ 1e5 px^2/s^3 (``q_residual_gyro_only_px2_per_s3``), and the position
-noise drops to ``q_gyro_only_px2_per_s`` = 50 (the translation is no longer noise). With ``q_r = 0``
-and a zero initial residual variance this is the paper's 2-state filter.
+noise drops to ``q_gyro_only_px2_per_s`` = 50 (the translation is no longer noise). With the full
+control throughout, ``q_r = 0`` and a zero initial residual variance, this is the paper's 2-state
+filter. Measured (tests/test_ltkf_rover_e2e.py, tests/frontend/test_ltkf_residual.py): on a
+driving rover the tracks beat the centroids with it and lose to them without; on the static
+scenarios they are no worse.
 
 Mode switches keep the predicted pixel velocity (control plus residual) continuous: on losing the
 translation, each track's last translational pixel velocity ``L_v(c, Z) v_cam`` moves into ``r``;
