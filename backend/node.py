@@ -46,7 +46,9 @@ with another version than the TDKF's (the front end switches at its own pace) ar
 TDKF's camera through their raw pixels (``tracks_recalibrated``; an unknown version is used as
 it is and counted in ``tracks_calibration_unknown``).
 
-Moving rover (``options.rover_model``, :mod:`nvbm.backend.rover_live`): the TDKF host subscribes
+Moving rover (``options.rover_model``, :mod:`nvbm.backend.rover_live`, :mod:`nvbm.backend.rover_node`:
+the smoother's rover, in its own process too, falls back to ``static`` without a TDKF beside it; a
+keyframe waits up to ``rover_hold_s`` for the rover IMU to reach it): the TDKF host subscribes
 the rover's own IMU (``nvbm/<rover>/rover_imu``, the rover's bus, put by its IMU driver or ``nvbm
 play --role rover``) and hands it to a :class:`~nvbm.backend.rover_live.LiveRover` that the
 filter holds as its ``rover`` (the offline runner's relative kinematics, fed sample by sample).
@@ -60,7 +62,8 @@ indices of :data:`~nvbm.messages.feedback.ROVER_IMU_STATES` / ``ROVER_MODEL_CODE
 station sees it within a loop period and a transit. Every TDKF estimate carries the rover's rate in
 L (``Estimate.rover_w_L``) for the front end's LTKF.
 
-Clocks (:mod:`nvbm.messages.clocksync`): the TDKF host puts a clock-sync request on
+Clocks (:mod:`nvbm.messages.clocksync`): a node with a rover model (the TDKF host, a moving-rover
+smoother's own process) puts a clock-sync request on
 ``<rover>/clock/ping`` every ``clock_ping_s``; the front end answers on ``<uav>/clock/pong``; the
 estimate of ``clock_UAV - clock_rover`` (offset and drift, heartbeat ``clock.*``) is added to the
 rig's ``[rover_imu] time_offset_s`` to put the rover IMU's stamps on the camera clock.
@@ -79,7 +82,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from nvbm.messages.calibration import Calibration
-from nvbm.messages.clocksync import ClockSyncEstimator, NodeClock
 from nvbm.messages.camera import distort_pixels, undistort_pixels
 from nvbm.messages.events import ESTIMATE_DTYPE, STATUS_OK
 from nvbm.messages.keys import Keys
@@ -87,11 +89,10 @@ from nvbm.messages.ratelimit import RateLimitedLog
 from nvbm.messages.rig import Rig
 from nvbm.messages.streamclock import JUMP, RESTART, ClockConfig, StreamClock
 from nvbm.messages.transport import HopLog, NodeIO, Received
-from nvbm.messages.wire import (CalibrationMsg, ClockSync, ImuBatch, NvbmBatch, TrackSet, WireLimits, calibration_msg,
-                                estimate_from_row)
+from nvbm.messages.wire import CalibrationMsg, ImuBatch, NvbmBatch, TrackSet, WireLimits, calibration_msg, estimate_from_row
 
 from .pipeline import BackEnd, BackEndConfig
-from .rover_live import LiveRover
+from .rover_node import RoverLinks
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +113,7 @@ class BackendNodeOptions:
     calibration_period_s: float = 1.0  # the calibration is re-published this often (and at each new version)
     rover_model: str | None = None  # --rover-model: None (auto), static, constant-velocity, imu (module docstring)
     rover_stale_s: float = 0.3  # the rover IMU is stale after this long without a sample (wall time)
+    rover_hold_s: float = 0.05  # a smoother keyframe waits this long for the rover IMU to reach it (rover_node.py)
     clock_ping_s: float = 0.2  # clock-sync requests this often
     clock_offset_s: float = 0.0  # this node's clock offset for the exchange (a test hook; module docstring)
 
@@ -125,7 +127,7 @@ class BackendNodeOptions:
                              f"{self.calibration!r}")
         if not (self.calibration_period_s > 0):
             raise ValueError(f"BackendNodeOptions.calibration_period_s: expected > 0, got {self.calibration_period_s!r}")
-        for name in ("rover_stale_s", "clock_ping_s"):
+        for name in ("rover_stale_s", "clock_ping_s", "rover_hold_s"):
             if not (getattr(self, name) > 0):
                 raise ValueError(f"BackendNodeOptions.{name}: expected > 0, got {getattr(self, name)!r}")
 
@@ -149,7 +151,9 @@ def smoother_row(est) -> np.ndarray:
     return out
 
 
-class BackendNode:
+class BackendNode(RoverLinks):
+    _wake = _WAKE
+
     def __init__(self, rig: Rig, keys: Keys, io: NodeIO, options: BackendNodeOptions = BackendNodeOptions(),
                  config: BackEndConfig | None = None, smoother_config=None, calibration_source=None):
         self.rig, self.keys, self.io, self.options = rig, keys, io, options
@@ -163,16 +167,8 @@ class BackendNode:
         self._cal_last_put = -np.inf  # monotonic time of the last put
         self._cal_last_version = -1
         self.be = BackEnd(rig, config) if "tdkf" in options.estimators else None
-        # the rover's model and its IMU stream's state (the TDKF's; the smoother keeps the static model)
-        self.rover = LiveRover(rig, options.rover_model, stale_s=options.rover_stale_s,
-                               accel_bias_random_walk=(config or BackEndConfig()).accel_bias_random_walk) \
-            if self.be is not None else None
+        self._setup_rover(config)  # the rover's model and its IMU stream's state (rover_node.py), the clock sync
         self._attach_rover(self.be)
-        self._beat_now = False  # a rover IMU change: the loop puts a heartbeat at once
-        self.node_clock = NodeClock(options.clock_offset_s)
-        self.clock_sync = ClockSyncEstimator()
-        self._pings: deque = deque(maxlen=64)  # t1_ns of the newest requests (an answer to another's is ignored)
-        self._ping_seq = 0
         self.smoother = self._new_smoother() if "smoother" in options.estimators else None
         # the smoother lives in the loop's thread only: a restart (in a callback thread) raises _sm_gen, and
         # the loop builds a fresh smoother and drops the input of older generations (_sm_built)
@@ -223,14 +219,7 @@ class BackendNode:
             self.put_calibration = io.publisher("calibration", keys.calibration, drop=True, priority="data_low")
         if self.online and self.be is not None:
             io.subscribe("calibration", keys.calibration, CalibrationMsg, callback=self._on_calibration, limits=limits)
-        self.put_ping = None
-        if self.be is not None:
-            self.rover_clock = StreamClock(options.clock)  # the rover IMU's data clock, its own boundary
-            self.counters["time_dropped.rover_imu"] = 0
-            io.subscribe("rover_imu", keys.rover_imu, ImuBatch, callback=self._on_rover_imu,
-                         limits=WireLimits.for_rover_imu(rig))
-            self.put_ping = io.publisher("clock_ping", keys.clock_ping, drop=True, priority="interactive_high")
-            io.subscribe("clock_pong", keys.clock_pong, ClockSync, callback=self._on_pong, limits=limits)
+        self._subscribe_rover(limits)
 
     def _new_smoother(self):
         from dataclasses import fields, replace
@@ -240,7 +229,7 @@ class BackendNode:
         cfg = self._smoother_config or SmootherConfig()
         if "calibration" in {f.name for f in fields(cfg)} and self._smoother_config is None:
             cfg = replace(cfg, calibration=self.options.calibration)  # the node's mode unless configured
-        return FixedLagSmoother(self.rig, cfg)
+        return FixedLagSmoother(self.rig, cfg, rover=self.sm_rover)
 
     def _new_backend(self) -> BackEnd:
         """A fresh filter on the rig, then the newest calibration (restart, gap reset)."""
@@ -251,64 +240,6 @@ class BackendNode:
             self.rover.reset()
         self._attach_rover(be)
         return be
-
-    # ------------------------------------------------------------------ the rover's IMU and the clocks
-    def _attach_rover(self, be: BackEnd | None) -> None:
-        """The filter reads the rover model in use (``None`` for static) with its bias random walk."""
-        if be is None or self.rover is None:
-            return
-        be.rover = self.rover if self.rover.model != "static" else None
-        rw = self.rover.tdkf_random_walk()
-        if be.tdkf.accel_bias_random_walk != rw:
-            be.tdkf.accel_bias_random_walk = rw
-            be.tdkf._dt_cached = None  # (its matrices are rebuilt at the next step)
-
-    def _rover_changed(self, what: str | None) -> None:
-        """A change of the rover IMU's state or of the model (the caller holds ``_filter_lock``)."""
-        if what is None:
-            return
-        (log.warning if self.rover.state == "stale" else log.info)("backend: %s [rover IMU %s, model %s]", what,
-                                                                    self.rover.state, self.rover.model)
-        be, old, new = self.be, self.rover.last_model, self.rover.model
-        if be is not None and be.initialised and be.t_s is not None and old != new:
-            # the TDKF's input steps by the difference of the two models' terms: its bias takes the step
-            p, v = be.tdkf.position, be.tdkf.velocity
-            if {old, new} == {"imu", "constant-velocity"}:  # (from static: its bias never tracked the rover)
-                be.tdkf.shift_input(self.rover.model_input(new, be.t_s, p, v) - self.rover.model_input(old, be.t_s, p, v))
-        self._attach_rover(self.be)
-        self._beat_now = True
-
-    def _on_rover_imu(self, r: Received) -> None:
-        """Rover IMU samples (Zenoh's thread): through their clock, into the rover model."""
-        s = r.msg.samples()
-        now, wall = time.monotonic(), time.time()
-        with self._filter_lock:
-            ok = []
-            for j, t in enumerate(s["t"].tolist()):
-                a = self.rover_clock.check(t, j)
-                self.counters["time_dropped.rover_imu"] += len(a.dropped)
-                ok.extend(a.accepted)
-            if ok:
-                self._rover_changed(self.rover.add(s[ok], now, wall))
-
-    def step_clock(self) -> None:
-        """A clock-sync request (the loop, every ``clock_ping_s``)."""
-        with self._filter_lock:  # (the answers' callback reads _pings)
-            t1 = self.node_clock.now_ns()
-            self._ping_seq += 1
-            self._pings.append(t1)
-        self.put_ping(ClockSync(self._ping_seq, t1, t1))
-
-    def _on_pong(self, r: Received) -> None:
-        """The front end's answer (Zenoh's thread): one exchange for the estimate, which the rover model takes."""
-        t4 = self.node_clock.now_ns()
-        m: ClockSync = r.msg
-        with self._filter_lock:
-            if m.t1_ns not in self._pings:
-                self.counters["clock_foreign"] = self.counters.get("clock_foreign", 0) + 1
-                return
-            if self.clock_sync.add(m.t1_ns * 1e-9, m.t2_ns * 1e-9, m.t3_ns * 1e-9, t4 * 1e-9):
-                self.rover.set_clock_offset(self.clock_sync.offset_s(t4 * 1e-9))
 
     # ------------------------------------------------------------------ calibration
     def calibration_source(self):
@@ -563,6 +494,8 @@ class BackendNode:
                 continue
             if r.msg.t_s > self._sm_imu_t + 1e-6 and now_ns - r.recv_ns < self.options.hold_s * 1e9:
                 return
+            if not self.smoother_keyframe_ready(r.msg.t_s, r.recv_ns, now_ns):
+                return  # (the rover IMU's samples for it, rover_node.py)
             self.slow_nvbm.popleft()
             if self.slow_nvbm and self.slow_nvbm[-1][1].msg.t_s - r.msg.t_s > self.options.max_backlog_s:
                 self.counters["smoother_dropped"] += 1  # behind: skip windows rather than lag further
@@ -595,8 +528,7 @@ class BackendNode:
         c.update(self.clock.counters())
         if self.be is not None:
             c.update({f"tdkf.{k}": v for k, v in self.be.stats.items()})
-            c.update(self.rover.counters())
-            c.update(self.clock_sync.counters())
+        c.update(self.rover_counters())
         if self.smoother is not None:
             c.update({f"smoother.{k}": v for k, v in self.smoother.stats.items() if isinstance(v, (int, float))})
         return c

@@ -205,11 +205,20 @@ class LiveRover:
         requested: ``--rover-model``: ``None`` (auto), ``static``, ``constant-velocity`` or ``imu``.
         stale_s: the stream is ``stale`` after this long without a sample (wall time of arrival).
         accel_bias_random_walk: the TDKF's own value, restored when the IMU model takes over again.
+        fallback: the model while the IMU model cannot run: ``constant-velocity`` (the TDKF's, whose
+            PnP fixes and gyro drive it) or ``static`` (a smoother without a TDKF beside it, which
+            nothing would drive: :mod:`nvbm.backend.rover_node`); ``--rover-model
+            constant-velocity`` then also runs ``static``.
+        who: the estimator the log lines name (``filter``, ``smoother``).
     """
 
     def __init__(self, rig, requested: str | None = None, *, stale_s: float = 0.3,
-                 accel_bias_random_walk: float = 0.02):
+                 accel_bias_random_walk: float = 0.02, fallback: str = "constant-velocity", who: str = "filter"):
+        if fallback not in ("constant-velocity", "static"):
+            raise ValueError(f"LiveRover.fallback: expected constant-velocity or static, got {fallback!r}")
         self.rig = rig
+        self.fallback = fallback
+        self.who = who
         self.cfg: RoverImu | None = getattr(rig, "rover_imu", None)
         self.requested = live_rover_model(requested, rig)
         self.stale_s = float(stale_s)
@@ -235,13 +244,13 @@ class LiveRover:
     def _model(self) -> str:
         req = self.requested
         if req in ("static", "constant-velocity"):
-            return req
+            return req if req == "static" or self.fallback == "constant-velocity" else "static"
         if req is None and not self.was_ready:  # auto: the paper's model until the IMU model can run
             return "static"
         if self.cfg is None:  # heard, but no [rover_imu] to use it with (auto): the paper's model
             return "static"
         ok = self.state == "ok" or (self.state == "stale" and self.covered())
-        return "imu" if ok and self.imu is not None and self.imu.ready else "constant-velocity"
+        return "imu" if ok and self.imu is not None and self.imu.ready else self.fallback
 
     @property
     def active(self):
@@ -337,16 +346,20 @@ class LiveRover:
             return None
         self.changes += 1
         self.last_model = old
-        if old == "imu" and self.model == "constant-velocity" and self.imu is not None:
+        if old == "imu" and self.model == self.fallback and self.imu is not None:
             w_L, _a, _f, g_L = self.imu.at(self.imu.t_cam_last)
             self.cv.w_L, self.cv.g_L = np.array(w_L), np.array(g_L)  # the state carried over
-            return (f"{why}: the filter falls back to the constant-velocity rover model (the rover's last rate "
+            if self.fallback == "static":  # (the rate is not held: nothing would correct it)
+                return (f"{why}: the {self.who} falls back to the static rover model (the rover's last gravity "
+                        "direction carried over)")
+            return (f"{why}: the {self.who} falls back to the constant-velocity rover model (the rover's last rate "
                     f"{np.degrees(np.linalg.norm(w_L)):.1f} deg/s and gravity direction carried over)")
         if self.model == "imu" and old != "imu":
             how = ("gravity direction carried over from the constant-velocity model" if old == "constant-velocity"
                    and self.imu is not None and self.imu._g_seed is not None else
+                   "gravity direction carried over" if self.imu is not None and self.imu._g_seed is not None else
                    f"gravity direction from its first {self.imu.tilt_init_s:g} s")
-            return f"{why or 'rover IMU heard'}: the filter uses the rover IMU model ({how})"
+            return f"{why or 'rover IMU heard'}: the {self.who} uses the rover IMU model ({how})"
         return f"{why or 'rover IMU'}: rover model {self.model}" + ("" if old == self.model else f" (was {old})")
 
     def tdkf_random_walk(self) -> float:

@@ -236,7 +236,7 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
                           *rover_args, *common])]
     if "smoother" in est:  # its own process: a GTSAM update holds the GIL and would delay the filter
         specs.append(("smoother", ["--rig", rig, "--mode", "client", "--connect", hub, "--estimators", "smoother",
-                                   "--name", "rover-smoother", *cal, *common]))
+                                   "--name", "rover-smoother", *cal, *rover_args, *common]))
     specs += [
         ("station", ["--out", str(live_dir), "--rig", rig, "--mode", "client", "--connect", hub,
                      "--view", "tty" if live else "none", *common]),
