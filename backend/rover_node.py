@@ -95,6 +95,7 @@ class SmootherRover:
         self._rows: _Rows | None = None
         self._const = self._static(live.cv.g_L)
         self.uncovered = 0  # keyframes made before the rover IMU reached their time (rover_hold_s)
+        self.rebuilds = 0  # fresh smoothers when the IMU model came back (module docstring)
 
     @staticmethod
     def _static(g_L) -> tuple:
@@ -105,10 +106,20 @@ class SmootherRover:
         """Nothing to wait for at ``t``: the IMU model is not in use or its stream is not ``ok``, or a
         sample at or after ``t`` is in (the caller holds the node's lock)."""
         live = self.live
-        if live.model != "imu" or live.state != "ok":
+        if self._model() != "imu" or live.state != "ok":
             return True
         last = live.imu.t_cam_last
         return last is not None and last >= t
+
+    def _model(self) -> str:
+        """The live model, but ``imu`` as soon as the rover IMU has rows (auto or ``imu`` asked): the
+        relative preintegration needs no gravity direction, so it does not wait the ``tilt_init_s``
+        that the TDKF's model waits for."""
+        live = self.live
+        m = live.model
+        if m == "imu" or live.requested not in (None, "imu") or live.imu is None or live.imu.t.shape[0] == 0:
+            return m
+        return "imu" if live.state == "ok" or (live.state == "stale" and live.covered()) else m
 
     def prepare(self, t0: float, t1: float) -> str:
         """The rover's motion for the keyframe over ``[t0, t1]`` (camera clock), copied from the live
@@ -116,7 +127,7 @@ class SmootherRover:
         live = self.live
         if self.drives_time:
             live.t_uav = t1 if live.t_uav is None else max(live.t_uav, t1)
-        m = live.model
+        m = self._model()
         if m == "imu":
             imu = live.imu
             tt = imu.t
@@ -183,10 +194,10 @@ class RoverLinks:
         c = self.rover.counters()
         if self.be is None:  # a smoother-only process: its own names (the station reads rover_* as the TDKF's)
             c = {f"smoother.{k}": v for k, v in c.items()}
-        elif self.sm_rover is not None:
-            c["smoother.rover_model"] = ROVER_MODEL_CODES.index(self.sm_rover.model)
         if self.sm_rover is not None:
+            c["smoother.rover_model"] = ROVER_MODEL_CODES.index(self.sm_rover.model)
             c["smoother_rover_uncovered"] = self.sm_rover.uncovered
+            c["smoother_rover_rebuilds"] = self.sm_rover.rebuilds
         c.update(self.clock_sync.counters())
         return c
 
@@ -261,6 +272,16 @@ class RoverLinks:
                     return False
                 sm.uncovered += 1
             self._rover_changed(self.rover.check(time.monotonic()))
+            old = sm.model
             t0 = getattr(self.smoother, "_t_kf", -np.inf)
-            sm.prepare(t0 if np.isfinite(t0) else t - 1.0, t)
+            new = sm.prepare(t0 if np.isfinite(t0) else t - 1.0, t)
+        if new != old:
+            self._beat_now = True
+            rebuild = new == "imu" and self.smoother.initialised
+            log.info("backend: the smoother's rover model %s (was %s)%s", new, old,
+                     "; a fresh smoother from the next PnP fix (its bias states took the rover's motion under "
+                     f"the {old} model)" if rebuild else "")
+            if rebuild:
+                sm.rebuilds += 1
+                self.smoother = self._new_smoother()
         return True
