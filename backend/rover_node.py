@@ -67,6 +67,13 @@ log = logging.getLogger(__name__)
 
 __all__ = ["RoverLinks", "SmootherRover"]
 
+#: What the smoother's fallback model (static or constant-velocity) leaves out of the rover's motion, added
+#: to its preintegration (``relative.py``): accelerometer m/s²/√Hz, gyro rad/s/√Hz, accelerometer-bias
+#: walk m/s³/√Hz. A weaving UGV's unmeasured acceleration (1-2 m/s², centripetal ~2.4 m/s² at 5 m and
+#: 40°/s) and rate (0.7 rad/s) over a 10 ms keyframe: 0.02 m/s and 7 mrad, i.e. ~0.2 and ~0.07 densities;
+#: the bias walk is the TDKF's constant-velocity one. Vision then carries the keyframes.
+FALLBACK_UNMODELLED = (3.0, 1.0, 0.5)
+
 
 class _Rows:
     """A copy of the rover IMU's rows (camera clock): what :meth:`RoverMotion.at` reads."""
@@ -96,6 +103,7 @@ class SmootherRover:
         self._const = self._static(live.cv.g_L)
         self.uncovered = 0  # keyframes made before the rover IMU reached their time (rover_hold_s)
         self.rebuilds = 0  # fresh smoothers when the IMU model came back (module docstring)
+        self.unmodelled = None  # relative.py: what the fallback model leaves out (None under the IMU model)
 
     @staticmethod
     def _static(g_L) -> tuple:
@@ -138,6 +146,7 @@ class SmootherRover:
             self._const = (np.array(w), np.zeros(3), np.array(f), np.array(g))
         else:
             self._const = self._static(live.cv.g_L)
+        self.unmodelled = None if m == "imu" else FALLBACK_UNMODELLED
         self.model = m
         return m
 

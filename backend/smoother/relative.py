@@ -179,11 +179,14 @@ class RelativeImu:
         """Preintegration params with ``n_gravity`` (the interval's rover acceleration) and the noise."""
         g = np.asarray(n_gravity, dtype=np.float64)
         p = gtsam.PreintegrationCombinedParams(g) if self._combined else gtsam.PreintegrationParams(g)
-        p.setAccelerometerCovariance(self._acc_cov)
-        p.setGyroscopeCovariance(self._gyro_cov)
+        # a rover whose motion is not measured now (the live smoother's fallback, rover_node.py) says how
+        # much its model leaves out: (accelerometer, gyro noise density, accelerometer-bias walk) added
+        qa, qg, qb = getattr(self.rover, "unmodelled", None) or (0.0, 0.0, 0.0)
+        p.setAccelerometerCovariance(self._acc_cov + np.eye(3) * qa**2)
+        p.setGyroscopeCovariance(self._gyro_cov + np.eye(3) * qg**2)
         p.setIntegrationCovariance(self._int_cov)
         if self._combined:
-            p.setBiasAccCovariance(self._bias_acc_cov)
+            p.setBiasAccCovariance(self._bias_acc_cov + np.eye(3) * qb**2)
             p.setBiasOmegaCovariance(self._bias_gyro_cov)
         return p
 
