@@ -98,7 +98,8 @@ class SmootherRover:
         self.live = live
         self.cfg = live.cfg  # (relative.py: the rover IMU's noise densities and t_LR)
         self.drives_time = drives_time
-        self.model = "static"
+        self.model = "static"  # what the next keyframe uses (the status)
+        self.used = "static"  # what the last keyframe used
         self._rows: _Rows | None = None
         self._const = self._static(live.cv.g_L)
         self.uncovered = 0  # keyframes made before the rover IMU reached their time (rover_hold_s)
@@ -118,6 +119,11 @@ class SmootherRover:
             return True
         last = live.imu.t_cam_last
         return last is not None and last >= t
+
+    def refresh(self) -> bool:
+        """The model after a change of the stream (the caller holds the node's lock); True if it changed."""
+        old, self.model = self.model, self._model()
+        return old != self.model
 
     def _model(self) -> str:
         """The live model, but ``imu`` as soon as the rover IMU has rows (auto or ``imu`` asked): the
@@ -147,7 +153,7 @@ class SmootherRover:
         else:
             self._const = self._static(live.cv.g_L)
         self.unmodelled = None if m == "imu" else FALLBACK_UNMODELLED
-        self.model = m
+        self.model = self.used = m
         return m
 
     def at(self, t: float):
@@ -233,6 +239,8 @@ class RoverLinks:
             if {old, new} == {"imu", "constant-velocity"}:  # (from static: its bias never tracked the rover)
                 be.tdkf.shift_input(self.rover.model_input(new, be.t_s, p, v) - self.rover.model_input(old, be.t_s, p, v))
         self._attach_rover(self.be)
+        if self.sm_rover is not None:
+            self.sm_rover.refresh()
         self._beat_now = True
 
     def _on_rover_imu(self, r: Received) -> None:
@@ -281,11 +289,12 @@ class RoverLinks:
                     return False
                 sm.uncovered += 1
             self._rover_changed(self.rover.check(time.monotonic()))
-            old = sm.model
+            old, reported = sm.used, sm.model
             t0 = getattr(self.smoother, "_t_kf", -np.inf)
             new = sm.prepare(t0 if np.isfinite(t0) else t - 1.0, t)
-        if new != old:
+        if new != reported:
             self._beat_now = True
+        if new != old:
             rebuild = new == "imu" and self.smoother.initialised
             log.info("backend: the smoother's rover model %s (was %s)%s", new, old,
                      "; a fresh smoother from the next PnP fix (its bias states took the rover's motion under "
