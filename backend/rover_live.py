@@ -32,6 +32,9 @@ state machine of the rover IMU stream:
   :data:`~nvbm.backend.rover.CV_ACCEL_BIAS_RANDOM_WALK`; when the stream resumes, the IMU model
   restarts from the constant-velocity model's gravity direction (no ``tilt_init_s`` wait) and the
   random walk goes back.
+- a smoother without a TDKF in its process (``fallback="static"``, :mod:`nvbm.backend.rover_node`)
+  falls back to ``static`` instead, with the rover IMU's last gravity direction carried over: no
+  PnP fix and no filter would update a held rate there.
 """
 
 from __future__ import annotations
@@ -63,6 +66,14 @@ def live_rover_model(value: str | None, rig) -> str | None:
         raise RoverModelError(f"--rover-model imu: the rig {getattr(rig, 'source', '')} has no [rover_imu] table; "
                               "expected one (or --rover-model static)")
     return value
+
+
+def savgol_derivative_coefficients(n_win: int, pos: int, delta: float) -> np.ndarray:
+    """``scipy.signal.savgol_coeffs(n_win, 2, deriv=1, delta=delta, pos=pos, use="dot")`` (to ~1e-13): the
+    first derivative at ``pos`` of the quadratic least-squares fit over the window, by numpy (importing
+    ``scipy.signal`` takes seconds: a back-end process would join its streams that much later)."""
+    x = np.arange(n_win, dtype=np.float64) - pos
+    return np.linalg.pinv(np.vander(x, 3, increasing=True))[1] / delta
 
 
 class LiveRoverMotion(RoverMotion):
@@ -158,12 +169,10 @@ class LiveRoverMotion(RoverMotion):
         tab[n - half :, 3:6] = edge @ w
 
     def _set_coefficients(self) -> None:
-        from scipy.signal import savgol_coeffs
-
         dt = float(np.median(np.diff(self.t[: min(self.t.shape[0], 50)])))
         n_win = max(5, int(round(self.alpha_window_s / dt)) | 1)
         half = n_win // 2
-        c = [savgol_coeffs(n_win, 2, deriv=1, delta=dt, pos=p, use="dot") for p in range(n_win)]
+        c = [savgol_derivative_coefficients(n_win, p, dt) for p in range(n_win)]
         self._coef = (n_win, half, c[half], np.array(c[n_win - half :]))
         self._coef_start = np.array(c[:half])
 
@@ -223,8 +232,6 @@ class LiveRover:
         self.requested = live_rover_model(requested, rig)
         self.stale_s = float(stale_s)
         self.rw_default = float(accel_bias_random_walk)
-        if self.cfg is not None:
-            import scipy.signal  # noqa: F401  (its first import takes seconds: at start, not at the first sample)
         self.state = "absent"
         self.heard = False
         self.was_ready = False  # the IMU model has run (auto: static before)

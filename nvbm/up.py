@@ -177,8 +177,8 @@ def cmd_up(recording: str, out: Path, *, rate: float = 1.0, seed: int = 0, durat
     ``loop_s``: the player replays the recording in a loop (``nvbm play --loop-s``) for that many
     seconds of replayed time. ``calibration``: ``fixed``, ``online`` or ``None`` (online when the
     recording's rig declares ``[uncertainty]``), for the back end, the smoother and the offline
-    run. ``rover_model`` (``--rover-model``): the back end's and the offline run's (default: imu
-    with a rover IMU, static otherwise); a recording with a rover IMU (``rover-drive``) also gets
+    run. ``rover_model`` (``--rover-model``): the back end's, the smoother process's and the offline
+    run's (default: imu with a rover IMU, static otherwise); a recording with a rover IMU (``rover-drive``) also gets
     the rover-side player (``nvbm play --role rover``, started with the UAV's and waiting for the same
     nodes, so the two replay in step). ``force`` (``--force``): replace an earlier ``nvbm up`` folder ``out``;
     without it a non-empty ``out`` is refused (:func:`~nvbm.messages.outdir.check_out_dir`). Every
