@@ -31,14 +31,24 @@ preintegration (``relative.py``, the same kinematics as ``rover.py``), fed by th
   (offline, the fixed-lag's constant-velocity form is the TDKF-driven one); alone, ``static``
   -- ``w_L = 0``, ``alpha_L = 0``, ``f_L = -g_L`` with the rover IMU's last gravity direction
   carried over (the rig's before any) -- since nothing would update a held rate without the TDKF's
-  PnP fixes. The smoother is not rebuilt: only what its preintegration reads changes, from the next
-  keyframe's interval on; when samples come again the IMU model takes over at the next keyframe.
-- auto (``--rover-model`` not given): ``static`` values until the IMU model can first run (a rover
-  IMU heard, its first ``tilt_init_s``), then ``imu``; on a rig with ``[rover_imu]`` the smoother
-  runs the relative preintegration from the start (with the rover's terms at their static values it
-  is the static model, but without the self-calibration's gravity-direction variable and with the
-  rover IMU's noise and bias walks added, ``relative.py``); a rig without ``[rover_imu]`` or
-  ``--rover-model static``: the smoother of before, bit for bit.
+  PnP fixes. Once a rover IMU has been heard (the rover is known to move), the fallback's
+  preintegration also carries what its model leaves out of the rover's motion
+  (:data:`FALLBACK_UNMODELLED`, read by ``relative.py``'s params), so that vision carries the
+  keyframes instead of an IMU factor that is confidently wrong by the rover's acceleration and
+  rate. The smoother is not rebuilt at the fallback: what its preintegration reads changes from the
+  next keyframe's interval on.
+- return: at the first keyframe the IMU model can serve again, a fresh smoother (re-initialised
+  from PnP at that window, as at start): its bias states took the rover's unmodelled motion during
+  the fallback and would need seconds to shed it. The cost: the keyframe-to-keyframe history, the
+  warm-up of a new window (about 0.5 s of a few mm more), and no estimate at a window PnP cannot
+  solve (counted in ``smoother_rover_rebuilds``).
+- auto (``--rover-model`` not given) and ``imu``: the rover IMU's rows from its first sample on (the
+  relative preintegration needs no gravity direction, so the smoother does not wait the
+  ``tilt_init_s`` the TDKF's model waits for), the static values before any; on a rig with
+  ``[rover_imu]`` the smoother runs the relative preintegration from the start (with the rover's
+  terms at their static values it is the static model, but without the self-calibration's
+  gravity-direction variable and with the rover IMU's noise and bias walks added, ``relative.py``);
+  a rig without ``[rover_imu]`` or ``--rover-model static``: the smoother of before, bit for bit.
 
 Status: a smoother-only process puts its model and stream state in its heartbeat as
 ``smoother.rover_model`` and ``smoother.rover_imu.state`` (indices of
@@ -152,12 +162,14 @@ class SmootherRover:
             self._const = (np.array(w), np.zeros(3), np.array(f), np.array(g))
         else:
             self._const = self._static(live.cv.g_L)
-        self.unmodelled = None if m == "imu" else FALLBACK_UNMODELLED
+        # (a rover never heard is the paper's static rover: its model leaves nothing out)
+        self.unmodelled = FALLBACK_UNMODELLED if m != "imu" and live.heard else None
         self.model = self.used = m
         return m
 
     def at(self, t: float):
-        if self.model == "imu" and self._rows is not None:
+        # (``used``, not ``model``: a change of the stream during the keyframe waits for the next one)
+        if self.used == "imu" and self._rows is not None:
             return self._rows.at(t)
         return self._const
 

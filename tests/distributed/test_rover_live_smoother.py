@@ -267,3 +267,28 @@ def test_keyframes_wait_for_the_rover_imu(drive4, monkeypatch):
     assert np.isfinite(e2).all() and len(t2) >= 0.9 * len(t)
     print(f"rover IMU 30 ms late: {1e3 * late:.2f} mm; 80 ms late: {1e3 * np.mean(e2[t2 > T_FROM_S]):.2f} mm")
     assert late < 0.005
+
+
+def test_nvbm_up_live_smoother_on_a_driving_rover(drive4, tmp_path):
+    """``nvbm up`` with both estimators on the 4 s drive: the smoother's own process subscribes the rover IMU
+    (every sample of the rover player), runs its own clock sync and says ``imu`` in its heartbeat; its
+    estimates at the station within 2x of ``nvbm run REC --estimators smoother`` (measured on 6 s with the
+    host at load 3-4: RMSE 2.93 vs 2.91 mm; the static model, ``--rover-model static``: metres)."""
+    from nvbm.messages.feedback import ROVER_MODEL_CODES
+    from nvbm.runner import run_offline
+    from nvbm.up import cmd_up
+
+    out = tmp_path / "up"
+    rc = cmd_up(str(drive4), out, rate=1.0, estimators="tdkf,smoother", offline=False, timeout_s=300)
+    assert rc == 0, (out / "logs" / "smoother.log").read_text()[-3000:]
+    rep = json.loads((out / "live" / "report.json").read_text())
+    sm = rep["nodes"]["backend/rover-smoother"]
+    assert ROVER_MODEL_CODES[int(sm["smoother.rover_model"])] == "imu"
+    assert sm["smoother.rover_imu.samples"] + sm["smoother.rover_imu.rejected"] >= 0.95 * len(open_recording(drive4).rover_imu())
+    assert sm["clock.exchanges"] >= 5 and abs(sm["clock.offset_ms"]) < 5.0  # (one host: no offset)
+    assert sm["errors"] == 0 and rep["estimates"]["smoother"]["ratio"] >= 0.9
+    live = rep["smoother_metrics"]["position_error_norm_mean_m"]
+    off = run_offline(open_recording(drive4), tmp_path / "offline", estimators=("smoother",)).report["smoother_metrics"]
+    print(f"nvbm up: live smoother {1e3 * live:.2f} mm mean |e| after 1 s, offline {1e3 * off['position_error_norm_mean_m']:.2f} mm")
+    assert live <= 2.0 * off["position_error_norm_mean_m"], (live, off)
+    assert live < 0.01
