@@ -112,8 +112,11 @@ def _events(rec, wins, *, rover_gap=None, rover_lag_s=0.0):
     return ev
 
 
-def feed(rec_dir: Path, monkeypatch, *, rover_model=None, rover_gap=None, rover_lag_s=0.0, beat_every_s=0.1):
-    """A smoother-only node fed the recording in arrival order; (node, io, [(t, smoother model, state)])."""
+def feed(rec_dir: Path, monkeypatch, *, rover_model=None, rover_gap=None, rover_lag_s=0.0, beat_every_s=0.1,
+         rover_clock_ahead_s=0.0):
+    """A smoother-only node fed the recording in arrival order; (node, io, [(t, smoother model, state)]).
+    ``rover_clock_ahead_s``: the rover computer's clock ahead of the UAV's by this (its IMU's stamps shifted),
+    the node's rover model given the clock-sync estimate of it (``clock_UAV - clock_rover``)."""
     from nvbm.backend import rover_node
     from nvbm.backend.node import BackendNode, BackendNodeOptions
 
@@ -123,7 +126,10 @@ def feed(rec_dir: Path, monkeypatch, *, rover_model=None, rover_gap=None, rover_
     io = FakeIO()
     node = BackendNode(rec.rig, Keys(), io, BackendNodeOptions(estimators=("smoother",), rover_model=rover_model,
                                                                clock=ClockConfig(settle_n=1)))
-    imu, rimu, wins = rec.imu(), rec.rover_imu(), _windows(rec_dir)
+    imu, rimu, wins = rec.imu(), rec.rover_imu().copy(), _windows(rec_dir)
+    rimu["t"] += rover_clock_ahead_s
+    if node.rover is not None:
+        node.rover.set_clock_offset(-rover_clock_ahead_s)  # (what _on_pong hands it)
     states, last_beat = [], -np.inf
     for t, kind, j in _events(rec, wins, rover_gap=rover_gap, rover_lag_s=rover_lag_s):
         clock.s = t
@@ -186,10 +192,11 @@ def offline_error(drive4):
 
 def test_live_smoother_uses_the_rover_imu_as_offline(drive4, offline_error, monkeypatch):
     """The smoother-only node subscribes the rover IMU and runs its own clock sync; its keyframes use the
-    rover IMU from the first sample (no tilt wait), within 1.5x of the offline fixed-lag's mean error
+    rover IMU from the first sample (no tilt wait), its stamps (a rover clock 0.2 s ahead) on the camera
+    clock by the clock-sync estimate, within 1.5x of the offline fixed-lag's mean error
     (measured: 1.2x on 6 s, the newest rover rows' end-fit angular acceleration), while the static model,
     the same node under --rover-model static, is metres off."""
-    node, io, states = feed(drive4, monkeypatch)
+    node, io, states = feed(drive4, monkeypatch, rover_clock_ahead_s=0.2)
     assert {"rover_imu", "clock_pong"} <= set(io.callbacks) and "clock_ping" in io.sent
     assert node.counters["errors"] == 0
     t, e = _live_errors(drive4, io)
@@ -272,8 +279,8 @@ def test_keyframes_wait_for_the_rover_imu(drive4, monkeypatch):
 def test_nvbm_up_live_smoother_on_a_driving_rover(drive4, tmp_path):
     """``nvbm up`` with both estimators on the 4 s drive: the smoother's own process subscribes the rover IMU
     (every sample of the rover player), runs its own clock sync and says ``imu`` in its heartbeat; its
-    estimates at the station within 2x of ``nvbm run REC --estimators smoother`` (measured on 6 s with the
-    host at load 3-4: RMSE 2.93 vs 2.91 mm; the static model, ``--rover-model static``: metres)."""
+    estimates at the station within 1.5x of ``nvbm run REC --estimators tdkf,smoother`` (measured on 6 s with
+    the host at load 3-4: RMSE 2.93 vs 2.91 mm; the static model, ``--rover-model static``: 1955 mm)."""
     from nvbm.messages.feedback import ROVER_MODEL_CODES
     from nvbm.runner import run_offline
     from nvbm.up import cmd_up
@@ -288,7 +295,9 @@ def test_nvbm_up_live_smoother_on_a_driving_rover(drive4, tmp_path):
     assert sm["clock.exchanges"] >= 5 and abs(sm["clock.offset_ms"]) < 5.0  # (one host: no offset)
     assert sm["errors"] == 0 and rep["estimates"]["smoother"]["ratio"] >= 0.9
     live = rep["smoother_metrics"]["position_error_norm_mean_m"]
-    off = run_offline(open_recording(drive4), tmp_path / "offline", estimators=("smoother",)).report["smoother_metrics"]
+    # (the offline run with the TDKF too, as live: the front end's LTKF takes the TDKF's feedback; with the
+    # smoother alone offline it takes the smoother's, and the smoother's error was 6.7 mm here)
+    off = run_offline(open_recording(drive4), tmp_path / "offline", estimators=("tdkf", "smoother")).report["smoother_metrics"]
     print(f"nvbm up: live smoother {1e3 * live:.2f} mm mean |e| after 1 s, offline {1e3 * off['position_error_norm_mean_m']:.2f} mm")
-    assert live <= 2.0 * off["position_error_norm_mean_m"], (live, off)
+    assert live <= 1.5 * off["position_error_norm_mean_m"], (live, off)
     assert live < 0.01
