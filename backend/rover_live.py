@@ -32,6 +32,9 @@ state machine of the rover IMU stream:
   :data:`~nvbm.backend.rover.CV_ACCEL_BIAS_RANDOM_WALK`; when the stream resumes, the IMU model
   restarts from the constant-velocity model's gravity direction (no ``tilt_init_s`` wait) and the
   random walk goes back.
+- a smoother without a TDKF in its process (``fallback="static"``, :mod:`nvbm.backend.rover_node`)
+  falls back to ``static`` instead, with the rover IMU's last gravity direction carried over: no
+  PnP fix and no filter would update a held rate there.
 """
 
 from __future__ import annotations
@@ -63,6 +66,14 @@ def live_rover_model(value: str | None, rig) -> str | None:
         raise RoverModelError(f"--rover-model imu: the rig {getattr(rig, 'source', '')} has no [rover_imu] table; "
                               "expected one (or --rover-model static)")
     return value
+
+
+def savgol_derivative_coefficients(n_win: int, pos: int, delta: float) -> np.ndarray:
+    """``scipy.signal.savgol_coeffs(n_win, 2, deriv=1, delta=delta, pos=pos, use="dot")`` (to ~1e-13): the
+    first derivative at ``pos`` of the quadratic least-squares fit over the window, by numpy (importing
+    ``scipy.signal`` takes seconds: a back-end process would join its streams that much later)."""
+    x = np.arange(n_win, dtype=np.float64) - pos
+    return np.linalg.pinv(np.vander(x, 3, increasing=True))[1] / delta
 
 
 class LiveRoverMotion(RoverMotion):
@@ -158,12 +169,10 @@ class LiveRoverMotion(RoverMotion):
         tab[n - half :, 3:6] = edge @ w
 
     def _set_coefficients(self) -> None:
-        from scipy.signal import savgol_coeffs
-
         dt = float(np.median(np.diff(self.t[: min(self.t.shape[0], 50)])))
         n_win = max(5, int(round(self.alpha_window_s / dt)) | 1)
         half = n_win // 2
-        c = [savgol_coeffs(n_win, 2, deriv=1, delta=dt, pos=p, use="dot") for p in range(n_win)]
+        c = [savgol_derivative_coefficients(n_win, p, dt) for p in range(n_win)]
         self._coef = (n_win, half, c[half], np.array(c[n_win - half :]))
         self._coef_start = np.array(c[:half])
 
@@ -205,17 +214,24 @@ class LiveRover:
         requested: ``--rover-model``: ``None`` (auto), ``static``, ``constant-velocity`` or ``imu``.
         stale_s: the stream is ``stale`` after this long without a sample (wall time of arrival).
         accel_bias_random_walk: the TDKF's own value, restored when the IMU model takes over again.
+        fallback: the model while the IMU model cannot run: ``constant-velocity`` (the TDKF's, whose
+            PnP fixes and gyro drive it) or ``static`` (a smoother without a TDKF beside it, which
+            nothing would drive: :mod:`nvbm.backend.rover_node`); ``--rover-model
+            constant-velocity`` then also runs ``static``.
+        who: the estimator the log lines name (``filter``, ``smoother``).
     """
 
     def __init__(self, rig, requested: str | None = None, *, stale_s: float = 0.3,
-                 accel_bias_random_walk: float = 0.02):
+                 accel_bias_random_walk: float = 0.02, fallback: str = "constant-velocity", who: str = "filter"):
+        if fallback not in ("constant-velocity", "static"):
+            raise ValueError(f"LiveRover.fallback: expected constant-velocity or static, got {fallback!r}")
         self.rig = rig
+        self.fallback = fallback
+        self.who = who
         self.cfg: RoverImu | None = getattr(rig, "rover_imu", None)
         self.requested = live_rover_model(requested, rig)
         self.stale_s = float(stale_s)
         self.rw_default = float(accel_bias_random_walk)
-        if self.cfg is not None:
-            import scipy.signal  # noqa: F401  (its first import takes seconds: at start, not at the first sample)
         self.state = "absent"
         self.heard = False
         self.was_ready = False  # the IMU model has run (auto: static before)
@@ -235,13 +251,13 @@ class LiveRover:
     def _model(self) -> str:
         req = self.requested
         if req in ("static", "constant-velocity"):
-            return req
+            return req if req == "static" or self.fallback == "constant-velocity" else "static"
         if req is None and not self.was_ready:  # auto: the paper's model until the IMU model can run
             return "static"
         if self.cfg is None:  # heard, but no [rover_imu] to use it with (auto): the paper's model
             return "static"
         ok = self.state == "ok" or (self.state == "stale" and self.covered())
-        return "imu" if ok and self.imu is not None and self.imu.ready else "constant-velocity"
+        return "imu" if ok and self.imu is not None and self.imu.ready else self.fallback
 
     @property
     def active(self):
@@ -337,16 +353,20 @@ class LiveRover:
             return None
         self.changes += 1
         self.last_model = old
-        if old == "imu" and self.model == "constant-velocity" and self.imu is not None:
+        if old == "imu" and self.model == self.fallback and self.imu is not None:
             w_L, _a, _f, g_L = self.imu.at(self.imu.t_cam_last)
             self.cv.w_L, self.cv.g_L = np.array(w_L), np.array(g_L)  # the state carried over
-            return (f"{why}: the filter falls back to the constant-velocity rover model (the rover's last rate "
+            if self.fallback == "static":  # (the rate is not held: nothing would correct it)
+                return (f"{why}: the {self.who} falls back to the static rover model (the rover's last gravity "
+                        "direction carried over)")
+            return (f"{why}: the {self.who} falls back to the constant-velocity rover model (the rover's last rate "
                     f"{np.degrees(np.linalg.norm(w_L)):.1f} deg/s and gravity direction carried over)")
         if self.model == "imu" and old != "imu":
             how = ("gravity direction carried over from the constant-velocity model" if old == "constant-velocity"
                    and self.imu is not None and self.imu._g_seed is not None else
+                   "gravity direction carried over" if self.imu is not None and self.imu._g_seed is not None else
                    f"gravity direction from its first {self.imu.tilt_init_s:g} s")
-            return f"{why or 'rover IMU heard'}: the filter uses the rover IMU model ({how})"
+            return f"{why or 'rover IMU heard'}: the {self.who} uses the rover IMU model ({how})"
         return f"{why or 'rover IMU'}: rover model {self.model}" + ("" if old == self.model else f" (was {old})")
 
     def tdkf_random_walk(self) -> float:
