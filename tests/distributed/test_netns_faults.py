@@ -68,7 +68,9 @@ def test_five_second_link_outage(cluster, netns, square_long):
     prefix, sh = netns
     _start(cluster, prefix, square_long)
     cluster.wait_log("play", "play_start")
-    time.sleep(2.0)
+    # down 1 s into the 10 s replay: the link's return (a reconnect within the 1 s retry period, then the
+    # TDKF's fresh fix) leaves ~2 s of estimates to check (2 s in left ~1 s: a clean-clone run saw 44 > 50 fail)
+    time.sleep(1.0)
     sh("link-down")
     time.sleep(5.0)
     sh("link-up")
