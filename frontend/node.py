@@ -349,9 +349,8 @@ class FrontendNode:
         self.put_pong = link.publisher("clock_pong", keys.clock_pong, drop=True, priority="interactive_high")
         link.subscribe("clock_ping", keys.clock_ping, ClockSync, callback=self._on_ping, limits=limits)
         self._pong_seq = 0
-        # (t_s, R_LB, w_L) of the newest estimate with the rover's rate: the LTKF's relative gyro;
-        # and the recent (t_s, w_L) of the estimates, to extrapolate the rate to each sample
-        self._rover_rate: tuple | None = None
+        # (t_s, R_LB, w_L) of the recent estimates with the rover's rate, newest last: the LTKF's relative
+        # gyro (the newest's R_LB, the rate extrapolated through them to each sample)
         self._rover_rates: deque = deque(maxlen=_ROVER_RATE_HISTORY)
         self.relative_gyro_imu = 0  # samples the LTKF took with B's rate relative to the moving L
         self._calibration = None  # the newest calibration received (applied by the loop before the next sample)
@@ -372,14 +371,13 @@ class FrontendNode:
         rate = None if w is None else (r.msg.t_s, r.msg.R_LB(), np.asarray(w, dtype=np.float64))
         with self._fb_cond:
             self._feedback = fb
-            self._rover_rate = rate
             h = self._rover_rates
             if rate is None or (h and rate[0] < h[-1][0]):
                 h.clear()  # no rate, or the clock went back: start the history again
             elif h and rate[0] == h[-1][0]:
                 h.pop()  # a second answer for the same sample replaces the first
             if rate is not None:
-                h.append((rate[0], rate[2]))
+                h.append(rate)
             self._answered_t = max(self._answered_t, r.msg.t_s)
             self._answered_wall = time.monotonic()
             self._fb_cond.notify_all()
@@ -400,13 +398,11 @@ class FrontendNode:
         rover's rate changes at up to ~1 rad/s^2); ``R_LB`` is the newest estimate's (the relative
         rotation over that age moves ``R_LB^T w_L`` by well under the rate's own change)."""
         with self._fb_lock:
-            rate = self._rover_rate
             hist = list(self._rover_rates)
-        if rate is None or abs(t_cam - rate[0]) > self.fe.config.ltkf.stale_s:
+        if not hist or abs(t_cam - hist[-1][0]) > self.fe.config.ltkf.stale_s:
             return s
-        _t, R_LB, w_L = rate
-        if len(hist) >= 3:
-            w_L = extrapolate_rate(np.array([h[0] for h in hist]), np.array([h[1] for h in hist]), t_cam)
+        R_LB = hist[-1][1]
+        w_L = extrapolate_rate(np.array([h[0] for h in hist]), np.array([h[2] for h in hist]), t_cam)
         self.relative_gyro_imu += 1
         out = s.copy()
         w = np.array([out["gx"][0], out["gy"][0], out["gz"][0]]) - R_LB.T @ w_L
@@ -504,7 +500,6 @@ class FrontendNode:
         self._last_t = None
         with self._fb_cond:
             self._feedback = None
-            self._rover_rate = None
             self._rover_rates.clear()
             self._answered_t = -float("inf")
         self._done = {s: max((r.msg.seq for st, _t, r, _d in run if st == s), default=0) for s in ("events", "imu")}

@@ -60,8 +60,7 @@ def test_node_relative_gyro_uses_the_rate_carried_to_the_sample():
         return np.array([0.0, 0.05, 0.3 + 1.0 * t])
 
     ts = 1.0 + 0.005 * np.arange(6)
-    node._rover_rates = deque([(t, w_L(t)) for t in ts], maxlen=16)
-    node._rover_rate = (ts[-1], R_LB, w_L(ts[-1]))
+    node._rover_rates = deque([(t, R_LB, w_L(t)) for t in ts], maxlen=16)
     gyro = np.array([0.1, -0.2, 0.7])
     sample = make_imu([0.0], np.array([[0.0, 0.0, 9.81]]), gyro[None])
     t_cam = ts[-1] + 0.02  # 20 ms after the newest estimate (within stale_s)
