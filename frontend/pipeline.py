@@ -225,7 +225,6 @@ class FrontEnd:
         self._history: list[list[tuple[np.ndarray, np.ndarray]]] = []
         self._preroll_windows = int(math.ceil(self.config.roi_preroll_s / self.config.window_s - 1e-9))
         self._since_full = 0  # windows since the last full-frame one
-        self._plan_boxes: np.ndarray | None = None  # the current window's boxes, full-frame or not
         self._box_share = 0.0  # the share of the last full-frame window's events inside its boxes
         self._since_share = 1 << 30  # windows since that share was measured (the first: at once)
         self._reacquire = False  # a landmark predicted in view was not found: next window full-frame
@@ -472,9 +471,10 @@ class FrontEnd:
             break
         return out
 
-    def _roi_plan(self, t1: float) -> np.ndarray | None:
-        """The boxes (K, 4) raw px of window ``[., t1)``, or ``None`` for a full-frame window; sets
-        :attr:`_expected` (the landmarks predicted well inside the image). See :mod:`nvbm.frontend.roi`."""
+    def _roi_plan(self, t1: float) -> tuple[np.ndarray, bool]:
+        """The boxes (K, 4) raw px of window ``[., t1)`` and whether the window is full-frame (its boxes
+        then only measure the scene's share inside them); sets :attr:`_expected` (the landmarks
+        predicted well inside the image). See :mod:`nvbm.frontend.roi`."""
         c = self.config
         cam = self.rig.camera
         W, H = cam.width, cam.height
@@ -541,32 +541,30 @@ class FrontEnd:
                         expected.add(i)
         self._expected = expected
         plan = np.array(boxes, dtype=np.float64).reshape(-1, 4)
-        self._plan_boxes = plan
         if fb is None and len(tracks) < self._pose_min:
             # no pose, and too few tracks to make one (PnP): nothing predicts where the other landmarks
             # are, so every window is full-frame until there is (module roi, "Full-frame windows")
-            return None
+            return plan, True
         if not tracks and not self._seen:
-            return None  # nothing tracked yet, or all lost: every window full-frame
+            return plan, True  # nothing tracked yet, or all lost: every window full-frame
         if self._reacquire:
-            return None
+            return plan, True
         every = c.full_frame_every if fb is None else c.full_frame_every_pose
         if self._shed_level == 0 and self._since_full + 1 >= every:
-            return None  # the periodic full-frame pass
+            return plan, True  # the periodic full-frame pass
         if self._shed_level == 0 and self._box_share > c.roi_max_share:
-            return None  # a sparse scene: the boxes hold most events, the gate would cost more than it drops
-        return plan
+            return plan, True  # a sparse scene: the boxes hold most events, the gate would cost more than it drops
+        return plan, False
 
     def _detect_window(self, t1: float, shed: bool) -> tuple[np.ndarray, bool]:
         """The window's transitions through the gate (or full-frame), and whether it was full-frame."""
         pieces = self._take_raw(t1)
         n_in = sum(p[0].shape[0] for p in pieces)
         self.roi_stats["events_in"] += n_in
-        boxes = self._roi_plan(t1)
+        plan, full = self._roi_plan(t1)
         self._since_share += 1
         det = self.detector
         out = []
-        full = boxes is None
         if full and shed:  # nothing to gate with, and no time for a full frame: the next full-frame
             # window replays these events (its pre-roll) with the others it has to
             self._history.append(pieces)
@@ -585,24 +583,22 @@ class FrontEnd:
                 self._history.clear()
                 # the share of the events inside the boxes: measured once in full_frame_every windows
                 # (a sparse scene's windows are all full-frame; the boxes' painting is not free)
-                plan = self._plan_boxes
-                if self._since_share < self.config.full_frame_every or not n_in or not plan.shape[0]:
-                    plan = None
-                else:
+                measure = self._since_share >= self.config.full_frame_every and n_in > 0 and plan.shape[0] > 0
+                if measure:
                     self._gate.set_boxes(plan)
                 inside = 0
                 for ev, t in pieces:
                     if ev.shape[0]:
-                        if plan is not None:
+                        if measure:
                             inside += self._gate.count(ev["x"], ev["y"])
                         out.append(det.detect(t, ev["x"], ev["y"], ev["p"]))  # (t: the piece's contiguous times)
                         self._raw_t_prev = float(t[-1])
-                if plan is not None:
+                if measure:
                     self._box_share = inside / n_in
                     self._since_share = 0
                 self.roi_stats["events_kept"] += n_in
             else:
-                self._gate.set_boxes(boxes)
+                self._gate.set_boxes(plan)
                 kept_n = 0
                 for ev, t in pieces:
                     if not ev.shape[0]:
